@@ -1,0 +1,78 @@
+"""The ``necrotherm`` command line.
+
+Each subcommand lives in its own module under :mod:`studies.commands` and exposes
+``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``. Command
+modules import heavy dependencies (torch, gtsam, rerun) inside ``run`` only, so
+``necrotherm simulate`` starts quickly.
+
+Every input error is reported as one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from plant.errors import NecrothermError
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+# name -> module; order is the order of `necrotherm --help`.
+COMMANDS: dict[str, str] = {
+    "simulate": "studies.commands.simulate",
+    "dataset": "studies.commands.dataset",
+    "train": "studies.commands.train",
+    "estimate": "studies.commands.estimate",
+    "study": "studies.commands.study",
+    "demo": "studies.commands.demo",
+    "view": "studies.commands.view",
+    "estimators": "studies.commands.list_estimators",
+}
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are a single line, exit code 2."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the parser with every available subcommand."""
+    parser = _OneLineParser(
+        prog="necrotherm",
+        description="Necrosis-driven tissue-temperature estimation for thermal ablation.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_OneLineParser)
+    sub.required = True
+    for name, module_name in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name == module_name:
+                continue  # subcommand not part of this build
+            raise
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the process exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except NecrothermError as exc:
+        print(f"necrotherm {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"necrotherm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``necrotherm`` command line, one module each."""
