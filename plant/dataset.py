@@ -1,0 +1,290 @@
+"""Learning datasets: the paper's 500 step-off episodes and an extended set.
+
+Episodes are built from step responses (:func:`plant.bioheat.simulate_superposition`),
+exact for the linear time-invariant scheme and about two orders of magnitude
+faster than direct simulation; ``method="direct"`` simulates them instead.
+
+Files are ``.npz`` (arrays only, no pickles) with a JSON metadata string:
+parameters, depth, dt, generator version and a content hash of the arrays.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, simulate_superposition
+from plant.dose import CemParameters, cumulative_cem43
+from plant.errors import DataError
+from plant.geometry import Domain
+from plant.io import atomic_write_bytes
+from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
+from plant.tissue import BRAIN, TissueProperties
+
+__all__ = [
+    "GENERATOR_VERSION",
+    "Dataset",
+    "PlantConfig",
+    "load_dataset",
+    "make_extended_dataset",
+    "make_paper_dataset",
+    "save_dataset",
+    "simulate_at_depth",
+]
+
+GENERATOR_VERSION = "1"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlantConfig:
+    """Everything that defines the plant: geometry, tissue, scheme, boundaries, dose."""
+
+    domain: Domain = Domain()
+    tissue: TissueProperties = BRAIN
+    scheme: TimeScheme = TimeScheme()
+    boundaries: Boundaries = Boundaries()
+    cem: CemParameters = CemParameters()
+
+    def operator(self) -> BioheatOperator:
+        """Assemble and factorise the FEM problem."""
+        return BioheatOperator(self.domain, self.tissue, self.scheme, self.boundaries)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data record (for metadata)."""
+        return dataclasses.asdict(self)
+
+
+def simulate_at_depth(
+    u_C: np.ndarray,
+    depth_m: float = 0.005,
+    plant: PlantConfig = PlantConfig(),
+    *,
+    method: str = "superposition",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Temperature and CEM43 at one depth on the mid-line for a batch of inputs.
+
+    Parameters
+    ----------
+    u_C
+        Surface temperatures (C), shape (episodes, steps) or (steps,).
+    depth_m
+        Readout depth (m).
+    plant
+        Plant definition (tissue with any modelling error already applied).
+    method
+        ``"superposition"`` (exact, fast) or ``"direct"``.
+
+    Returns
+    -------
+    T_C, cem_min : numpy.ndarray
+        Shape (episodes, steps + 1) each (or (steps + 1,) for 1-D input).
+    """
+    u = np.asarray(u_C, dtype=float)
+    op = plant.operator()
+    if method == "superposition":
+        T = simulate_superposition(u, op, (depth_m,))[..., 0]
+    elif method == "direct":
+        T = simulate(u, op, (depth_m,))[..., 0]
+    else:
+        raise DataError(f"method must be 'superposition' or 'direct', got {method!r}")
+    cem = cumulative_cem43(T, plant.scheme.dt_s, plant.cem)
+    if u.ndim == 1:
+        return T[0], cem[0]
+    return T, cem
+
+
+@dataclass(frozen=True, kw_only=True)
+class Dataset:
+    """Episodes of input, temperature and dose at the target depth.
+
+    Attributes
+    ----------
+    name
+        ``"paper"``, ``"extended"`` or a concatenation.
+    u_C
+        Input during step k -> k+1 (C), shape (E, K).
+    T_C, cem_min
+        Temperature (C) and CEM43 (min) at the target depth, shape (E, K + 1);
+        column 0 is the initial state.
+    dt_s, depth_m
+        Step (s) and depth (m).
+    meta
+        Generation parameters.
+    """
+
+    name: str
+    u_C: np.ndarray
+    T_C: np.ndarray
+    cem_min: np.ndarray
+    dt_s: float
+    depth_m: float
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for attr in ("u_C", "T_C", "cem_min"):
+            arr = np.array(getattr(self, attr), dtype=float)
+            arr.setflags(write=False)
+            object.__setattr__(self, attr, arr)
+        E, K = self.u_C.shape if self.u_C.ndim == 2 else (0, 0)
+        if self.u_C.ndim != 2 or self.T_C.shape != (E, K + 1) or self.cem_min.shape != (E, K + 1):
+            raise DataError(
+                f"dataset arrays disagree: u_C {self.u_C.shape}, T_C {self.T_C.shape}, "
+                f"cem_min {self.cem_min.shape}; expected (E, K), (E, K+1), (E, K+1)"
+            )
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of episodes E."""
+        return self.u_C.shape[0]
+
+    @property
+    def n_steps(self) -> int:
+        """Steps per episode K."""
+        return self.u_C.shape[1]
+
+    @property
+    def content_hash(self) -> str:
+        """SHA-256 of the arrays, dt and depth (hex)."""
+        h = hashlib.sha256()
+        for arr in (self.u_C, self.T_C, self.cem_min):
+            h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
+        h.update(repr((float(self.dt_s), float(self.depth_m))).encode())
+        return h.hexdigest()
+
+    def concat(self, other: Dataset, name: str | None = None) -> Dataset:
+        """Episodes of both datasets (same K, dt and depth)."""
+        if (self.n_steps, self.dt_s, self.depth_m) != (other.n_steps, other.dt_s, other.depth_m):
+            raise DataError("datasets differ in steps, dt or depth and cannot be joined")
+        return Dataset(
+            name=name or f"{self.name}+{other.name}",
+            u_C=np.vstack([self.u_C, other.u_C]),
+            T_C=np.vstack([self.T_C, other.T_C]),
+            cem_min=np.vstack([self.cem_min, other.cem_min]),
+            dt_s=self.dt_s,
+            depth_m=self.depth_m,
+            meta={"parts": [self.meta, other.meta]},
+        )
+
+
+def _build(
+    name: str, u: np.ndarray, depth_m: float, plant: PlantConfig, method: str, extra: dict
+) -> Dataset:
+    T, cem = simulate_at_depth(u, depth_m, plant, method=method)
+    meta = {
+        "name": name,
+        "generator_version": GENERATOR_VERSION,
+        "method": method,
+        "depth_m": depth_m,
+        "dt_s": plant.scheme.dt_s,
+        "n_nodes": plant.domain.n_nodes,
+        "plant": plant.to_dict(),
+        **extra,
+    }
+    return Dataset(name=name, u_C=u, T_C=T, cem_min=cem, dt_s=plant.scheme.dt_s, depth_m=depth_m,
+                   meta=meta)
+
+
+def make_paper_dataset(
+    plant: PlantConfig = PlantConfig(),
+    *,
+    steps: int = 500,
+    level_C: float = DEVICE_MAX_C,
+    depth_m: float = 0.005,
+    method: str = "superposition",
+) -> Dataset:
+    """The paper's learning set: u = ``level_C`` for k < k_drop, then 37 C, k_drop = 1..steps."""
+    k_drop = np.arange(1, steps + 1)
+    u = np.where(np.arange(steps)[None, :] < k_drop[:, None], level_C, DEVICE_MIN_C)
+    return _build("paper", u, depth_m, plant, method, {"k_drop": [1, steps], "level_C": level_C})
+
+
+def _extended_inputs(n: int, steps: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
+    t = np.arange(steps) * dt_s
+    lo, hi = DEVICE_MIN_C, DEVICE_MAX_C
+    u = np.empty((n, steps))
+    kinds = rng.integers(0, 5, size=n)
+    for i, kind in enumerate(kinds):
+        if kind == 0:  # random levels with random holds
+            edges = np.cumsum(rng.uniform(5.0, 60.0, size=steps))
+            seg = np.searchsorted(edges, t, side="right")
+            levels = rng.uniform(lo, hi, size=seg.max() + 1)
+            levels[rng.random(levels.size) < 0.3] = lo
+            u[i] = levels[seg]
+        elif kind == 1:  # ramp up or down, hold, off
+            a, b = rng.uniform(lo, hi, size=2)
+            dur, hold = rng.uniform(20.0, 300.0), rng.uniform(0.0, 200.0)
+            ramp = a + (b - a) * np.clip(t / dur, 0, 1)
+            u[i] = np.where(t < dur + hold, ramp, lo)
+        elif kind == 2:  # pulses
+            on, off = rng.uniform(5.0, 80.0), rng.uniform(5.0, 80.0)
+            level, count = rng.uniform(45.0, hi), rng.integers(1, 8)
+            pulse = (np.mod(t, on + off) < on) & (t < count * (on + off))
+            u[i] = np.where(pulse, level, lo)
+        elif kind == 3:  # step-off at a random level and time
+            level, t_off = rng.uniform(lo, hi), rng.uniform(0.0, steps * dt_s)
+            u[i] = np.where(t < t_off, level, lo)
+        else:  # piecewise-linear through random knots
+            knots_t = np.sort(rng.uniform(0.0, steps * dt_s, size=rng.integers(2, 7)))
+            knots_v = rng.uniform(lo, hi, size=knots_t.size)
+            u[i] = np.interp(t, knots_t, knots_v)
+    return np.clip(u, lo, hi)
+
+
+def make_extended_dataset(
+    plant: PlantConfig = PlantConfig(),
+    *,
+    n_episodes: int = 500,
+    steps: int = 500,
+    seed: int = 0,
+    depth_m: float = 0.005,
+    method: str = "superposition",
+) -> Dataset:
+    """Richer inputs in [37, 70] C: random levels, ramps, pulses, step-offs, piecewise-linear."""
+    rng = np.random.default_rng(seed)
+    u = _extended_inputs(n_episodes, steps, plant.scheme.dt_s, rng)
+    return _build("extended", u, depth_m, plant, method, {"seed": seed})
+
+
+def save_dataset(path: str | Path, dataset: Dataset) -> Path:
+    """Write ``dataset`` as ``.npz`` with JSON metadata, atomically."""
+    meta = {**dataset.meta, "content_hash": dataset.content_hash}
+    buf = io.BytesIO()
+    np.savez_compressed(
+        buf,
+        u_C=dataset.u_C,
+        T_C=dataset.T_C,
+        cem_min=dataset.cem_min,
+        dt_s=np.float64(dataset.dt_s),
+        depth_m=np.float64(dataset.depth_m),
+        name=np.str_(dataset.name),
+        meta_json=np.str_(json.dumps(meta, sort_keys=True, default=str)),
+    )
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Read a dataset written by :func:`save_dataset`; verifies its content hash."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta_json"]))
+            ds = Dataset(
+                name=str(z["name"]),
+                u_C=z["u_C"],
+                T_C=z["T_C"],
+                cem_min=z["cem_min"],
+                dt_s=float(z["dt_s"]),
+                depth_m=float(z["depth_m"]),
+                meta=meta,
+            )
+    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        raise DataError(f"cannot read dataset {path}: {exc}") from None
+    if meta.get("content_hash") != ds.content_hash:
+        raise DataError(f"dataset {path} is corrupt: content hash does not match")
+    return ds

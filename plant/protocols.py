@@ -1,0 +1,248 @@
+"""Ablation input protocols u(t): the surface temperature per step, in [37, 70] C.
+
+Each protocol is a frozen dataclass with ``values(steps, dt_s)`` returning
+``u_C[k]``, the surface temperature during step t_k -> t_{k+1} (times in s).
+:func:`parse` builds one from a short string:
+
+==========================================  ==================================================
+``step-off:T_OFF[,LEVEL]``                  LEVEL (default 70) until T_OFF s, then 37 (paper)
+``constant:LEVEL``                          LEVEL throughout
+``pulses:ON,OFF,N[,LEVEL]``                 N pulses of ON s at LEVEL (70) separated by OFF s
+``ramp:FROM,TO,DURATION[,HOLD]``            linear FROM -> TO over DURATION s, hold TO for
+                                            HOLD s (0), then 37
+``piecewise:T0=V0,T1=V1,...``               piecewise-linear through (t, value); held after
+``random:SEED[,HOLD_S]``                    random levels in [37, 70], each held HOLD_S (25) s
+==========================================  ==================================================
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.errors import ConfigError
+
+__all__ = [
+    "DEVICE_MAX_C",
+    "DEVICE_MIN_C",
+    "Constant",
+    "Piecewise",
+    "Protocol",
+    "Pulses",
+    "RandomLevels",
+    "Ramp",
+    "StepOff",
+    "parse",
+    "validate_inputs",
+]
+
+DEVICE_MIN_C = 37.0
+DEVICE_MAX_C = 70.0
+
+
+def _check_level(name: str, value: float) -> None:
+    if not DEVICE_MIN_C <= value <= DEVICE_MAX_C:
+        raise ConfigError(
+            f"{name} {value:g} C is outside the device range [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C"
+        )
+
+
+def _check_time(name: str, value: float) -> None:
+    if not value >= 0:
+        raise ConfigError(f"{name} must be >= 0 s, got {value:g}")
+
+
+def validate_inputs(u_C: np.ndarray) -> np.ndarray:
+    """Check that inputs are finite and inside the device range; returns float array."""
+    u = np.asarray(u_C, dtype=float)
+    if not np.all(np.isfinite(u)):
+        raise ConfigError("input temperatures contain NaN or infinite values")
+    if u.size and (u.min() < DEVICE_MIN_C - 1e-9 or u.max() > DEVICE_MAX_C + 1e-9):
+        raise ConfigError(
+            f"input temperatures span [{u.min():g}, {u.max():g}] C, outside the device range "
+            f"[{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C"
+        )
+    return u
+
+
+def _step_times(steps: int, dt_s: float) -> np.ndarray:
+    if steps < 1:
+        raise ConfigError(f"steps must be >= 1, got {steps}")
+    return np.arange(steps) * dt_s
+
+
+class Protocol:
+    """Base of all protocols: ``values(steps, dt_s) -> u_C`` of shape (steps,)."""
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:  # pragma: no cover
+        """Surface temperature (C) during each step."""
+        raise NotImplementedError
+
+
+@dataclass(frozen=True, slots=True)
+class StepOff(Protocol):
+    """``level_C`` while t < ``t_off_s``, then 37 C (the paper's protocol)."""
+
+    t_off_s: float
+    level_C: float = DEVICE_MAX_C
+
+    def __post_init__(self) -> None:
+        _check_time("t_off", self.t_off_s)
+        _check_level("level", self.level_C)
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        t = _step_times(steps, dt_s)
+        return np.where(t < self.t_off_s - 1e-9, self.level_C, DEVICE_MIN_C)
+
+
+@dataclass(frozen=True, slots=True)
+class Constant(Protocol):
+    """A constant surface temperature."""
+
+    level_C: float
+
+    def __post_init__(self) -> None:
+        _check_level("level", self.level_C)
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        return np.full(steps, self.level_C) + 0 * _step_times(steps, dt_s)
+
+
+@dataclass(frozen=True, slots=True)
+class Pulses(Protocol):
+    """``count`` pulses of ``on_s`` at ``level_C``, separated by ``off_s`` at 37 C."""
+
+    on_s: float
+    off_s: float
+    count: int
+    level_C: float = DEVICE_MAX_C
+
+    def __post_init__(self) -> None:
+        if not self.on_s > 0:
+            raise ConfigError(f"pulse on time must be > 0 s, got {self.on_s:g}")
+        _check_time("pulse off time", self.off_s)
+        if self.count < 1:
+            raise ConfigError(f"pulse count must be >= 1, got {self.count}")
+        _check_level("level", self.level_C)
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        t = _step_times(steps, dt_s) + 1e-9
+        period = self.on_s + self.off_s
+        on = (np.mod(t, period) < self.on_s) & (t < self.count * period)
+        return np.where(on, self.level_C, DEVICE_MIN_C)
+
+
+@dataclass(frozen=True, slots=True)
+class Ramp(Protocol):
+    """Linear ramp ``from_C`` -> ``to_C`` over ``duration_s``, hold ``hold_s``, then 37 C."""
+
+    from_C: float
+    to_C: float
+    duration_s: float
+    hold_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_level("ramp start", self.from_C)
+        _check_level("ramp end", self.to_C)
+        if not self.duration_s > 0:
+            raise ConfigError(f"ramp duration must be > 0 s, got {self.duration_s:g}")
+        _check_time("ramp hold", self.hold_s)
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        t = _step_times(steps, dt_s)
+        frac = np.clip(t / self.duration_s, 0.0, 1.0)
+        u = self.from_C + (self.to_C - self.from_C) * frac
+        return np.where(t < self.duration_s + self.hold_s - 1e-9, u, DEVICE_MIN_C)
+
+
+@dataclass(frozen=True, slots=True)
+class Piecewise(Protocol):
+    """Piecewise-linear through ``(times_s[i], values_C[i])``; constant outside."""
+
+    times_s: tuple[float, ...]
+    values_C: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.times_s) != len(self.values_C) or not self.times_s:
+            raise ConfigError("piecewise needs as many times as values, at least one")
+        if np.any(np.diff(self.times_s) <= 0):
+            raise ConfigError("piecewise times must increase strictly")
+        for v in self.values_C:
+            _check_level("piecewise value", v)
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        return np.interp(_step_times(steps, dt_s), self.times_s, self.values_C)
+
+
+@dataclass(frozen=True, slots=True)
+class RandomLevels(Protocol):
+    """Random levels, uniform in [37, 70] C, each held ``hold_s``; reproducible from ``seed``."""
+
+    seed: int
+    hold_s: float = 25.0
+
+    def __post_init__(self) -> None:
+        if not self.hold_s > 0:
+            raise ConfigError(f"random hold must be > 0 s, got {self.hold_s:g}")
+
+    def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
+        """Surface temperature (C) during each step."""
+        t = _step_times(steps, dt_s)
+        segment = np.floor(t / self.hold_s + 1e-9).astype(int)
+        rng = np.random.default_rng(self.seed)
+        levels = rng.uniform(DEVICE_MIN_C, DEVICE_MAX_C, size=segment.max() + 1)
+        return levels[segment]
+
+
+def _numbers(kind: str, body: str, low: int, high: int) -> list[float]:
+    try:
+        nums = [float(p) for p in body.split(",")] if body.strip() else []
+    except ValueError:
+        raise ConfigError(f"protocol {kind}: arguments must be numbers, got {body!r}") from None
+    if not low <= len(nums) <= high:
+        want = str(low) if low == high else f"{low} to {high}"
+        raise ConfigError(f"protocol {kind} takes {want} arguments, got {len(nums)}")
+    return nums
+
+
+def parse(spec: str) -> Protocol:
+    """Build a protocol from a string such as ``step-off:100`` (see the module docstring).
+
+    Raises
+    ------
+    ConfigError
+        Unknown kind, malformed arguments, or a temperature outside [37, 70] C.
+    """
+    kind, _, body = spec.strip().partition(":")
+    kind = kind.strip().lower()
+    if kind == "step-off":
+        return StepOff(*_numbers(kind, body, 1, 2))
+    if kind == "constant":
+        return Constant(*_numbers(kind, body, 1, 1))
+    if kind == "pulses":
+        n = _numbers(kind, body, 3, 4)
+        if n[2] != int(n[2]):
+            raise ConfigError(f"protocol pulses: count must be an integer, got {n[2]:g}")
+        return Pulses(n[0], n[1], int(n[2]), *n[3:])
+    if kind == "ramp":
+        return Ramp(*_numbers(kind, body, 3, 4))
+    if kind == "piecewise":
+        try:
+            pairs = [p.split("=") for p in body.split(",")]
+            times = tuple(float(t) for t, _ in pairs)
+            values = tuple(float(v) for _, v in pairs)
+        except ValueError:
+            raise ConfigError(f"protocol piecewise: expected T=V,T=V,..., got {body!r}") from None
+        return Piecewise(times, values)
+    if kind == "random":
+        n = _numbers(kind, body, 1, 2)
+        return RandomLevels(int(n[0]), *n[1:])
+    raise ConfigError(
+        f"unknown protocol {kind!r}; choose from step-off, constant, pulses, ramp, piecewise, random"
+    )

@@ -1,0 +1,141 @@
+"""The necrosis (CEM) sensor: truth-side sampling and the estimator-side model.
+
+A necrosis-monitoring modality reports the dose with a relative error,
+
+    y = CEM (1 + shift + e),   e ~ Uniform(-r, r)  (or Gaussian of equal variance),
+
+and may drop samples (reported as NaN). :class:`CemMeasurement` is the model an
+estimator assumes; it satisfies the estimators' ``Measurement`` protocol
+structurally (plant imports nothing from estimators).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from plant.errors import ConfigError
+
+__all__ = ["CemMeasurement", "CemSensor"]
+
+_NOISE_KINDS = ("uniform", "gaussian")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CemSensor:
+    """The true sensor (what the plant reports).
+
+    Parameters
+    ----------
+    random_halfwidth
+        r: half-width of the uniform relative error ("random +-r").
+    shift
+        Constant relative bias ("shifted").
+    noise
+        ``"uniform"`` (default) or ``"gaussian"``; the Gaussian has the uniform's
+        variance r^2 / 3, so the two kinds compare at equal strength.
+    dropout_prob
+        Probability that a sample is missing (NaN).
+    """
+
+    random_halfwidth: float = 0.0
+    shift: float = 0.0
+    noise: str = "uniform"
+    dropout_prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.random_halfwidth < 0:
+            raise ConfigError(f"random_halfwidth must be >= 0, got {self.random_halfwidth}")
+        if self.noise not in _NOISE_KINDS:
+            raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
+        if not 0.0 <= self.dropout_prob < 1.0:
+            raise ConfigError(f"dropout_prob must lie in [0, 1), got {self.dropout_prob}")
+        if not self.shift > -1.0:
+            raise ConfigError(f"shift must be > -1, got {self.shift}")
+
+    @property
+    def rel_std(self) -> float:
+        """Standard deviation of the relative random error e."""
+        return self.random_halfwidth / np.sqrt(3.0)
+
+    def sample(self, cem_min: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Draw measurements for a series of true doses (same shape; NaN = dropped)."""
+        cem = np.asarray(cem_min, dtype=float)
+        r = self.random_halfwidth
+        if self.noise == "uniform":
+            e = rng.uniform(-r, r, size=cem.shape)
+        else:
+            e = rng.normal(0.0, self.rel_std, size=cem.shape)
+        y = cem * (1.0 + self.shift + e)
+        if self.dropout_prob > 0:
+            y = np.where(rng.random(cem.shape) < self.dropout_prob, np.nan, y)
+        return y
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CemMeasurement:
+    """Estimator-side measurement model of the CEM sensor (a ``Measurement``).
+
+    ``h(x) = x[..., 1]`` (CEM is the second state; latent states after it are
+    not observed) with state-dependent noise
+
+        R(x) = rel_std^2 (CEM^2 + floor_min^2).
+
+    Why the floor: relative noise vanishes at CEM = 0, where the learned model's
+    own dose is least accurate in relative terms; without a floor every filter
+    trusts the first, near-zero measurements absolutely and becomes overconfident.
+
+    Parameters
+    ----------
+    rel_std
+        Assumed relative standard deviation of the sensor.
+    floor_min
+        Dose (min) below which the noise stops shrinking.
+    """
+
+    rel_std: float
+    floor_min: float = 0.5
+    output_names: tuple[str, ...] = ("CEM_min",)
+
+    def __post_init__(self) -> None:
+        if not self.rel_std > 0:
+            raise ConfigError(f"rel_std must be positive, got {self.rel_std}")
+        if not self.floor_min > 0:
+            raise ConfigError(f"floor_min must be positive, got {self.floor_min}")
+
+    @classmethod
+    def for_sensor(
+        cls,
+        random_halfwidth: float,
+        noise: str = "uniform",
+        *,
+        min_rel_std: float = 0.02,
+        floor_min: float = 0.5,
+    ) -> CemMeasurement:
+        """The model matched to a sensor with the given random error.
+
+        ``min_rel_std`` keeps R positive for a nominally noise-free sensor (model
+        error remains).
+        """
+        if noise not in _NOISE_KINDS:
+            raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {noise!r}")
+        rel = max(random_halfwidth / np.sqrt(3.0), min_rel_std)
+        return cls(rel_std=float(rel), floor_min=floor_min)
+
+    def h(self, x: np.ndarray) -> np.ndarray:
+        """Predicted measurement, shape (..., 1)."""
+        return np.asarray(x, dtype=float)[..., 1:2]
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """dh/dx, shape (..., 1, n)."""
+        x = np.asarray(x, dtype=float)
+        H = np.zeros((*x.shape[:-1], 1, x.shape[-1]))
+        H[..., 0, 1] = 1.0
+        return H
+
+    def noise(self, x: np.ndarray) -> np.ndarray:
+        """Measurement noise covariance R(x), shape (..., 1, 1)."""
+        cem = np.asarray(x, dtype=float)[..., 1]
+        var = self.rel_std**2 * (cem**2 + self.floor_min**2)
+        return var[..., None, None]
