@@ -187,8 +187,9 @@ def _build(
         "plant": plant.to_dict(),
         **extra,
     }
-    return Dataset(name=name, u_C=u, T_C=T, cem_min=cem, dt_s=plant.scheme.dt_s, depth_m=depth_m,
-                   meta=meta)
+    return Dataset(
+        name=name, u_C=u, T_C=T, cem_min=cem, dt_s=plant.scheme.dt_s, depth_m=depth_m, meta=meta
+    )
 
 
 def make_paper_dataset(

@@ -26,9 +26,9 @@ from plant.errors import ConfigError
 
 __all__ = [
     "ABLATION_THRESHOLD_MIN",
+    "HENRIQUES",
     "ArrheniusParameters",
     "CemParameters",
-    "HENRIQUES",
     "ablated",
     "arrhenius_damage",
     "cem43_increment",
@@ -59,7 +59,9 @@ class CemParameters:
 
     def __post_init__(self) -> None:
         if not (0 < self.R_low < 1 and 0 < self.R_high < 1):
-            raise ConfigError(f"R_low and R_high must lie in (0, 1), got {self.R_low}, {self.R_high}")
+            raise ConfigError(
+                f"R_low and R_high must lie in (0, 1), got {self.R_low}, {self.R_high}"
+            )
 
     def with_errors(self, d_R: float = 0.0) -> CemParameters:
         """Copy with ``R_high`` scaled by ``1 + d_R`` (the paper's necrosis-model error)."""

@@ -16,9 +16,9 @@ from plant.errors import DataError
 
 __all__ = [
     "SIMULATE_COLUMNS",
+    "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
-    "atomic_path",
     "check_writable",
     "read_csv_columns",
     "write_csv_columns",

@@ -30,8 +30,8 @@ __all__ = [
     "Piecewise",
     "Protocol",
     "Pulses",
-    "RandomLevels",
     "Ramp",
+    "RandomLevels",
     "StepOff",
     "parse",
     "validate_inputs",
@@ -244,5 +244,6 @@ def parse(spec: str) -> Protocol:
         n = _numbers(kind, body, 1, 2)
         return RandomLevels(int(n[0]), *n[1:])
     raise ConfigError(
-        f"unknown protocol {kind!r}; choose from step-off, constant, pulses, ramp, piecewise, random"
+        f"unknown protocol {kind!r}; "
+        "choose from step-off, constant, pulses, ramp, piecewise, random"
     )

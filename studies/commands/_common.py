@@ -25,12 +25,24 @@ def output_path(path: str | Path) -> Path:
 def add_plant_arguments(parser: argparse.ArgumentParser) -> None:
     """Options that define the plant (tissue and mesh)."""
     g = parser.add_argument_group("plant")
-    g.add_argument("--dim", type=int, choices=(1, 2), default=2, help="FEM domain: 1D line or 2D (default)")
+    g.add_argument(
+        "--dim", type=int, choices=(1, 2), default=2, help="FEM domain: 1D line or 2D (default)"
+    )
     g.add_argument("--cells-x", type=int, default=200, help="cells along the depth (default 200)")
-    g.add_argument("--conductivity", type=float, default=0.51, metavar="K",
-                   help="tissue conductivity k in W/m/C (default 0.51, brain)")
-    g.add_argument("--perfusion", type=float, default=0.0, metavar="W",
-                   help="blood perfusion w_b in kg/m3/s (default 0)")
+    g.add_argument(
+        "--conductivity",
+        type=float,
+        default=0.51,
+        metavar="K",
+        help="tissue conductivity k in W/m/C (default 0.51, brain)",
+    )
+    g.add_argument(
+        "--perfusion",
+        type=float,
+        default=0.0,
+        metavar="W",
+        help="blood perfusion w_b in kg/m3/s (default 0)",
+    )
 
 
 def plant_from_args(args: argparse.Namespace, d_alpha: float = 0.0, d_R: float = 0.0):

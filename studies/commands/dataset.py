@@ -11,16 +11,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
     from studies.commands._common import add_plant_arguments
 
-    parser.add_argument("--kind", choices=("paper", "extended", "both"), default="paper",
-                        help="paper: 70 C switched off at k_drop = 1..500; extended: random "
-                             "levels, ramps, pulses in [37, 70] C; both: concatenated")
-    parser.add_argument("--episodes", type=int, default=500,
-                        help="episodes of the extended dataset (default 500)")
+    parser.add_argument(
+        "--kind",
+        choices=("paper", "extended", "both"),
+        default="paper",
+        help="paper: 70 C switched off at k_drop = 1..500; extended: random "
+        "levels, ramps, pulses in [37, 70] C; both: concatenated",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=500, help="episodes of the extended dataset (default 500)"
+    )
     parser.add_argument("--steps", type=int, default=500, help="steps per episode (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the extended dataset")
     parser.add_argument("--depth-mm", type=float, default=5.0, help="target depth in mm")
-    parser.add_argument("--method", choices=("superposition", "direct"), default="superposition",
-                        help="build episodes from step responses (exact, fast) or simulate each")
+    parser.add_argument(
+        "--method",
+        choices=("superposition", "direct"),
+        default="superposition",
+        help="build episodes from step responses (exact, fast) or simulate each",
+    )
     add_plant_arguments(parser)
     parser.add_argument("--out", required=True, help="output .npz file")
 
@@ -43,13 +52,16 @@ def run(args: argparse.Namespace) -> int:
     if args.kind in ("paper", "both"):
         parts.append(make_paper_dataset(plant, **common))
     if args.kind in ("extended", "both"):
-        parts.append(make_extended_dataset(plant, n_episodes=args.episodes, seed=args.seed,
-                                           **common))
+        parts.append(
+            make_extended_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
+        )
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
     save_dataset(out, ds)
     elapsed = time.perf_counter() - start
-    print(f"{ds.name}: {ds.n_episodes} episodes x {ds.n_steps} steps at {ds.depth_m * 1000:g} mm "
-          f"({plant.domain.n_nodes}-node {plant.domain.dim}D FEM, {args.method}) in {elapsed:.2f} s")
+    print(
+        f"{ds.name}: {ds.n_episodes} episodes x {ds.n_steps} steps at {ds.depth_m * 1000:g} mm "
+        f"({plant.domain.n_nodes}-node {plant.domain.dim}D FEM, {args.method}) in {elapsed:.2f} s"
+    )
     print(f"T range [{ds.T_C.min():.2f}, {ds.T_C.max():.2f}] C, CEM max {ds.cem_min.max():.4g} min")
     print(f"content hash {ds.content_hash[:16]}; wrote {out}")
     return 0

@@ -13,22 +13,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
     from studies.commands._common import add_plant_arguments
 
-    parser.add_argument("--protocol", default="step-off:100",
-                        help="input protocol, e.g. step-off:100, constant:55, pulses:40,40,3, "
-                             "ramp:37,70,150 (default step-off:100)")
+    parser.add_argument(
+        "--protocol",
+        default="step-off:100",
+        help="input protocol, e.g. step-off:100, constant:55, pulses:40,40,3, "
+        "ramp:37,70,150 (default step-off:100)",
+    )
     parser.add_argument("--steps", type=int, default=500, help="number of 1 s steps (default 500)")
-    parser.add_argument("--depth-mm", type=float, default=5.0, help="target depth in mm (default 5)")
-    parser.add_argument("--alpha-error", type=float, default=0.0, metavar="D",
-                        help="relative diffusivity error of the plant, e.g. 0.2")
-    parser.add_argument("--r-error", type=float, default=0.0, metavar="D",
-                        help="relative error of R_high in the plant's CEM43, e.g. -0.2")
-    parser.add_argument("--random", type=float, default=0.0, metavar="R",
-                        help="sensor random error half-width, e.g. 0.2 for +-20%%")
+    parser.add_argument(
+        "--depth-mm", type=float, default=5.0, help="target depth in mm (default 5)"
+    )
+    parser.add_argument(
+        "--alpha-error",
+        type=float,
+        default=0.0,
+        metavar="D",
+        help="relative diffusivity error of the plant, e.g. 0.2",
+    )
+    parser.add_argument(
+        "--r-error",
+        type=float,
+        default=0.0,
+        metavar="D",
+        help="relative error of R_high in the plant's CEM43, e.g. -0.2",
+    )
+    parser.add_argument(
+        "--random",
+        type=float,
+        default=0.0,
+        metavar="R",
+        help="sensor random error half-width, e.g. 0.2 for +-20%%",
+    )
     parser.add_argument("--shift", type=float, default=0.0, help="sensor constant relative shift")
-    parser.add_argument("--noise", choices=("uniform", "gaussian"), default="uniform",
-                        help="distribution of the sensor's random error")
-    parser.add_argument("--dropout", type=float, default=0.0, metavar="P",
-                        help="probability of a missing measurement")
+    parser.add_argument(
+        "--noise",
+        choices=("uniform", "gaussian"),
+        default="uniform",
+        help="distribution of the sensor's random error",
+    )
+    parser.add_argument(
+        "--dropout",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="probability of a missing measurement",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     add_plant_arguments(parser)
     parser.add_argument("--out", required=True, help="output CSV file")
@@ -47,20 +76,25 @@ def run(args: argparse.Namespace) -> int:
     if args.steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {args.steps}")
     plant = plant_from_args(args, d_alpha=args.alpha_error, d_R=args.r_error)
-    sensor = CemSensor(random_halfwidth=args.random, shift=args.shift, noise=args.noise,
-                       dropout_prob=args.dropout)
-    u_rows = validate_inputs(parse_protocol(args.protocol).values(args.steps + 1, plant.scheme.dt_s))
+    sensor = CemSensor(
+        random_halfwidth=args.random, shift=args.shift, noise=args.noise, dropout_prob=args.dropout
+    )
+    u_rows = validate_inputs(
+        parse_protocol(args.protocol).values(args.steps + 1, plant.scheme.dt_s)
+    )
     out = output_path(args.out)
     T, cem = simulate_at_depth(u_rows[:-1], args.depth_mm / 1000.0, plant)
     y = sensor.sample(cem, np.random.default_rng(args.seed))
     t = np.arange(args.steps + 1) * plant.scheme.dt_s
     write_csv_columns(out, {"t_s": t, "u_C": u_rows, "T_C": T, "CEM_min": cem, "y_CEM_min": y})
 
-    print(f"{args.protocol} at {args.depth_mm:g} mm ({plant.domain.dim}D FEM, "
-          f"{plant.domain.n_nodes} nodes, dt {plant.scheme.dt_s:g} s)")
+    print(
+        f"{args.protocol} at {args.depth_mm:g} mm ({plant.domain.dim}D FEM, "
+        f"{plant.domain.n_nodes} nodes, dt {plant.scheme.dt_s:g} s)"
+    )
     print(f"{'t_s':>6} {'u_C':>6} {'T_C':>8} {'CEM_min':>10} {'y_CEM_min':>10}")
     for ts in _REPORT_TIMES_S:
-        k = int(round(ts / plant.scheme.dt_s))
+        k = round(ts / plant.scheme.dt_s)
         if k <= args.steps:
             print(f"{t[k]:6.0f} {u_rows[k]:6.1f} {T[k]:8.3f} {cem[k]:10.4g} {y[k]:10.4g}")
     k_peak = int(np.argmax(T))
