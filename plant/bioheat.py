@@ -51,6 +51,7 @@ __all__ = [
     "BioheatOperator",
     "BioheatStepper",
     "Boundaries",
+    "ResponseStepper",
     "TimeScheme",
     "simulate",
     "simulate_superposition",
@@ -287,6 +288,71 @@ class BioheatStepper:
         if u.ndim > 1 or (u.ndim == 1 and u.shape[0] != self.n_runs):
             raise ConfigError(f"u_C must be scalar or shape ({self.n_runs},), got {u.shape}")
         self.fields = self.operator.advance(self.fields, u)
+        self.k += 1
+        return self.readout()
+
+
+class ResponseStepper:
+    """Closed-loop stepping at the readout depths from step responses (exact, fast).
+
+    The scheme is linear time-invariant, so the temperature at a depth is the free
+    response plus a convolution of the input's increments with the unit-step
+    response. This stepper keeps each run's input history instead of its field:
+    it equals :class:`BioheatStepper` to round-off, at a cost per step that does
+    not grow with the mesh (one dot product of length k per run and depth).
+
+    Parameters
+    ----------
+    operator
+        The assembled problem (its surface must be an input edge).
+    n_runs
+        Number of runs B advanced in lockstep.
+    max_steps
+        Horizon; stepping further raises.
+    depths_m
+        Readout depths (m) on the mid-line.
+    """
+
+    def __init__(
+        self,
+        operator: BioheatOperator,
+        n_runs: int = 1,
+        max_steps: int = 500,
+        depths_m: tuple[float, ...] | np.ndarray = (0.005,),
+    ) -> None:
+        if operator.boundaries.surface != "input":
+            raise ConfigError("a response stepper needs the surface as an input edge")
+        if n_runs < 1 or max_steps < 1:
+            raise ConfigError("n_runs and max_steps must be >= 1")
+        self.n_runs = n_runs
+        self.max_steps = max_steps
+        self.depths_m = np.atleast_1d(np.asarray(depths_m, dtype=float))
+        self._T_b = operator.tissue.T_blood_C
+        free, unit = step_response(operator, max_steps, self.depths_m)
+        self._free = free  # (K+1, D)
+        self._unit_reversed = unit[::-1].copy()  # unit[k - j] for j = 0..k as a slice
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every run's input history (back to step 0)."""
+        self._du = np.zeros((self.n_runs, self.max_steps))
+        self._last_u = np.full(self.n_runs, self._T_b)
+        self.k = 0
+
+    def readout(self) -> np.ndarray:
+        """Temperatures (C) at ``depths_m`` now, shape (B, D)."""
+        k = self.k
+        # sum_{j<k} du[:, j] unit[k - j]; unit reversed puts unit[k - j] at index K - k + j.
+        kernel = self._unit_reversed[self.max_steps - k : self.max_steps]  # (k, D)
+        return self._free[k][None, :] + self._du[:, :k] @ kernel
+
+    def step(self, u_C: np.ndarray | float) -> np.ndarray:
+        """Advance every run one step with its own input; returns (B, D) temperatures."""
+        if self.k >= self.max_steps:
+            raise ConfigError(f"response stepper horizon of {self.max_steps} steps exhausted")
+        u = np.broadcast_to(np.asarray(u_C, dtype=float), (self.n_runs,))
+        self._du[:, self.k] = u - self._last_u
+        self._last_u = u.copy()
         self.k += 1
         return self.readout()
 

@@ -14,6 +14,7 @@ from plant import (
     BioheatStepper,
     Boundaries,
     Domain,
+    ResponseStepper,
     TimeScheme,
     simulate,
     simulate_superposition,
@@ -206,3 +207,17 @@ def test_modelling_error_scales_diffusivity_without_mutating() -> None:
     assert hot.alpha_m2_per_s == pytest.approx(1.2 * BRAIN.alpha_m2_per_s)
     assert BRAIN.k_W_per_m_C == 0.51
     assert hot.rho_kg_per_m3 == BRAIN.rho_kg_per_m3
+
+
+def test_response_stepper_equals_field_stepper() -> None:
+    op = BioheatOperator(Domain(cells_x=60, cells_y=2))
+    rng = np.random.default_rng(5)
+    fields = BioheatStepper(op, n_runs=3, depths_m=(0.004, 0.005))
+    response = ResponseStepper(op, n_runs=3, max_steps=60, depths_m=(0.004, 0.005))
+    for _ in range(60):
+        u = rng.uniform(37.0, 70.0, size=3)
+        np.testing.assert_allclose(response.step(u), fields.step(u), rtol=0, atol=1e-10)
+    with pytest.raises(ConfigError, match="horizon"):
+        response.step(np.full(3, 50.0))
+    response.reset()
+    np.testing.assert_array_equal(response.readout(), 37.0)
