@@ -322,13 +322,28 @@ class ResponseStepper:
     ) -> None:
         if operator.boundaries.surface != "input":
             raise ConfigError("a response stepper needs the surface as an input edge")
-        if n_runs < 1 or max_steps < 1:
-            raise ConfigError("n_runs and max_steps must be >= 1")
-        self.n_runs = n_runs
-        self.max_steps = max_steps
+        if max_steps < 1:
+            raise ConfigError("max_steps must be >= 1")
+        free, unit = step_response(operator, max_steps, depths_m)
+        self._init(free, unit, n_runs, operator.tissue.T_blood_C)
         self.depths_m = np.atleast_1d(np.asarray(depths_m, dtype=float))
-        self._T_b = operator.tissue.T_blood_C
-        free, unit = step_response(operator, max_steps, self.depths_m)
+
+    @classmethod
+    def from_responses(
+        cls, free_C: np.ndarray, unit_C_per_C: np.ndarray, n_runs: int, T_blood_C: float
+    ) -> ResponseStepper:
+        """Build from responses of :func:`step_response` (shared between many steppers)."""
+        self = cls.__new__(cls)
+        self._init(np.asarray(free_C), np.asarray(unit_C_per_C), n_runs, T_blood_C)
+        self.depths_m = np.full(self._free.shape[1], np.nan)
+        return self
+
+    def _init(self, free: np.ndarray, unit: np.ndarray, n_runs: int, T_b: float) -> None:
+        if n_runs < 1:
+            raise ConfigError("n_runs must be >= 1")
+        self.n_runs = n_runs
+        self.max_steps = free.shape[0] - 1
+        self._T_b = T_b
         self._free = free  # (K+1, D)
         self._unit_reversed = unit[::-1].copy()  # unit[k - j] for j = 0..k as a slice
         self.reset()
@@ -345,6 +360,20 @@ class ResponseStepper:
         # sum_{j<k} du[:, j] unit[k - j]; unit reversed puts unit[k - j] at index K - k + j.
         kernel = self._unit_reversed[self.max_steps - k : self.max_steps]  # (k, D)
         return self._free[k][None, :] + self._du[:, :k] @ kernel
+
+    def forecast(self, u_future_C: np.ndarray) -> np.ndarray:
+        """Temperatures that would follow the inputs ``u_future_C`` (B, H) or (H,).
+
+        The stepper's state is left unchanged. Returns shape (B, H, D): the
+        temperatures after each of the H future steps.
+        """
+        u = np.asarray(u_future_C, dtype=float)
+        u = np.broadcast_to(u if u.ndim == 2 else u[None, :], (self.n_runs, u.shape[-1]))
+        saved = (self._du.copy(), self._last_u.copy(), self.k)
+        try:
+            return np.stack([self.step(u[:, i]) for i in range(u.shape[1])], axis=1)
+        finally:
+            self._du, self._last_u, self.k = saved
 
     def step(self, u_C: np.ndarray | float) -> np.ndarray:
         """Advance every run one step with its own input; returns (B, D) temperatures."""

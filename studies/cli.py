@@ -60,13 +60,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _is_project_error(exc: BaseException) -> bool:
+    package = type(exc).__module__.split(".")[0]
+    return isinstance(exc, NecrothermError) or package in _PACKAGES
+
+
+_PACKAGES = frozenset({"plant", "nss", "estimators", "studies"})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args._run(args) or 0)
-    except NecrothermError as exc:
+    except ValueError as exc:
+        # Input errors raised on purpose by any part of the project (plant's
+        # NecrothermError family, estimators' EstimatorError, nss' CheckpointError)
+        # are one line and exit 2; anything else is a bug and keeps its traceback.
+        if not _is_project_error(exc):
+            raise
         print(f"necrotherm {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -221,3 +221,21 @@ def test_response_stepper_equals_field_stepper() -> None:
         response.step(np.full(3, 50.0))
     response.reset()
     np.testing.assert_array_equal(response.readout(), 37.0)
+
+
+def test_response_stepper_forecast_leaves_state_unchanged() -> None:
+    op = BioheatOperator(Domain(dim=1))
+    a = ResponseStepper(op, n_runs=1, max_steps=80)
+    for _ in range(40):
+        a.step(70.0)
+    before = a.readout().copy()
+    future = a.forecast(np.full(30, 37.0))
+    np.testing.assert_array_equal(a.readout(), before)
+    assert a.k == 40
+    b = BioheatStepper(op, n_runs=1)
+    for _ in range(40):
+        b.step(70.0)
+    direct = np.stack([b.step(37.0) for _ in range(30)], axis=1)
+    np.testing.assert_allclose(future, direct, rtol=0, atol=1e-10)
+    # the tissue keeps heating after the switch-off (thermal inertia)
+    assert future[0, :, 0].max() > before[0, 0] + 0.3

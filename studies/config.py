@@ -1,0 +1,486 @@
+"""Study configuration: frozen dataclasses loaded from TOML, unknown keys rejected.
+
+A study file looks like::
+
+    name = "fig6"
+    kind = "open_loop"            # or "closed_loop"
+    runs = 20
+    seed = 6
+    steps = 500
+
+    [grid]                        # every combination becomes a condition ...
+    d_alpha = [-0.2, -0.1, 0.1, 0.2]
+
+    [[conditions]]                # ... and/or conditions listed one by one
+    name = "nominal"
+
+    [[estimators]]
+    name = "ekf"
+    [[estimators]]
+    name = "pf"
+    settings = { n_particles = 1000 }
+
+    [stop]                        # closed loop only
+    rules = ["paper", "predictive"]
+
+Every error is a :class:`plant.errors.ConfigError` with one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import itertools
+import json
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plant.errors import ConfigError
+from plant.protocols import parse as parse_protocol
+
+__all__ = [
+    "Condition",
+    "EstimatorSpec",
+    "MeasurementModel",
+    "PlantSpec",
+    "PriorSpec",
+    "StopRule",
+    "StudyConfig",
+    "load_study",
+    "preset_names",
+    "preset_path",
+]
+
+_PRESETS = Path(__file__).parent / "presets"
+_RUN_KINDS = ("open_loop", "closed_loop")
+_STOP_RULES = ("paper", "predictive")
+
+
+def _fmt_pct(v: float) -> str:
+    return f"{v * 100:+g}pct"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Condition:
+    """One combination of modelling and sensing errors (applied to the truth only).
+
+    Parameters
+    ----------
+    name
+        Identifier; derived from the errors when empty.
+    d_alpha
+        Relative error of the plant's thermal diffusivity.
+    d_R
+        Relative error of the plant's R_high in CEM43.
+    random_halfwidth
+        Half-width r of the sensor's random relative error.
+    shift
+        Constant relative shift of the sensor.
+    noise
+        ``"uniform"`` or ``"gaussian"``.
+    dropout_prob
+        Probability of a missing measurement.
+    protocol
+        Ablation input (open loop) or the level used until the stop (closed loop:
+        ``constant:70``), in :func:`plant.protocols.parse` syntax.
+    """
+
+    name: str = ""
+    d_alpha: float = 0.0
+    d_R: float = 0.0
+    random_halfwidth: float = 0.0
+    shift: float = 0.0
+    noise: str = "uniform"
+    dropout_prob: float = 0.0
+    protocol: str = "step-off:100"
+
+    def __post_init__(self) -> None:
+        if self.d_alpha <= -1 or self.d_R <= -1:
+            raise ConfigError("d_alpha and d_R must be > -1")
+        if self.random_halfwidth < 0:
+            raise ConfigError(f"random_halfwidth must be >= 0, got {self.random_halfwidth}")
+        if self.noise not in ("uniform", "gaussian"):
+            raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
+        if not 0 <= self.dropout_prob < 1:
+            raise ConfigError(f"dropout_prob must lie in [0, 1), got {self.dropout_prob}")
+        parse_protocol(self.protocol)
+        if not self.name:
+            object.__setattr__(self, "name", self.default_name())
+        if not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
+            raise ConfigError(
+                f"condition name {self.name!r} may use letters, digits and _.+-= only"
+            )
+
+    def default_name(self) -> str:
+        """A readable identifier such as ``alpha+20pct_random20pct``."""
+        parts = []
+        if self.d_alpha:
+            parts.append(f"alpha{_fmt_pct(self.d_alpha)}")
+        if self.d_R:
+            parts.append(f"R{_fmt_pct(self.d_R)}")
+        if self.random_halfwidth:
+            parts.append(f"random{self.random_halfwidth * 100:g}pct")
+            if self.noise == "gaussian":
+                parts.append("gaussian")
+        if self.shift:
+            parts.append(f"shift{_fmt_pct(self.shift)}")
+        if self.dropout_prob:
+            parts.append(f"dropout{self.dropout_prob * 100:g}pct")
+        return "_".join(parts) or "nominal"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EstimatorSpec:
+    """An estimator by registry name, with settings for its config dataclass.
+
+    ``label`` tells two specs of one estimator apart (default: the name).
+    """
+
+    name: str
+    settings: tuple[tuple[str, Any], ...] = ()
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
+
+    @property
+    def settings_dict(self) -> dict[str, Any]:
+        """Settings as a dict."""
+        return dict(self.settings)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StopRule:
+    """Closed-loop control: necrosis feedback plus temperature safety stops.
+
+    Parameters
+    ----------
+    rules
+        Temperature rules to run, each as its own controller: ``"paper"`` (eq. 6:
+        stop when T_est >= T_limit - buffer) and/or ``"predictive"`` (stop when the
+        upper bound of the forecast peak after a stop reaches T_limit - margin).
+    T_limit_C, buffer_C
+        Safety limit and the paper's buffer (Table II: 46 C and 1.5 C).
+    margin_C
+        Margin of the predictive rule below T_limit.
+    z
+        Upper-bound quantile of the predictive forecast in standard deviations.
+    horizon_s
+        How far the predictive rule forecasts after a stop.
+    cem_target_min
+        Necrosis feedback: stop when the measured CEM reaches it (0 disables).
+    level_C
+        Surface temperature while ablating.
+    """
+
+    rules: tuple[str, ...] = ("paper", "predictive")
+    T_limit_C: float = 46.0
+    buffer_C: float = 1.5
+    margin_C: float = 0.0
+    z: float = 2.0
+    horizon_s: float = 60.0
+    cem_target_min: float = 70.0
+    level_C: float = 70.0
+
+    def __post_init__(self) -> None:
+        bad = [r for r in self.rules if r not in _STOP_RULES]
+        if bad or not self.rules:
+            raise ConfigError(f"stop rules must be from {', '.join(_STOP_RULES)}, got {bad}")
+        if self.buffer_C < 0 or self.margin_C < 0 or self.z < 0 or self.horizon_s <= 0:
+            raise ConfigError("buffer_C, margin_C and z must be >= 0 and horizon_s > 0")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MeasurementModel:
+    """The sensor model the estimators assume (the same in every condition)."""
+
+    rel_std: float = 0.2 / 3**0.5
+    floor_min: float = 0.5
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PriorSpec:
+    """Initial belief: body temperature and zero dose, with these standard deviations."""
+
+    T_std_C: float = 0.5
+    cem_std_min: float = 0.01
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlantSpec:
+    """Truth plant: FEM dimension and resolution, target depth."""
+
+    dim: int = 2
+    cells_x: int = 200
+    depth_m: float = 0.005
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class StudyConfig:
+    """A whole Monte Carlo study.
+
+    Parameters
+    ----------
+    name
+        Study name (directory names, recording id).
+    kind
+        ``"open_loop"``: one plant rollout per run under the protocol, every
+        estimator fed the same measurements; ``"closed_loop"``: each estimator
+        drives its own plant rollout through the stop rules.
+    conditions, estimators
+        What to compare.
+    runs, seed, steps
+        Monte Carlo runs per condition, study seed, steps of 1 s per run.
+    model
+        NSS model: shipped name (``default``, ``paper``) or a checkpoint path.
+    eval_until_s
+        Open loop: the window "before the stop" of the metrics (the paper: 100 s).
+    representative_runs
+        Runs per condition whose full series go into the recording.
+    """
+
+    name: str
+    kind: str = "open_loop"
+    conditions: tuple[Condition, ...] = (Condition(),)
+    estimators: tuple[EstimatorSpec, ...] = (EstimatorSpec(name="openloop"),)
+    runs: int = 20
+    seed: int = 0
+    steps: int = 500
+    model: str = "default"
+    eval_until_s: float = 100.0
+    representative_runs: int = 3
+    stop: StopRule = field(default_factory=StopRule)
+    measurement: MeasurementModel = field(default_factory=MeasurementModel)
+    prior: PriorSpec = field(default_factory=PriorSpec)
+    plant: PlantSpec = field(default_factory=PlantSpec)
+
+    def __post_init__(self) -> None:
+        if self.kind not in _RUN_KINDS:
+            raise ConfigError(f"kind must be open_loop or closed_loop, got {self.kind!r}")
+        if self.runs < 1:
+            raise ConfigError(f"runs must be >= 1, got {self.runs}")
+        if self.steps < 2:
+            raise ConfigError(f"steps must be >= 2, got {self.steps}")
+        if not self.conditions or not self.estimators:
+            raise ConfigError("a study needs at least one condition and one estimator")
+        for what, items in (
+            ("condition", [c.name for c in self.conditions]),
+            ("estimator label", [e.label for e in self.estimators]),
+        ):
+            dup = {n for n in items if items.count(n) > 1}
+            if dup:
+                raise ConfigError(f"duplicate {what} {sorted(dup)[0]!r}")
+
+    def with_runs(self, runs: int) -> StudyConfig:
+        """Copy with another number of runs."""
+        return dataclasses.replace(self, runs=runs)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data record (JSON-compatible)."""
+        d = dataclasses.asdict(self)
+        d["estimators"] = [
+            {"name": e.name, "label": e.label, "settings": dict(e.settings)}
+            for e in self.estimators
+        ]
+        return d
+
+    def fingerprint(self) -> str:
+        """Hash of everything that affects results (runs excluded: resume may extend)."""
+        d = self.to_dict()
+        d.pop("runs")
+        d.pop("representative_runs")
+        return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
+
+    def controllers(self) -> list[tuple[EstimatorSpec, str | None]]:
+        """(estimator, stop rule) pairs: one per estimator in open loop, x rules in closed loop."""
+        if self.kind == "open_loop":
+            return [(e, None) for e in self.estimators]
+        return [(e, r) for e in self.estimators for r in self.stop.rules]
+
+
+def controller_label(spec: EstimatorSpec, rule: str | None) -> str:
+    """Row label of an estimator (and stop rule) in tables and recordings."""
+    return spec.label if rule is None else f"{spec.label}/{rule}"
+
+
+# ----------------------------------------------------------------- TOML loading
+def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where} must be a table")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown key {unknown[0]!r} in {where}; allowed: {', '.join(sorted(names))}"
+        )
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        v = data[f.name]
+        if isinstance(v, list):
+            v = tuple(v)
+        values[f.name] = v
+    try:
+        return cls(**values)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _conditions(raw: Mapping[str, Any]) -> tuple[Condition, ...]:
+    conds: list[Condition] = []
+    for i, c in enumerate(raw.get("conditions", [])):
+        conds.append(_build(Condition, c, f"conditions[{i}]"))
+    grid = raw.get("grid")
+    if grid is not None:
+        if not isinstance(grid, Mapping) or not grid:
+            raise ConfigError("[grid] must map condition fields to lists of values")
+        fields_ = {f.name for f in dataclasses.fields(Condition)} - {"name"}
+        unknown = sorted(set(grid) - fields_)
+        if unknown:
+            raise ConfigError(
+                f"unknown key {unknown[0]!r} in [grid]; allowed: {', '.join(sorted(fields_))}"
+            )
+        keys = list(grid)
+        lists = [v if isinstance(v, list) else [v] for v in grid.values()]
+        base = dict(raw.get("grid_base", {}))
+        for combo in itertools.product(*lists):
+            conds.append(
+                _build(Condition, {**base, **dict(zip(keys, combo, strict=True))}, "[grid]")
+            )
+    return tuple(conds) if conds else (Condition(),)
+
+
+def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
+    if raw is None:
+        return (EstimatorSpec(name="openloop"),)
+    if not isinstance(raw, list):
+        raise ConfigError("estimators must be an array of tables ([[estimators]])")
+    specs = []
+    for i, e in enumerate(raw):
+        if isinstance(e, str):
+            e = {"name": e}
+        where = f"estimators[{i}]"
+        if not isinstance(e, Mapping):
+            raise ConfigError(f"{where} must be a table or a name")
+        unknown = sorted(set(e) - {"name", "settings", "label"})
+        if unknown:
+            raise ConfigError(
+                f"unknown key {unknown[0]!r} in {where}; allowed: label, name, settings"
+            )
+        if "name" not in e:
+            raise ConfigError(f"{where} needs a name")
+        settings = e.get("settings", {})
+        if not isinstance(settings, Mapping):
+            raise ConfigError(f"{where}.settings must be a table")
+        specs.append(
+            EstimatorSpec(
+                name=str(e["name"]),
+                label=str(e.get("label", "")),
+                settings=tuple(sorted(settings.items())),
+            )
+        )
+    return tuple(specs)
+
+
+_TOP_KEYS = {
+    "name",
+    "kind",
+    "runs",
+    "seed",
+    "steps",
+    "model",
+    "eval_until_s",
+    "representative_runs",
+    "grid",
+    "grid_base",
+    "conditions",
+    "estimators",
+    "stop",
+    "measurement",
+    "prior",
+    "plant",
+    "description",
+}
+
+
+def study_from_dict(raw: Mapping[str, Any], default_name: str = "study") -> StudyConfig:
+    """Build a :class:`StudyConfig` from parsed TOML; unknown keys are errors."""
+    unknown = sorted(set(raw) - _TOP_KEYS)
+    if unknown:
+        raise ConfigError(
+            f"unknown key {unknown[0]!r} in study; allowed: {', '.join(sorted(_TOP_KEYS))}"
+        )
+    scalars = {
+        k: raw[k]
+        for k in (
+            "name",
+            "kind",
+            "runs",
+            "seed",
+            "steps",
+            "model",
+            "eval_until_s",
+            "representative_runs",
+        )
+        if k in raw
+    }
+    for k in ("runs", "seed", "steps", "representative_runs"):
+        if k in scalars and not isinstance(scalars[k], int):
+            raise ConfigError(f"{k} must be an integer, got {scalars[k]!r}")
+    scalars.setdefault("name", default_name)
+    try:
+        return StudyConfig(
+            **scalars,
+            conditions=_conditions(raw),
+            estimators=_estimators(raw.get("estimators")),
+            stop=_build(StopRule, raw.get("stop", {}), "[stop]"),
+            measurement=_build(MeasurementModel, raw.get("measurement", {}), "[measurement]"),
+            prior=_build(PriorSpec, raw.get("prior", {}), "[prior]"),
+            plant=_build(PlantSpec, raw.get("plant", {}), "[plant]"),
+        )
+    except TypeError as exc:
+        raise ConfigError(f"study: {exc}") from None
+
+
+def preset_names() -> list[str]:
+    """Names of the shipped presets."""
+    return sorted(p.stem for p in _PRESETS.glob("*.toml"))
+
+
+def preset_path(name: str) -> Path:
+    """Path of a shipped preset."""
+    path = _PRESETS / f"{name}.toml"
+    if not path.is_file():
+        raise ConfigError(f"unknown study {name!r}; presets: {', '.join(preset_names())}")
+    return path
+
+
+def load_study(name_or_path: str | Path) -> list[StudyConfig]:
+    """Load a preset by name or a TOML file; a file may ``include`` other presets.
+
+    Returns
+    -------
+    list of StudyConfig
+        One study, or several for a file with ``include = ["fig6", ...]`` (the
+        ``paper`` preset).
+    """
+    text_path = Path(name_or_path)
+    path = text_path if text_path.suffix == ".toml" else preset_path(str(name_or_path))
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"cannot read study file {path}: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    if "include" in raw:
+        extra = sorted(set(raw) - {"include", "description"})
+        if extra:
+            raise ConfigError(f"unknown key {extra[0]!r} beside include in {path}")
+        return [s for name in raw["include"] for s in load_study(name)]
+    return [study_from_dict(raw, default_name=path.stem)]

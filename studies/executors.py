@@ -1,0 +1,108 @@
+"""Executors: run a pure function over many specs serially, on a process pool or on Ray.
+
+Every executor yields ``(index, result)`` pairs as runs finish (not in order), so
+the caller can save each result at once. Results depend only on the spec, so all
+executors give identical numbers.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any, TypeVar
+
+from plant.errors import ConfigError
+
+__all__ = ["EXECUTORS", "make_executor"]
+
+S = TypeVar("S")
+R = TypeVar("R")
+EXECUTORS = ("local", "process", "ray")
+
+
+class LocalExecutor:
+    """Serial, in this process."""
+
+    name = "local"
+
+    def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
+        """Yield ``(index, fn(spec))`` in order."""
+        for i, spec in enumerate(specs):
+            yield i, fn(spec)
+
+
+class ProcessExecutor:
+    """A pool of worker processes (spawned, so no state leaks from the parent)."""
+
+    name = "process"
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = workers or os.cpu_count() or 1
+
+    def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
+        """Yield ``(index, fn(spec))`` as runs finish; at most 2 x workers in flight."""
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+            pending: dict[Any, int] = {}
+            queue = iter(enumerate(specs))
+            try:
+                for i, spec in queue:
+                    pending[pool.submit(fn, spec)] = i
+                    if len(pending) >= 2 * self.workers:
+                        break
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        i = pending.pop(fut)
+                        yield i, fut.result()
+                        nxt = next(queue, None)
+                        if nxt is not None:
+                            pending[pool.submit(fn, nxt[1])] = nxt[0]
+            finally:
+                for fut in pending:
+                    fut.cancel()
+
+
+class RayExecutor:
+    """Ray tasks on a cluster (``address``) or on a local one started here."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise ConfigError("the ray executor needs ray: pip install 'necrotherm[ray]'") from None
+        self._ray = ray
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False)
+            else:
+                ray.init(
+                    num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False
+                )
+
+    def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
+        """Yield ``(index, fn(spec))`` as tasks finish."""
+        ray = self._ray
+        remote = ray.remote(fn)
+        refs = {remote.remote(spec): i for i, spec in enumerate(specs)}
+        while refs:
+            done, _ = ray.wait(list(refs), num_returns=1)
+            for ref in done:
+                yield refs.pop(ref), ray.get(ref)
+
+
+def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Any:
+    """Build an executor by name (``local``, ``process``, ``ray``)."""
+    if workers is not None and workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    if name == "local":
+        return LocalExecutor()
+    if name == "process":
+        return ProcessExecutor(workers)
+    if name == "ray":
+        return RayExecutor(workers, address)
+    raise ConfigError(f"unknown executor {name!r}; choose from {', '.join(EXECUTORS)}")

@@ -1,0 +1,188 @@
+"""Metrics of one run and their aggregation over Monte Carlo runs.
+
+All functions are pure and work on plain arrays. A run's series have K + 1
+samples (index 0 is the prior at t = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+__all__ = [
+    "LOWER_IS_WORSE",
+    "RunSeries",
+    "aggregate",
+    "chi2_band",
+    "coverage",
+    "nees",
+    "per_step_consistency",
+    "run_metrics",
+]
+
+#: Metrics for which the worst run is the smallest value.
+LOWER_IS_WORSE = frozenset({"cem_delivered_min", "coverage95", "stop_time_s"})
+
+
+@dataclass(frozen=True, slots=True)
+class RunSeries:
+    """The series of one controller (estimator, maybe with a stop rule) in one run.
+
+    Attributes
+    ----------
+    t_s : (K+1,)
+    T_true_C, cem_true_min : (K+1,)
+        Plant truth at the target depth.
+    T_mean_C, cem_mean_min : (K+1,)
+        Estimated means.
+    cov : (K+1, 2, 2)
+        Estimated covariance of (T, CEM).
+    nis : (K+1,)
+        Normalised innovation squared, NaN where no update happened.
+    stop_index : int or None
+        First step index at which the input was off (closed loop), or the end of
+        the evaluation window (open loop).
+    T_limit_C : float
+        Safety limit used for the limit metrics.
+    """
+
+    t_s: np.ndarray
+    T_true_C: np.ndarray
+    cem_true_min: np.ndarray
+    T_mean_C: np.ndarray
+    cem_mean_min: np.ndarray
+    cov: np.ndarray
+    nis: np.ndarray
+    stop_index: int | None
+    T_limit_C: float = 46.0
+
+
+def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared per step: ``e^T P^-1 e``, by Cholesky solves.
+
+    Parameters
+    ----------
+    err : (K, d)
+    cov : (K, d, d)
+    """
+    L = np.linalg.cholesky(cov)
+    z = np.linalg.solve(L, err[..., None])[..., 0]
+    return np.sum(z * z, axis=-1)
+
+
+def chi2_band(dof: int, n_runs: int, p: float = 0.95) -> tuple[float, float]:
+    """Two-sided band of a run-averaged chi-square statistic with ``dof`` degrees of freedom.
+
+    The sum over ``n_runs`` independent runs is chi-square with ``n_runs * dof``
+    degrees of freedom; dividing by ``n_runs`` gives the band of the average.
+    """
+    a = (1.0 - p) / 2.0
+    k = dof * n_runs
+    return float(stats.chi2.ppf(a, k) / n_runs), float(stats.chi2.ppf(1.0 - a, k) / n_runs)
+
+
+def coverage(truth: np.ndarray, mean: np.ndarray, std: np.ndarray, p: float = 0.95) -> float:
+    """Fraction of samples whose truth lies inside the central ``p`` interval."""
+    z = stats.norm.ppf(0.5 + p / 2.0)
+    return float(np.mean(np.abs(truth - mean) <= z * std))
+
+
+def _stats_window(err: np.ndarray) -> tuple[float, float, float]:
+    if err.size == 0:
+        return math.nan, math.nan, math.nan
+    return float(np.max(np.abs(err))), float(np.sqrt(np.mean(err**2))), float(np.mean(err))
+
+
+def run_metrics(s: RunSeries) -> dict[str, float]:
+    """Accuracy, honesty and safety metrics of one run (see the README's table)."""
+    err = s.T_mean_C - s.T_true_C
+    K1 = err.size
+    stop = K1 if s.stop_index is None else int(min(max(s.stop_index, 1), K1))
+    T_std = np.sqrt(np.maximum(s.cov[:, 0, 0], 0.0))
+    max_before, rmse_before, bias_before = _stats_window(err[1 : stop + 1])
+    dt = float(s.t_s[1] - s.t_s[0])
+    phys_err = np.stack([err, s.cem_mean_min - s.cem_true_min], axis=-1)[1:]
+    try:
+        nees_steps = nees(phys_err, s.cov[1:])
+    except np.linalg.LinAlgError:
+        nees_steps = np.full(K1 - 1, np.inf)
+    after = s.T_true_C[stop:] if stop < K1 else s.T_true_C[-1:]
+    above = s.T_true_C > s.T_limit_C
+    return {
+        "max_err_before_stop_C": max_before,
+        "rmse_before_stop_C": rmse_before,
+        "bias_before_stop_C": bias_before,
+        "max_err_C": float(np.max(np.abs(err))),
+        "rmse_C": float(np.sqrt(np.mean(err**2))),
+        "mean_nees": float(np.mean(nees_steps)),
+        "mean_nis": float(np.nanmean(s.nis)) if np.any(np.isfinite(s.nis)) else math.nan,
+        "coverage95": coverage(s.T_true_C[1:], s.T_mean_C[1:], T_std[1:]),
+        "stop_time_s": float(s.t_s[stop]) if stop < K1 else math.nan,
+        "peak_T_after_stop_C": float(np.max(after)),
+        "peak_T_C": float(np.max(s.T_true_C)),
+        "exceeded_limit": float(np.any(above)),
+        "time_above_limit_s": float(np.sum(above[1:]) * dt),
+        "cem_delivered_min": float(s.cem_true_min[-1]),
+    }
+
+
+def aggregate(values: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
+    """Mean, std, min, max, worst and count of each metric over runs (NaNs ignored)."""
+    out: dict[str, dict[str, float]] = {}
+    if not values:
+        return out
+    for key in values[0]:
+        arr = np.array([v[key] for v in values], dtype=float)
+        finite = arr[np.isfinite(arr)]
+        if finite.size == 0:
+            out[key] = {
+                "mean": math.nan,
+                "std": math.nan,
+                "min": math.nan,
+                "max": math.nan,
+                "worst": math.nan,
+                "n": 0,
+            }
+            continue
+        worst = finite.min() if key in LOWER_IS_WORSE else finite.max()
+        out[key] = {
+            "mean": float(finite.mean()),
+            "std": float(finite.std(ddof=1)) if finite.size > 1 else 0.0,
+            "min": float(finite.min()),
+            "max": float(finite.max()),
+            "worst": float(worst),
+            "n": int(finite.size),
+        }
+    return out
+
+
+def per_step_consistency(nees_runs: np.ndarray, dof: int, p: float = 0.95) -> dict[str, float]:
+    """Run-averaged NEES (or NIS) per step against its chi-square band.
+
+    Parameters
+    ----------
+    nees_runs : (runs, K)
+        The statistic per run and step (NaN where undefined).
+
+    Returns
+    -------
+    dict
+        ``mean`` (time average of the run average), ``inside`` (fraction of steps
+        whose run average lies in the band), ``lo``, ``hi`` (the band).
+    """
+    runs = nees_runs.shape[0]
+    lo, hi = chi2_band(dof, runs, p)
+    avg = np.nanmean(nees_runs, axis=0)
+    avg = avg[np.isfinite(avg)]
+    if avg.size == 0:
+        return {"mean": math.nan, "inside": math.nan, "lo": lo, "hi": hi}
+    return {
+        "mean": float(avg.mean()),
+        "inside": float(np.mean((avg >= lo) & (avg <= hi))),
+        "lo": lo,
+        "hi": hi,
+    }

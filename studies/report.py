@@ -1,0 +1,145 @@
+"""``report.md``: summary tables and a verdict per condition, figures embedded when present."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+__all__ = ["render_report"]
+
+_OPEN_LOOP = "openloop"
+
+
+def _f(v: float | None, digits: int = 2) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return f"{v:.{digits}f}"
+
+
+def _m(rec: dict[str, Any], key: str, stat: str = "mean") -> float:
+    return rec["metrics"].get(key, {}).get(stat, math.nan)
+
+
+def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| estimator | max abs err before stop (C), mean | worst | RMSE before stop (C) "
+        "| bias (C) | max abs err overall (C) | 95 % coverage | NEES (band) | NIS |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        c = r["consistency"]["nees"]
+        lines.append(
+            f"| {r['estimator']} | {_f(_m(r, 'max_err_before_stop_C'))} "
+            f"| {_f(_m(r, 'max_err_before_stop_C', 'worst'))} "
+            f"| {_f(_m(r, 'rmse_before_stop_C'))} | {_f(_m(r, 'bias_before_stop_C'))} "
+            f"| {_f(_m(r, 'max_err_C'))} | {_f(_m(r, 'coverage95'))} "
+            f"| {_f(c['mean'], 1)} ({_f(c['lo'], 1)}-{_f(c['hi'], 1)}) "
+            f"| {_f(r['consistency']['nis']['mean'], 2)} |"
+        )
+    return lines
+
+
+def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "| controller | stop time (s), mean | peak T after stop (C), mean | worst "
+        "| runs above limit | time above limit (s), mean | CEM delivered (min), mean "
+        "| max abs err before stop (C) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        exceeded = _m(r, "exceeded_limit") * r["n_runs"]
+        lines.append(
+            f"| {r['estimator']} | {_f(_m(r, 'stop_time_s'), 1)} "
+            f"| {_f(_m(r, 'peak_T_after_stop_C'))} | {_f(_m(r, 'peak_T_after_stop_C', 'worst'))} "
+            f"| {round(exceeded) if math.isfinite(exceeded) else '-'} / {r['n_runs']} "
+            f"| {_f(_m(r, 'time_above_limit_s'), 1)} | {_f(_m(r, 'cem_delivered_min'), 1)} "
+            f"| {_f(_m(r, 'max_err_before_stop_C'))} |"
+        )
+    return lines
+
+
+def _open_loop_verdict(records: list[dict[str, Any]]) -> str:
+    key = "max_err_before_stop_C"
+    filters = [r for r in records if r["estimator"] != _OPEN_LOOP and math.isfinite(_m(r, key))]
+    base = next((r for r in records if r["estimator"] == _OPEN_LOOP), None)
+    if not filters:
+        if base:
+            return (
+                f"Open-loop model prediction only: max |T error| before the stop "
+                f"{_f(_m(base, key))} C on average."
+            )
+        return ""
+    best = min(filters, key=lambda r: _m(r, key))
+    text = (
+        f"Best estimator: **{best['estimator']}**, max |T error| before the stop "
+        f"{_f(_m(best, key))} C on average (worst run {_f(_m(best, key, 'worst'))} C)."
+    )
+    if base is not None:
+        b = _m(base, key)
+        verdict = "beats" if _m(best, key) < b else "does not beat"
+        text += f" It {verdict} the open-loop baseline ({_f(b)} C)."
+    return text
+
+
+def _closed_loop_verdict(records: list[dict[str, Any]]) -> str:
+    safe = [r for r in records if _m(r, "exceeded_limit", "max") == 0]
+    unsafe = [r for r in records if _m(r, "exceeded_limit", "max") > 0]
+    parts = []
+    if safe:
+        best = max(safe, key=lambda r: _m(r, "cem_delivered_min"))
+        parts.append(
+            f"Never above the limit: {', '.join(r['estimator'] for r in safe)}; of "
+            f"these **{best['estimator']}** delivered the most dose "
+            f"({_f(_m(best, 'cem_delivered_min'), 1)} min)."
+        )
+    if unsafe:
+        parts.append(
+            "Above the limit in some runs: "
+            + ", ".join(
+                f"{r['estimator']} ({round(_m(r, 'exceeded_limit') * r['n_runs'])}/{r['n_runs']})"
+                for r in unsafe
+            )
+            + "."
+        )
+    return " ".join(parts)
+
+
+def render_report(results: Any) -> str:
+    """Markdown report of a :class:`studies.montecarlo.StudyResults`."""
+    study = results.study
+    figures_dir = results.out_dir / "figures"
+    lines = [f"# Study `{study.name}`", ""]
+    lines.append(
+        f"{study.kind.replace('_', ' ')}; {study.runs} runs per condition, seed {study.seed}, "
+        f"{study.steps} steps of 1 s, NSS model `{study.model}`, plant {study.plant.dim}D FEM at "
+        f"{study.plant.depth_m * 1000:g} mm."
+    )
+    if study.kind == "open_loop":
+        lines.append(f'"Before the stop" is t <= {study.eval_until_s:g} s.')
+    else:
+        s = study.stop
+        lines.append(
+            f"Stop rules: paper (T_est >= {s.T_limit_C:g} - {s.buffer_C:g} C), predictive "
+            f"(forecast peak + {s.z:g} sd >= {s.T_limit_C:g} - {s.margin_C:g} C); necrosis "
+            f"feedback stops at measured CEM {s.cem_target_min:g} min. `oracle` stops on the "
+            "true plant's forecast."
+        )
+    lines.append("")
+    overview = figures_dir / "overview.png"
+    if overview.exists():
+        lines += [f"![overview](figures/{overview.name})", ""]
+    for cond in study.conditions:
+        recs = [r for r in results.summary if r["condition"] == cond.name]
+        if not recs:
+            continue
+        lines += [f"## {cond.name}", ""]
+        lines += _open_loop_table(recs) if study.kind == "open_loop" else _closed_loop_table(recs)
+        lines.append("")
+        verdict = (
+            _open_loop_verdict(recs) if study.kind == "open_loop" else _closed_loop_verdict(recs)
+        )
+        if verdict:
+            lines += [verdict, ""]
+        for fig in sorted(figures_dir.glob(f"{cond.name}*.png")) if figures_dir.is_dir() else []:
+            lines += [f"![{fig.stem}](figures/{fig.name})", ""]
+    return "\n".join(lines)
