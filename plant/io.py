@@ -6,7 +6,7 @@ import contextlib
 import csv
 import io
 import os
-import tempfile
+import secrets
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
@@ -59,9 +59,9 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     half-written file.
     """
     out = check_writable(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    # Not tempfile.mkstemp: its files are mode 0600; this one gets the usual umask.
+    tmp_path = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
+    os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
     try:
         yield tmp_path
         os.replace(tmp_path, out)

@@ -85,6 +85,10 @@ class CemMeasurement:
     Why the floor: relative noise vanishes at CEM = 0, where the learned model's
     own dose is least accurate in relative terms; without a floor every filter
     trusts the first, near-zero measurements absolutely and becomes overconfident.
+    Why so low a floor (0.005 min, reached about 35 s into the paper's protocol
+    at 5 mm): the dose doubles per degree above 43 C, so even doses of 0.01-1 min
+    pin the temperature down; a floor of 0.5 min was measured to leave the EKF
+    1.2 C low at the moment the safety stop must decide, against 0.2 C with 0.005.
 
     Parameters
     ----------
@@ -95,7 +99,7 @@ class CemMeasurement:
     """
 
     rel_std: float
-    floor_min: float = 0.5
+    floor_min: float = 0.005
     output_names: tuple[str, ...] = ("CEM_min",)
 
     def __post_init__(self) -> None:
@@ -111,7 +115,7 @@ class CemMeasurement:
         noise: str = "uniform",
         *,
         min_rel_std: float = 0.02,
-        floor_min: float = 0.5,
+        floor_min: float = 0.005,
     ) -> CemMeasurement:
         """The model matched to a sensor with the given random error.
 

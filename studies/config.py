@@ -200,7 +200,7 @@ class MeasurementModel:
     """The sensor model the estimators assume (the same in every condition)."""
 
     rel_std: float = 0.2 / 3**0.5
-    floor_min: float = 0.5
+    floor_min: float = 0.005
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -238,6 +238,9 @@ class StudyConfig:
         Monte Carlo runs per condition, study seed, steps of 1 s per run.
     model
         NSS model: shipped name (``default``, ``paper``) or a checkpoint path.
+    q_scale
+        Factor on the model's process noise seen by the estimators (tuning for
+        modelling errors the model's validation residuals do not contain).
     eval_until_s
         Open loop: the window "before the stop" of the metrics (the paper: 100 s).
     representative_runs
@@ -252,6 +255,7 @@ class StudyConfig:
     seed: int = 0
     steps: int = 500
     model: str = "default"
+    q_scale: float = 1.0
     eval_until_s: float = 100.0
     representative_runs: int = 3
     stop: StopRule = field(default_factory=StopRule)
@@ -264,6 +268,8 @@ class StudyConfig:
             raise ConfigError(f"kind must be open_loop or closed_loop, got {self.kind!r}")
         if self.runs < 1:
             raise ConfigError(f"runs must be >= 1, got {self.runs}")
+        if not self.q_scale > 0:
+            raise ConfigError(f"q_scale must be positive, got {self.q_scale}")
         if self.steps < 2:
             raise ConfigError(f"steps must be >= 2, got {self.steps}")
         if not self.conditions or not self.estimators:

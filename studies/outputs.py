@@ -9,11 +9,12 @@ __all__ = ["finish_study"]
 
 def finish_study(results: Any, *, recording: bool = True) -> None:
     """Write ``figures/*.png`` and ``recording.rrd``, then re-render report.md with figures."""
-    from studies.figures import write_figures
     from studies.montecarlo import write_outputs
-    from studies.recording import write_recording
 
     if recording:
+        from studies.figures import write_figures
+        from studies.recording import write_recording
+
         write_figures(results)
         write_recording(results)
     write_outputs(results)

@@ -91,12 +91,44 @@ def make_specs(study: StudyConfig) -> list[RunSpec]:
 
 
 # ------------------------------------------------------------- memoised pieces
+class ScaledNoise:
+    """A ``Dynamics`` whose process noise is the wrapped model's times ``scale``.
+
+    The learned model's Q comes from its validation residuals on nominal data; a
+    filter facing modelling errors the model never saw needs more (filter tuning).
+    """
+
+    def __init__(self, base: Any, scale: float) -> None:
+        self._base = base
+        self.scale = float(scale)
+        self.state_names = base.state_names
+        self.dt_s = base.dt_s
+
+    @property
+    def dim(self) -> int:
+        """State dimension."""
+        return self._base.dim
+
+    def f(self, x: np.ndarray, u: Any) -> np.ndarray:
+        """Next state (the wrapped model's)."""
+        return self._base.f(x, u)
+
+    def jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians (the wrapped model's)."""
+        return self._base.jacobian(x, u)
+
+    def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
+        """The wrapped model's Q times ``scale``."""
+        return self.scale * np.asarray(self._base.process_noise(x, u))
+
+
 @functools.lru_cache(maxsize=8)
-def _dynamics(model: str) -> Any:
+def _dynamics(model: str, q_scale: float = 1.0) -> Any:
     # Loading a checkpoint is pure; memoised per process so workers load it once.
     from nss import load_dynamics
 
-    return load_dynamics(model)
+    base = load_dynamics(model)
+    return base if q_scale == 1.0 else ScaledNoise(base, q_scale)
 
 
 @functools.lru_cache(maxsize=32)
@@ -190,7 +222,7 @@ def _open_loop(spec: RunSpec) -> RunResult:
     T_true = np.concatenate([[free[0, 0]], [truth.step(u[k])[0, 0] for k in range(K)]])
     cem_true = cumulative_cem43(T_true, plant.scheme.dt_s, plant.cem)
     y = cem_true * _sensor_factors(spec, K)
-    dynamics = _dynamics(study.model)
+    dynamics = _dynamics(study.model, study.q_scale)
     prior = _prior(study, dynamics.dim)
     t = np.arange(K + 1) * plant.scheme.dt_s
     stop_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
@@ -303,7 +335,7 @@ def _closed_loop(spec: RunSpec) -> RunResult:
     horizon = round(study.stop.horizon_s / plant.scheme.dt_s)
     responses = _responses(plant, K + horizon + 1, study.plant.depth_m)
     factors = _sensor_factors(spec, K)
-    dynamics = _dynamics(study.model)
+    dynamics = _dynamics(study.model, study.q_scale)
     t = np.arange(K + 1) * plant.scheme.dt_s
     runs = [(ORACLE, None, ORACLE)] + [
         (controller_label(e, r), e, r) for e, r in study.controllers()

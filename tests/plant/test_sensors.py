@@ -49,7 +49,7 @@ def test_measurement_model_shapes_and_floor() -> None:
     np.testing.assert_array_equal(m.jacobian(x), [[[0.0, 1.0]], [[0.0, 1.0]]])
     R = m.noise(x)
     assert R.shape == (2, 1, 1)
-    assert R[0, 0, 0] == pytest.approx(m.rel_std**2 * (100.0 + 0.25))
+    assert R[0, 0, 0] == pytest.approx(m.rel_std**2 * (100.0 + 0.005**2))
     assert R[1, 0, 0] == pytest.approx((m.rel_std * m.floor_min) ** 2) and R[1, 0, 0] > 0
     # latent states after CEM are not observed
     assert m.jacobian(np.zeros(4)).shape == (1, 4)

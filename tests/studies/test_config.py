@@ -1,0 +1,77 @@
+"""Study configuration: presets load, unknown keys and bad values are one-line errors."""
+
+from __future__ import annotations
+
+import pytest
+
+from plant.errors import ConfigError
+from studies.config import Condition, load_study, preset_names, study_from_dict
+
+
+def test_presets_cover_the_papers_experiments() -> None:
+    assert set(preset_names()) >= {"fig5", "fig6", "fig7", "fig8", "fig9", "paper", "sweep"}
+    fig6 = load_study("fig6")[0]
+    assert [c.d_alpha for c in fig6.conditions] == [0.0, -0.2, -0.1, 0.1, 0.2]
+    fig8 = load_study("fig8")[0]
+    assert {c.name for c in fig8.conditions} == {
+        "random20pct",
+        "random40pct",
+        "shift-50pct",
+        "shift-20pct",
+        "shift+20pct",
+        "shift+50pct",
+    }
+    fig9 = load_study("fig9")[0]
+    (table2,) = fig9.conditions
+    assert (table2.d_alpha, table2.d_R, table2.random_halfwidth) == (0.2, -0.2, 0.2)
+    assert fig9.kind == "closed_loop" and fig9.stop.T_limit_C == 46 and fig9.stop.buffer_C == 1.5
+    assert [s.name for s in load_study("paper")] == ["fig5", "fig6", "fig7", "fig8", "fig9"]
+    assert len(load_study("sweep")[0].conditions) == 81
+
+
+def test_grid_expands_and_names_are_derived() -> None:
+    s = study_from_dict({"grid": {"d_alpha": [0.1, 0.2], "random_halfwidth": [0, 0.4]}})
+    assert [c.name for c in s.conditions] == [
+        "alpha+10pct",
+        "alpha+10pct_random40pct",
+        "alpha+20pct",
+        "alpha+20pct_random40pct",
+    ]
+    assert Condition().name == "nominal"
+
+
+def test_fingerprint_ignores_runs_only() -> None:
+    s = load_study("fig6")[0]
+    assert s.with_runs(3).fingerprint() == s.fingerprint()
+    assert study_from_dict({"seed": 1}).fingerprint() != study_from_dict({"seed": 2}).fingerprint()
+
+
+@pytest.mark.parametrize(
+    ("raw", "message"),
+    [
+        ({"runz": 3}, "unknown key 'runz' in study"),
+        ({"runs": -1}, "runs must be >= 1"),
+        ({"runs": 2.5}, "runs must be an integer"),
+        ({"kind": "sideways"}, "kind must be"),
+        ({"conditions": [{"d_alfa": 0.1}]}, "unknown key 'd_alfa' in conditions[0]"),
+        ({"grid": {"depth": [1]}}, "unknown key 'depth' in [grid]"),
+        ({"conditions": [{"protocol": "constant:90"}]}, "outside the device range"),
+        ({"stop": {"rules": ["magic"]}}, "stop rules"),
+        ({"estimators": [{"nam": "ekf"}]}, "unknown key 'nam'"),
+        ({"conditions": [{"name": "a"}, {"name": "a"}]}, "duplicate condition"),
+    ],
+)
+def test_bad_study_dicts(raw: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        study_from_dict(raw)
+
+
+def test_bad_files(tmp_path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("runs = = 3")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_study(bad)
+    with pytest.raises(ConfigError, match="unknown study 'fig99'"):
+        load_study("fig99")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_study(tmp_path / "missing.toml")
