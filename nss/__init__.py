@@ -1,1 +1,60 @@
-"""nss package."""
+"""The learned dynamics: a neural state-space (NSS) model of the tissue at the target depth.
+
+``load_dynamics()`` gives the shipped model as a float64 numpy
+:class:`NSSDynamics` (the estimators' ``Dynamics``); :func:`nss.training.train`
+trains a new one (needs torch); :mod:`nss.checkpoint` reads and writes
+safetensors + JSON checkpoints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from nss.architecture import NSSArchitecture
+from nss.checkpoint import CheckpointError, NSSCheckpoint, load, save
+from nss.dynamics import NSSDynamics
+from nss.noise import ProcessNoise
+from nss.normalization import Normalizer
+
+__all__ = [
+    "PRETRAINED",
+    "CheckpointError",
+    "NSSArchitecture",
+    "NSSCheckpoint",
+    "NSSDynamics",
+    "Normalizer",
+    "ProcessNoise",
+    "load",
+    "load_dynamics",
+    "pretrained_path",
+    "save",
+]
+
+_PRETRAINED_DIR = Path(__file__).parent / "pretrained"
+#: Shipped models: ``paper`` (paper dataset only), ``default`` (paper + extended).
+PRETRAINED = ("paper", "default")
+
+
+def pretrained_path(name: str) -> Path:
+    """Path of a shipped model's ``.safetensors`` file."""
+    if name not in PRETRAINED:
+        choices = ", ".join(PRETRAINED)
+        raise CheckpointError(f"unknown shipped model {name!r}; choose from {choices}")
+    return _PRETRAINED_DIR / f"{name}.safetensors"
+
+
+def load_dynamics(name_or_path: str | Path = "default") -> NSSDynamics:
+    """Load a shipped model by name (``"paper"``, ``"default"``) or a ``.safetensors`` path.
+
+    Raises
+    ------
+    CheckpointError
+        Unknown name, missing or invalid file (one line).
+    """
+    s = str(name_or_path)
+    path = pretrained_path(s) if s in PRETRAINED else Path(s)
+    if s not in PRETRAINED and path.suffix != ".safetensors":
+        raise CheckpointError(
+            f"{s!r} is neither a shipped model ({', '.join(PRETRAINED)}) nor a .safetensors file"
+        )
+    return load(path).dynamics()

@@ -1,0 +1,120 @@
+"""The NSS architecture record: sizes and structure of the learned state map."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from plant.errors import ConfigError
+
+__all__ = ["ACTIVATIONS", "NSSArchitecture"]
+
+#: Activations with an analytic derivative in :mod:`nss.dynamics`.
+ACTIVATIONS = ("tanh",)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class NSSArchitecture:
+    """Structure of the neural state-space map ``x[k+1] = f(x[k], u[k])``.
+
+    The public state is ``[T_C, CEM_min, z_1 .. z_m]`` with ``m = n_latent``
+    latent states (dimensionless, zero at rest). One MLP maps the normalised
+    features ``[t, (c), z, v]`` (temperature, optionally the log dose, latent
+    states, input) to ``1 + m + 1`` outputs: the temperature increment, the
+    latent increments and the log dose rate.
+
+    Parameters
+    ----------
+    hidden
+        Hidden-layer widths; the paper's MLP is ``(32, 64, 32)``.
+    activation
+        Hidden activation; only ``"tanh"`` (bounded, so every increment is
+        bounded and rollouts cannot blow up).
+    n_latent
+        Number of latent states carrying the temperature profile behind the
+        target depth.
+    dose_input
+        Feed ``log(CEM + eps)`` to the MLP. The paper's two-state model needs
+        it (the dose is its only memory of the heating history); with latent
+        states it is off, so the temperature does not depend on the dose, as in
+        the physics.
+    linear_bypass
+        Add a linear map of the features to the MLP output (deepSI's
+        ``feed_forward_nn`` habit). Heat conduction is linear, so the bypass
+        learns the bulk of the temperature dynamics at once and the MLP the
+        rest (the dose rate's kink at 43 C, the residual nonlinearity).
+    dose_structure
+        Give the log dose rate the Sapareto-Dewey form
+        ``(breakpoint - Tm) * log R(Tm)`` at the step-mean temperature
+        ``Tm = (T + T_next) / 2``, with ``log R`` below and above the breakpoint
+        learned (started at log 0.25 and log 0.5), plus the MLP's output as a
+        learned correction. Without it the MLP learns the whole log rate.
+    dose_breakpoint_C
+        Breakpoint of the structured dose rate [C].
+    init_scale
+        Standard deviation of the output layer's initial weights: the map
+        starts near the identity (residual form).
+    """
+
+    hidden: tuple[int, ...] = (32, 64, 32)
+    activation: str = "tanh"
+    n_latent: int = 2
+    dose_input: bool = False
+    linear_bypass: bool = True
+    dose_structure: bool = True
+    dose_breakpoint_C: float = 43.0
+    init_scale: float = 1e-3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ConfigError(f"hidden widths must be positive integers, got {self.hidden}")
+        if self.activation not in ACTIVATIONS:
+            raise ConfigError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        if self.n_latent < 0:
+            raise ConfigError(f"n_latent must be >= 0, got {self.n_latent}")
+        if not self.init_scale >= 0:
+            raise ConfigError(f"init_scale must be >= 0, got {self.init_scale}")
+
+    @property
+    def n_state(self) -> int:
+        """Dimension of the public state ``[T_C, CEM_min, z...]``."""
+        return 2 + self.n_latent
+
+    @property
+    def n_features(self) -> int:
+        """Width of the MLP input."""
+        return 1 + int(self.dose_input) + self.n_latent + 1
+
+    @property
+    def n_outputs(self) -> int:
+        """Width of the MLP output: dT, dz (m), log dose rate."""
+        return 1 + self.n_latent + 1
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        """Names of the public state, units in the names."""
+        return ("T_C", "CEM_min", *(f"z{i + 1}" for i in range(self.n_latent)))
+
+    def layer_shapes(self) -> list[tuple[int, int]]:
+        """``(out, in)`` shape of each linear layer's weight, input to output."""
+        widths = [self.n_features, *self.hidden, self.n_outputs]
+        return [(widths[i + 1], widths[i]) for i in range(len(widths) - 1)]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record."""
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> NSSArchitecture:
+        """Rebuild from :meth:`to_dict`; unknown keys are rejected."""
+        known = {
+            "hidden", "activation", "n_latent", "dose_input", "linear_bypass",
+            "dose_structure", "dose_breakpoint_C", "init_scale",
+        }
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"unknown architecture keys: {sorted(unknown)}")
+        return cls(**{k: (tuple(v) if k == "hidden" else v) for k, v in d.items()})

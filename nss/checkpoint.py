@@ -1,0 +1,269 @@
+"""Checkpoints: safetensors weights (float32) + JSON metadata. Nothing is unpickled.
+
+``model.safetensors`` holds the tensors; ``model.json`` beside it holds the format
+version, package version, architecture, normaliser, process noise, state and input
+names with units, ``dt_s``, training configuration, dataset hash, validation
+metrics, the command that reproduces the model, and the SHA-256 of the weights
+file. :func:`load` validates all of it and raises :class:`CheckpointError` (one
+line) on any mismatch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nss.architecture import NSSArchitecture
+from nss.dynamics import NSSDynamics
+from nss.noise import ProcessNoise
+from nss.normalization import Normalizer
+from plant.errors import DataError
+from plant.io import atomic_write_bytes
+
+if TYPE_CHECKING:  # pragma: no cover
+    from nss.model import NSSNet
+    from nss.training import TrainResult
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "CheckpointError",
+    "NSSCheckpoint",
+    "expected_tensors",
+    "load",
+    "metadata_path",
+    "save",
+]
+
+FORMAT = "necrotherm-nss"
+FORMAT_VERSION = 1
+_REQUIRED = (
+    "format", "format_version", "package_version", "architecture", "normalizer",
+    "process_noise", "state_names", "state_units", "input_names", "input_units", "dt_s",
+    "training", "dataset_hash", "validation", "weights_sha256",
+)
+
+
+class CheckpointError(DataError):
+    """A checkpoint is missing, malformed, tampered with or does not match its metadata."""
+
+
+def metadata_path(path: str | Path) -> Path:
+    """The JSON file beside a ``.safetensors`` file."""
+    return Path(path).with_suffix(".json")
+
+
+def expected_tensors(arch: NSSArchitecture) -> dict[str, tuple[int, ...]]:
+    """Tensor names and shapes an :class:`NSSNet` with ``arch`` stores."""
+    out: dict[str, tuple[int, ...]] = {}
+    for i, (n_out, n_in) in enumerate(arch.layer_shapes()):
+        out[f"mlp.{2 * i}.weight"] = (n_out, n_in)
+        out[f"mlp.{2 * i}.bias"] = (n_out,)
+    if arch.linear_bypass:
+        out["bypass.weight"] = (arch.n_outputs, arch.n_features)
+    if arch.dose_structure:
+        out["log_R"] = (2,)
+    return out
+
+
+def _units(names: tuple[str, ...]) -> list[str]:
+    return [{"T_C": "C", "CEM_min": "min"}.get(n, "1") for n in names]
+
+
+@dataclass(frozen=True)
+class NSSCheckpoint:
+    """A loaded (or about to be saved) checkpoint: float32 tensors and metadata."""
+
+    arch: NSSArchitecture
+    norm: Normalizer
+    noise: ProcessNoise
+    dt_s: float
+    tensors: dict[str, NDArray[np.float32]]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def dynamics(self) -> NSSDynamics:
+        """The float64 numpy :class:`NSSDynamics` of these weights."""
+        t = self.tensors
+        n_layers = len(self.arch.hidden) + 1
+        layers = [(t[f"mlp.{2 * i}.weight"], t[f"mlp.{2 * i}.bias"]) for i in range(n_layers)]
+        return NSSDynamics(
+            self.arch, self.norm, layers, t.get("bypass.weight"), t.get("log_R"),
+            self.dt_s, self.noise,
+        )
+
+    def net(self) -> NSSNet:
+        """The torch :class:`NSSNet` (float32) of these weights."""
+        import torch
+
+        from nss.model import NSSNet
+
+        net = NSSNet(self.arch, self.norm, self.dt_s)
+        net.load_state_dict({k: torch.from_numpy(v.copy()) for k, v in self.tensors.items()})
+        return net
+
+    @classmethod
+    def from_training(
+        cls, result: TrainResult, extra: dict[str, Any] | None = None
+    ) -> NSSCheckpoint:
+        """Checkpoint of a :class:`~nss.training.TrainResult`."""
+        return cls.from_net(
+            result.net, result.noise,
+            {"training": result.config.to_dict(), "dataset_hash": result.dataset_hash,
+             "validation": result.metrics, "wall_time_s": result.wall_time_s, **(extra or {})},
+        )
+
+    @classmethod
+    def from_net(
+        cls, net: NSSNet, noise: ProcessNoise, meta: dict[str, Any] | None = None
+    ) -> NSSCheckpoint:
+        """Checkpoint of a torch net (weights stored as float32)."""
+        tensors = {
+            k: v.detach().cpu().to(dtype=_torch_f32()).numpy().copy()
+            for k, v in net.state_dict().items()
+        }
+        return cls(net.arch, net.norm, noise, net.dt_s, tensors, dict(meta or {}))
+
+
+def _torch_f32() -> Any:
+    import torch
+
+    return torch.float32
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None, numpy scalars Python numbers."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("necrotherm")
+    except Exception:  # pragma: no cover - not installed
+        return "unknown"
+
+
+def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
+    """Write ``path`` (.safetensors) and its JSON metadata atomically; returns ``path``."""
+    from safetensors.numpy import save as st_save
+
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"checkpoint path must end in .safetensors, got {path.name}")
+    expected = expected_tensors(ckpt.arch)
+    shapes = {k: tuple(v.shape) for k, v in ckpt.tensors.items()}
+    if shapes != expected:
+        raise CheckpointError(f"tensors {shapes} do not match the architecture {expected}")
+    tensors = {
+        k: np.ascontiguousarray(ckpt.tensors[k], dtype=np.float32) for k in sorted(expected)
+    }
+    # One metadata key only: safetensors writes its metadata map in hash order, so two
+    # keys come out in either order and saving the same checkpoint twice would differ.
+    blob = st_save(tensors, metadata={"format": f"{FORMAT} {FORMAT_VERSION}"})
+    names = ckpt.arch.state_names
+    meta = {
+        **{k: v for k, v in ckpt.meta.items() if k not in _REQUIRED},
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "package_version": ckpt.meta.get("package_version", _package_version()),
+        "architecture": ckpt.arch.to_dict(),
+        "normalizer": ckpt.norm.to_dict(),
+        "process_noise": ckpt.noise.to_dict(),
+        "state_names": list(names),
+        "state_units": _units(names),
+        "input_names": ["u_C"],
+        "input_units": ["C"],
+        "dt_s": ckpt.dt_s,
+        "training": ckpt.meta.get("training", {}),
+        "dataset_hash": ckpt.meta.get("dataset_hash", ""),
+        "validation": ckpt.meta.get("validation", {}),
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+    }
+    text = json.dumps(_clean(meta), indent=2, sort_keys=True) + "\n"
+    atomic_write_bytes(path, blob)
+    atomic_write_bytes(metadata_path(path), text.encode())
+    return path
+
+
+def load(path: str | Path) -> NSSCheckpoint:
+    """Read and validate a checkpoint written by :func:`save`.
+
+    Raises
+    ------
+    CheckpointError
+        Missing file, malformed JSON, unknown format or version, a weights file
+        whose hash differs from the metadata (tampered), tensors whose names,
+        shapes or dtypes differ from the architecture, non-finite values, or
+        inconsistent state names.
+    """
+    from safetensors.numpy import load as st_load
+
+    path = Path(path)
+    meta_file = metadata_path(path)
+    for p in (path, meta_file):
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint file {p} not found")
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"cannot read {meta_file.name}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{meta_file.name} is not a JSON object")
+    missing = [k for k in _REQUIRED if k not in meta]
+    if missing:
+        raise CheckpointError(f"{meta_file.name} lacks {', '.join(missing)}")
+    if meta["format"] != FORMAT or meta["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{meta_file.name}: unsupported format {meta['format']!r} "
+            f"version {meta['format_version']!r} (expected {FORMAT!r} {FORMAT_VERSION})"
+        )
+    blob = path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
+        raise CheckpointError(f"{path.name} does not match its metadata (weights hash differs)")
+    try:
+        arch = NSSArchitecture.from_dict(meta["architecture"])
+        norm = Normalizer.from_dict(meta["normalizer"])
+        noise = ProcessNoise.from_dict(meta["process_noise"])
+        dt_s = float(meta["dt_s"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{meta_file.name}: {exc}") from None
+    if not (math.isfinite(dt_s) and dt_s > 0):
+        raise CheckpointError(f"{meta_file.name}: dt_s must be > 0, got {dt_s}")
+    if list(meta["state_names"]) != list(arch.state_names) or meta["input_names"] != ["u_C"]:
+        raise CheckpointError(
+            f"{meta_file.name}: state names {meta['state_names']} do not match "
+            f"the architecture {list(arch.state_names)}"
+        )
+    if noise.n_latent != arch.n_latent:
+        raise CheckpointError(f"{meta_file.name}: process noise is for another state size")
+    try:
+        tensors = st_load(blob)
+    except Exception as exc:  # the Rust SafetensorError is not exported
+        raise CheckpointError(f"cannot read {path.name}: {exc}") from None
+    expected = expected_tensors(arch)
+    got = {k: tuple(v.shape) for k, v in tensors.items()}
+    if got != expected:
+        raise CheckpointError(f"{path.name}: tensors {got} do not match the architecture")
+    for k, v in tensors.items():
+        if v.dtype != np.float32:
+            raise CheckpointError(f"{path.name}: tensor {k} is {v.dtype}, expected float32")
+        if not np.isfinite(v).all():
+            raise CheckpointError(f"{path.name}: tensor {k} has non-finite values")
+    ckpt_meta = {k: v for k, v in meta.items() if k not in ("weights_sha256",)}
+    return NSSCheckpoint(arch, norm, noise, dt_s, tensors, ckpt_meta)

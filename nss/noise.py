@@ -1,0 +1,123 @@
+"""Process-noise estimate from one-step validation residuals."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from plant.errors import ConfigError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from nss.model import NSSNet
+    from nss.training import Trajectories
+
+__all__ = ["ProcessNoise", "estimate_process_noise"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ProcessNoise:
+    """Additive process noise of the NSS, per step.
+
+    ``Q(x, u) = diag(T_std_C**2, (cem_rel_std * dCEM)**2 + cem_abs_std_min**2,
+    latent_std**2 ...)`` where ``dCEM = f(x, u)[1] - x[1]`` is the predicted dose
+    increment: the dose error of one step is relative to that increment (the
+    dose rate is learned in log coordinates), with a small absolute floor so
+    ``Q`` stays positive definite at rest.
+
+    ``T_std_C`` and ``cem_rel_std`` are the standard deviations of one-step
+    residuals on the validation episodes with the physical states set to the
+    truth and the latent states carried by the model. Latent residuals cannot
+    be observed; ``latent_std`` is the temperature residual on the latent
+    (normalised-temperature) scale.
+    """
+
+    T_std_C: float
+    cem_rel_std: float
+    cem_abs_std_min: float
+    latent_std: float
+    n_latent: int
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name == "n_latent":
+                if int(v) != v or v < 0:
+                    raise ConfigError(f"n_latent must be a non-negative integer, got {v}")
+                object.__setattr__(self, f.name, int(v))
+                continue
+            v = float(v)
+            if not (math.isfinite(v) and v > 0):
+                raise ConfigError(f"process noise {f.name} must be finite and > 0, got {v}")
+            object.__setattr__(self, f.name, v)
+
+    def matrix(self, dcem_min: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``Q (..., n, n)`` given the predicted dose increments ``dcem_min (...)``."""
+        d = np.asarray(dcem_min, dtype=np.float64)
+        n = 2 + self.n_latent
+        Q = np.zeros((*d.shape, n, n))
+        Q[..., 0, 0] = self.T_std_C**2
+        Q[..., 1, 1] = (self.cem_rel_std * d) ** 2 + self.cem_abs_std_min**2
+        for i in range(self.n_latent):
+            Q[..., 2 + i, 2 + i] = self.latent_std**2
+        return Q
+
+    def to_dict(self) -> dict[str, float | int]:
+        """JSON-ready record."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ProcessNoise:
+        """Rebuild from :meth:`to_dict`; missing or unknown keys are rejected."""
+        names = {f.name for f in fields(cls)}
+        if set(d) != names:
+            raise ConfigError(f"process-noise keys differ from {sorted(names)}: {sorted(d)}")
+        return cls(**d)
+
+
+def estimate_process_noise(net: NSSNet, data: Trajectories) -> ProcessNoise:
+    """Fit :class:`ProcessNoise` to the one-step residuals of ``net`` on ``data``.
+
+    Parameters
+    ----------
+    net
+        Trained model.
+    data
+        Validation episodes.
+    """
+    import torch
+
+    dtype = net.mlp[0].weight.dtype
+    u = torch.as_tensor(data.u_C, dtype=dtype)
+    T = torch.as_tensor(data.T_C, dtype=dtype)
+    c = torch.as_tensor(data.cem_min, dtype=dtype)
+    E, K = u.shape
+    rT, rc = [], []
+    with torch.no_grad():
+        x = net.rest_state(E)
+        for k in range(K):
+            x[:, 0] = T[:, k]
+            x[:, 1] = c[:, k]
+            x_next = net(x, u[:, k])
+            rT.append((T[:, k + 1] - x_next[:, 0]).double().numpy())
+            d_pred = (x_next[:, 1] - c[:, k]).double().numpy()
+            d_true = (c[:, k + 1] - c[:, k]).double().numpy()
+            ok = (d_pred > 0) & (d_true > 0)
+            rc.append(np.log(d_true[ok] / d_pred[ok]))
+            x = x_next
+    rT_all = np.concatenate(rT)
+    rc_all = np.concatenate(rc)
+    t_std = max(float(np.sqrt(np.mean(rT_all**2))), 1e-6)
+    rel = max(float(np.sqrt(np.mean(rc_all**2))), 1e-6)
+    # Floor of the dose noise: a thousandth of the smallest increment seen at rest.
+    floor = max(float(np.min(np.diff(data.cem_min, axis=1))) * 1e-3, 1e-12)
+    return ProcessNoise(
+        T_std_C=t_std,
+        cem_rel_std=rel,
+        cem_abs_std_min=floor,
+        latent_std=t_std / net.norm.T_std_C,
+        n_latent=net.arch.n_latent,
+    )

@@ -1,0 +1,425 @@
+"""Training the NSS from trajectories: truncated rollouts, then full episodes.
+
+Library code never prints: progress goes to the ``on_epoch`` callback.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from nss.architecture import NSSArchitecture
+from nss.initialization import init_from_linear
+from nss.model import NSSNet
+from nss.noise import ProcessNoise, estimate_process_noise
+from nss.normalization import Normalizer
+from nss.windows import chunk_bounds
+from plant.errors import ConfigError, DataError
+
+__all__ = ["EpochInfo", "TrainResult", "TrainingConfig", "Trajectories", "evaluate", "train"]
+
+
+@dataclass(frozen=True, slots=True)
+class Trajectories:
+    """Training data: ``u_C (E, K)``, ``T_C (E, K+1)``, ``cem_min (E, K+1)``, step ``dt_s``."""
+
+    u_C: NDArray[np.float64]
+    T_C: NDArray[np.float64]
+    cem_min: NDArray[np.float64]
+    dt_s: float
+    content_hash: str = ""
+
+    def __post_init__(self) -> None:
+        u, T, c = (np.asarray(a, dtype=np.float64) for a in (self.u_C, self.T_C, self.cem_min))
+        if u.ndim != 2 or T.shape != (u.shape[0], u.shape[1] + 1) or c.shape != T.shape:
+            raise DataError(
+                f"need u (E, K), T and CEM (E, K+1); got {u.shape}, {T.shape}, {c.shape}"
+            )
+        if u.shape[0] < 1 or u.shape[1] < 2:
+            raise DataError(f"need at least 1 episode of 2 steps, got {u.shape}")
+        if not (np.isfinite(u).all() and np.isfinite(T).all() and np.isfinite(c).all()):
+            raise DataError("training data contain NaN or inf")
+        if (np.diff(c, axis=1) < 0).any() or (c < 0).any():
+            raise DataError("thermal dose must be non-negative and non-decreasing")
+        if not self.dt_s > 0:
+            raise DataError(f"dt_s must be > 0, got {self.dt_s}")
+        for name, a in (("u_C", u), ("T_C", T), ("cem_min", c)):
+            object.__setattr__(self, name, a)
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of episodes ``E``."""
+        return self.u_C.shape[0]
+
+    @classmethod
+    def from_dataset(cls, *datasets: Any) -> Trajectories:
+        """Concatenate ``plant.dataset.Dataset`` records (same ``dt_s`` and length)."""
+        if not datasets:
+            raise DataError("no dataset given")
+        dts = {float(d.dt_s) for d in datasets}
+        ks = {np.shape(d.u_C)[1] for d in datasets}
+        if len(dts) != 1 or len(ks) != 1:
+            raise DataError(f"datasets differ in dt_s {sorted(dts)} or length {sorted(ks)}")
+        return cls(
+            u_C=np.concatenate([d.u_C for d in datasets]),
+            T_C=np.concatenate([d.T_C for d in datasets]),
+            cem_min=np.concatenate([d.cem_min for d in datasets]),
+            dt_s=dts.pop(),
+            content_hash="+".join(str(d.content_hash) for d in datasets),
+        )
+
+    def subset(self, idx: NDArray[np.int64]) -> Trajectories:
+        """Episodes ``idx``."""
+        return Trajectories(self.u_C[idx], self.T_C[idx], self.cem_min[idx], self.dt_s)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TrainingConfig:
+    """How to train; every field is recorded in the checkpoint.
+
+    Start (``linear_init``): the linear bypass is set from a linear model
+    identified from the data (:mod:`nss.initialization`). Then two phases.
+    *Warm-up*: truncated back-propagation through time over
+    mini-batches of episodes, chunks of ``chunk_steps`` steps, the state carried
+    (detached) between chunks, one Adam step per chunk. *Rollout*: full-episode
+    simulation loss over all training episodes, one Adam step per epoch, cosine
+    learning-rate decay (or, with ``restarts``, the paper's schedule: Adam
+    re-initialised at the start of each round of that many epochs).
+
+    Early stopping keeps the model with the best validation score (largest
+    open-loop ``|T error|`` plus largest log-dose error) among the models whose
+    perturbed-start rollouts stay bounded.
+    """
+
+    seed: int = 0
+    val_fraction: float = 0.1
+    warmup_epochs: int = 4
+    chunk_steps: int = 50
+    batch_episodes: int = 64
+    warmup_lr: float = 3e-4
+    epochs: int = 30
+    lr: float = 1e-4
+    lr_final: float = 1e-5
+    restarts: tuple[int, ...] = ()
+    weight_T: float = 1.0
+    weight_logcem: float = 0.05
+    weight_rate: float = 0.05
+    cem_loss_eps_min: float = 0.1
+    grad_clip: float = 1.0
+    eval_every: int = 2
+    patience: int = 0
+    perturb_T_C: float = 0.5
+    perturb_cem_factor: float = 2.0
+    max_growth: float = 1.0
+    max_seconds: float = math.inf
+    linear_init: bool = True
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "restarts", tuple(int(r) for r in self.restarts))
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ConfigError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        for name in ("warmup_epochs", "epochs", "patience"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("chunk_steps", "batch_episodes", "eval_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if any(r < 1 for r in self.restarts):
+            raise ConfigError(f"restart rounds must be >= 1 epoch, got {self.restarts}")
+        for name in ("warmup_lr", "lr", "lr_final", "cem_loss_eps_min", "grad_clip"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.max_seconds > 0:
+            raise ConfigError(f"max_seconds must be > 0, got {self.max_seconds}")
+
+    @property
+    def total_epochs(self) -> int:
+        """Rollout-phase epochs (``sum(restarts)`` when a restart schedule is set)."""
+        return sum(self.restarts) if self.restarts else self.epochs
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record (``inf`` as ``None``)."""
+        d = asdict(self)
+        d["restarts"] = list(self.restarts)
+        if math.isinf(self.max_seconds):
+            d["max_seconds"] = None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainingConfig:
+        """Rebuild from :meth:`to_dict`; unknown keys are rejected."""
+        names = set(cls.__dataclass_fields__)
+        if set(d) - names:
+            raise ConfigError(f"unknown training keys: {sorted(set(d) - names)}")
+        d = dict(d)
+        if d.get("max_seconds", 0) is None:
+            d["max_seconds"] = math.inf
+        if "restarts" in d:
+            d["restarts"] = tuple(d["restarts"])
+        return cls(**d)
+
+
+@dataclass(frozen=True, slots=True)
+class EpochInfo:
+    """Progress record passed to ``on_epoch`` after every epoch."""
+
+    phase: str
+    epoch: int
+    n_epochs: int
+    loss: float
+    elapsed_s: float
+    val: dict[str, float] | None = None
+    best_score: float = math.inf
+
+
+@dataclass(frozen=True, slots=True)
+class TrainResult:
+    """Outcome of :func:`train`: the selected net and what the checkpoint records."""
+
+    net: NSSNet
+    config: TrainingConfig
+    metrics: dict[str, float]
+    noise: ProcessNoise
+    train_idx: NDArray[np.int64]
+    val_idx: NDArray[np.int64]
+    history: list[dict[str, float]] = field(default_factory=list)
+    wall_time_s: float = 0.0
+    dataset_hash: str = ""
+
+
+def _split(n: int, fraction: float, gen: torch.Generator) -> tuple[NDArray, NDArray]:
+    perm = torch.randperm(n, generator=gen).numpy()
+    n_val = max(1, round(n * fraction))
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _loss(
+    net: NSSNet,
+    cfg: TrainingConfig,
+    states: torch.Tensor,
+    lograte: torch.Tensor,
+    T_true: torch.Tensor,
+    c_true: torch.Tensor,
+    r_true: torch.Tensor,
+) -> torch.Tensor:
+    nm = net.norm
+    eps = cfg.cem_loss_eps_min
+    l_T = (((states[:, :, 0] - T_true) / nm.T_std_C) ** 2).mean()
+    l_c = ((torch.log(states[:, :, 1] + eps) - torch.log(c_true + eps)) ** 2).mean()
+    l_r = ((lograte - r_true) ** 2).mean()
+    return cfg.weight_T * l_T + cfg.weight_logcem * l_c + cfg.weight_rate * l_r
+
+
+def _unit_lograte(data: Trajectories, nm: Normalizer) -> NDArray[np.float64]:
+    rate = np.maximum(np.diff(data.cem_min, axis=1), 1e-300) / (data.dt_s / 60.0)
+    return (np.log(rate) - nm.lograte_mean) / nm.lograte_std
+
+
+@torch.no_grad()
+def evaluate(
+    net: NSSNet, data: Trajectories, cfg: TrainingConfig | None = None
+) -> dict[str, float]:
+    """Open-loop accuracy and perturbed-start robustness on ``data``.
+
+    Returns
+    -------
+    dict
+        ``max_abs_T_err_C``, ``rms_T_err_C``, ``max_abs_cem_err_min``,
+        ``max_abs_logcem_err`` (log of ``CEM + 1 min``), ``perturb_T_growth``
+        (largest ``|T deviation|`` after a perturbation of the start of a rollout
+        from a mid-episode state, over the perturbation size), ``perturb_T_final``
+        (the deviation at the end of the episode over the perturbation size), and
+        ``score`` (the selection score; ``inf`` when the model diverges).
+    """
+    cfg = cfg or TrainingConfig()
+    dtype = net.mlp[0].weight.dtype
+    u = torch.as_tensor(data.u_C, dtype=dtype)
+    E, K = u.shape
+    states, _ = net.rollout(net.rest_state(E), u)
+    s = states.double().numpy()
+    T_err = np.abs(s[:, :, 0] - data.T_C)
+    c_err = np.abs(s[:, :, 1] - data.cem_min)
+    logc_err = np.abs(np.log1p(s[:, :, 1]) - np.log1p(data.cem_min))
+    # Perturbed starts from a quarter of the way in: T +- dT, CEM x/ factor.
+    k0 = K // 4
+    x0 = states[:, k0]
+    d_T, fac = cfg.perturb_T_C, cfg.perturb_cem_factor
+    grow, final = 0.0, 0.0
+    for sT, sc in ((d_T, fac), (-d_T, 1.0 / fac), (d_T, 1.0 / fac), (-d_T, fac)):
+        xp = x0.clone()
+        xp[:, 0] += sT
+        xp[:, 1] *= sc
+        sp, _ = net.rollout(xp, u[:, k0:])
+        dev = (sp[:, :, 0] - states[:, k0:, 0]).abs().double().numpy() / d_T
+        if not np.isfinite(dev).all():
+            grow = final = math.inf
+            break
+        grow = max(grow, float(dev.max()))
+        final = max(final, float(dev[:, -1].max()))
+    out = {
+        "max_abs_T_err_C": float(T_err.max()),
+        "rms_T_err_C": float(np.sqrt((T_err**2).mean())),
+        "max_abs_cem_err_min": float(c_err.max()),
+        "max_abs_logcem_err": float(logc_err.max()),
+        "perturb_T_growth": grow,
+        "perturb_T_final": final,
+    }
+    finite = all(math.isfinite(v) for v in out.values())
+    robust = finite and grow <= 1.0 + cfg.max_growth and final <= 1.0
+    out["score"] = out["max_abs_T_err_C"] + out["max_abs_logcem_err"] if robust else math.inf
+    return out
+
+
+def train(
+    data: Trajectories,
+    arch: NSSArchitecture | None = None,
+    config: TrainingConfig | None = None,
+    on_epoch: Callable[[EpochInfo], None] | None = None,
+) -> TrainResult:
+    """Train an :class:`NSSNet` on ``data``.
+
+    Parameters
+    ----------
+    data
+        Episodes starting at rest (``T_C[:, 0]`` the rest temperature, zero dose).
+    arch
+        Architecture; default :class:`NSSArchitecture()`.
+    config
+        Training configuration; default :class:`TrainingConfig()`.
+    on_epoch
+        Called with an :class:`EpochInfo` after every epoch (progress bars).
+
+    Returns
+    -------
+    TrainResult
+        The best validated model, its validation metrics and process noise.
+
+    Notes
+    -----
+    Deterministic for ``config.seed``: weights, split and batches come from a
+    private ``torch.Generator``; the global torch RNG is not used. Thread count
+    is left to the caller (``torch.set_num_threads``).
+    """
+    arch = arch or NSSArchitecture()
+    cfg = config or TrainingConfig()
+    t_start = time.perf_counter()
+    if data.n_episodes < 2:
+        raise DataError(f"need at least 2 episodes (train and validation), got {data.n_episodes}")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    train_idx, val_idx = _split(data.n_episodes, cfg.val_fraction, gen)
+    tr, va = data.subset(train_idx), data.subset(val_idx)
+    nm = Normalizer.from_data(tr.T_C, tr.cem_min, tr.u_C, data.dt_s)
+    net = NSSNet(arch, nm, data.dt_s, generator=gen)
+    init_metrics: dict[str, float] = {}
+    if cfg.linear_init and arch.linear_bypass:
+        init_metrics = init_from_linear(net, tr.T_C, tr.cem_min, tr.u_C, float(tr.T_C[0, 0]))
+    f32 = torch.float32
+    u_all = torch.as_tensor(tr.u_C, dtype=f32)
+    T_all = torch.as_tensor(tr.T_C, dtype=f32)
+    c_all = torch.as_tensor(tr.cem_min, dtype=f32)
+    r_all = torch.as_tensor(_unit_lograte(tr, nm), dtype=f32)
+    E, K = u_all.shape
+    T0 = float(np.median(tr.T_C[:, 0]))
+
+    history: list[dict[str, float]] = []
+    best: dict[str, Any] = {"score": math.inf, "state": None, "metrics": None}
+    evals_since_best = 0
+
+    def validate(phase: str, epoch: int, loss: float) -> dict[str, float]:
+        nonlocal evals_since_best
+        m = evaluate(net, va, cfg)
+        history.append({"phase_rollout": float(phase == "rollout"), "epoch": epoch,
+                         "loss": loss, **m, "elapsed_s": time.perf_counter() - t_start})
+        if m["score"] < best["score"]:
+            best.update(score=m["score"], state=copy.deepcopy(net.state_dict()), metrics=m)
+            evals_since_best = 0
+        else:
+            evals_since_best += 1
+        return m
+
+    def out_of_time() -> bool:
+        return time.perf_counter() - t_start > cfg.max_seconds
+
+    def report(phase: str, epoch: int, n: int, loss: float, val: dict | None) -> None:
+        if on_epoch is not None:
+            on_epoch(EpochInfo(phase, epoch, n, loss, time.perf_counter() - t_start, val,
+                               best["score"]))
+
+    validate("init", 0, math.nan)
+    # Phase 1: truncated rollouts over mini-batches of episodes.
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.warmup_lr)
+    for epoch in range(1, cfg.warmup_epochs + 1):
+        perm = torch.randperm(E, generator=gen)
+        total, count = 0.0, 0
+        for b0 in range(0, E, cfg.batch_episodes):
+            ib = perm[b0:b0 + cfg.batch_episodes]
+            x = net.rest_state(len(ib), T0)
+            x[:, 0] = T_all[ib, 0]
+            x[:, 1] = c_all[ib, 0]
+            for k0, k1 in chunk_bounds(K, cfg.chunk_steps):
+                states, lograte = net.rollout(x.detach(), u_all[ib, k0:k1])
+                loss = _loss(net, cfg, states[:, 1:], lograte, T_all[ib, k0 + 1:k1 + 1],
+                             c_all[ib, k0 + 1:k1 + 1], r_all[ib, k0:k1])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+                opt.step()
+                x = states[:, -1]
+                total += float(loss.detach())
+                count += 1
+        loss_mean = total / max(count, 1)
+        val = validate("warmup", epoch, loss_mean) if epoch % cfg.eval_every == 0 else None
+        report("warmup", epoch, cfg.warmup_epochs, loss_mean, val)
+        if out_of_time():
+            break
+
+    # Phase 2: full-episode rollouts over all training episodes.
+    rounds = list(cfg.restarts) if cfg.restarts else [cfg.epochs]
+    n_total = sum(rounds)
+    x0 = net.rest_state(E, T0)
+    x0[:, 0] = T_all[:, 0]
+    x0[:, 1] = c_all[:, 0]
+    epoch = 0
+    stop = out_of_time()
+    for n_round in rounds:
+        if stop:
+            break
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        for i in range(n_round):
+            frac = i / max(n_round - 1, 1) if not cfg.restarts else 0.0
+            lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            states, lograte = net.rollout(x0, u_all)
+            loss = _loss(net, cfg, states[:, 1:], lograte, T_all[:, 1:], c_all[:, 1:], r_all)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
+            opt.step()
+            epoch += 1
+            loss_f = float(loss.detach())
+            val = validate("rollout", epoch, loss_f) if epoch % cfg.eval_every == 0 else None
+            report("rollout", epoch, n_total, loss_f, val)
+            if out_of_time() or (cfg.patience and evals_since_best >= cfg.patience):
+                stop = True
+                break
+
+    final = validate("final", epoch, math.nan)
+    if best["state"] is not None:
+        net.load_state_dict(best["state"])
+        final = best["metrics"]
+    noise = estimate_process_noise(net, va)
+    metrics = {**init_metrics, **{f"val_{k}": v for k, v in final.items()}}
+    return TrainResult(
+        net=net, config=cfg, metrics=metrics, noise=noise, train_idx=train_idx,
+        val_idx=val_idx, history=history, wall_time_s=time.perf_counter() - t_start,
+        dataset_hash=data.content_hash,
+    )

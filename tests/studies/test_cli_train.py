@@ -1,0 +1,103 @@
+"""``necrotherm train`` end to end on a tiny dataset; bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nss import load_dynamics
+from plant.dataset import Dataset, save_dataset, simulate_at_depth
+from studies.cli import main
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    k = np.arange(80)
+    u = np.where(k[None, :] < np.array([10, 20, 40, 60, 80, 5])[:, None], 70.0, 37.0)
+    T, c = simulate_at_depth(u)
+    path = tmp_path_factory.mktemp("data") / "tiny.npz"
+    save_dataset(path, Dataset(name="tiny", u_C=u, T_C=T, cem_min=c, dt_s=1.0, depth_m=0.005))
+    return path
+
+
+def test_train_writes_a_loadable_checkpoint(tiny_data: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "m.safetensors"
+    code = main(
+        [
+            "train",
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(out),
+            "--preset",
+            "fast",
+            "--hidden",
+            "8,8",
+            "--latent",
+            "2",
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["train_command"].startswith("necrotherm train --data")
+    assert "--preset fast" in meta["train_command"]
+    assert meta["dataset_hash"] and meta["training"]["epochs"] == 2
+    dyn = load_dynamics(out)
+    assert dyn.dim == 4
+    assert "wrote" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv_tail",
+    [
+        ["--data", "missing.npz", "--out", "m.safetensors"],
+        ["--out", "m.pt"],
+        ["--out", "m.safetensors", "--hidden", "8,x"],
+        ["--out", "m.safetensors", "--latent", "-1"],
+    ],
+)
+def test_bad_input_exits_2(tiny_data: Path, tmp_path: Path, capsys, argv_tail) -> None:
+    argv = ["train", "--quiet", "--preset", "fast"]
+    if "--data" not in argv_tail:
+        argv += ["--data", str(tiny_data)]
+    argv += [
+        str(tmp_path / a) if a.endswith((".npz", ".safetensors", ".pt")) else a for a in argv_tail
+    ]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("necrotherm train: error:") and "\n" not in err
+    assert not list(tmp_path.glob("m.*"))
+
+
+def test_tampered_checkpoint_exits_2_on_load(tiny_data: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "m.safetensors"
+    assert (
+        main(
+            [
+                "train",
+                "--data",
+                str(tiny_data),
+                "--out",
+                str(out),
+                "--preset",
+                "fast",
+                "--hidden",
+                "4",
+                "--latent",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    blob = bytearray(out.read_bytes())
+    blob[-1] ^= 1
+    out.write_bytes(bytes(blob))
+    from nss import CheckpointError
+
+    with pytest.raises(CheckpointError, match="hash"):
+        load_dynamics(out)
