@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/necrotherm simulate --protocol step-off:100 --random 0.2 --out out/sim.csv
+	$(BIN)/necrotherm demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

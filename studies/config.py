@@ -241,6 +241,10 @@ class StudyConfig:
     q_scale
         Factor on the model's process noise seen by the estimators (tuning for
         modelling errors the model's validation residuals do not contain).
+    latent_std
+        Process-noise standard deviation added to the model's latent states (the
+        unseen profile behind the target's temperature), which the learned Q
+        leaves at zero; lets the filters absorb modelling errors.
     eval_until_s
         Open loop: the window "before the stop" of the metrics (the paper: 100 s).
     representative_runs
@@ -256,6 +260,7 @@ class StudyConfig:
     steps: int = 500
     model: str = "default"
     q_scale: float = 1.0
+    latent_std: float = 0.01
     eval_until_s: float = 100.0
     representative_runs: int = 3
     stop: StopRule = field(default_factory=StopRule)
@@ -268,8 +273,10 @@ class StudyConfig:
             raise ConfigError(f"kind must be open_loop or closed_loop, got {self.kind!r}")
         if self.runs < 1:
             raise ConfigError(f"runs must be >= 1, got {self.runs}")
-        if not self.q_scale > 0:
-            raise ConfigError(f"q_scale must be positive, got {self.q_scale}")
+        if not self.q_scale > 0 or self.latent_std < 0:
+            raise ConfigError(
+                f"q_scale must be > 0 and latent_std >= 0, got {self.q_scale}, {self.latent_std}"
+            )
         if self.steps < 2:
             raise ConfigError(f"steps must be >= 2, got {self.steps}")
         if not self.conditions or not self.estimators:
@@ -394,25 +401,9 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
     return tuple(specs)
 
 
-_TOP_KEYS = {
-    "name",
-    "kind",
-    "runs",
-    "seed",
-    "steps",
-    "model",
-    "eval_until_s",
-    "representative_runs",
-    "grid",
-    "grid_base",
-    "conditions",
-    "estimators",
-    "stop",
-    "measurement",
-    "prior",
-    "plant",
-    "description",
-}
+_NESTED = {"conditions", "estimators", "stop", "measurement", "prior", "plant"}
+_SCALAR_KEYS = tuple(f.name for f in dataclasses.fields(StudyConfig) if f.name not in _NESTED)
+_TOP_KEYS = {*_SCALAR_KEYS, *_NESTED, "grid", "grid_base", "description"}
 
 
 def study_from_dict(raw: Mapping[str, Any], default_name: str = "study") -> StudyConfig:
@@ -422,20 +413,7 @@ def study_from_dict(raw: Mapping[str, Any], default_name: str = "study") -> Stud
         raise ConfigError(
             f"unknown key {unknown[0]!r} in study; allowed: {', '.join(sorted(_TOP_KEYS))}"
         )
-    scalars = {
-        k: raw[k]
-        for k in (
-            "name",
-            "kind",
-            "runs",
-            "seed",
-            "steps",
-            "model",
-            "eval_until_s",
-            "representative_runs",
-        )
-        if k in raw
-    }
+    scalars = {k: raw[k] for k in _SCALAR_KEYS if k in raw}
     for k in ("runs", "seed", "steps", "representative_runs"):
         if k in scalars and not isinstance(scalars[k], int):
             raise ConfigError(f"{k} must be an integer, got {scalars[k]!r}")

@@ -176,8 +176,10 @@ def per_step_consistency(nees_runs: np.ndarray, dof: int, p: float = 0.95) -> di
     """
     runs = nees_runs.shape[0]
     lo, hi = chi2_band(dof, runs, p)
-    avg = np.nanmean(nees_runs, axis=0)
-    avg = avg[np.isfinite(avg)]
+    finite = np.isfinite(nees_runs)
+    count = finite.sum(axis=0)
+    # steps where no run has the statistic (e.g. no measurement) are left out
+    avg = np.where(finite, nees_runs, 0.0).sum(axis=0)[count > 0] / count[count > 0]
     if avg.size == 0:
         return {"mean": math.nan, "inside": math.nan, "lo": lo, "hi": hi}
     return {
