@@ -1,8 +1,14 @@
-"""``report.md``: summary tables and a verdict per condition, figures embedded when present."""
+"""``report.md``: summary tables, a verdict per condition, figures embedded when present.
+
+The figures are those of :mod:`studies.figures` (``overview.png``, then per condition
+``{condition}_estimates.png`` and ``{condition}_errors.png``), linked relative to the
+study directory so the report renders wherever the directory is moved.
+"""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 __all__ = ["render_report"]
@@ -81,6 +87,40 @@ def _open_loop_verdict(records: list[dict[str, Any]]) -> str:
     return text
 
 
+def _closed_loop_best(records: list[dict[str, Any]], rule: str) -> str:
+    """Best estimator under one stop rule, against the open-loop baseline under it."""
+
+    def key(r: dict[str, Any]) -> tuple[float, float, float]:
+        # Safest first (fewest runs above the limit), then lowest worst peak when
+        # unsafe, then the most dose delivered.
+        over = _m(r, "exceeded_limit")
+        peak = _m(r, "peak_T_after_stop_C", "worst") if over > 0 else 0.0
+        return (over, peak, -_m(r, "cem_delivered_min"))
+
+    rows = [r for r in records if r["estimator"].endswith(f"/{rule}")]
+    base = next((r for r in rows if r["estimator"].split("/")[0] == _OPEN_LOOP), None)
+    cands = [r for r in rows if r is not base]
+    if not cands:
+        return ""
+    best = min(cands, key=key)
+
+    def describe(r: dict[str, Any]) -> str:
+        over = _m(r, "exceeded_limit") * r["n_runs"]
+        n_over = round(over) if math.isfinite(over) else "-"
+        peak, worst = _m(r, "peak_T_after_stop_C"), _m(r, "peak_T_after_stop_C", "worst")
+        return (
+            f"above the limit in {n_over}/{r['n_runs']} runs, peak {_f(peak)} C "
+            f"(worst {_f(worst)} C), stop at {_f(_m(r, 'stop_time_s'), 1)} s, "
+            f"{_f(_m(r, 'cem_delivered_min'), 1)} min delivered"
+        )
+
+    text = f"With the **{rule}** stop rule, **{best['estimator']}** did best: {describe(best)}."
+    if base is not None:
+        verdict = "beats" if key(best) < key(base) else "does not beat"
+        text += f" It {verdict} the open-loop baseline {base['estimator']} ({describe(base)})."
+    return text
+
+
 def _closed_loop_verdict(records: list[dict[str, Any]]) -> str:
     safe = [r for r in records if _m(r, "exceeded_limit", "max") == 0]
     unsafe = [r for r in records if _m(r, "exceeded_limit", "max") > 0]
@@ -101,7 +141,21 @@ def _closed_loop_verdict(records: list[dict[str, Any]]) -> str:
             )
             + "."
         )
-    return " ".join(parts)
+    text = " ".join(parts)
+    rules = sorted({r["estimator"].split("/", 1)[1] for r in records if "/" in r["estimator"]})
+    for rule in rules:
+        best = _closed_loop_best(records, rule)
+        if best:
+            text += "\n\n" + best
+    return text
+
+
+def _figures(figures_dir: Path, names: list[str]) -> list[str]:
+    lines = []
+    for name in names:
+        if (figures_dir / name).is_file():
+            lines += [f"![{Path(name).stem}](figures/{name})", ""]
+    return lines
 
 
 def render_report(results: Any) -> str:
@@ -125,9 +179,7 @@ def render_report(results: Any) -> str:
             "true plant's forecast."
         )
     lines.append("")
-    overview = figures_dir / "overview.png"
-    if overview.exists():
-        lines += [f"![overview](figures/{overview.name})", ""]
+    lines += _figures(figures_dir, ["overview.png"])
     for cond in study.conditions:
         recs = [r for r in results.summary if r["condition"] == cond.name]
         if not recs:
@@ -140,6 +192,5 @@ def render_report(results: Any) -> str:
         )
         if verdict:
             lines += [verdict, ""]
-        for fig in sorted(figures_dir.glob(f"{cond.name}*.png")) if figures_dir.is_dir() else []:
-            lines += [f"![{fig.stem}](figures/{fig.name})", ""]
+        lines += _figures(figures_dir, [f"{cond.name}_estimates.png", f"{cond.name}_errors.png"])
     return "\n".join(lines)

@@ -319,9 +319,9 @@ def _closed_loop_controller(
         elif rule == ORACLE:
             # One more step at the level, then off: would the true peak stay below the limit?
             plan = np.array([stop_cfg.level_C] + [_OFF_C] * horizon)
-            stopped = truth.forecast(plan[: truth.max_steps - truth.k])[0, :, 0].max() >= (
-                stop_cfg.T_limit_C - stop_cfg.margin_C
-            )
+            # No margin: the oracle delivers the most dose that keeps the truth at the limit.
+            future = truth.forecast(plan[: truth.max_steps - truth.k])[0, :, 0]
+            stopped = future.max() >= stop_cfg.T_limit_C
         if stopped:
             reason = reason or 1
             stop_index = k + 1

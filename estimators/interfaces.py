@@ -1,0 +1,103 @@
+"""The model protocols every estimator runs over.
+
+Axis order is fixed: ``(batch..., feature)``; a time axis, where there is one, comes
+just before the feature axis (``(batch..., time, feature)``). ``n`` is the state
+dimension, ``m`` the input dimension and ``p`` the measurement dimension.
+
+Inputs ``u`` are passed to models either as arrays of shape ``(..., m)`` or, when
+``m == 1``, as a scalar. Estimators always pass a 1-D array of shape ``(m,)`` (a
+scalar becomes ``(1,)``), so a model must broadcast the leading axes of ``u``
+against those of ``x``: ``f(x[(N, n)], u[(m,)])`` is a batch of ``N`` states under
+one input.
+
+Optional extension: a ``Dynamics`` may also define
+``f_and_jacobian(x, u) -> (f, F, G)``, computing both in one pass. The Gaussian
+filters use it when present (:func:`f_and_jacobian`); nothing requires it.
+
+``runtime_checkable`` only checks that the attributes exist; the conformance suite
+(:mod:`estimators.testing`) checks the shapes on real calls.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, TypeAlias, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["ArrayLike", "Dynamics", "FloatArray", "Measurement", "f_and_jacobian"]
+
+FloatArray: TypeAlias = npt.NDArray[np.float64]
+"""A float64 numpy array; shapes are given in docstrings."""
+
+ArrayLike: TypeAlias = npt.ArrayLike
+
+
+@runtime_checkable
+class Dynamics(Protocol):
+    """Discrete-time stochastic dynamics ``x[k+1] = f(x[k], u[k]) + w``, ``w ~ N(0, Q)``.
+
+    Attributes
+    ----------
+    state_names : tuple of str
+        One name per state, units in the names (e.g. ``("T_C", "CEM_min")``).
+    dt_s : float
+        Time step in seconds.
+    dim : int
+        State dimension ``n``.
+    """
+
+    state_names: tuple[str, ...]
+    dt_s: float
+
+    @property
+    def dim(self) -> int:
+        """State dimension ``n``."""
+        ...
+
+    def f(self, x: FloatArray, u: Any) -> FloatArray:
+        """Next state: ``x (..., n)``, ``u (..., m)`` or scalar -> ``(..., n)``."""
+        ...
+
+    def jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray]:
+        """Jacobians of ``f``: ``F = df/dx (..., n, n)``, ``G = df/du (..., n, m)``."""
+        ...
+
+    def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
+        """Process-noise covariance ``Q (..., n, n)`` at ``(x, u)``."""
+        ...
+
+
+@runtime_checkable
+class Measurement(Protocol):
+    """Measurement model ``y = h(x) + v``, ``v ~ N(0, R(x))``.
+
+    Attributes
+    ----------
+    output_names : tuple of str
+        One name per measured quantity, units in the names (``("CEM_min",)``).
+    """
+
+    output_names: tuple[str, ...]
+
+    def h(self, x: FloatArray) -> FloatArray:
+        """Predicted measurement: ``x (..., n)`` -> ``(..., p)``."""
+        ...
+
+    def jacobian(self, x: FloatArray) -> FloatArray:
+        """Jacobian ``H = dh/dx``: ``x (..., n)`` -> ``(..., p, n)``."""
+        ...
+
+    def noise(self, x: FloatArray) -> FloatArray:
+        """Measurement-noise covariance ``R(x)``: ``x (..., n)`` -> ``(..., p, p)``."""
+        ...
+
+
+def f_and_jacobian(dynamics: Dynamics, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray]:
+    """``(f(x, u), df/dx)``, in one model pass when the dynamics offer ``f_and_jacobian``."""
+    both = getattr(dynamics, "f_and_jacobian", None)
+    if both is not None:
+        fx, F, _ = both(x, u)
+        return np.asarray(fx, dtype=np.float64), np.asarray(F, dtype=np.float64)
+    F, _ = dynamics.jacobian(x, u)
+    return np.asarray(dynamics.f(x, u), dtype=np.float64), np.asarray(F, dtype=np.float64)

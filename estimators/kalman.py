@@ -1,0 +1,255 @@
+"""Pure Kalman kernels shared by the Gaussian filters.
+
+Every function is pure and works on a single belief (``x (n,)``, ``P (n, n)``) or on
+a batch of independent beliefs (``x (B, n)``, ``P (B, n, n)``); all matrix products
+act on the last two axes. Symbols follow the usual notation, mapped to words here:
+
+``x`` state mean, ``P`` state covariance, ``F`` state Jacobian of the dynamics,
+``Q`` process-noise covariance, ``H`` measurement Jacobian, ``R`` measurement-noise
+covariance, ``S = H P H^T + R`` innovation covariance, ``K`` Kalman gain.
+
+No matrix is ever inverted: gains come from Cholesky solves, and the posterior
+covariance uses the Joseph form, which stays symmetric PSD for any gain.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from scipy.linalg.lapack import dpotrf as _dpotrf
+
+from estimators.errors import EstimatorError
+from estimators.interfaces import FloatArray
+
+__all__ = [
+    "Conditioned",
+    "chol_solve",
+    "condition_on",
+    "joseph_update",
+    "nis",
+    "predict_moments",
+    "psd_repair",
+    "symmetrize",
+]
+
+
+def _T(A: FloatArray) -> FloatArray:
+    return A.T if A.ndim == 2 else np.swapaxes(A, -1, -2)
+
+
+def symmetrize(P: FloatArray) -> FloatArray:
+    """Return ``(P + P^T) / 2`` (over the last two axes)."""
+    return 0.5 * (P + _T(P))
+
+
+def chol_solve(S: FloatArray, B: FloatArray) -> FloatArray:
+    """Solve ``S X = B`` for symmetric positive-definite ``S`` by Cholesky.
+
+    Parameters
+    ----------
+    S : ndarray, shape (..., p, p)
+    B : ndarray, shape (..., p, k)
+
+    Returns
+    -------
+    ndarray, shape (..., p, k)
+
+    Raises
+    ------
+    EstimatorError
+        If ``S`` is not positive definite.
+    """
+    if S.shape[-1] == 1:
+        # Cholesky of a 1x1 matrix is its square root; the solve is a division.
+        if S.ndim == 2:
+            s0 = float(S[0, 0])
+            if not s0 > 0.0:
+                raise EstimatorError("innovation covariance is not positive definite")
+            return B / s0
+        s = S[..., :1, :1]
+        if not np.all(s > 0.0):
+            raise EstimatorError("innovation covariance is not positive definite")
+        return B / s
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        raise EstimatorError("innovation covariance is not positive definite") from None
+    Z = np.linalg.solve(L, B)  # forward substitution, L Z = B
+    return np.linalg.solve(_T(L), Z)  # back substitution, L^T X = Z
+
+
+def nis(innovation: FloatArray, S: FloatArray) -> FloatArray | float:
+    """Normalised innovation squared ``e^T S^-1 e`` (shape ``(...)``)."""
+    e = innovation[..., :, None]
+    out = (_T(e) @ chol_solve(S, e))[..., 0, 0]
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def predict_moments(
+    f_x: FloatArray, P: FloatArray, F: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Linearised moment prediction: ``x' = f(x)``, ``P' = F P F^T + Q`` (symmetrised).
+
+    Parameters
+    ----------
+    f_x : ndarray, shape (..., n)
+        The dynamics evaluated at the current mean.
+    P, F, Q : ndarray, shape (..., n, n)
+    """
+    P_new = F @ P @ _T(F) + Q
+    return np.array(f_x, dtype=np.float64), symmetrize(P_new)
+
+
+class Conditioned(NamedTuple):
+    """Result of :func:`condition_on`."""
+
+    x: FloatArray
+    """Posterior mean, shape (..., n)."""
+    P: FloatArray
+    """Posterior covariance (Joseph form, symmetrised), shape (..., n, n)."""
+    innovation: FloatArray
+    """``y - h(x_prior)``, shape (..., p)."""
+    S: FloatArray
+    """Innovation covariance, shape (..., p, p)."""
+    nis: FloatArray | float
+    """Normalised innovation squared, shape (...)."""
+
+
+def condition_on(
+    x: FloatArray,
+    P: FloatArray,
+    y: FloatArray,
+    y_pred: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+) -> Conditioned:
+    """Condition ``N(x, P)`` on ``y = h(x) + v``, linearised at the prior mean.
+
+    ``S = H P H^T + R``, ``K = P H^T S^-1`` (Cholesky solve of ``S K^T = H P``),
+    ``x+ = x + K (y - y_pred)``, ``P+ = (I - K H) P (I - K H)^T + K R K^T``.
+
+    Parameters
+    ----------
+    x : ndarray, shape (..., n)
+    P : ndarray, shape (..., n, n)
+    y, y_pred : ndarray, shape (..., p)
+        Measurement and its prediction ``h(x)``.
+    H : ndarray, shape (..., p, n)
+    R : ndarray, shape (..., p, p)
+    """
+    if P.ndim == 2 and H.shape[0] == 1:
+        return _condition_scalar(x, P, y, y_pred, H, R)
+    HP = H @ P
+    S = symmetrize(HP @ _T(H) + R)
+    Kt = chol_solve(S, HP)  # (..., p, n) = K^T
+    K = _T(Kt)
+    e = y - y_pred
+    x_new = x + (K @ e[..., :, None])[..., 0]
+    P_new = joseph_update(P, K, H, R)
+    nis_val = (e[..., None, :] @ chol_solve(S, e[..., :, None]))[..., 0, 0]
+    return Conditioned(x_new, P_new, e, S, float(nis_val) if np.ndim(nis_val) == 0 else nis_val)
+
+
+def joseph_update(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) -> FloatArray:
+    """Joseph-form posterior covariance ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised.
+
+    A sum of PSD terms, so it stays PSD for any gain ``K (..., n, p)`` (the short
+    form ``(I - K H) P`` does not under round-off or a suboptimal gain).
+    """
+    A = np.eye(P.shape[-1]) - K @ H
+    return symmetrize(A @ P @ _T(A) + K @ R @ _T(K))
+
+
+def _condition_scalar(
+    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
+) -> Conditioned:
+    """:func:`condition_on` for one belief and a scalar measurement (same formulas)."""
+    h = H[0]
+    hp = h @ P  # (n,) = H P
+    r = float(R[0, 0])
+    s = float(hp @ h) + r  # S = H P H^T + R; its Cholesky factor is sqrt(s)
+    if not s > 0.0:
+        raise EstimatorError("innovation covariance is not positive definite")
+    k = hp / s  # K = P H^T / S
+    e = y - y_pred
+    e0 = float(e[0])
+    kc = k[:, None]
+    A = _eye(P.shape[0]) - kc * h  # I - K H
+    P_new = A @ P @ A.T + (r * kc) * k  # Joseph form
+    return Conditioned(x + k * e0, 0.5 * (P_new + P_new.T), e, np.array([[s]]), e0 * e0 / s)
+
+
+_EYES: dict[int, FloatArray] = {}
+
+
+def _eye(n: int) -> FloatArray:
+    eye = _EYES.get(n)
+    if eye is None:
+        eye = _EYES[n] = np.eye(n)
+        eye.setflags(write=False)
+    return eye
+
+
+def psd_repair(
+    P: FloatArray, *, rtol: float = 1e-12, symmetric: bool = False
+) -> tuple[FloatArray, int]:
+    """Make ``P`` symmetric PSD, counting the matrices that needed more than symmetrising.
+
+    A matrix is repaired when its smallest eigenvalue is below ``-rtol * trace``:
+    negative eigenvalues are then clipped to zero (``V max(L, 0) V^T``). Round-off
+    that leaves ``P`` PSD to that tolerance is not counted.
+
+    Parameters
+    ----------
+    P : ndarray, shape (..., n, n)
+    rtol : float
+        Tolerance of the smallest eigenvalue, relative to the trace.
+    symmetric : bool
+        The caller guarantees ``P`` is exactly symmetric (skips symmetrising).
+
+    Returns
+    -------
+    P : ndarray, shape (..., n, n)
+        Symmetrised and, where needed, repaired covariance.
+    repairs : int
+        Number of matrices that were repaired.
+    """
+    if not symmetric:
+        P = symmetrize(P)
+    n = P.shape[-1]
+    if P.ndim == 2 and n > 2:
+        # positive definite (the usual case): one LAPACK Cholesky, no eigen-solve
+        if _dpotrf(P, lower=1, clean=0, overwrite_a=0)[1] == 0:
+            return P, 0
+        lam = np.linalg.eigvalsh(P)
+        if lam[0] >= -rtol * max(float(np.sum(lam)), 1e-300):
+            return P, 0
+        return symmetrize(_clip_eigen(P)), 1
+    tr = np.trace(P, axis1=-2, axis2=-1)
+    tol = rtol * np.maximum(np.abs(tr), 1e-300)
+    if n == 1:
+        bad = P[..., 0, 0] < -tol
+    elif n == 2:
+        a, b, d = P[..., 0, 0], P[..., 0, 1], P[..., 1, 1]
+        # smallest eigenvalue of [[a, b], [b, d]]
+        lam_min = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
+        bad = lam_min < -tol
+    else:
+        try:  # all positive definite (the usual case): one batched Cholesky
+            np.linalg.cholesky(P)
+            return P, 0
+        except np.linalg.LinAlgError:
+            bad = np.linalg.eigvalsh(P)[..., 0] < -tol
+    count = int(np.count_nonzero(bad))
+    if count == 0:
+        return P, 0
+    fixed = symmetrize(_clip_eigen(P))
+    if P.ndim == 2:
+        return fixed, count
+    return np.where(bad[..., None, None], fixed, P), count
+
+
+def _clip_eigen(P: FloatArray) -> FloatArray:
+    lam, V = np.linalg.eigh(P)
+    return (V * np.maximum(lam, 0.0)[..., None, :]) @ _T(V)

@@ -1,0 +1,75 @@
+"""Open-loop baseline: model prediction only.
+
+The mean follows the dynamics and the covariance is propagated through the Jacobian
+(``P' = F P F^T + Q``); measurements are never used, but the innovation and NIS they
+would have produced are still reported, so the baseline can be shown beside every
+filter (a filter is not always better than the model: under dose-model or sensor
+errors it can read the mismatch as a state error).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from estimators.base import Estimator, StepInfo
+from estimators.gaussian import Gaussian
+from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
+from estimators.kalman import nis, predict_moments, psd_repair, symmetrize
+
+__all__ = ["OpenLoop", "OpenLoopConfig", "make"]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class OpenLoopConfig:
+    """Configuration of :class:`OpenLoop` (it has no settings)."""
+
+
+class OpenLoop(Estimator):
+    """Model prediction with linearised covariance propagation; ignores measurements.
+
+    Parameters
+    ----------
+    dynamics, measurement, config, rng
+        See :class:`estimators.base.Estimator`; ``rng`` is unused.
+    """
+
+    name: ClassVar[str] = "openloop"
+    config_type: ClassVar[type] = OpenLoopConfig
+    uses_measurements: ClassVar[bool] = False
+
+    def _reset(self, prior: Gaussian) -> None:
+        self._x = np.array(prior.mean)
+        self._P = np.array(prior.cov)
+
+    def _predict(self, u: FloatArray) -> StepInfo:
+        fx, F = f_and_jacobian(self.dynamics, self._x, u)
+        Q = np.asarray(self.dynamics.process_noise(self._x, u))
+        self._x, P = predict_moments(fx, self._P, F, Q)
+        self._P, repairs = psd_repair(P)
+        return StepInfo(repairs=repairs)
+
+    def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
+        H = np.asarray(measurement.jacobian(self._x))
+        S = symmetrize(H @ self._P @ H.T + np.asarray(measurement.noise(self._x)))
+        e = y - np.asarray(measurement.h(self._x))
+        try:
+            v = float(nis(e, S))
+        except ValueError:
+            v = float("nan")
+        return StepInfo(updated=False, innovation=e, innovation_cov=S, nis=v)
+
+    def _estimate(self) -> Gaussian:
+        return Gaussian._trusted(self._x, self._P)
+
+
+def make(
+    dynamics: Dynamics,
+    measurement: Measurement,
+    config: OpenLoopConfig | None = None,
+    rng: np.random.Generator | None = None,
+) -> OpenLoop:
+    """Factory used by the registry: ``OpenLoop(dynamics, measurement, config, rng)``."""
+    return OpenLoop(dynamics, measurement, config, rng)

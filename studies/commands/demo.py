@@ -1,0 +1,171 @@
+"""``necrotherm demo``: the safety demonstration (Table II) on the shipped model.
+
+Builds on the ``fig9`` preset (alpha +20 %, R -20 %, random +-20 %, T_limit 46 C,
+buffer 1.5 C): every shipped estimator under both stop rules plus the oracle, a
+few Monte Carlo runs, shortened so it finishes in well under a minute. It writes
+the usual study directory (summary, report, figures, recording) and prints how to
+open it. An earlier demo directory at ``--out`` is replaced only once the new one
+is complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "run the safety demonstration (Table II) on the shipped model and write its outputs"
+
+DEFAULT_OUT = "necrotherm-demo"
+DEMO_NAME = "demo"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options."""
+    parser.add_argument(
+        "--out", default=DEFAULT_OUT, help=f"output directory (default: ./{DEFAULT_OUT})"
+    )
+    parser.add_argument("--runs", type=int, default=5, help="Monte Carlo runs (default 5)")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=150,
+        help="steps of 1 s per run (default 150: the stop comes near 60 s, the peak ~15 s later)",
+    )
+    parser.add_argument(
+        "--particles",
+        type=int,
+        default=250,
+        help="particles of the particle filter (default 250; the fig9 study uses 1000)",
+    )
+    parser.add_argument(
+        "--estimators",
+        default=None,
+        metavar="A,B,...",
+        help="only these estimators of the preset (default: all of them)",
+    )
+    parser.add_argument(
+        "--executor",
+        choices=("local", "process", "ray"),
+        default="process",
+        help="where runs execute (default: process pool)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: all cores)"
+    )
+    parser.add_argument("--model", default=None, help="NSS model (default: the shipped model)")
+
+
+def demo_study(
+    runs: int = 5,
+    steps: int = 150,
+    particles: int = 250,
+    estimators: list[str] | None = None,
+    model: str | None = None,
+):
+    """The demo's :class:`studies.config.StudyConfig` (the fig9 preset, shortened)."""
+    import dataclasses
+
+    from plant.errors import ConfigError
+    from studies.config import load_study
+
+    if runs < 1 or steps < 2 or particles < 1:
+        raise ConfigError("--runs and --particles must be >= 1 and --steps >= 2")
+    (base,) = load_study("fig9")
+    specs = []
+    for e in base.estimators:
+        if estimators is not None and e.name not in estimators:
+            continue
+        if "n_particles" in e.settings_dict:
+            settings = {**e.settings_dict, "n_particles": particles}
+            e = dataclasses.replace(e, settings=tuple(sorted(settings.items())))
+        specs.append(e)
+    if not specs:
+        names = ", ".join(e.name for e in base.estimators)
+        raise ConfigError(f"--estimators matches none of the demo's estimators ({names})")
+    return dataclasses.replace(
+        base,
+        name=DEMO_NAME,
+        runs=runs,
+        steps=steps,
+        estimators=tuple(specs),
+        representative_runs=min(runs, 3),
+        model=model or base.model,
+    )
+
+
+def _check_replaceable(out) -> None:
+    """An existing --out may be replaced only if an earlier demo wrote it."""
+    import json
+
+    from plant.errors import ConfigError
+
+    if not out.exists():
+        return
+    marker = out / "study.json"
+    try:
+        name = json.loads(marker.read_text())["config"]["name"]
+    except (OSError, ValueError, KeyError, TypeError):
+        name = None
+    if not out.is_dir() or name != DEMO_NAME:
+        raise ConfigError(
+            f"{out} exists and is not an earlier demo's directory; choose another --out"
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the demo, write its outputs, print the table and how to open them."""
+    import shutil
+    import time
+    import uuid
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from studies.commands.study import _check_estimators
+    from studies.executors import make_executor
+    from studies.montecarlo import run_study
+    from studies.outputs import finish_study
+    from studies.tables import summary_table
+
+    wanted = [s.strip() for s in args.estimators.split(",")] if args.estimators else None
+    study = demo_study(args.runs, args.steps, args.particles, wanted, args.model)
+    _check_estimators([study])
+    out = Path(args.out)
+    _check_replaceable(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tag = uuid.uuid4().hex[:8]
+    tmp = out.parent / f".{out.name}.new-{tag}"
+    start = time.perf_counter()
+    executor = make_executor(args.executor, args.workers)
+    labels = ", ".join(e.label for e in study.estimators)
+    print(
+        f"Safety demo (Table II: alpha +20 %, R -20 %, random +-20 %, T_limit "
+        f"{study.stop.T_limit_C:g} C, buffer {study.stop.buffer_C:g} C): {labels} x "
+        f"stop rules {', '.join(study.stop.rules)} + oracle, {study.runs} runs of "
+        f"{study.steps} s"
+    )
+    try:
+        with tqdm(total=study.runs, desc="demo", unit="run", dynamic_ncols=True) as bar:
+
+            def progress(done: int, total: int) -> None:
+                bar.total = total
+                bar.n = done
+                bar.refresh()
+
+            results = run_study(study, tmp, executor=executor, on_run=progress, write=False)
+        finish_study(results, recording=True)
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{tag}"
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    print(summary_table(results))
+    print(f"\nDone in {time.perf_counter() - start:.0f} s. Wrote {out}/:")
+    print(f"  report     {out / 'report.md'}")
+    print(f"  figures    {out / 'figures'}/")
+    print(f"  recording  {out / 'recording.rrd'}   open it with:  necrotherm view {out}")
+    return 0

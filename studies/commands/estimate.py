@@ -1,0 +1,192 @@
+"""``necrotherm estimate``: run a registered estimator over a recorded CSV.
+
+Input columns ``t_s,u_C,y_CEM_min`` (an empty ``y`` is a missing sample); output
+columns ``t_s,T_mean_C,T_std_C,CEM_mean_min,CEM_std_min``, one row per input row.
+Row ``k``'s ``u_C`` is the surface temperature during ``t_k -> t_{k+1}``; row 0 is the
+prior (``--prior-T``, ``--prior-T-std``, CEM 0 with ``--prior-CEM-std``), and row
+``k + 1`` is ``step(u[k], y[k+1])``. ``y`` on row 0 is not used (the prior is given),
+and ``u`` on the last row is not used.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "estimate T and CEM from a CSV of t_s,u_C,y_CEM_min with a registered estimator"
+
+INPUT_COLUMNS = ("t_s", "u_C", "y_CEM_min")
+OUTPUT_COLUMNS = ("t_s", "T_mean_C", "T_std_C", "CEM_mean_min", "CEM_std_min")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options."""
+    parser.add_argument("csv", help="input CSV with columns t_s,u_C,y_CEM_min")
+    parser.add_argument(
+        "--estimator", default="ekf", help="registered name (see `necrotherm estimators`)"
+    )
+    parser.add_argument(
+        "--model",
+        default="default",
+        metavar="PATH_OR_NAME",
+        help="dynamics: a checkpoint path or a shipped model name (default: the shipped model)",
+    )
+    parser.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="estimator setting, repeatable (e.g. --config n_particles=5000)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of stochastic estimators")
+    parser.add_argument(
+        "--random-halfwidth",
+        type=float,
+        default=0.2,
+        metavar="R",
+        help="assumed sensor random error half-width, e.g. 0.2 for +-20%% (default 0.2)",
+    )
+    parser.add_argument(
+        "--noise",
+        choices=("uniform", "gaussian"),
+        default="uniform",
+        help="assumed distribution of the sensor's random error",
+    )
+    parser.add_argument(
+        "--prior-T", type=float, default=37.0, metavar="C", help="prior mean of T (default 37)"
+    )
+    parser.add_argument(
+        "--prior-T-std", type=float, default=0.5, metavar="C", help="prior std of T (default 0.5)"
+    )
+    parser.add_argument(
+        "--prior-CEM-std",
+        type=float,
+        default=1e-3,
+        metavar="MIN",
+        help="prior std of CEM around 0 (default 1e-3)",
+    )
+    parser.add_argument("--out", required=True, help="output CSV file")
+
+
+def _parse_config(items: list[str]) -> dict[str, str]:
+    from plant.errors import ConfigError
+
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--config expects KEY=VALUE, got {item!r}")
+        if key.strip() in out:
+            raise ConfigError(f"--config {key.strip()} given twice")
+        out[key.strip()] = value
+    return out
+
+
+def _check_inputs(cols: dict, path: str, dt_s: float):
+    import numpy as np
+
+    from plant.errors import DataError
+    from plant.protocols import validate_inputs
+
+    t, u, y = (np.asarray(cols[c], dtype=float) for c in INPUT_COLUMNS)
+    if len(t) < 2:
+        raise DataError(f"{path}: need at least two rows")
+    if not np.all(np.isfinite(t)):
+        raise DataError(f"{path}: t_s has empty or non-finite values")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        k = int(np.argmax(dt <= 0)) + 1
+        raise DataError(f"{path}:{k + 2}: t_s is not increasing (t_s = {t[k]:g})")
+    if np.any(np.abs(dt - dt[0]) > 1e-6 * max(abs(dt[0]), 1.0)):
+        k = int(np.argmax(np.abs(dt - dt[0]) > 1e-6 * max(abs(dt[0]), 1.0))) + 1
+        raise DataError(
+            f"{path}:{k + 2}: t_s is not uniform (step {dt[k - 1]:g} s, not {dt[0]:g} s)"
+        )
+    if abs(dt[0] - dt_s) > 1e-6 * dt_s:
+        raise DataError(f"{path}: time step {dt[0]:g} s differs from the model's dt_s {dt_s:g} s")
+    if np.any(np.isnan(u)):
+        k = int(np.argmax(np.isnan(u)))
+        raise DataError(f"{path}:{k + 2}: u_C is empty or NaN")
+    try:
+        u = validate_inputs(u)
+    except ValueError as exc:
+        raise DataError(f"{path}: {exc}") from None
+    if np.any(np.isinf(y)):
+        raise DataError(f"{path}: y_CEM_min has infinite values")
+    return t, u, y
+
+
+def _load_model(name: str):
+    from plant.errors import ConfigError
+
+    try:
+        import nss
+    except ImportError as exc:  # pragma: no cover - nss is part of the distribution
+        raise ConfigError(f"cannot import the NSS package: {exc}") from None
+    loader = getattr(nss, "load_dynamics", None)
+    if loader is None:
+        raise ConfigError("this build has no NSS model loader (nss.load_dynamics)")
+    return loader(name)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Estimate and write the CSV; prints a one-line summary."""
+    import numpy as np
+
+    from estimators import EstimatorError, Gaussian, create
+    from plant.errors import ConfigError, DataError
+    from plant.io import check_writable, read_csv_columns, write_csv_columns
+    from plant.sensors import CemMeasurement
+
+    config = _parse_config(args.config)
+    for name in ("prior_T_std", "prior_CEM_std"):
+        if not getattr(args, name) >= 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be >= 0")
+    if not 0 <= args.random_halfwidth < 1:
+        raise ConfigError(f"--random-halfwidth must be in [0, 1), got {args.random_halfwidth}")
+    check_writable(args.out)
+    cols = read_csv_columns(args.csv, INPUT_COLUMNS)
+    dynamics = _load_model(args.model)
+    names = tuple(dynamics.state_names)
+    try:
+        i_T, i_cem = names.index("T_C"), names.index("CEM_min")
+    except ValueError:
+        raise ConfigError(f"model states {names} lack T_C and CEM_min") from None
+    t, u, y = _check_inputs(cols, args.csv, float(dynamics.dt_s))
+    measurement = CemMeasurement.for_sensor(args.random_halfwidth, noise=args.noise)
+
+    n = int(dynamics.dim)
+    mean = np.zeros(n)
+    mean[i_T] = args.prior_T
+    std = np.zeros(n)
+    std[i_T], std[i_cem] = args.prior_T_std, args.prior_CEM_std
+    prior = Gaussian(mean, np.diag(std**2))
+    rng = np.random.default_rng(np.random.SeedSequence(args.seed))
+    try:
+        est = create(args.estimator, dynamics, measurement, config, rng)
+        est.reset(prior)
+        traj = est.run(u[:-1], y[1:])
+    except EstimatorError as exc:
+        msg = str(exc)
+        if not msg.startswith(args.estimator):
+            msg = f"{args.estimator}: {msg}"
+        raise ConfigError(msg) from None
+    except (ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise DataError(f"{args.estimator} failed on {args.csv}: {exc}") from None
+    stds = traj.stds
+    write_csv_columns(
+        args.out,
+        {
+            "t_s": t,
+            "T_mean_C": traj.means[:, i_T],
+            "T_std_C": stds[:, i_T],
+            "CEM_mean_min": traj.means[:, i_cem],
+            "CEM_std_min": stds[:, i_cem],
+        },
+    )
+    n_missing = int(np.count_nonzero(np.isnan(y[1:])))
+    print(
+        f"{args.estimator} over {len(t)} rows ({n_missing} missing y): final T "
+        f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min"
+    )
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,500 @@
+"""The study's rerun recording: ``recording.rrd`` with a default blueprint.
+
+This is the only module that imports ``rerun``. One explicit
+:class:`rerun.RecordingStream` per study (application id ``necrotherm``, a fresh
+recording id), saved with its default blueprint before any data is logged; no
+global recording is created. Everything is read from a finished
+:class:`studies.montecarlo.StudyResults` except the depth profile, which is
+recomputed from the logged inputs on a 1D plant (exact for the paper's geometry).
+
+Layout (entity paths come from :func:`entity_path`)::
+
+    /cond/{cond}/run/{run:04d}/plant/{T_C,CEM_min,u_C}      truth (closed loop: the oracle's)
+    /cond/{cond}/run/{run:04d}/plant/depth/{profile,heatmap} T along the mid-line, 0-20 mm
+    /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
+    /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
+    /cond/{cond}/run/{run:04d}/est/{label}/{T_true_C,u_C}   closed loop: its own plant
+    /cond/{cond}/run/{run:04d}/events                       stop and ablated, text logs
+    /cond/{cond}/envelope/{label}/T_err_C/{p05,p50,p95}     across all runs
+    /cond/{cond}/summary/{metric}/{label}                   per-run metric, every run
+    /summary/table                                          the summary table (markdown)
+
+Timelines: ``step`` (sequence) and ``t_s`` (duration). Full series are logged for
+the study's ``representative_runs`` first runs of each condition, each series with
+one ``send_columns`` call; every run's metrics go into the summary bar charts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import uuid
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from studies.figures import estimator_color, rgb255
+
+__all__ = [
+    "APPLICATION_ID",
+    "DEPTHS_MM",
+    "RECORDING_NAME",
+    "default_blueprint",
+    "entity_path",
+    "representative_runs",
+    "study_toml",
+    "write_recording",
+]
+
+APPLICATION_ID = "necrotherm"
+RECORDING_NAME = "recording.rrd"
+#: Depths of the logged temperature profile (mm from the ablation surface).
+DEPTHS_MM = np.linspace(0.0, 20.0, 41)
+_PERCENTILES = (5, 50, 95)
+_Z95 = 1.959963984540054
+_ABLATED_MIN = 70.0
+_OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees")
+_CLOSED_METRICS = (
+    "stop_time_s",
+    "peak_T_after_stop_C",
+    "cem_delivered_min",
+    "max_err_before_stop_C",
+)
+_REASONS = {1: "temperature", 2: "necrosis"}
+_PROFILE_FRAMES = 200
+
+
+def entity_path(condition: str, *parts: str, run: int | None = None) -> str:
+    """Entity path of a recording item; the one place the layout is spelled out.
+
+    Parameters
+    ----------
+    condition
+        Condition name.
+    *parts
+        Further path parts; a part with ``/`` (a label such as ``ekf/paper``)
+        becomes nested parts. Each part is escaped for rerun.
+    run
+        Run index: the item lives under ``run/{run:04d}``.
+
+    Returns
+    -------
+    str
+        E.g. ``entity_path("nominal", "est", "ekf", "T_mean_C", run=0)`` is
+        ``/cond/nominal/run/0000/est/ekf/T_mean_C``.
+    """
+    items = ["cond", condition]
+    if run is not None:
+        items += ["run", f"{run:04d}"]
+    for p in parts:
+        items += [q for q in str(p).split("/") if q]
+    return "/" + "/".join(rr.escape_entity_path_part(q) for q in items)
+
+
+def representative_runs(results: Any, condition: str) -> list[int]:
+    """Run indices of a condition whose full series are recorded."""
+    runs = [r.run for r in results.runs_of(condition)]
+    return runs[: max(results.study.representative_runs, 0)]
+
+
+# ------------------------------------------------------------------ metadata
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)  # TOML spells inf and nan like Python
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return _toml_value(str(v))
+
+
+def study_toml(study: Any) -> str:
+    """The study configuration as TOML text that :func:`studies.config.load_study` reads."""
+    d = study.to_dict()
+    lines, tables = [], []
+    for key, value in d.items():
+        if isinstance(value, dict):
+            tables.append(f"\n[{key}]")
+            tables += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+        elif isinstance(value, list | tuple) and value and isinstance(value[0], dict):
+            for item in value:
+                tables.append(f"\n[[{key}]]")
+                tables += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(lines + tables) + "\n"
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("necrotherm")
+    except Exception:
+        return "unknown"
+
+
+def _git_describe() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() or "unknown"
+
+
+# ------------------------------------------------------------------ blueprint
+def _series_contents(origin: str, paths: Sequence[str]) -> list[str]:
+    return [f"+ {p}" for p in paths] if paths else [f"+ {origin}/**"]
+
+
+def default_blueprint(results: Any) -> rrb.Blueprint:
+    """The layout the recording opens with.
+
+    One tab per condition (temperature with truth, estimates and 95 % bands for the
+    first representative run; the error envelope across runs; CEM true vs sensed;
+    NIS; the depth profile; events), then a summary tab (the table and every run's
+    metrics as bar charts per condition).
+    """
+    study = results.study
+    labels = results.labels()
+    closed = study.kind == "closed_loop"
+    tabs: list[rrb.Container] = []
+    for cond in study.conditions:
+        reps = representative_runs(results, cond.name)
+        if not reps:
+            continue
+        r0 = reps[0]
+
+        def p(*parts: str, _c: str = cond.name, _r: int = r0) -> str:
+            return entity_path(_c, *parts, run=_r)
+
+        T_paths = [p("plant", "T_C")]
+        cem_paths = [p("plant", "CEM_min"), p("sensor", "y_CEM_min")]
+        for label in labels:
+            T_paths += [p("est", label, k) for k in ("T_mean_C", "T_lo_C", "T_hi_C")]
+            if closed:
+                T_paths.append(p("est", label, "T_true_C"))
+            cem_paths.append(p("est", label, "CEM_mean_min"))
+        env = entity_path(cond.name, "envelope")
+        views = [
+            rrb.TimeSeriesView(
+                origin=p(),
+                contents=_series_contents(p(), T_paths),
+                name=f"Temperature at {study.plant.depth_m * 1000:g} mm, run {r0}",
+            ),
+            rrb.TimeSeriesView(origin=env, name="T error across runs (5/50/95 %)"),
+            rrb.TimeSeriesView(
+                origin=p(), contents=_series_contents(p(), cem_paths), name="CEM true vs sensed"
+            ),
+            rrb.TimeSeriesView(
+                origin=p(),
+                contents=_series_contents(p(), [p("est", label, "nis") for label in labels]),
+                name="NIS",
+            ),
+            rrb.BarChartView(origin=p("plant", "depth", "profile"), name="T along depth (C)"),
+            rrb.TensorView(
+                origin=p("plant", "depth", "heatmap"),
+                name="T(time, depth)",
+                scalar_mapping=rrb.TensorScalarMapping(colormap="turbo"),
+            ),
+            rrb.TextLogView(origin=p("events"), name="Events"),
+        ]
+        tabs.append(
+            rrb.Vertical(
+                rrb.Grid(*views[:4], grid_columns=2),
+                rrb.Horizontal(*views[4:]),
+                row_shares=[3, 1],
+                name=cond.name,
+            )
+        )
+    metrics = _CLOSED_METRICS if closed else _OPEN_METRICS
+    bars = [
+        rrb.BarChartView(origin=entity_path(c.name, "summary", m), name=f"{c.name}: {m}")
+        for c in study.conditions
+        for m in metrics
+    ]
+    summary = rrb.Vertical(
+        rrb.TextDocumentView(origin="/summary/table", name="Summary"),
+        rrb.Grid(*bars, grid_columns=len(metrics)),
+        row_shares=[1, 2],
+        name="Summary",
+    )
+    return rrb.Blueprint(
+        rrb.Tabs(*tabs, summary, active_tab=0),
+        rrb.TimePanel(timeline="t_s"),
+        collapse_panels=False,
+    )
+
+
+# ------------------------------------------------------------------ logging
+class _Logger:
+    """Thin wrapper: one ``send_columns`` per series on the step and t_s timelines."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        self._styled: set[str] = set()
+
+    def style(self, path: str, name: str, color: str, width: float = 1.5, points: bool = False):
+        if path in self._styled:
+            return
+        self._styled.add(path)
+        rgb = rgb255(color)
+        if points:
+            self.rec.log(
+                path, rr.SeriesPoints(colors=[rgb], names=[name], marker_sizes=[1.5]), static=True
+            )
+        else:
+            self.rec.log(
+                path, rr.SeriesLines(colors=[rgb], names=[name], widths=[width]), static=True
+            )
+
+    def series(self, path: str, t_s: np.ndarray, values: np.ndarray) -> None:
+        values = np.asarray(values, dtype=np.float64)
+        ok = np.isfinite(values)
+        if not ok.any():
+            return
+        steps = np.arange(values.size)[ok]
+        self.rec.send_columns(
+            path,
+            indexes=[
+                rr.TimeColumn("step", sequence=steps),
+                rr.TimeColumn("t_s", duration=np.asarray(t_s, dtype=np.float64)[ok]),
+            ],
+            columns=rr.Scalars.columns(scalars=values[ok]),
+        )
+
+
+def _t_axis(run: Any, n: int) -> np.ndarray:
+    t = np.asarray(run.t_s, dtype=np.float64)
+    return t if t.size == n else np.arange(n, dtype=np.float64)
+
+
+def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -> None:
+    study = results.study
+    closed = study.kind == "closed_loop"
+    c, r = run.condition, run.run
+    labels = list(run.series)
+    ref = run.series.get("oracle", run.series[labels[0]]) if closed else run.series[labels[0]]
+    n = ref["T_true_C"].size
+    t = _t_axis(run, n)
+
+    def p(*parts: str) -> str:
+        return entity_path(c, *parts, run=r)
+
+    truth = "#000000"
+    for key, name, val in (
+        ("T_C", "true T", ref["T_true_C"]),
+        ("CEM_min", "true CEM", ref["cem_true_min"]),
+        ("u_C", "surface u", ref["u_C"]),
+    ):
+        log.style(p("plant", key), name + (" (oracle)" if closed else ""), truth, 2.5)
+        log.series(p("plant", key), t, val)
+    log.style(p("sensor", "y_CEM_min"), "sensed CEM", "#7f7f7f", points=True)
+    log.series(p("sensor", "y_CEM_min"), t, ref["y_cem_min"])
+
+    events: list[tuple[int, str, str]] = []
+    for label in labels:
+        s = run.series[label]
+        color = estimator_color(label)
+        mean, std = s["T_mean_C"], s["T_std_C"]
+        for key, name, val, width in (
+            ("T_mean_C", f"{label} T", mean, 2.0),
+            ("T_lo_C", f"{label} T 2.5 %", mean - _Z95 * std, 0.75),
+            ("T_hi_C", f"{label} T 97.5 %", mean + _Z95 * std, 0.75),
+            ("CEM_mean_min", f"{label} CEM", s["cem_mean_min"], 1.5),
+            ("nis", f"{label} NIS", s["nis"], 1.0),
+        ):
+            log.style(p("est", label, key), name, color, width)
+            log.series(p("est", label, key), t, val)
+        if closed:
+            log.style(p("est", label, "T_true_C"), f"{label} true T", color, 1.0)
+            log.series(p("est", label, "T_true_C"), t, s["T_true_C"])
+            log.style(p("est", label, "u_C"), f"{label} u", color, 1.0)
+            log.series(p("est", label, "u_C"), t, s["u_C"])
+        m = run.metrics.get(label, {})
+        stop_t = m.get("stop_time_s", float("nan"))
+        if np.isfinite(stop_t):
+            k = int(np.searchsorted(t, stop_t))
+            reason = _REASONS.get(int(m.get("stop_reason", 0)), "stop")
+            events.append((k, "WARN", f"{label}: stop ({reason}) at t = {stop_t:g} s"))
+        if closed or label == labels[0]:
+            hit = np.flatnonzero(s["cem_true_min"] >= _ABLATED_MIN)
+            if hit.size:
+                who = label if closed else "plant"
+                events.append((int(hit[0]), "INFO", f"{who}: ablated at t = {t[hit[0]]:g} s"))
+    if events:
+        events.sort()
+        steps = np.array([e[0] for e in events])
+        log.rec.send_columns(
+            p("events"),
+            indexes=[
+                rr.TimeColumn("step", sequence=steps),
+                rr.TimeColumn("t_s", duration=t[np.minimum(steps, n - 1)]),
+            ],
+            columns=rr.TextLog.columns(text=[e[2] for e in events], level=[e[1] for e in events]),
+        )
+    if depth_T is not None:
+        _log_depth(log.rec, p("plant", "depth"), t, depth_T)
+
+
+def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray) -> None:
+    """Depth profile: a bar chart over depth per step (the moving front) and a heatmap."""
+    rec.log(
+        f"{path}/heatmap",
+        rr.Tensor(T.astype(np.float32), dim_names=["step", "depth_index"]),
+        static=True,
+    )
+    color = rgb255("#d62728")
+    # One bar chart per frame costs about 2 ms: at most _PROFILE_FRAMES frames per run.
+    for k in range(0, T.shape[0], max(1, -(-T.shape[0] // _PROFILE_FRAMES))):
+        rec.set_time("step", sequence=k)
+        rec.set_time("t_s", duration=float(t[k]))
+        rec.log(f"{path}/profile", rr.BarChart(T[k], abscissa=DEPTHS_MM, color=color))
+    rec.reset_time()
+
+
+def _depth_profiles(results: Any) -> dict[tuple[str, int], np.ndarray]:
+    """Temperature along the mid-line, (K+1, len(DEPTHS_MM)), per representative run."""
+    from plant import Domain, simulate
+    from studies.runs import _plant
+
+    study = results.study
+    out: dict[tuple[str, int], np.ndarray] = {}
+    depths = DEPTHS_MM * 1e-3
+    for cond in study.conditions:
+        reps = representative_runs(results, cond.name)
+        runs = [r for r in results.runs_of(cond.name) if r.run in reps]
+        if not runs:
+            continue
+        base = _plant(study, cond)
+        plant = dataclasses.replace(
+            base, domain=Domain(dim=1, cells_x=study.plant.cells_x, depth_m=base.domain.depth_m)
+        )
+        op = plant.operator()
+        us = []
+        for run in runs:
+            s = run.series.get("oracle", next(iter(run.series.values())))
+            us.append(np.asarray(s["u_C"], dtype=np.float64)[:-1])
+        fields = simulate(np.stack(us), op, depths)
+        for run, f in zip(runs, fields, strict=True):
+            out[(cond.name, run.run)] = f
+    return out
+
+
+def _log_envelopes(log: _Logger, results: Any) -> None:
+    for cond in results.study.conditions:
+        runs = results.runs_of(cond.name)
+        if not runs:
+            continue
+        for label in runs[0].series:
+            err = np.stack(
+                [r.series[label]["T_mean_C"] - r.series[label]["T_true_C"] for r in runs]
+            )
+            with np.errstate(all="ignore"):
+                q = np.nanpercentile(err, _PERCENTILES, axis=0)
+            t = _t_axis(runs[0], err.shape[1])
+            for pct, row in zip(_PERCENTILES, q, strict=True):
+                path = entity_path(cond.name, "envelope", label, "T_err_C", f"p{pct:02d}")
+                log.style(
+                    path,
+                    f"{label} error p{pct:02d}",
+                    estimator_color(label),
+                    2.0 if pct == 50 else 0.75,
+                )
+                log.series(path, t, row)
+
+
+def _log_summaries(rec: rr.RecordingStream, results: Any) -> None:
+    study = results.study
+    metrics = _CLOSED_METRICS if study.kind == "closed_loop" else _OPEN_METRICS
+    for cond in study.conditions:
+        runs = results.runs_of(cond.name)
+        if not runs:
+            continue
+        labels = list(runs[0].series)
+        width = 0.8 / len(labels)
+        idx = np.array([r.run for r in runs], dtype=np.float64)
+        for m in metrics:
+            for i, label in enumerate(labels):
+                vals = np.array([r.metrics[label].get(m, np.nan) for r in runs], dtype=np.float64)
+                rec.log(
+                    entity_path(cond.name, "summary", m, label),
+                    rr.BarChart(
+                        np.nan_to_num(vals, nan=0.0),
+                        abscissa=idx - 0.4 + (i + 0.5) * width,
+                        widths=[width],
+                        color=rgb255(estimator_color(label)),
+                    ),
+                    static=True,
+                )
+    from studies.tables import summary_table
+
+    text = f"# Study `{study.name}`\n\n```\n{summary_table(results)}\n```\n"
+    rec.log("/summary/table", rr.TextDocument(text, media_type="text/markdown"), static=True)
+
+
+def write_recording(results: Any, path: str | Path | None = None) -> Path:
+    """Write the study's recording (default ``results.out_dir / "recording.rrd"``).
+
+    Parameters
+    ----------
+    results
+        A finished :class:`studies.montecarlo.StudyResults`; only read.
+    path
+        Output file; the default is the study directory's ``recording.rrd``.
+
+    Returns
+    -------
+    pathlib.Path
+        The file written. It is written beside the target and renamed into place,
+        so an interrupted write never leaves a half-written recording.
+    """
+    study = results.study
+    target = Path(path) if path is not None else Path(results.out_dir) / RECORDING_NAME
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.tmp")
+    profiles = _depth_profiles(results)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+    try:
+        rec.save(tmp, default_blueprint=default_blueprint(results))
+        rec.send_recording_name(study.name)
+        rec.send_property(
+            "study",
+            rr.AnyValues(
+                name=study.name,
+                toml=study_toml(study),
+                fingerprint=study.fingerprint(),
+                seed=int(study.seed),
+                package_version=_package_version(),
+                git_describe=_git_describe(),
+            ),
+        )
+        log = _Logger(rec)
+        for cond in study.conditions:
+            reps = set(representative_runs(results, cond.name))
+            for run in results.runs_of(cond.name):
+                if run.run in reps:
+                    _log_run(log, results, run, profiles.get((cond.name, run.run)))
+        _log_envelopes(log, results)
+        _log_summaries(rec, results)
+        rec.flush()
+    finally:
+        rec.disconnect()
+    if tmp.exists():
+        tmp.replace(target)
+    return target

@@ -1,0 +1,290 @@
+"""Estimator-specific behaviour beyond the conformance suite."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from estimators import (
+    BatchEKF,
+    EKFConfig,
+    ExtendedKalmanFilter,
+    Gaussian,
+    LinearDynamics,
+    LinearMeasurement,
+    PFConfig,
+    create,
+)
+from estimators.fixed_lag import FixedLagSmoother, FLSConfig
+from estimators.ukf import UnscentedKalmanFilter as UKFAdapter
+from tests.estimators.conftest import simulate_toy
+
+PRIOR = Gaussian([37.0, 0.0], [[0.25, 0.0], [0.0, 1e-4]])
+
+
+def _protocol(K, on=120):
+    u = np.full(K, 37.0)
+    u[:on] = 70.0
+    return u
+
+
+@pytest.fixture
+def toy_data(dose_toy, rng):
+    dyn, meas = dose_toy
+    u = _protocol(200)
+    x, y = simulate_toy(dyn, meas, u, rng)
+    y[::7] = np.nan
+    return dyn, meas, u, x, y
+
+
+def test_ekf_constraints_clip_the_mean(dose_toy):
+    dyn, meas = dose_toy
+    plain = ExtendedKalmanFilter(dyn, meas)
+    con = ExtendedKalmanFilter(
+        dyn, meas, EKFConfig(nonnegative_states=(1,), nondecreasing_states=(1,))
+    )
+    for est in (plain, con):
+        est.reset(PRIOR)
+    ys = [-0.5, -0.5, 0.2, 0.0]
+    prev = 0.0
+    for y in ys:
+        g_plain = plain.step(40.0, y)
+        g = con.step(40.0, y)
+        assert g.mean[1] >= 0.0 and g.mean[1] >= prev
+        prev = g.mean[1]
+    assert g_plain.mean[1] < con.estimate.mean[1]
+    assert plain.step(40.0, -1.0).mean[1] < 0.0  # constraints are off by default
+    with pytest.raises(ValueError, match="index"):
+        ExtendedKalmanFilter(dyn, meas, EKFConfig(nonnegative_states=(2,)))
+
+
+class _ExpMeasurement:
+    output_names = ("y",)
+
+    def h(self, x):
+        return np.exp(np.asarray(x)[..., :1])
+
+    def jacobian(self, x):
+        x = np.asarray(x)
+        H = np.zeros((*x.shape[:-1], 1, 2))
+        H[..., 0, 0] = np.exp(x[..., 0])
+        return H
+
+    def noise(self, x):
+        return np.full((*np.shape(x)[:-1], 1, 1), 0.01)
+
+
+def test_iterated_update_reaches_the_map_point():
+    # Gauss-Newton fixpoint of the IEKF: P0^-1 (x - x0) = H(x)^T R^-1 (y - h(x)).
+    dyn = LinearDynamics(np.eye(2), np.zeros((2, 1)), 1e-9 * np.eye(2))
+    meas = _ExpMeasurement()
+    prior = Gaussian([0.0, 0.0], [[1.0, 0.3], [0.3, 1.0]])
+    y = np.array([3.0])
+    out = {}
+    for it in (1, 30):
+        est = ExtendedKalmanFilter(dyn, meas, EKFConfig(iterations=it))
+        est.reset(prior)
+        est.predict(0.0)
+        x0, P0 = est.estimate.mean.copy(), est.estimate.cov.copy()
+        est.update(y)
+        out[it] = est.estimate.mean
+    x = out[30]
+    H, R = meas.jacobian(x), meas.noise(x)
+    lhs = np.linalg.solve(P0, x - x0)
+    rhs = H.T @ np.linalg.solve(R, y - meas.h(x))
+    np.testing.assert_allclose(lhs, rhs, atol=1e-8)
+    assert abs(np.exp(out[30][0]) - 3.0) < abs(np.exp(out[1][0]) - 3.0)
+
+
+def test_partially_missing_measurement_uses_observed_components():
+    dyn = LinearDynamics(0.9 * np.eye(2), np.ones((2, 1)), 0.1 * np.eye(2))
+    H = np.array([[1.0, 0.0], [0.5, 1.0]])
+    R = np.array([[0.2, 0.05], [0.05, 0.3]])
+    full = ExtendedKalmanFilter(dyn, LinearMeasurement(H, R))
+    sub = ExtendedKalmanFilter(dyn, LinearMeasurement(H[1:], R[1:, 1:]))
+    prior = Gaussian([0.0, 1.0], np.eye(2))
+    full.reset(prior)
+    sub.reset(prior)
+    a = full.step(0.5, [np.nan, 2.0])
+    b = sub.step(0.5, [2.0])
+    np.testing.assert_allclose(a.mean, b.mean, rtol=1e-14)
+    np.testing.assert_allclose(a.cov, b.cov, rtol=1e-14)
+    assert full.last_step.updated
+
+
+def test_batch_ekf_equals_ekf_per_run(dose_toy, rng):
+    dyn, meas = dose_toy
+    B, K = 6, 150
+    u = np.where(np.arange(K)[None, :] < rng.integers(20, 140, B)[:, None], 70.0, 37.0)
+    ys = np.empty((B, K))
+    for b in range(B):
+        _, ys[b] = simulate_toy(dyn, meas, u[b], rng)
+    ys[rng.random((B, K)) < 0.2] = np.nan
+    batch = BatchEKF(dyn, meas)
+    batch.reset(PRIOR, batch=B)
+    singles = [ExtendedKalmanFilter(dyn, meas) for _ in range(B)]
+    for s in singles:
+        s.reset(PRIOR)
+    for k in range(K):
+        means, covs = batch.step(u[:, k], ys[:, k])
+        for b, s in enumerate(singles):
+            g = s.step(u[b, k], ys[b, k])
+            np.testing.assert_allclose(means[b], g.mean, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(covs[b], g.cov, rtol=1e-10, atol=1e-14)
+            if np.isnan(ys[b, k]):
+                assert np.isnan(batch.nis[b])
+            else:
+                assert batch.nis[b] == pytest.approx(s.last_step.nis, rel=1e-9)
+
+
+def test_ukf_adapter_equals_plain_filterpy(toy_data):
+    # The batched adapter must reproduce filterpy's own loop-based UKF exactly (same
+    # sigma points, same transform; only the gain is solved instead of inverted).
+    dyn, meas, u, _, y = toy_data
+    ours = UKFAdapter(dyn, meas)
+    ours.reset(PRIOR)
+    pts = MerweScaledSigmaPoints(2, alpha=1.0, beta=2.0, kappa=0.0)
+    ref = UnscentedKalmanFilter(
+        2, 1, 1.0, hx=lambda x: meas.h(x), fx=lambda x, dt, u: dyn.f(x, u), points=pts
+    )
+    ref.x, ref.P = PRIOR.mean.copy(), PRIOR.cov.copy() + 1e-12 * np.eye(2)
+    ours.reset(Gaussian(ref.x, ref.P))
+    for k in range(len(u)):
+        ref.Q = dyn.process_noise(ref.x, u[k])
+        ref.predict(u=np.array([u[k]]))
+        if not np.isnan(y[k]):
+            ref.update(np.array([y[k]]), R=meas.noise(ref.x))
+        g = ours.step(u[k], y[k])
+        np.testing.assert_allclose(g.mean, ref.x, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(g.cov, ref.P, rtol=1e-7, atol=1e-12)
+
+
+def test_pf_resampling_threshold_and_diagnostics(toy_data):
+    dyn, meas, u, _, y = toy_data
+    always = create(
+        "pf",
+        dyn,
+        meas,
+        {"resample_threshold": "1.0", "n_particles": "300"},
+        np.random.default_rng(1),
+    )
+    never = create(
+        "pf", dyn, meas, PFConfig(resample_threshold=0.0, n_particles=300), np.random.default_rng(1)
+    )
+    for est in (always, never):
+        est.reset(PRIOR)
+    flags_a, flags_n = [], []
+    for k in range(30):
+        always.step(u[k], y[k])
+        never.step(u[k], y[k])
+        flags_a.append(always.last_step.resampled)
+        flags_n.append(never.last_step.resampled)
+        assert 1.0 <= always.last_step.ess <= 300.0 + 1e-9
+    # threshold 1: resample whenever the weights are not uniform, i.e. after every update
+    assert flags_a[1:] == [bool(np.isfinite(y[k - 1])) for k in range(1, 30)]
+    assert not any(flags_n)
+    assert always.particles.shape == (300, 2)
+    assert np.exp(always.log_weights).sum() == pytest.approx(1.0)
+
+
+def test_pf_roughening_jitters_after_resampling(toy_data):
+    dyn, meas, u, _, y = toy_data
+    runs = {}
+    for K in (0.0, 0.2):
+        est = create(
+            "pf",
+            dyn,
+            meas,
+            PFConfig(n_particles=400, resample_threshold=1.0, roughening=K),
+            np.random.default_rng(5),
+        )
+        est.reset(PRIOR)
+        traj = est.run(u[:50], y[:50])
+        assert np.all(np.isfinite(traj.means))
+        runs[K] = traj.means
+    assert not np.array_equal(runs[0.0], runs[0.2])
+
+
+def test_pf_tracks_the_toy_temperature(toy_data):
+    dyn, meas, u, x, y = toy_data
+    est = create("pf", dyn, meas, {"n_particles": 2000}, np.random.default_rng(2))
+    est.reset(PRIOR)
+    traj = est.run(u, y)
+    # measured dose pins temperature once the dose rises (after ~60 s at 70 C)
+    err = np.abs(traj.means[80:, 0] - x[80:, 0])
+    assert np.median(err / traj.stds[80:, 0]) < 2.0
+
+
+def test_fls_window_and_smoothed_output(toy_data):
+    dyn, meas, u, _, y = toy_data
+    est = FixedLagSmoother(dyn, meas, FLSConfig(lag_steps=10))
+    est.reset(PRIOR)
+    est.run(u[:60], y[:60])
+    steps, traj = est.smoothed()
+    assert steps[-1] == 60 and len(steps) in (10, 11)
+    np.testing.assert_allclose(traj.means[-1], est.estimate.mean, rtol=1e-12)
+    np.testing.assert_allclose(traj.covs[-1], est.estimate.cov, rtol=1e-12)
+    assert np.all(np.diff(steps) == 1)
+
+
+def test_fls_huber_resists_an_outlier():
+    dyn = LinearDynamics([[1.0]], [[0.0]], [[1e-4]])
+    meas = LinearMeasurement([[1.0]], [[0.01]])
+    prior = Gaussian([0.0], [[1.0]])
+    ys = np.zeros(30)
+    ys[20] = 5.0  # a 50-sigma outlier
+    finals = {}
+    for k in (None, 1.345):
+        est = FixedLagSmoother(dyn, meas, FLSConfig(lag_steps=40, huber_k=k))
+        est.reset(prior)
+        traj = est.run(np.zeros(30), ys)
+        finals[k] = traj.means[21, 0]
+    assert abs(finals[1.345]) < 0.2 * abs(finals[None])
+
+
+class _FusedLinear(LinearDynamics):
+    """LinearDynamics with the optional one-pass ``f_and_jacobian``; counts its calls."""
+
+    calls = 0
+
+    def f_and_jacobian(self, x, u):
+        type(self).calls += 1
+        F, G = self.jacobian(x, u)
+        return self.f(x, u), F, G
+
+
+@pytest.mark.parametrize("name", ["openloop", "ekf", "fls"])
+def test_optional_f_and_jacobian_is_used_and_exact(name):
+    from estimators.testing import linear_problem
+
+    prob = linear_problem(np.random.default_rng(8))
+    d = prob.dynamics
+    fused = _FusedLinear(d.A, d.B, d.Q, d.c)
+    outs = []
+    for dyn in (d, fused):
+        est = create(name, dyn, prob.measurement)
+        est.reset(prob.prior)
+        outs.append(est.run(prob.u, prob.y))
+    assert _FusedLinear.calls >= len(prob.u)
+    np.testing.assert_allclose(outs[0].means, outs[1].means, rtol=1e-12)
+    np.testing.assert_allclose(outs[0].covs, outs[1].covs, rtol=1e-12)
+
+
+def test_batch_ekf_per_run_priors_and_errors(dose_toy):
+    dyn, meas = dose_toy
+    b = BatchEKF(dyn, meas)
+    with pytest.raises(ValueError, match="reset"):
+        b.predict(np.zeros(2))
+    means = np.array([[37.0, 0.0], [40.0, 1.0]])
+    covs = np.stack([np.eye(2) * 0.1, np.eye(2) * 0.2])
+    b.reset((means, covs))
+    assert b.batch == 2
+    np.testing.assert_array_equal(b.means, means)
+    with pytest.raises(ValueError, match="NaN"):
+        b.predict([np.nan, 40.0])
+    with pytest.raises(ValueError, match="y must be"):
+        b.update(np.zeros((3, 1)))
+    b.predict([70.0, 37.0])
+    b.update([np.nan, np.nan])
+    assert np.all(np.isnan(b.nis))

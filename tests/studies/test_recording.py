@@ -1,0 +1,218 @@
+"""The study recording: a valid .rrd whose entity paths and values match the results."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import tomllib
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from studies.config import Condition, EstimatorSpec, StopRule, StudyConfig, study_from_dict
+from studies.executors import make_executor
+from studies.montecarlo import StudyResults, run_study
+
+rr = pytest.importorskip("rerun")
+
+from studies.recording import (  # noqa: E402
+    APPLICATION_ID,
+    default_blueprint,
+    entity_path,
+    study_toml,
+    write_recording,
+)
+
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def tiny_study(kind: str) -> StudyConfig:
+    """A study that runs in about a second: two estimators, short runs."""
+    estimators = (EstimatorSpec(name="openloop"), EstimatorSpec(name="ekf"))
+    if kind == "open_loop":
+        return StudyConfig(
+            name="tiny_open",
+            kind="open_loop",
+            conditions=(Condition(name="nominal"), Condition(d_alpha=0.2, random_halfwidth=0.2)),
+            estimators=estimators,
+            runs=3,
+            seed=1,
+            steps=40,
+            eval_until_s=30.0,
+            representative_runs=2,
+            plant=dataclasses.replace(StudyConfig(name="x").plant, dim=1, cells_x=100),
+        )
+    return StudyConfig(
+        name="tiny_closed",
+        kind="closed_loop",
+        conditions=(
+            Condition(
+                name="table2", d_alpha=0.2, d_R=-0.2, random_halfwidth=0.2, protocol="constant:70"
+            ),
+        ),
+        estimators=estimators,
+        runs=2,
+        seed=9,
+        steps=90,
+        representative_runs=1,
+        stop=StopRule(rules=("paper",)),
+        plant=dataclasses.replace(StudyConfig(name="x").plant, dim=1, cells_x=100),
+    )
+
+
+def tiny_results(out_dir: Path, kind: str) -> StudyResults:
+    """Run :func:`tiny_study` into ``out_dir`` (locally)."""
+    return run_study(tiny_study(kind), out_dir, executor=make_executor("local", 1))
+
+
+@pytest.fixture(scope="module", params=["open_loop", "closed_loop"])
+def results(request, tmp_path_factory) -> StudyResults:
+    return tiny_results(tmp_path_factory.mktemp(request.param), request.param)
+
+
+def _read(path: Path) -> dict[str, list[Any]]:
+    """Record batches per entity path."""
+    out: dict[str, list[Any]] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(str(path)).stream().to_chunks():
+        out[str(chunk.entity_path)].append(chunk.to_record_batch())
+    return out
+
+
+def _scalars(batches: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(step, value) of a Scalars entity, sorted by step."""
+    steps, vals = [], []
+    for b in batches:
+        if "Scalars:scalars" not in b.schema.names:
+            continue
+        steps += b.column("step").to_pylist()
+        vals += [v[0] for v in b.column("Scalars:scalars").to_pylist()]
+    order = np.argsort(steps, kind="stable")
+    return np.asarray(steps)[order], np.asarray(vals, dtype=np.float64)[order]
+
+
+@pytest.fixture(scope="module")
+def recording(results) -> tuple[StudyResults, Path, dict[str, list[Any]]]:
+    path = write_recording(results)
+    return results, path, _read(path)
+
+
+def test_entity_paths_follow_the_layout() -> None:
+    assert entity_path("nominal", "plant", "T_C", run=3) == "/cond/nominal/run/0003/plant/T_C"
+    assert (
+        entity_path("table2", "est", "ekf/predictive", "nis", run=0)
+        == "/cond/table2/run/0000/est/ekf/predictive/nis"
+    )
+    assert entity_path("a+20pct", "envelope", "ekf", "T_err_C", "p05") == (
+        "/cond/a\\+20pct/envelope/ekf/T_err_C/p05"
+    )
+
+
+def test_rerun_verifies_the_file(recording) -> None:
+    results, path, _ = recording
+    assert path == results.out_dir / "recording.rrd"
+    assert path.stat().st_size > 10_000
+    assert not list(path.parent.glob(".recording.rrd.*"))  # no temporary left behind
+    if not RERUN.exists():
+        pytest.skip("rerun executable not beside the interpreter")
+    proc = subprocess.run(
+        [str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_representative_runs_hold_the_full_series(recording) -> None:
+    results, _, data = recording
+    study = results.study
+    for cond in study.conditions:
+        runs = results.runs_of(cond.name)
+        for run in runs[: study.representative_runs]:
+            ref_label = "oracle" if study.kind == "closed_loop" else results.labels()[0]
+            ref = run.series[ref_label]
+            steps, T = _scalars(data[entity_path(cond.name, "plant", "T_C", run=run.run)])
+            np.testing.assert_array_equal(steps, np.arange(ref["T_true_C"].size))
+            np.testing.assert_allclose(T, ref["T_true_C"], rtol=0, atol=1e-12)
+            _, y = _scalars(data[entity_path(cond.name, "sensor", "y_CEM_min", run=run.run)])
+            ok = np.isfinite(ref["y_cem_min"])
+            np.testing.assert_allclose(y, ref["y_cem_min"][ok], atol=1e-12)
+            for label, s in run.series.items():
+                p = entity_path(cond.name, "est", label, "T_mean_C", run=run.run)
+                np.testing.assert_allclose(_scalars(data[p])[1], s["T_mean_C"], atol=1e-12)
+                hi = _scalars(data[entity_path(cond.name, "est", label, "T_hi_C", run=run.run)])[1]
+                np.testing.assert_allclose(hi, s["T_mean_C"] + 1.959963984540054 * s["T_std_C"])
+                assert data[entity_path(cond.name, "est", label, "nis", run=run.run)] or (
+                    label == "oracle"
+                )
+            assert data[entity_path(cond.name, "plant", "depth", "heatmap", run=run.run)]
+            assert data[entity_path(cond.name, "plant", "depth", "profile", run=run.run)]
+        # Runs past the representative ones: no series, but their metrics are logged.
+        for run in runs[study.representative_runs :]:
+            assert entity_path(cond.name, "plant", "T_C", run=run.run) not in data
+
+
+def test_stop_events_are_logged(recording) -> None:
+    results, _, data = recording
+    if results.study.kind != "closed_loop":
+        pytest.skip("open loop has no stop")
+    run = results.runs_of("table2")[0]
+    batches = data[entity_path("table2", "events", run=run.run)]
+    texts = [t for b in batches for row in b.column("TextLog:text").to_pylist() for t in row]
+    stop = run.metrics["ekf/paper"]["stop_time_s"]
+    assert any(t.startswith("ekf/paper: stop") and f"{stop:g} s" in t for t in texts)
+
+
+def test_envelope_and_summary_cover_every_run(recording) -> None:
+    results, _, data = recording
+    for cond in results.study.conditions:
+        runs = results.runs_of(cond.name)
+        for label in results.labels():
+            err = np.stack(
+                [r.series[label]["T_mean_C"] - r.series[label]["T_true_C"] for r in runs]
+            )
+            p50 = _scalars(data[entity_path(cond.name, "envelope", label, "T_err_C", "p50")])[1]
+            np.testing.assert_allclose(p50, np.nanpercentile(err, 50, axis=0), atol=1e-12)
+            metric = "stop_time_s" if results.study.kind == "closed_loop" else "mean_nees"
+            (batch,) = data[entity_path(cond.name, "summary", metric, label)]
+            (tensor,) = batch.column("BarChart:values").to_pylist()[0]
+            expected = np.nan_to_num([r.metrics[label][metric] for r in runs], nan=0.0)
+            assert tensor["shape"] == [len(runs)]
+            np.testing.assert_allclose(tensor["buffer"], expected)
+    assert "/summary/table" in data
+
+
+def test_properties_hold_the_study(recording) -> None:
+    results, _, data = recording
+    (batch,) = [b for b in data["/__properties/study"] if "toml" in b.schema.names]
+    text = batch.column("toml").to_pylist()[0][0]
+    assert study_from_dict(tomllib.loads(text)) == results.study
+    assert batch.column("seed").to_pylist()[0][0] == results.study.seed
+    assert batch.column("package_version").to_pylist()[0][0]
+
+
+def test_study_toml_round_trips_a_preset() -> None:
+    from studies.config import load_study
+
+    for study in load_study("fig9") + load_study("fig6"):
+        assert study_from_dict(tomllib.loads(study_toml(study))) == study
+
+
+def test_blueprint_has_a_tab_per_condition_and_a_summary(results) -> None:
+    bp = default_blueprint(results)
+    tabs = bp.root_container
+    names = [c.name for c in tabs.contents]
+    assert names == [*(c.name for c in results.study.conditions), "Summary"]
+    assert APPLICATION_ID == "necrotherm"
+
+
+def test_writing_reads_results_only(results, monkeypatch, tmp_path) -> None:
+    import studies.runs
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the recording must not re-run the study")
+
+    monkeypatch.setattr(studies.runs, "execute_run", boom)
+    monkeypatch.setattr(studies.runs, "_dynamics", boom)
+    assert write_recording(results, tmp_path / "again.rrd").stat().st_size > 0
