@@ -27,6 +27,7 @@ from plant.protocols import parse as parse_protocol
 from studies.config import Condition, StudyConfig, controller_label
 from studies.metrics import RunSeries, run_metrics
 from studies.safety import paper_rule, predictive_rule
+from studies.wiring import assumed_dynamics
 
 __all__ = ["ORACLE", "RunResult", "RunSpec", "execute_run", "make_specs"]
 
@@ -91,60 +92,6 @@ def make_specs(study: StudyConfig) -> list[RunSpec]:
 
 
 # ------------------------------------------------------------- memoised pieces
-class InflatedNoise:
-    """A ``Dynamics`` with more process noise than the wrapped model's.
-
-    ``Q = scale * Q_model + diag(0, 0, latent_std^2, ...)``. The learned model's Q
-    comes from its validation residuals on nominal data, and its latent states
-    (the unseen temperature profile) get none; a filter facing modelling errors
-    the model never saw must be allowed to move them, or it keeps a bias (about
-    0.2 C for the EKF and 1 C for a particle filter under Table II, measured).
-    """
-
-    def __init__(self, base: Any, scale: float = 1.0, latent_std: float = 0.0) -> None:
-        self._base = base
-        self.scale = float(scale)
-        self.state_names = base.state_names
-        self.dt_s = base.dt_s
-        extra = np.zeros(base.dim)
-        extra[2:] = latent_std**2
-        self._extra = np.diag(extra)
-
-    @property
-    def dim(self) -> int:
-        """State dimension."""
-        return self._base.dim
-
-    def f(self, x: np.ndarray, u: Any) -> np.ndarray:
-        """Next state (the wrapped model's)."""
-        return self._base.f(x, u)
-
-    def jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray]:
-        """Jacobians (the wrapped model's)."""
-        return self._base.jacobian(x, u)
-
-    def f_and_jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Next state and Jacobians in one pass, when the wrapped model has it."""
-        if hasattr(self._base, "f_and_jacobian"):
-            return self._base.f_and_jacobian(x, u)
-        return (self._base.f(x, u), *self._base.jacobian(x, u))
-
-    def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
-        """The wrapped model's Q, scaled, plus the latent-state noise."""
-        return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra
-
-
-@functools.lru_cache(maxsize=8)
-def _dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) -> Any:
-    # Loading a checkpoint is pure; memoised per process so workers load it once.
-    from nss import load_dynamics
-
-    base = load_dynamics(model)
-    if q_scale == 1.0 and latent_std == 0.0:
-        return base
-    return InflatedNoise(base, q_scale, latent_std)
-
-
 @functools.lru_cache(maxsize=32)
 def _responses(plant: PlantConfig, steps: int, depth_m: float) -> tuple[np.ndarray, np.ndarray]:
     free, unit = step_response(plant.operator(), steps, (depth_m,))
@@ -236,7 +183,7 @@ def _open_loop(spec: RunSpec) -> RunResult:
     T_true = np.concatenate([[free[0, 0]], [truth.step(u[k])[0, 0] for k in range(K)]])
     cem_true = cumulative_cem43(T_true, plant.scheme.dt_s, plant.cem)
     y = cem_true * _sensor_factors(spec, K)
-    dynamics = _dynamics(study.model, study.q_scale, study.latent_std)
+    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
     prior = _prior(study, dynamics.dim)
     t = np.arange(K + 1) * plant.scheme.dt_s
     stop_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
@@ -349,7 +296,7 @@ def _closed_loop(spec: RunSpec) -> RunResult:
     horizon = round(study.stop.horizon_s / plant.scheme.dt_s)
     responses = _responses(plant, K + horizon + 1, study.plant.depth_m)
     factors = _sensor_factors(spec, K)
-    dynamics = _dynamics(study.model, study.q_scale, study.latent_std)
+    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
     t = np.arange(K + 1) * plant.scheme.dt_s
     runs = [(ORACLE, None, ORACLE)] + [
         (controller_label(e, r), e, r) for e, r in study.controllers()

@@ -64,6 +64,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="MIN",
         help="prior std of CEM around 0 (default 1e-3)",
     )
+    parser.add_argument(
+        "--q-scale",
+        type=float,
+        default=1.0,
+        help="factor on the model's process noise (filter tuning; default 1)",
+    )
+    parser.add_argument(
+        "--latent-std",
+        type=float,
+        default=0.01,
+        help="process-noise std of the model's latent states (default 0.01; 0 keeps the "
+        "model's own, which leaves filters unable to absorb modelling errors)",
+    )
     parser.add_argument("--out", required=True, help="output CSV file")
 
 
@@ -115,17 +128,13 @@ def _check_inputs(cols: dict, path: str, dt_s: float):
     return t, u, y
 
 
-def _load_model(name: str):
+def _load_model(name: str, q_scale: float, latent_std: float):
     from plant.errors import ConfigError
+    from studies.wiring import assumed_dynamics
 
-    try:
-        import nss
-    except ImportError as exc:  # pragma: no cover - nss is part of the distribution
-        raise ConfigError(f"cannot import the NSS package: {exc}") from None
-    loader = getattr(nss, "load_dynamics", None)
-    if loader is None:
-        raise ConfigError("this build has no NSS model loader (nss.load_dynamics)")
-    return loader(name)
+    if not q_scale > 0 or latent_std < 0:
+        raise ConfigError("--q-scale must be > 0 and --latent-std >= 0")
+    return assumed_dynamics(name, q_scale, latent_std)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -145,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--random-halfwidth must be in [0, 1), got {args.random_halfwidth}")
     check_writable(args.out)
     cols = read_csv_columns(args.csv, INPUT_COLUMNS)
-    dynamics = _load_model(args.model)
+    dynamics = _load_model(args.model, args.q_scale, args.latent_std)
     names = tuple(dynamics.state_names)
     try:
         i_T, i_cem = names.index("T_C"), names.index("CEM_min")

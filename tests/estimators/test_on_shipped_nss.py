@@ -7,11 +7,11 @@ error before the switch-off must stay below 1.0 C.
 
 The open-loop baseline cannot correct the diffusivity error (that is what it shows),
 so for it the test only asserts that measurements help: its error exceeds the EKF's.
-The particle filter is expected to miss the bound (measured 1.10-1.14 C over three
-sensor seeds at 2,000 and 10,000 particles, vs 0.87-0.89 C for the EKF): it passes the
-Monte Carlo reduction to the exact filter, so this is its posterior under the
-learned model (whose temperature process noise is only about 1.5e-3 C per step), not
-sampling error; marked xfail (non-strict) until the model's noise is revisited.
+The estimators run over the model as the studies and ``necrotherm estimate`` use it:
+with process noise on its latent states (``studies.wiring.assumed_dynamics``,
+``latent_std`` 0.01). Without it the learned Q leaves the latent states fixed, and the
+particle filter's posterior collapses 1.1 C away from the truth (measured at 2,000
+and 10,000 particles).
 """
 
 from __future__ import annotations
@@ -30,10 +30,13 @@ CONFIGS = {"openloop": None, "ekf": None, "ukf": None, "pf": {"n_particles": 200
 def scenario():
     nss = pytest.importorskip("nss")
     plant = pytest.importorskip("plant")
+    from studies.wiring import assumed_dynamics
+
     try:
-        dyn = nss.load_dynamics("default")
+        dyn = assumed_dynamics("default", 1.0, 0.01)
     except Exception as exc:
         pytest.skip(f"shipped NSS not available: {exc}")
+    assert nss.load_dynamics("default").dim == dyn.dim
     cfg = plant.PlantConfig(
         domain=plant.Domain(dim=1), tissue=plant.BRAIN.with_errors(0.2), cem=plant.CemParameters()
     )
@@ -60,12 +63,7 @@ def test_openloop_baseline_is_worse_than_the_ekf(scenario):
     assert _max_error(scenario, "openloop") > _max_error(scenario, "ekf")
 
 
-_PF_XFAIL = pytest.mark.xfail(
-    strict=False, reason="PF posterior under the learned model misses 1.0 C (see module doc)"
-)
-
-
-@pytest.mark.parametrize("name", ["ekf", "ukf", pytest.param("pf", marks=_PF_XFAIL), "fls"])
+@pytest.mark.parametrize("name", ["ekf", "ukf", "pf", "fls"])
 def test_max_error_before_switch_off_below_1C(scenario, name):
     err = _max_error(scenario, name)
     print(f"{name}: max |T error| before switch-off {err:.3f} C")

@@ -41,7 +41,7 @@ def test_figures_read_results_only(results, monkeypatch) -> None:
         raise AssertionError("figures must not re-run the study")
 
     monkeypatch.setattr(studies.runs, "execute_run", boom)
-    monkeypatch.setattr(studies.runs, "_dynamics", boom)
+    monkeypatch.setattr(studies.runs, "assumed_dynamics", boom)
     assert write_figures(results)
 
 

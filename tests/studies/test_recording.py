@@ -214,5 +214,5 @@ def test_writing_reads_results_only(results, monkeypatch, tmp_path) -> None:
         raise AssertionError("the recording must not re-run the study")
 
     monkeypatch.setattr(studies.runs, "execute_run", boom)
-    monkeypatch.setattr(studies.runs, "_dynamics", boom)
+    monkeypatch.setattr(studies.runs, "assumed_dynamics", boom)
     assert write_recording(results, tmp_path / "again.rrd").stat().st_size > 0

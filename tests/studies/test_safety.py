@@ -7,8 +7,8 @@ import pytest
 
 from estimators import Gaussian
 from plant import BioheatOperator, Domain, ResponseStepper
-from studies.runs import _dynamics
 from studies.safety import forecast_peak, paper_rule, predictive_rule
+from studies.wiring import assumed_dynamics
 
 
 @pytest.mark.parametrize(
@@ -60,7 +60,7 @@ def test_forecast_on_a_linear_model_is_exact() -> None:
 
 def test_forecast_matches_the_plants_true_post_stop_peak() -> None:
     """The shipped NSS forecasts the overshoot after a stop to within 0.15 C."""
-    dyn = _dynamics("paper")
+    dyn = assumed_dynamics("paper")
     op = BioheatOperator(Domain(dim=1))
     truth = ResponseStepper(op, n_runs=1, max_steps=200)
     x = np.zeros(dyn.dim)

@@ -1,0 +1,73 @@
+"""Wiring: the dynamics the estimators assume, built from a model name and tuning.
+
+Truth and assumption stay apart: the plant gets the true parameters
+(``studies.runs``); the estimators get the learned model, with the process noise
+tuned here.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+
+__all__ = ["InflatedNoise", "assumed_dynamics"]
+
+
+class InflatedNoise:
+    """A ``Dynamics`` with more process noise than the wrapped model's.
+
+    ``Q = scale * Q_model + diag(0, 0, latent_std^2, ...)``. The learned model's Q
+    comes from its validation residuals on nominal data, and its latent states
+    (the unseen temperature profile) get none; a filter facing modelling errors
+    the model never saw must be allowed to move them, or it keeps a bias (about
+    0.2 C for the EKF and 1 C for a particle filter under Table II, measured).
+    """
+
+    def __init__(self, base: Any, scale: float = 1.0, latent_std: float = 0.0) -> None:
+        self._base = base
+        self.scale = float(scale)
+        self.state_names = base.state_names
+        self.dt_s = base.dt_s
+        extra = np.zeros(base.dim)
+        extra[2:] = latent_std**2
+        self._extra = np.diag(extra)
+
+    @property
+    def dim(self) -> int:
+        """State dimension."""
+        return self._base.dim
+
+    def f(self, x: np.ndarray, u: Any) -> np.ndarray:
+        """Next state (the wrapped model's)."""
+        return self._base.f(x, u)
+
+    def jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians (the wrapped model's)."""
+        return self._base.jacobian(x, u)
+
+    def f_and_jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Next state and Jacobians in one pass, when the wrapped model has it."""
+        if hasattr(self._base, "f_and_jacobian"):
+            return self._base.f_and_jacobian(x, u)
+        return (self._base.f(x, u), *self._base.jacobian(x, u))
+
+    def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
+        """The wrapped model's Q, scaled, plus the latent-state noise."""
+        return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra
+
+
+@functools.lru_cache(maxsize=8)
+def assumed_dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) -> Any:
+    """The NSS model ``model`` (name or path) with tuned process noise.
+
+    Loading a checkpoint is pure, so it is memoised per process: each worker loads
+    it once.
+    """
+    from nss import load_dynamics
+
+    base = load_dynamics(model)
+    if q_scale == 1.0 and latent_std == 0.0:
+        return base
+    return InflatedNoise(base, q_scale, latent_std)
