@@ -1,8 +1,27 @@
-"""``NSSDynamics``: the learned model as a float64 numpy ``Dynamics`` (no torch)."""
+"""``NSSDynamics``: the learned model as a float64 numpy ``Dynamics`` (no torch).
+
+Performance notes (the estimators call ``f``/``jacobian``/``process_noise`` every
+step, for one state or for thousands of particles):
+
+- At load time the normalisation is folded into the first layer, the linear
+  bypass is stacked beside it (one product gives both), the output scaling is
+  folded into the last layer and its rows are permuted into state order
+  ``[T, log dose rate, z...]``; every bias is one more weight row acting on a
+  constant 1 kept at the end of each activation buffer. The results equal the
+  plain layer-by-layer equations to rounding (about 1e-15 relative).
+- One state (``x (n,)``, scalar or ``(1,)`` input) runs on preallocated
+  per-thread vectors with ``out=`` and Python floats for the scalar tail.
+- Batches run in blocks of :data:`BLOCK` states on preallocated per-thread
+  buffers (no large temporaries), the Jacobian by reverse-mode chain rule from
+  the few outputs as 2-D ``matmul`` products over ``(block * n, width)``.
+"""
 
 from __future__ import annotations
 
+import math
+import threading
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -12,9 +31,73 @@ from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
 
-__all__ = ["NSSDynamics"]
+__all__ = ["BLOCK", "NSSDynamics"]
 
 FloatArray = NDArray[np.float64]
+_F64 = np.dtype(np.float64)
+_SHAPE_1 = (1,)
+
+#: States per block of the batched kernels (keeps every buffer in cache-sized pieces).
+BLOCK = 512
+
+
+class _OneScratch:
+    """Vectors and views for the one-state path (one set per thread)."""
+
+    def __init__(self, dyn: NSSDynamics) -> None:
+        n, widths = dyn.dim, dyn._hidden
+        wl = widths[-1]
+        #: ``[h_last, 1, x, u]``: input of the output layer; ``z[wl:]`` feeds the first.
+        self.z = np.zeros(wl + n + 2)
+        self.z[wl] = 1.0
+        self.y = self.z[wl:]
+        self.zx = self.z[wl + 1 : wl + 1 + n]
+        self.p = [np.empty(w) for w in widths]
+        hs = [np.ones(w + 1) for w in widths[:-1]] + [self.z[: wl + 1]]
+        self.h_aug = hs  # [tanh(.), 1] per hidden layer (inputs of the next layer)
+        self.h = [a[:-1] for a in hs]
+        self.S = [np.empty(w) for w in widths]
+        self.E = [np.empty((n, w)) for w in widths[:-1]]
+        D0 = np.zeros((n, widths[0] + n))
+        D0[:, widths[0]:] = np.eye(n)  # the direct (bypass + residual) block
+        self.D0 = D0
+        self.D = [D0[:, : widths[0]]] + [np.empty((n, w)) for w in widths[1:]]
+        self.Mfix = np.eye(n)  # dose-row correction of [F | G]
+        self.Efix = np.zeros((n, n + 1))
+        self.Efix[1, 1] = 1.0
+
+
+class _BatchScratch:
+    """Block buffers for the batched path (one set per thread)."""
+
+    def __init__(self, dyn: NSSDynamics, B: int) -> None:
+        n, widths = dyn.dim, dyn._hidden
+        wl = widths[-1]
+        self.z = np.zeros((B, wl + n + 2))
+        self.z[:, wl] = 1.0
+        self.p = [np.empty((B, w)) for w in widths]
+        self.h_aug = [np.ones((B, w + 1)) for w in widths[:-1]]
+        self.S = [np.empty((B, w)) for w in widths]
+        self.D = [np.empty((B, n, w)) for w in widths]
+        self.lr = np.empty(B)
+
+
+#: Largest ``m * n * k`` of one BLAS product: OpenBLAS runs bigger ones multi-threaded,
+#: which on a busy machine costs up to 50x; stacked products this size stay single-threaded.
+_MNK_MAX = 1 << 18
+
+
+def _mm(A: FloatArray, W: FloatArray, out: FloatArray) -> None:
+    """``out = A @ W`` for 2-D ``A (r, k)``, as stacked products of bounded size."""
+    r, k = A.shape
+    rows = max(1, _MNK_MAX // (k * W.shape[1]))
+    full = r - r % rows
+    if full > rows:
+        np.matmul(A[:full].reshape(-1, rows, k), W, out=out[:full].reshape(-1, rows, W.shape[1]))
+        if full < r:
+            np.matmul(A[full:], W, out=out[full:])
+    else:
+        np.matmul(A, W, out=out)
 
 
 class NSSDynamics:
@@ -25,6 +108,10 @@ class NSSDynamics:
     dimensionless latent states, zero at rest), ``dt_s``, ``dim``, ``f``,
     ``jacobian`` (analytic) and ``process_noise``. The equations are those of
     :class:`nss.model.NSSNet`; every method is vectorised over leading axes.
+
+    The returned ``F`` and ``G`` of one call are views of one fresh
+    ``(..., n, n + 1)`` array (``F`` is not C-contiguous). Instances are safe to
+    share between threads (scratch buffers are per thread).
 
     Parameters
     ----------
@@ -60,7 +147,6 @@ class NSSDynamics:
         self.noise = noise
         self.dt_s = float(dt_s)
         self.state_names: tuple[str, ...] = arch.state_names
-        self._WT: list[FloatArray] = []  # transposed (in, out), C-contiguous
         self._W: list[FloatArray] = []
         self._b: list[FloatArray] = []
         for (W, b), shape in zip(layers, shapes, strict=True):
@@ -69,9 +155,7 @@ class NSSDynamics:
             if W.shape != shape or b.shape != (shape[0],):
                 raise DataError(f"layer shape {W.shape}/{b.shape} does not match {shape}")
             self._W.append(W)
-            self._WT.append(np.ascontiguousarray(W.T))
             self._b.append(b)
-        self._LT: FloatArray | None = None
         self._L: FloatArray | None = None
         if arch.linear_bypass:
             if bypass is None:
@@ -79,16 +163,86 @@ class NSSDynamics:
             L = np.array(bypass, dtype=np.float64)
             if L.shape != (arch.n_outputs, arch.n_features):
                 raise DataError(f"bypass shape {L.shape} does not match the architecture")
-            self._L, self._LT = L, np.ascontiguousarray(L.T)
+            self._L = L
         self._log_R: FloatArray | None = None
         if arch.dose_structure:
             if log_R is None:
                 raise DataError("architecture has a structured dose but no log_R was given")
             self._log_R = np.array(log_R, dtype=np.float64).reshape(2)
-        m = arch.n_latent
-        self._i_c = 1 if arch.dose_input else -1
-        self._i_z = slice(1 + int(arch.dose_input), 1 + int(arch.dose_input) + m)
         self._dt_min = self.dt_s / 60.0
+        self._fold()
+        self._local = threading.local()
+
+    # -- load-time folding -----------------------------------------------------
+    def _fold(self) -> None:
+        """Fused, pre-transposed, contiguous float64 weights (see the module notes)."""
+        arch, nm = self.arch, self.norm
+        n, m, nf, no = arch.n_state, arch.n_latent, arch.n_features, arch.n_outputs
+        self._hidden = tuple(arch.hidden)
+        wl = self._hidden[-1]
+        # Features a = y @ M with y = [1, T, CEM or log(CEM + eps), z, u].
+        M = np.zeros((n + 2, nf))
+        M[0, 0], M[1, 0] = -nm.T_mean_C / nm.T_std_C, 1.0 / nm.T_std_C
+        if arch.dose_input:
+            M[0, 1], M[2, 1] = -nm.logc_mean / nm.logc_std, 1.0 / nm.logc_std
+        j = 1 + int(arch.dose_input)
+        M[3 : 3 + m, j : j + m] = np.eye(m)
+        M[0, nf - 1], M[n + 1, nf - 1] = -nm.u_mean_C / nm.u_std_C, 1.0 / nm.u_std_C
+        # Outputs in state order [dT, log rate, dz...], scaled to physical units.
+        perm = np.array([0, no - 1, *range(1, 1 + m)])
+        scale = np.array([nm.dT_scale_C, *([nm.z_scale] * m), nm.lograte_std])[perm]
+        shift = np.zeros(n)
+        if self._log_R is None:
+            shift[1] = nm.lograte_mean
+        #: ``(n + 2, h1)``: the first layer on ``y``.
+        A1 = M @ self._W[0].T
+        A1[0] += self._b[0]
+        self._A1 = np.ascontiguousarray(A1)
+        #: Hidden-to-hidden layers ``(in + 1, out)``, bias as the last row.
+        self._Wa = [np.ascontiguousarray(np.vstack([W.T, b]))
+                    for W, b in zip(self._W[1:-1], self._b[1:-1], strict=True)]
+        #: Output layer on ``[h_last, 1, x, u]`` -> ``[T_next, log rate, CEM-free, z_next]``:
+        #: scaled MLP output, bypass, residual identity (the dose row is finished later).
+        byp = np.zeros((n + 2, n)) if self._L is None else (M @ self._L.T)[:, perm] * scale
+        Wl, bl = self._W[-1], self._b[-1]
+        out = np.zeros((wl + n + 2, n))
+        out[:wl] = Wl.T[:, perm] * scale
+        out[wl] = bl[perm] * scale + shift + byp[0]
+        out[wl + 1 :] = byp[1:]
+        out[wl + 1, 0] += 1.0
+        for i in range(m):
+            out[wl + 3 + i, 2 + i] += 1.0
+        self._Wlast = np.ascontiguousarray(out)
+        # Reverse-mode Jacobian from the n outputs.
+        self._Wout = np.ascontiguousarray(out[:wl].T)  # (n, h_last)
+        self._Wback = [np.ascontiguousarray(W) for W in self._W[-2:0:-1]]  # (out, in)
+        self._A1Jh = np.ascontiguousarray(A1[1:].T)  # (h1, n + 1)
+        self._Jdir = np.ascontiguousarray(out[wl + 1 :].T)  # (n, n + 1) direct part
+        self._A1J = np.ascontiguousarray(np.vstack([self._A1Jh, self._Jdir]))
+        self._bp = float(arch.dose_breakpoint_C)
+        self._R = (
+            (float(self._log_R[0]), float(self._log_R[1])) if self._log_R is not None else None
+        )
+        self._eps = float(nm.cem_eps_min)
+        self._shape1 = (n,)
+        self._dose_input = bool(arch.dose_input)
+        # Process noise: constant diagonal, dose entry set per call (as ProcessNoise.matrix).
+        q = self.noise
+        self._Q0 = np.zeros((n, n))
+        self._Q0[0, 0] = q.T_std_C**2
+        for i in range(q.n_latent):
+            self._Q0[2 + i, 2 + i] = q.latent_std**2
+        self._q_rel = q.cem_rel_std
+        self._q_abs2 = q.cem_abs_std_min**2
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["_local"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
 
     # -- protocol -----------------------------------------------------------------
     @property
@@ -104,29 +258,45 @@ class NSSDynamics:
 
     def f(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Next state ``(..., n)`` from ``x (..., n)`` and ``u`` (``(...)`` or ``(..., 1)``) [C]."""
+        one = self._as_one(x, u)
+        if one is not None:
+            return self._one(one[0], one[1], jac=False)[0]
         X, U, lead = self._flat(x, u)
-        return self._forward(X, U, jac=False)[0].reshape(*lead, self.dim)
+        return self._batch(X, U, jac=False)[0].reshape(*lead, self.dim)
 
     def jacobian(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Analytic ``F = df/dx (..., n, n)`` and ``G = df/du (..., n, 1)``."""
-        X, U, lead = self._flat(x, u)
-        _, F, G = self._forward(X, U, jac=True)
-        n = self.dim
-        return F.reshape(*lead, n, n), G.reshape(*lead, n, 1)
+        _, F, G = self.f_and_jacobian(x, u)
+        return F, G
 
     def f_and_jacobian(
         self, x: ArrayLike, u: ArrayLike
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``G`` in one pass (what an EKF predict needs)."""
-        X, U, lead = self._flat(x, u)
-        xn, F, G = self._forward(X, U, jac=True)
+        one = self._as_one(x, u)
+        if one is not None:
+            xn, J = self._one(one[0], one[1], jac=True)
+            n = xn.shape[0]
+            return xn, J[:, :n], J[:, n:]  # type: ignore[index]
         n = self.dim
-        return xn.reshape(*lead, n), F.reshape(*lead, n, n), G.reshape(*lead, n, 1)
+        X, U, lead = self._flat(x, u)
+        xn, J = self._batch(X, U, jac=True)
+        assert J is not None
+        J = J.reshape(*lead, n, n + 1)
+        return xn.reshape(*lead, n), J[..., :n], J[..., n:]
 
     def process_noise(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Process-noise covariance ``Q (..., n, n)`` (see :class:`nss.noise.ProcessNoise`)."""
+        one = self._as_one(x, u)
+        if one is not None:
+            xv = one[0]
+            d = float(self._one(xv, one[1], jac=False)[0][1]) - float(xv[1])
+            Q = self._Q0.copy()
+            r = self._q_rel * d
+            Q[1, 1] = r * r + self._q_abs2
+            return Q
         X, U, lead = self._flat(x, u)
-        xn = self._forward(X, U, jac=False)[0]
+        xn = self._batch(X, U, jac=False)[0]
         n = self.dim
         return self.noise.matrix(xn[:, 1] - X[:, 1]).reshape(*lead, n, n)
 
@@ -141,7 +311,20 @@ class NSSDynamics:
             out[..., k + 1, :] = self.f(out[..., k, :], u[..., k])
         return out
 
-    # -- internals ---------------------------------------------------------------
+    # -- argument handling -------------------------------------------------------
+    def _as_one(self, x: Any, u: Any) -> tuple[FloatArray, float] | None:
+        """``(x (n,) float64, u)`` when the call is for one state and one input, else None."""
+        if type(x) is not np.ndarray or x.shape != self._shape1 or x.dtype != _F64:
+            return None
+        tu = type(u)
+        if tu is np.ndarray:
+            if u.shape == _SHAPE_1 or u.shape == ():
+                return x, float(u.reshape(()))
+            return None
+        if tu is float or tu is int or tu is np.float64:
+            return x, float(u)
+        return None
+
     def _flat(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, tuple[int, ...]]:
         X = np.asarray(x, dtype=np.float64)
         U = np.asarray(u, dtype=np.float64)
@@ -157,71 +340,131 @@ class NSSDynamics:
             U = np.broadcast_to(U, lead)
         return X.reshape(-1, n), U.reshape(-1), lead
 
-    def _forward(
-        self, X: FloatArray, U: FloatArray, jac: bool
-    ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-        nm, arch = self.norm, self.arch
-        N, n = X.shape
-        m = arch.n_latent
-        a = np.empty((N, arch.n_features))
-        a[:, 0] = (X[:, 0] - nm.T_mean_C) * (1.0 / nm.T_std_C)
-        if arch.dose_input:
-            a[:, 1] = (np.log(X[:, 1] + nm.cem_eps_min) - nm.logc_mean) * (1.0 / nm.logc_std)
-        a[:, self._i_z] = X[:, 2:]
-        a[:, -1] = (U - nm.u_mean_C) * (1.0 / nm.u_std_C)
-        hs = []
-        h = a
-        for WT, b in zip(self._WT[:-1], self._b[:-1], strict=True):
-            h = np.tanh(h @ WT + b)
-            hs.append(h)
-        o = h @ self._WT[-1] + self._b[-1]
-        if self._LT is not None:
-            o += a @ self._LT
-        xn = np.empty((N, n))
-        xn[:, 0] = X[:, 0] + nm.dT_scale_C * o[:, 0]
-        lograte = nm.lograte_std * o[:, -1]
-        if self._log_R is not None:
-            Tm = 0.5 * (X[:, 0] + xn[:, 0])
-            log_R = np.where(Tm >= arch.dose_breakpoint_C, self._log_R[1], self._log_R[0])
-            lograte += (arch.dose_breakpoint_C - Tm) * log_R
-        else:
-            lograte += nm.lograte_mean
-        inc = self._dt_min * np.exp(lograte)
-        xn[:, 1] = X[:, 1] + inc
-        if m:
-            xn[:, 2:] = X[:, 2:] + nm.z_scale * o[:, 1:-1]
+    # -- kernels -------------------------------------------------------------------
+    def _one(self, x: FloatArray, u: float, jac: bool) -> tuple[FloatArray, FloatArray | None]:
+        """One state: ``x_next (n,)`` and, with ``jac``, ``[F | G] (n, n + 1)``."""
+        try:
+            s = self._local.one
+        except AttributeError:
+            s = self._local.one = _OneScratch(self)
+        dot, tanh = np.dot, np.tanh
+        y = s.y
+        s.zx[:] = x
+        y[-1] = u
+        T, c = float(x[0]), float(x[1])
+        # The dose enters only as log(CEM + eps); its row is zero otherwise.
+        y[2] = math.log(c + self._eps) if self._dose_input else 0.0
+        p, h, ha = s.p, s.h, s.h_aug
+        dot(y, self._A1, out=p[0])
+        tanh(p[0], out=h[0])
+        for k, W in enumerate(self._Wa):
+            dot(ha[k], W, out=p[k + 1])
+            tanh(p[k + 1], out=h[k + 1])
+        xn = dot(s.z, self._Wlast)
+        T_next, lr = float(xn[0]), float(xn[1])
+        a = 0.0  # -(d log rate / d Tm) / 2
+        if self._R is not None:
+            Tm = 0.5 * (T + T_next)
+            logR = self._R[1] if Tm >= self._bp else self._R[0]
+            lr += (self._bp - Tm) * logR
+            a = -0.5 * logR
+        inc = self._dt_min * math.exp(lr)
+        xn[1] = c + inc
         if not jac:
-            return xn, None, None
-        # d o / d a, from the output side (few outputs): (N, out, n_features).
-        D = np.broadcast_to(self._W[-1], (N, *self._W[-1].shape))
-        for W, h in zip(self._W[-2::-1], hs[::-1], strict=True):
-            D = (D * (1.0 - h * h)[:, None, :]) @ W
-        if self._L is not None:
-            D = D + self._L
-        # Chain through the features: columns for T, CEM, z and u.
-        Jx = np.zeros((N, arch.n_outputs, n))
-        Jx[:, :, 0] = D[:, :, 0] * (1.0 / nm.T_std_C)
-        if arch.dose_input:
-            Jx[:, :, 1] = D[:, :, 1] / ((X[:, 1, None] + nm.cem_eps_min) * nm.logc_std)
-        Jx[:, :, 2:] = D[:, :, self._i_z]
-        Ju = D[:, :, -1] * (1.0 / nm.u_std_C)
-        F = np.zeros((N, n, n))
-        G = np.zeros((N, n))
-        F[:, 0, :] = nm.dT_scale_C * Jx[:, 0, :]
-        F[:, 0, 0] += 1.0
-        G[:, 0] = nm.dT_scale_C * Ju[:, 0]
-        dlr_x = nm.lograte_std * Jx[:, -1, :]
-        dlr_u = nm.lograte_std * Ju[:, -1]
-        if self._log_R is not None:
-            dTm_x = 0.5 * F[:, 0, :]
-            dTm_x[:, 0] += 0.5
-            dlr_x = dlr_x - log_R[:, None] * dTm_x
-            dlr_u = dlr_u - log_R * (0.5 * G[:, 0])
-        F[:, 1, :] = inc[:, None] * dlr_x
-        F[:, 1, 1] += 1.0
-        G[:, 1] = inc * dlr_u
-        if m:
-            F[:, 2:, :] = nm.z_scale * Jx[:, 1:-1, :]
-            F[:, 2:, 2:] += np.eye(m)
-            G[:, 2:] = nm.z_scale * Ju[:, 1:-1]
-        return xn, F, G
+            return xn, None
+        S, D, E, Wb = s.S, s.D, s.E, self._Wback
+        L = len(S) - 1
+        np.square(h[L], out=S[L])
+        np.subtract(1.0, S[L], out=S[L])
+        np.multiply(self._Wout, S[L], out=D[L])
+        for k in range(L - 1, -1, -1):
+            dot(D[k + 1], Wb[L - 1 - k], out=E[k])
+            np.square(h[k], out=S[k])
+            np.subtract(1.0, S[k], out=S[k])
+            np.multiply(E[k], S[k], out=D[k])
+        J = dot(s.D0, self._A1J)  # d [T_next, log rate, ., z_next] / d [x, u]
+        if self._dose_input:
+            J[:, 1] *= 1.0 / (c + self._eps)
+        # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+        Mf, Ef = s.Mfix, s.Efix
+        Mf[1, 1] = inc
+        Mf[1, 0] = Ef[1, 0] = a * inc
+        J = dot(Mf, J)
+        J += Ef
+        return xn, J
+
+    def _batch(
+        self, X: FloatArray, U: FloatArray, jac: bool
+    ) -> tuple[FloatArray, FloatArray | None]:
+        """``x_next (N, n)`` and, with ``jac``, ``[F | G] (N, n, n + 1)``, in blocks."""
+        N, n = X.shape
+        xn = np.empty((N, n))
+        J = np.empty((N, n, n + 1)) if jac else None
+        try:
+            s = self._local.batch
+        except AttributeError:
+            s = self._local.batch = _BatchScratch(self, BLOCK)
+        for i in range(0, N, BLOCK):
+            j = min(i + BLOCK, N)
+            self._block(X[i:j], U[i:j], xn[i:j], None if J is None else J[i:j], s)
+        return xn, J
+
+    def _block(
+        self, X: FloatArray, U: FloatArray, xn: FloatArray, J: FloatArray | None,
+        s: _BatchScratch,
+    ) -> None:
+        B, n = X.shape
+        tanh = np.tanh
+        wl = self._hidden[-1]
+        z = s.z[:B]
+        z[:, wl + 1 : wl + 1 + n] = X
+        z[:, -1] = U
+        if self._dose_input:
+            np.add(X[:, 1], self._eps, out=z[:, wl + 2])
+            np.log(z[:, wl + 2], out=z[:, wl + 2])
+        else:
+            z[:, wl + 2] = 0.0
+        p = [a[:B] for a in s.p]
+        hs = [a[:B, :-1] for a in s.h_aug] + [z[:, :wl]]
+        ha = [a[:B] for a in s.h_aug]
+        _mm(z[:, wl:], self._A1, p[0])
+        tanh(p[0], out=hs[0])
+        for k, W in enumerate(self._Wa):
+            _mm(ha[k], W, p[k + 1])
+            tanh(p[k + 1], out=hs[k + 1])
+        _mm(z, self._Wlast, xn)
+        T = X[:, 0]
+        lr = s.lr[:B]
+        lr[:] = xn[:, 1]
+        a: FloatArray | None = None
+        if self._R is not None:
+            Tm = 0.5 * (T + xn[:, 0])
+            logR = np.where(Tm >= self._bp, self._R[1], self._R[0])
+            lr += (self._bp - Tm) * logR
+            a = -0.5 * logR
+        inc = np.exp(lr, out=lr)
+        inc *= self._dt_min
+        np.add(X[:, 1], inc, out=xn[:, 1])
+        if J is None:
+            return
+        S = [v[:B] for v in s.S]
+        D = [v[:B] for v in s.D]
+        L = len(S) - 1
+        np.square(hs[L], out=S[L])
+        np.subtract(1.0, S[L], out=S[L])
+        np.multiply(self._Wout, S[L][:, None, :], out=D[L])
+        for k in range(L - 1, -1, -1):
+            _mm(D[k + 1].reshape(B * n, -1), self._Wback[L - 1 - k], D[k].reshape(B * n, -1))
+            np.square(hs[k], out=S[k])
+            np.subtract(1.0, S[k], out=S[k])
+            np.multiply(D[k], S[k][:, None, :], out=D[k])
+        _mm(D[0].reshape(B * n, -1), self._A1Jh, J.reshape(B * n, n + 1))
+        J += self._Jdir
+        if self._dose_input:
+            J[:, :, 1] *= (1.0 / (X[:, 1] + self._eps))[:, None]
+        J1 = J[:, 1, :]
+        if a is not None:
+            J1 += a[:, None] * J[:, 0, :]
+            J1[:, 0] += a
+        J1 *= inc[:, None]
+        J1[:, 1] += 1.0

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["InflatedNoise", "assumed_dynamics"]
+__all__ = ["InflatedNoise", "assumed_dynamics", "build_dynamics"]
 
 
 class InflatedNoise:
@@ -58,16 +58,16 @@ class InflatedNoise:
         return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra
 
 
-@functools.lru_cache(maxsize=8)
-def assumed_dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) -> Any:
-    """The NSS model ``model`` (name or path) with tuned process noise.
-
-    Loading a checkpoint is pure, so it is memoised per process: each worker loads
-    it once.
-    """
+def build_dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) -> Any:
+    """The NSS model ``model`` (name or path) with tuned process noise."""
     from nss import load_dynamics
 
     base = load_dynamics(model)
     if q_scale == 1.0 and latent_std == 0.0:
         return base
     return InflatedNoise(base, q_scale, latent_std)
+
+
+#: :func:`build_dynamics`, memoised: loading a checkpoint is pure, so each Monte
+#: Carlo worker process loads a model once.
+assumed_dynamics = functools.lru_cache(maxsize=8)(build_dynamics)

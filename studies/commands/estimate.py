@@ -130,11 +130,11 @@ def _check_inputs(cols: dict, path: str, dt_s: float):
 
 def _load_model(name: str, q_scale: float, latent_std: float):
     from plant.errors import ConfigError
-    from studies.wiring import assumed_dynamics
+    from studies.wiring import build_dynamics
 
     if not q_scale > 0 or latent_std < 0:
         raise ConfigError("--q-scale must be > 0 and --latent-std >= 0")
-    return assumed_dynamics(name, q_scale, latent_std)
+    return build_dynamics(name, q_scale, latent_std)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -27,48 +27,72 @@ def _errors(dyn, spec: str, k_split: int | None = None) -> dict[str, float]:
     if k_split is None:
         return {"T": float(eT.max()), "CEM": float(ec.max())}
     b, a = slice(0, k_split + 1), slice(k_split + 1, None)
-    return {"T_before": float(eT[b].max()), "T_after": float(eT[a].max()),
-            "CEM_before": float(ec[b].max()), "CEM_after": float(ec[a].max())}
+    return {
+        "T_before": float(eT[b].max()),
+        "T_after": float(eT[a].max()),
+        "CEM_before": float(ec[b].max()),
+        "CEM_after": float(ec[a].max()),
+    }
 
 
 @pytest.mark.parametrize("name", ["paper", "default"])
 def test_bench_targets(name: str) -> None:
     dyn = load_dynamics(name)
     paper = _errors(dyn, "step-off:100", 100)
-    print(f"\n[{name}] paper protocol (off at 100 s): " + ", ".join(
-        f"max|{k} err| {v:.3f}" for k, v in paper.items()) + "  (targets 0.25/0.5 C, 1/5 min)")
+    print(
+        f"\n[{name}] paper protocol (off at 100 s): "
+        + ", ".join(f"max|{k} err| {v:.3f}" for k, v in paper.items())
+        + "  (targets 0.25/0.5 C, 1/5 min)"
+    )
     ds = make_paper_dataset()
     x = dyn.rollout(np.broadcast_to(dyn.rest_state(), (ds.n_episodes, dyn.dim)), ds.u_C)
-    print(f"[{name}] largest |T err| over the 500 paper episodes: "
-          f"{np.abs(x[..., 0] - ds.T_C).max():.3f} C (target 1.0)")
+    print(
+        f"[{name}] largest |T err| over the 500 paper episodes: "
+        f"{np.abs(x[..., 0] - ds.T_C).max():.3f} C (target 1.0)"
+    )
     for spec in HELD_OUT:
         e = _errors(dyn, spec)
         print(f"[{name}] {spec}: max|T err| {e['T']:.3f} C, max|CEM err| {e['CEM']:.3g} min")
 
 
-def _time(fn, n: int) -> float:
-    fn()
-    best = np.inf
-    for _ in range(5):
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        best = min(best, (time.perf_counter() - t0) / n)
-    return best
+def _median_times(cases: dict, rounds: int = 15) -> dict[str, float]:
+    """Median seconds per call of each case, the cases interleaved round by round.
+
+    ``cases`` maps a name to ``(fn, calls per round)``. Interleaving and the median
+    keep the figures comparable on a machine shared with other jobs.
+    """
+    for fn, _ in cases.values():
+        fn()
+    times: dict[str, list[float]] = {k: [] for k in cases}
+    for _ in range(rounds):
+        for k, (fn, n) in cases.items():
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            times[k].append((time.perf_counter() - t0) / n)
+    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def test_bench_dynamics_timing() -> None:
     dyn = load_dynamics("default")
     rng = np.random.default_rng(0)
     x1 = dyn.rest_state(45.0)
+    u1 = np.array([60.0])  # what the estimators pass
     X = np.tile(x1, (10_000, 1))
     X[:, 0] += rng.normal(0, 1, 10_000)
     U = rng.uniform(37, 70, 10_000)
-    t1 = _time(lambda: dyn.f_and_jacobian(x1, 60.0), 2000)
-    t2 = _time(lambda: (dyn.f(x1, 60.0), dyn.jacobian(x1, 60.0)), 1000)
-    tb = _time(lambda: dyn.f(X, U), 20)
-    tj = _time(lambda: dyn.jacobian(X, U), 5)
-    print(f"\nNSSDynamics (n={dyn.dim}): f_and_jacobian one state {t1 * 1e6:.1f} us, "
-          f"f + jacobian separately {t2 * 1e6:.1f} us (target 20 us); "
-          f"f batch 10,000 {tb * 1e3:.2f} ms (target 2 ms); "
-          f"jacobian batch 10,000 {tj * 1e3:.1f} ms")
+    t = _median_times({
+        "fj1": (lambda: dyn.f_and_jacobian(x1, u1), 500),
+        "f_j1": (lambda: (dyn.f(x1, u1), dyn.jacobian(x1, u1)), 300),
+        "q1": (lambda: dyn.process_noise(x1, u1), 500),
+        "f1": (lambda: dyn.f(x1, u1), 500),
+        "fjb": (lambda: dyn.f_and_jacobian(X, U), 2),
+        "fb": (lambda: dyn.f(X, U), 5),
+        "qb": (lambda: dyn.process_noise(X, U), 5),
+    })
+    print(f"\nNSSDynamics (n={dyn.dim}, median of interleaved rounds):\n"
+          f"  one state : f_and_jacobian {t['fj1'] * 1e6:.1f} us (target 20 us), "
+          f"f + jacobian separately {t['f_j1'] * 1e6:.1f} us, f {t['f1'] * 1e6:.1f} us, "
+          f"process_noise {t['q1'] * 1e6:.1f} us\n"
+          f"  10,000 states: f_and_jacobian {t['fjb'] * 1e3:.2f} ms (target 2 ms), "
+          f"f {t['fb'] * 1e3:.2f} ms, process_noise {t['qb'] * 1e3:.2f} ms")

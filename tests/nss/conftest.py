@@ -17,8 +17,16 @@ from nss.training import Trajectories
 from plant.dose import cumulative_cem43
 
 NORM = Normalizer(
-    T_mean_C=45.0, T_std_C=5.0, dT_scale_C=0.05, u_mean_C=50.0, u_std_C=15.0,
-    cem_eps_min=0.1, logc_mean=0.0, logc_std=3.0, lograte_mean=0.0, lograte_std=5.0,
+    T_mean_C=45.0,
+    T_std_C=5.0,
+    dT_scale_C=0.05,
+    u_mean_C=50.0,
+    u_std_C=15.0,
+    cem_eps_min=0.1,
+    logc_mean=0.0,
+    logc_std=3.0,
+    lograte_mean=0.0,
+    lograte_std=5.0,
 )
 
 
@@ -34,16 +42,23 @@ def make_net(arch: NSSArchitecture, seed: int = 0) -> NSSNet:
 
 def noise_for(arch: NSSArchitecture) -> ProcessNoise:
     """A valid process-noise record for ``arch``."""
-    return ProcessNoise(T_std_C=0.01, cem_rel_std=0.05, cem_abs_std_min=1e-9,
-                        latent_std=0.002, n_latent=arch.n_latent)
+    return ProcessNoise(
+        T_std_C=0.01,
+        cem_rel_std=0.05,
+        cem_abs_std_min=1e-9,
+        latent_std=0.002,
+        n_latent=arch.n_latent,
+    )
 
 
 ARCHS = {
     "latent": NSSArchitecture(hidden=(8, 16, 8), n_latent=2),
-    "paper2state": NSSArchitecture(hidden=(8, 16, 8), n_latent=0, dose_input=True,
-                                   dose_structure=False),
-    "dose_input_latent": NSSArchitecture(hidden=(6, 6), n_latent=1, dose_input=True,
-                                         linear_bypass=False),
+    "paper2state": NSSArchitecture(
+        hidden=(8, 16, 8), n_latent=0, dose_input=True, dose_structure=False
+    ),
+    "dose_input_latent": NSSArchitecture(
+        hidden=(6, 6), n_latent=1, dose_input=True, linear_bypass=False
+    ),
 }
 
 
@@ -74,7 +89,7 @@ def linear_trajectories(n_episodes: int = 16, steps: int = 120, seed: int = 0) -
     u = np.full((n_episodes, steps), 37.0)
     for e in range(n_episodes):
         t_on, t_off = sorted(rng.integers(0, steps, 2))
-        u[e, t_on:t_off + 1] = rng.uniform(45.0, 70.0)
+        u[e, t_on : t_off + 1] = rng.uniform(45.0, 70.0)
     s = np.zeros((n_episodes, steps + 1, 2))
     for k in range(steps):
         s[:, k + 1] = s[:, k] @ A.T + (u[:, k, None] - 37.0) * B

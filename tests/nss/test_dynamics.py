@@ -12,8 +12,9 @@ from nss.dynamics import NSSDynamics
 from tests.nss.conftest import ARCHS, make_net, noise_for
 
 DYNS = {k: NSSCheckpoint.from_net(make_net(a), noise_for(a)).dynamics() for k, a in ARCHS.items()}
-NETS64 = {k: NSSCheckpoint.from_net(make_net(a), noise_for(a)).net().double()
-          for k, a in ARCHS.items()}
+NETS64 = {
+    k: NSSCheckpoint.from_net(make_net(a), noise_for(a)).net().double() for k, a in ARCHS.items()
+}
 
 
 def _state(dyn: NSSDynamics, T: float, logc: float, z: list[float]) -> np.ndarray:
@@ -41,7 +42,8 @@ def test_jacobian_matches_autograd_and_central_differences(case) -> None:
     F, G = dyn.jacobian(x, u)
     # torch.func.jacrev on the float64 torch model (same float32 weights).
     Fx, Gu = torch.func.jacrev(lambda a, b: net(a[None], b[None])[0], argnums=(0, 1))(
-        torch.tensor(x), torch.tensor(u, dtype=torch.float64))
+        torch.tensor(x), torch.tensor(u, dtype=torch.float64)
+    )
     Fx, Gu = Fx.detach(), Gu.detach()
     np.testing.assert_allclose(F, Fx.numpy(), rtol=1e-10, atol=1e-10 * (1 + np.abs(F).max()))
     np.testing.assert_allclose(G[:, 0], Gu.numpy(), rtol=1e-10, atol=1e-10 * (1 + np.abs(G).max()))
@@ -62,8 +64,9 @@ def test_jacobian_matches_autograd_and_central_differences(case) -> None:
 def test_batch_equals_loop_and_broadcasting() -> None:
     rng = np.random.default_rng(1)
     for dyn in DYNS.values():
-        X = np.column_stack([rng.uniform(37, 60, 7), rng.uniform(0, 20, 7),
-                             rng.normal(size=(7, dyn.dim - 2))])
+        X = np.column_stack(
+            [rng.uniform(37, 60, 7), rng.uniform(0, 20, 7), rng.normal(size=(7, dyn.dim - 2))]
+        )
         U = rng.uniform(37, 70, 7)
         fb = dyn.f(X, U)
         Fb, Gb = dyn.jacobian(X, U)
@@ -78,7 +81,8 @@ def test_batch_equals_loop_and_broadcasting() -> None:
         assert Gb.shape == (7, dyn.dim, 1) and Qb.shape == (7, dyn.dim, dyn.dim)
         # u as (..., 1), a scalar u, and extra leading axes.
         np.testing.assert_array_equal(dyn.f(X, U[:, None]), fb)
-        np.testing.assert_array_equal(dyn.f(X, 50.0)[2], dyn.f(X[2], 50.0))
+        # one state runs its own kernel (vector products): equal to rounding, not bitwise
+        np.testing.assert_allclose(dyn.f(X, 50.0)[2], dyn.f(X[2], 50.0), rtol=1e-14, atol=1e-12)
         assert dyn.f(X.reshape(7, 1, -1), U.reshape(7, 1)).shape == (7, 1, dyn.dim)
         xn, F3, _ = dyn.f_and_jacobian(X, U)
         np.testing.assert_array_equal(xn, fb)
@@ -90,12 +94,16 @@ def test_float64_wrapper_equals_torch_model() -> None:
     for name, a in ARCHS.items():
         net32 = make_net(a)
         dyn = DYNS[name]
-        X = np.column_stack([rng.uniform(37, 60, 50), rng.uniform(0, 20, 50),
-                             rng.normal(size=(50, dyn.dim - 2))])
+        X = np.column_stack(
+            [rng.uniform(37, 60, 50), rng.uniform(0, 20, 50), rng.normal(size=(50, dyn.dim - 2))]
+        )
         U = rng.uniform(37, 70, 50)
         with torch.no_grad():
-            ref32 = net32(torch.tensor(X, dtype=torch.float32),
-                          torch.tensor(U, dtype=torch.float32)).double().numpy()
+            ref32 = (
+                net32(torch.tensor(X, dtype=torch.float32), torch.tensor(U, dtype=torch.float32))
+                .double()
+                .numpy()
+            )
             ref64 = NETS64[name](torch.tensor(X), torch.tensor(U)).numpy()
         got = dyn.f(X, U)
         np.testing.assert_allclose(got, ref64, rtol=1e-12, atol=1e-10)
@@ -124,3 +132,126 @@ def test_residual_structure_near_identity_at_init() -> None:
     step = dyn.f(x, 60.0) - x
     assert abs(step[0]) < 1e-2 and np.all(np.abs(step[2:]) < 1e-2)
     assert step[1] > 0  # the dose only grows
+
+
+# -- fast paths vs a plain reference ----------------------------------------------
+def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
+    """Straightforward f, F, G of one state, layer by layer from the stored weights."""
+    nm, arch = dyn.norm, dyn.arch
+    n = dyn.dim
+    a = [(x[0] - nm.T_mean_C) / nm.T_std_C]
+    da = [np.eye(n + 1)[0] / nm.T_std_C]  # d feature / d [x, u]
+    if arch.dose_input:
+        a.append((np.log(x[1] + nm.cem_eps_min) - nm.logc_mean) / nm.logc_std)
+        da.append(np.eye(n + 1)[1] / ((x[1] + nm.cem_eps_min) * nm.logc_std))
+    for i in range(arch.n_latent):
+        a.append(x[2 + i])
+        da.append(np.eye(n + 1)[2 + i])
+    a.append((u - nm.u_mean_C) / nm.u_std_C)
+    da.append(np.eye(n + 1)[n] / nm.u_std_C)
+    a, da = np.array(a), np.array(da)
+    h, dh = a, da
+    for W, b in zip(dyn._W[:-1], dyn._b[:-1], strict=True):
+        h = np.tanh(W @ h + b)
+        dh = (1.0 - h**2)[:, None] * (W @ dh)
+    o = dyn._W[-1] @ h + dyn._b[-1]
+    do = dyn._W[-1] @ dh
+    if dyn._L is not None:
+        o = o + dyn._L @ a
+        do = do + dyn._L @ da
+    T_next = x[0] + nm.dT_scale_C * o[0]
+    dT_next = nm.dT_scale_C * do[0] + np.eye(n + 1)[0]
+    lr, dlr = nm.lograte_std * o[-1], nm.lograte_std * do[-1]
+    if dyn._log_R is not None:
+        Tm, dTm = 0.5 * (x[0] + T_next), 0.5 * (np.eye(n + 1)[0] + dT_next)
+        logR = dyn._log_R[1] if Tm >= arch.dose_breakpoint_C else dyn._log_R[0]
+        lr, dlr = lr + (arch.dose_breakpoint_C - Tm) * logR, dlr - logR * dTm
+    else:
+        lr = lr + nm.lograte_mean
+    inc = dyn.dt_s / 60.0 * np.exp(lr)
+    f = np.concatenate([[T_next, x[1] + inc], x[2:] + nm.z_scale * o[1:-1]])
+    J = np.vstack(
+        [dT_next, np.eye(n + 1)[1] + inc * dlr, np.eye(n + 1)[2:n] + nm.z_scale * do[1:-1]]
+    )
+    return f, J[:, :n], J[:, n:]
+
+
+def _random_states(dyn: NSSDynamics, N: int, rng: np.random.Generator):
+    X = np.column_stack(
+        [rng.uniform(37, 65, N), 10.0 ** rng.uniform(-4, 3, N), rng.normal(size=(N, dyn.dim - 2))]
+    )
+    X[:3, 0] = 43.0  # on the dose breakpoint
+    X[3, 1] = 0.0
+    return X, rng.uniform(37, 70, N)
+
+
+def _close(a: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> None:
+    """Equal to ``rtol`` relative to the largest entry of ``b`` (one state's f, F or G)."""
+    assert a.shape == b.shape
+    np.testing.assert_array_less(np.abs(a - b), rtol * np.abs(b).max() + 1e-300)
+
+
+def test_fast_paths_equal_plain_reference_batch_equals_loop() -> None:
+    from nss import load_dynamics
+    from nss.dynamics import BLOCK
+
+    rng = np.random.default_rng(3)
+    dyns = [*DYNS.values(), load_dynamics("default"), load_dynamics("paper")]
+    for dyn in dyns:
+        N = BLOCK + 37  # two blocks, the second partial
+        X, U = _random_states(dyn, N, rng)
+        xb, Fb, Gb = dyn.f_and_jacobian(X, U)
+        Qb = dyn.process_noise(X, U)
+        np.testing.assert_array_equal(dyn.f(X, U), xb)
+        Fj, Gj = dyn.jacobian(X, U)
+        np.testing.assert_array_equal(Fj, Fb)
+        np.testing.assert_array_equal(Gj, Gb)
+        for i in [*range(12), *rng.choice(N, 20, replace=False)]:
+            fr, Fr, Gr = _reference(dyn, X[i], U[i])
+            for u in (U[i], np.array([U[i]]), float(U[i])):
+                x1, F1, G1 = dyn.f_and_jacobian(X[i], u)
+                assert x1.shape == (dyn.dim,) and F1.shape == (dyn.dim, dyn.dim)
+                assert G1.shape == (dyn.dim, 1)
+                _close(x1, fr)
+                _close(F1, Fr)
+                _close(G1, Gr)
+                np.testing.assert_array_equal(dyn.f(X[i], u), x1)
+            # one state == the same state inside a batch
+            _close(xb[i], x1, 1e-13)
+            _close(Fb[i], F1, 1e-13)
+            _close(Gb[i], G1, 1e-13)
+            # process noise: ProcessNoise.matrix of the predicted increment
+            Qr = dyn.noise.matrix(np.float64(fr[1]) - X[i, 1])
+            Q1 = dyn.process_noise(X[i], U[i])
+            np.testing.assert_allclose(Q1, Qr, rtol=1e-9)
+            np.testing.assert_allclose(Qb[i], Q1, rtol=1e-9)
+            assert Q1.shape == (dyn.dim, dyn.dim)
+
+
+def test_fast_paths_fresh_outputs_pickle_and_threads() -> None:
+    import pickle
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(4)
+    dyn = DYNS["latent"]
+    X, U = _random_states(dyn, 64, rng)
+    x0, F0, G0 = dyn.f_and_jacobian(X[0], U[0])
+    keep = (x0.copy(), F0.copy(), G0.copy())
+    dyn.f_and_jacobian(X[1], U[1])  # must not overwrite earlier results
+    for a, b in zip((x0, F0, G0), keep, strict=True):
+        np.testing.assert_array_equal(a, b)
+    x_in = X[0].copy()
+    dyn.f(X[0], U[0])
+    np.testing.assert_array_equal(X[0], x_in)  # inputs untouched
+    clone = pickle.loads(pickle.dumps(dyn))
+    np.testing.assert_array_equal(clone.f(X, U), dyn.f(X, U))
+    with ThreadPoolExecutor(4) as ex:
+        got = list(ex.map(lambda i: dyn.f_and_jacobian(X[i], U[i]), range(64)))
+    for i, (xi, Fi, Gi) in enumerate(got):
+        np.testing.assert_array_equal(Gi, dyn.jacobian(X[i], U[i])[1])
+        np.testing.assert_array_equal(xi, dyn.f(X[i], U[i]))
+        np.testing.assert_array_equal(Fi, dyn.jacobian(X[i], U[i])[0])
+    # a non-finite dose does not leak into the temperature when the dose is not an input
+    x = X[0].copy()
+    x[1] = np.inf
+    assert np.isfinite(dyn.f(x, U[0])[[0, 2, 3]]).all()

@@ -34,8 +34,9 @@ def test_all_training_episodes(name: str) -> None:
     assert np.abs(x[..., 0] - ds.T_C).max() <= 1.0
 
 
-@pytest.mark.parametrize("spec", ["constant:55", "ramp:37,70,150", "step-off:150,60",
-                                  "pulses:40,40,3"])
+@pytest.mark.parametrize(
+    "spec", ["constant:55", "ramp:37,70,150", "step-off:150,60", "pulses:40,40,3"]
+)
 def test_default_held_out(spec: str) -> None:
     eT, _ = _rollout_err(load_dynamics("default"), spec)
     assert eT.max() <= 1.0

@@ -12,8 +12,7 @@ from nss.windows import chunk_bounds, sliding_windows
 from plant.errors import ConfigError, DataError
 
 ARCH = NSSArchitecture(hidden=(8, 8), n_latent=1)
-FAST = TrainingConfig(warmup_epochs=1, epochs=3, eval_every=1, val_fraction=0.25,
-                      batch_episodes=8)
+FAST = TrainingConfig(warmup_epochs=1, epochs=3, eval_every=1, val_fraction=0.25, batch_episodes=8)
 
 
 def test_recovers_known_linear_system(linear_data: Trajectories) -> None:
@@ -31,8 +30,9 @@ def test_recovers_known_linear_system(linear_data: Trajectories) -> None:
 
 
 def test_deterministic_for_a_seed(linear_data: Trajectories) -> None:
-    cfg = TrainingConfig(warmup_epochs=1, epochs=1, eval_every=1, val_fraction=0.25,
-                         batch_episodes=8, seed=3)
+    cfg = TrainingConfig(
+        warmup_epochs=1, epochs=1, eval_every=1, val_fraction=0.25, batch_episodes=8, seed=3
+    )
     a, b = train(linear_data, ARCH, cfg), train(linear_data, ARCH, cfg)
     for (k, va), vb in zip(a.net.state_dict().items(), b.net.state_dict().values(), strict=True):
         assert va.equal(vb), k
