@@ -111,8 +111,14 @@ class NSSArchitecture:
     def from_dict(cls, d: dict[str, Any]) -> NSSArchitecture:
         """Rebuild from :meth:`to_dict`; unknown keys are rejected."""
         known = {
-            "hidden", "activation", "n_latent", "dose_input", "linear_bypass",
-            "dose_structure", "dose_breakpoint_C", "init_scale",
+            "hidden",
+            "activation",
+            "n_latent",
+            "dose_input",
+            "linear_bypass",
+            "dose_structure",
+            "dose_breakpoint_C",
+            "init_scale",
         }
         unknown = set(d) - known
         if unknown:

@@ -45,9 +45,21 @@ __all__ = [
 FORMAT = "necrotherm-nss"
 FORMAT_VERSION = 1
 _REQUIRED = (
-    "format", "format_version", "package_version", "architecture", "normalizer",
-    "process_noise", "state_names", "state_units", "input_names", "input_units", "dt_s",
-    "training", "dataset_hash", "validation", "weights_sha256",
+    "format",
+    "format_version",
+    "package_version",
+    "architecture",
+    "normalizer",
+    "process_noise",
+    "state_names",
+    "state_units",
+    "input_names",
+    "input_units",
+    "dt_s",
+    "training",
+    "dataset_hash",
+    "validation",
+    "weights_sha256",
 )
 
 
@@ -94,8 +106,13 @@ class NSSCheckpoint:
         n_layers = len(self.arch.hidden) + 1
         layers = [(t[f"mlp.{2 * i}.weight"], t[f"mlp.{2 * i}.bias"]) for i in range(n_layers)]
         return NSSDynamics(
-            self.arch, self.norm, layers, t.get("bypass.weight"), t.get("log_R"),
-            self.dt_s, self.noise,
+            self.arch,
+            self.norm,
+            layers,
+            t.get("bypass.weight"),
+            t.get("log_R"),
+            self.dt_s,
+            self.noise,
         )
 
     def net(self) -> NSSNet:
@@ -114,9 +131,15 @@ class NSSCheckpoint:
     ) -> NSSCheckpoint:
         """Checkpoint of a :class:`~nss.training.TrainResult`."""
         return cls.from_net(
-            result.net, result.noise,
-            {"training": result.config.to_dict(), "dataset_hash": result.dataset_hash,
-             "validation": result.metrics, "wall_time_s": result.wall_time_s, **(extra or {})},
+            result.net,
+            result.noise,
+            {
+                "training": result.config.to_dict(),
+                "dataset_hash": result.dataset_hash,
+                "validation": result.metrics,
+                "wall_time_s": result.wall_time_s,
+                **(extra or {}),
+            },
         )
 
     @classmethod
@@ -170,9 +193,7 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     shapes = {k: tuple(v.shape) for k, v in ckpt.tensors.items()}
     if shapes != expected:
         raise CheckpointError(f"tensors {shapes} do not match the architecture {expected}")
-    tensors = {
-        k: np.ascontiguousarray(ckpt.tensors[k], dtype=np.float32) for k in sorted(expected)
-    }
+    tensors = {k: np.ascontiguousarray(ckpt.tensors[k], dtype=np.float32) for k in sorted(expected)}
     # One metadata key only: safetensors writes its metadata map in hash order, so two
     # keys come out in either order and saving the same checkpoint twice would differ.
     blob = st_save(tensors, metadata={"format": f"{FORMAT} {FORMAT_VERSION}"})

@@ -59,7 +59,7 @@ class _OneScratch:
         self.S = [np.empty(w) for w in widths]
         self.E = [np.empty((n, w)) for w in widths[:-1]]
         D0 = np.zeros((n, widths[0] + n))
-        D0[:, widths[0]:] = np.eye(n)  # the direct (bypass + residual) block
+        D0[:, widths[0] :] = np.eye(n)  # the direct (bypass + residual) block
         self.D0 = D0
         self.D = [D0[:, : widths[0]]] + [np.empty((n, w)) for w in widths[1:]]
         self.Mfix = np.eye(n)  # dose-row correction of [F | G]
@@ -199,8 +199,10 @@ class NSSDynamics:
         A1[0] += self._b[0]
         self._A1 = np.ascontiguousarray(A1)
         #: Hidden-to-hidden layers ``(in + 1, out)``, bias as the last row.
-        self._Wa = [np.ascontiguousarray(np.vstack([W.T, b]))
-                    for W, b in zip(self._W[1:-1], self._b[1:-1], strict=True)]
+        self._Wa = [
+            np.ascontiguousarray(np.vstack([W.T, b]))
+            for W, b in zip(self._W[1:-1], self._b[1:-1], strict=True)
+        ]
         #: Output layer on ``[h_last, 1, x, u]`` -> ``[T_next, log rate, CEM-free, z_next]``:
         #: scaled MLP output, bypass, residual identity (the dose row is finished later).
         byp = np.zeros((n + 2, n)) if self._L is None else (M @ self._L.T)[:, perm] * scale
@@ -410,7 +412,11 @@ class NSSDynamics:
         return xn, J
 
     def _block(
-        self, X: FloatArray, U: FloatArray, xn: FloatArray, J: FloatArray | None,
+        self,
+        X: FloatArray,
+        U: FloatArray,
+        xn: FloatArray,
+        J: FloatArray | None,
         s: _BatchScratch,
     ) -> None:
         B, n = X.shape

@@ -53,8 +53,8 @@ def fit_linear(
     K = u.shape[1]
     h = impulse_response(y, u, K)
     r = (len(h) - 1) // 2
-    H0 = hankel(h[:r], h[r - 1:2 * r - 1])
-    H1 = hankel(h[1:r + 1], h[r:2 * r])
+    H0 = hankel(h[:r], h[r - 1 : 2 * r - 1])
+    H1 = hankel(h[1 : r + 1], h[r : 2 * r])
     U, S, Vt = np.linalg.svd(H0)
     n = order
     sq = np.sqrt(S[:n])

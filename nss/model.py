@@ -93,9 +93,7 @@ class NSSNet(nn.Module):
         cols.append(((u - nm.u_mean_C) / nm.u_std_C).unsqueeze(1))
         return torch.cat(cols, dim=1)
 
-    def step_with_rate(
-        self, x: torch.Tensor, u: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def step_with_rate(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One step; also returns the unit-scale log dose rate ``(B,)``.
 
         The unit scale is ``(log(rate_min_per_min) - lograte_mean) / lograte_std``.
@@ -122,9 +120,7 @@ class NSSNet(nn.Module):
         """``x_next (B, n)`` from ``x (B, n)`` and ``u (B,)`` in physical units."""
         return self.step_with_rate(x, u)[0]
 
-    def rollout(
-        self, x0: torch.Tensor, u: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def rollout(self, x0: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Simulate from ``x0 (B, n)`` under ``u (B, K)``.
 
         Returns

@@ -336,8 +336,15 @@ def train(
     def validate(phase: str, epoch: int, loss: float) -> dict[str, float]:
         nonlocal evals_since_best
         m = evaluate(net, va, cfg)
-        history.append({"phase_rollout": float(phase == "rollout"), "epoch": epoch,
-                         "loss": loss, **m, "elapsed_s": time.perf_counter() - t_start})
+        history.append(
+            {
+                "phase_rollout": float(phase == "rollout"),
+                "epoch": epoch,
+                "loss": loss,
+                **m,
+                "elapsed_s": time.perf_counter() - t_start,
+            }
+        )
         if m["score"] < best["score"]:
             best.update(score=m["score"], state=copy.deepcopy(net.state_dict()), metrics=m)
             evals_since_best = 0
@@ -350,8 +357,9 @@ def train(
 
     def report(phase: str, epoch: int, n: int, loss: float, val: dict | None) -> None:
         if on_epoch is not None:
-            on_epoch(EpochInfo(phase, epoch, n, loss, time.perf_counter() - t_start, val,
-                               best["score"]))
+            on_epoch(
+                EpochInfo(phase, epoch, n, loss, time.perf_counter() - t_start, val, best["score"])
+            )
 
     validate("init", 0, math.nan)
     # Phase 1: truncated rollouts over mini-batches of episodes.
@@ -360,14 +368,21 @@ def train(
         perm = torch.randperm(E, generator=gen)
         total, count = 0.0, 0
         for b0 in range(0, E, cfg.batch_episodes):
-            ib = perm[b0:b0 + cfg.batch_episodes]
+            ib = perm[b0 : b0 + cfg.batch_episodes]
             x = net.rest_state(len(ib), T0)
             x[:, 0] = T_all[ib, 0]
             x[:, 1] = c_all[ib, 0]
             for k0, k1 in chunk_bounds(K, cfg.chunk_steps):
                 states, lograte = net.rollout(x.detach(), u_all[ib, k0:k1])
-                loss = _loss(net, cfg, states[:, 1:], lograte, T_all[ib, k0 + 1:k1 + 1],
-                             c_all[ib, k0 + 1:k1 + 1], r_all[ib, k0:k1])
+                loss = _loss(
+                    net,
+                    cfg,
+                    states[:, 1:],
+                    lograte,
+                    T_all[ib, k0 + 1 : k1 + 1],
+                    c_all[ib, k0 + 1 : k1 + 1],
+                    r_all[ib, k0:k1],
+                )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
@@ -419,7 +434,13 @@ def train(
     noise = estimate_process_noise(net, va)
     metrics = {**init_metrics, **{f"val_{k}": v for k, v in final.items()}}
     return TrainResult(
-        net=net, config=cfg, metrics=metrics, noise=noise, train_idx=train_idx,
-        val_idx=val_idx, history=history, wall_time_s=time.perf_counter() - t_start,
+        net=net,
+        config=cfg,
+        metrics=metrics,
+        noise=noise,
+        train_idx=train_idx,
+        val_idx=val_idx,
+        history=history,
+        wall_time_s=time.perf_counter() - t_start,
         dataset_hash=data.content_hash,
     )

@@ -81,18 +81,22 @@ def test_bench_dynamics_timing() -> None:
     X = np.tile(x1, (10_000, 1))
     X[:, 0] += rng.normal(0, 1, 10_000)
     U = rng.uniform(37, 70, 10_000)
-    t = _median_times({
-        "fj1": (lambda: dyn.f_and_jacobian(x1, u1), 500),
-        "f_j1": (lambda: (dyn.f(x1, u1), dyn.jacobian(x1, u1)), 300),
-        "q1": (lambda: dyn.process_noise(x1, u1), 500),
-        "f1": (lambda: dyn.f(x1, u1), 500),
-        "fjb": (lambda: dyn.f_and_jacobian(X, U), 2),
-        "fb": (lambda: dyn.f(X, U), 5),
-        "qb": (lambda: dyn.process_noise(X, U), 5),
-    })
-    print(f"\nNSSDynamics (n={dyn.dim}, median of interleaved rounds):\n"
-          f"  one state : f_and_jacobian {t['fj1'] * 1e6:.1f} us (target 20 us), "
-          f"f + jacobian separately {t['f_j1'] * 1e6:.1f} us, f {t['f1'] * 1e6:.1f} us, "
-          f"process_noise {t['q1'] * 1e6:.1f} us\n"
-          f"  10,000 states: f_and_jacobian {t['fjb'] * 1e3:.2f} ms (target 2 ms), "
-          f"f {t['fb'] * 1e3:.2f} ms, process_noise {t['qb'] * 1e3:.2f} ms")
+    t = _median_times(
+        {
+            "fj1": (lambda: dyn.f_and_jacobian(x1, u1), 500),
+            "f_j1": (lambda: (dyn.f(x1, u1), dyn.jacobian(x1, u1)), 300),
+            "q1": (lambda: dyn.process_noise(x1, u1), 500),
+            "f1": (lambda: dyn.f(x1, u1), 500),
+            "fjb": (lambda: dyn.f_and_jacobian(X, U), 2),
+            "fb": (lambda: dyn.f(X, U), 5),
+            "qb": (lambda: dyn.process_noise(X, U), 5),
+        }
+    )
+    print(
+        f"\nNSSDynamics (n={dyn.dim}, median of interleaved rounds):\n"
+        f"  one state : f_and_jacobian {t['fj1'] * 1e6:.1f} us (target 20 us), "
+        f"f + jacobian separately {t['f_j1'] * 1e6:.1f} us, f {t['f1'] * 1e6:.1f} us, "
+        f"process_noise {t['q1'] * 1e6:.1f} us\n"
+        f"  10,000 states: f_and_jacobian {t['fjb'] * 1e3:.2f} ms (target 2 ms), "
+        f"f {t['fb'] * 1e3:.2f} ms, process_noise {t['qb'] * 1e3:.2f} ms"
+    )
