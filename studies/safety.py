@@ -81,6 +81,7 @@ def forecast_peak(
     traj = np.empty((len(inputs), points.shape[0]))
     model_var = np.empty(len(inputs))
     mean_state = x
+    n_done = len(inputs)
     for i, u in enumerate(inputs):
         u_arr = np.array([u])
         F, _ = dynamics.jacobian(mean_state, u_arr)
@@ -89,6 +90,14 @@ def forecast_peak(
         mean_state = w @ points
         traj[i] = points[:, 0]
         model_var[i] = P_model[0, 0]
+        # Conduction after a stop gives one peak: once every point has fallen for
+        # two steps running, the peaks are behind us and the rest can be skipped.
+        if i >= continue_steps + 2 and np.all(traj[i] < traj[i - 1]) and np.all(
+            traj[i - 1] < traj[i - 2]
+        ):
+            n_done = i + 1
+            break
+    traj, model_var = traj[:n_done], model_var[:n_done]
     mean_T = traj @ w
     i_peak = int(np.argmax(mean_T))
     peaks = traj.max(axis=0)
