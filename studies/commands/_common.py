@@ -7,7 +7,7 @@ from pathlib import Path
 
 from plant.errors import DataError
 
-__all__ = ["add_plant_arguments", "output_path", "plant_from_args"]
+__all__ = ["add_executor_arguments", "add_plant_arguments", "output_path", "plant_from_args"]
 
 
 def output_path(path: str | Path) -> Path:
@@ -20,6 +20,20 @@ def output_path(path: str | Path) -> Path:
     if out.is_dir():
         raise DataError(f"output path {out} is a directory")
     return out
+
+
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where Monte Carlo runs execute: ``--executor``, ``--workers``, ``--address``."""
+    parser.add_argument(
+        "--executor",
+        choices=("local", "process", "ray"),
+        default="process",
+        help="where runs execute (default: process pool)",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default: all cores)"
+    )
+    parser.add_argument("--address", default=None, help="Ray cluster address (ray executor)")
 
 
 def add_plant_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,6 +20,8 @@ DEMO_NAME = "demo"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
+    from studies.commands._common import add_executor_arguments
+
     parser.add_argument(
         "--out", default=DEFAULT_OUT, help=f"output directory (default: ./{DEFAULT_OUT})"
     )
@@ -42,15 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="A,B,...",
         help="only these estimators of the preset (default: all of them)",
     )
-    parser.add_argument(
-        "--executor",
-        choices=("local", "process", "ray"),
-        default="process",
-        help="where runs execute (default: process pool)",
-    )
-    parser.add_argument(
-        "--workers", type=int, default=None, help="worker processes (default: all cores)"
-    )
+    add_executor_arguments(parser)
     parser.add_argument("--model", default=None, help="NSS model (default: the shipped model)")
 
 
@@ -135,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     tag = uuid.uuid4().hex[:8]
     tmp = out.parent / f".{out.name}.new-{tag}"
     start = time.perf_counter()
-    executor = make_executor(args.executor, args.workers)
+    executor = make_executor(args.executor, args.workers, args.address)
     labels = ", ".join(e.label for e in study.estimators)
     print(
         f"Safety demo (Table II: alpha +20 %, R -20 %, random +-20 %, T_limit "

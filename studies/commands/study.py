@@ -9,22 +9,15 @@ HELP = "run a Monte Carlo study: a preset (fig5..fig9, paper, sweep) or a TOML f
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
+    from studies.commands._common import add_executor_arguments
+
     parser.add_argument(
         "study",
         metavar="NAME|FILE.toml",
         help="preset name (fig5, fig6, fig7, fig8, fig9, paper, sweep) or a file",
     )
     parser.add_argument("--runs", type=int, default=None, help="runs per condition (override)")
-    parser.add_argument(
-        "--executor",
-        choices=("local", "process", "ray"),
-        default="process",
-        help="where runs execute (default: process pool)",
-    )
-    parser.add_argument(
-        "--workers", type=int, default=None, help="worker processes (default: all cores)"
-    )
-    parser.add_argument("--address", default=None, help="Ray cluster address (ray executor)")
+    add_executor_arguments(parser)
     parser.add_argument(
         "--resume",
         action="store_true",
