@@ -36,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from plant.errors import ConfigError
+    from plant.io import atomic_write_text
     from studies.config import load_study
     from studies.executors import make_executor
     from studies.montecarlo import run_study
@@ -50,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
     _check_estimators(studies)
     executor = make_executor(args.executor, args.workers, args.address)
     out = Path(args.out)
+    index: list[str] = []
     for study in studies:
         target = out / study.name if len(studies) > 1 else out
         with tqdm(
@@ -71,6 +73,15 @@ def run(args: argparse.Namespace) -> int:
         finish_study(results, recording=not args.no_recording)
         print(summary_table(results))
         print(f"wrote {target}/summary.json, runs.csv, report.md")
+        index.append(
+            f"- [{study.name}]({study.name}/report.md): {len(study.conditions)} "
+            f"condition(s), {study.runs} run(s), {study.kind.replace('_', ' ')}"
+        )
+    if len(studies) > 1:
+        atomic_write_text(
+            out / "report.md", "\n".join([f"# Studies of `{args.study}`", "", *index, ""])
+        )
+        print(f"wrote {out}/report.md (an index of the {len(studies)} studies)")
     return 0
 
 
