@@ -71,6 +71,45 @@ class StepInfo:
     repairs: int = 0
 
 
+def _step_info(
+    updated: bool,
+    innovation: FloatArray | None,
+    innovation_cov: FloatArray | None,
+    nis: float,
+    ess: float,
+    resampled: bool,
+    repairs: int,
+) -> StepInfo:
+    """``StepInfo(...)`` with every field given, about twice as fast (per-step path).
+
+    Sets the slots directly instead of through the frozen dataclass's ``__init__``.
+    """
+    info = _new(StepInfo)
+    _set_updated(info, updated)
+    _set_innovation(info, innovation)
+    _set_innovation_cov(info, innovation_cov)
+    _set_nis(info, nis)
+    _set_ess(info, ess)
+    _set_resampled(info, resampled)
+    _set_repairs(info, repairs)
+    return info
+
+
+_new = object.__new__
+(
+    _set_updated,
+    _set_innovation,
+    _set_innovation_cov,
+    _set_nis,
+    _set_ess,
+    _set_resampled,
+    _set_repairs,
+) = (StepInfo.__dict__[f.name].__set__ for f in dataclasses.fields(StepInfo))
+
+_EMPTY = StepInfo()
+"""Diagnostics with nothing to report (shared: StepInfo is frozen)."""
+
+
 class _ObservedSubset:
     """A view of a :class:`Measurement` restricted to some output components."""
 
@@ -158,8 +197,9 @@ class Estimator(ABC):
         self.rng = rng
         self._n = int(dynamics.dim)
         self._p = len(measurement.output_names)
+        self._yshape = (self._p,)
         self._ready = False
-        self._last = StepInfo()
+        self._last = _EMPTY
 
     # ------------------------------------------------------------------ hooks
     @abstractmethod
@@ -200,7 +240,7 @@ class Estimator(ABC):
         self.rng = copy.deepcopy(self._rng0)
         self._reset(prior)
         self._ready = True
-        self._last = StepInfo()
+        self._last = _EMPTY
 
     def _require_ready(self) -> None:
         if not self._ready:
@@ -208,14 +248,19 @@ class Estimator(ABC):
 
     def predict(self, u: ArrayLike) -> None:
         """Propagate the estimate one step under input ``u`` (scalar or shape (m,))."""
-        self._require_ready()
+        if not self._ready:
+            self._require_ready()
+        info = self._predict(self._input(u))
+        self._last = _EMPTY if info is None else info
+
+    def _input(self, u: ArrayLike) -> FloatArray:
+        """``u`` as an owned float64 array of shape (m,), checked finite."""
         ua = np.array(u, dtype=np.float64, ndmin=1)
         if ua.ndim != 1:
             raise EstimatorError(f"{self.name}: u must be a scalar or 1-D, got shape {ua.shape}")
         if not (math.isfinite(ua[0]) if ua.shape == (1,) else np.isfinite(ua).all()):
             raise EstimatorError(f"{self.name}: u contains NaN or inf")
-        info = self._predict(ua)
-        self._last = info if info is not None else StepInfo()
+        return ua
 
     def update(self, y: ArrayLike) -> None:
         """Condition on measurement ``y`` (shape (p,) or scalar for p = 1).
@@ -223,9 +268,10 @@ class Estimator(ABC):
         NaN components are missing: an all-NaN ``y`` leaves the estimate unchanged;
         a partly missing ``y`` is used through its observed components only.
         """
-        self._require_ready()
+        if not self._ready:
+            self._require_ready()
         ya = np.array(y, dtype=np.float64, ndmin=1)
-        if ya.shape != (self._p,):
+        if ya.shape != self._yshape:
             raise EstimatorError(f"{self.name}: y must have shape ({self._p},), got {ya.shape}")
         before = self._last
         meas: Measurement = self.measurement
@@ -237,7 +283,6 @@ class Estimator(ABC):
                 return
             if math.isinf(v):
                 raise EstimatorError(f"{self.name}: y contains inf")
-            missing = None
         else:
             missing = np.isnan(ya)
             if not np.isfinite(ya[~missing]).all():
@@ -246,12 +291,15 @@ class Estimator(ABC):
                 if before.updated:
                     self._last = dataclasses.replace(before, updated=False)
                 return
-        if missing is not None and missing.any():
-            idx = np.flatnonzero(~missing)
-            meas = _ObservedSubset(self.measurement, idx)  # type: ignore[assignment]
-            ya = ya[idx]
+            if missing.any():
+                idx = np.flatnonzero(~missing)
+                meas = _ObservedSubset(self.measurement, idx)  # type: ignore[assignment]
+                ya = ya[idx]
         info = self._update(ya, meas)
-        self._last = StepInfo(
+        if before is _EMPTY and info.updated == self.uses_measurements:
+            self._last = info  # nothing to merge from the predict
+            return
+        self._last = _step_info(
             self.uses_measurements,
             info.innovation,
             info.innovation_cov,
@@ -280,7 +328,7 @@ class Estimator(ABC):
         """
         self.predict(u)
         self.update(y)
-        return self.estimate
+        return self._estimate()
 
     def run(self, u_seq: ArrayLike, y_seq: ArrayLike) -> Trajectory:
         """Run ``K`` steps from the current belief (call :meth:`reset` first).

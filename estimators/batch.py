@@ -114,7 +114,7 @@ class BatchEKF:
         fx, F = f_and_jacobian(self.dynamics, x, ua)
         Q = self.dynamics.process_noise(x, ua)
         x_new, P_new = predict_moments(fx, P, F, np.asarray(Q))
-        self._P, r = psd_repair(P_new)
+        self._P, r = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
         self._x = x_new
         self.repairs += r
 
@@ -140,7 +140,7 @@ class BatchEKF:
         H = np.asarray(self.measurement.jacobian(xs))
         R = np.asarray(self.measurement.noise(xs))
         res = condition_on(xs, Ps, ys, np.asarray(self.measurement.h(xs)), H, R)
-        P_post, r = psd_repair(res.P)
+        P_post, r = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
         self.repairs += r
         if all_seen:
             self._x, self._P = res.x, P_post

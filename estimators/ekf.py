@@ -25,13 +25,15 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo
+from estimators.base import Estimator, StepInfo, _step_info
 from estimators.errors import EstimatorConfigError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
 from estimators.kalman import condition_on, psd_repair
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
+
+_NAN = float("nan")
 
 
 def _indices(value: tuple[int, ...], name: str) -> tuple[int, ...]:
@@ -107,6 +109,7 @@ class ExtendedKalmanFilter(Estimator):
                 raise EstimatorConfigError(f"ekf: constrained state index {i} >= dim {self._n}")
         self._nonneg = np.array(cfg.nonnegative_states, dtype=np.intp)
         self._nondec = np.array(cfg.nondecreasing_states, dtype=np.intp)
+        self._constrained = bool(self._nonneg.size or self._nondec.size)
 
     def _constrain(self) -> None:
         if self._nondec.size:
@@ -119,18 +122,19 @@ class ExtendedKalmanFilter(Estimator):
         self._P = np.array(prior.cov)
         self._floor = self._x[self._nondec].copy()
 
-    def _predict(self, u: FloatArray) -> StepInfo:
+    def _predict(self, u: FloatArray) -> StepInfo | None:
         x = self._x
         fx, F = f_and_jacobian(self.dynamics, x, u)
         Q = np.asarray(self.dynamics.process_noise(x, u))
         if self._nondec.size:
             self._floor = x[self._nondec].copy()
-        # psd_repair symmetrises, so the raw F P F^T + Q (predict_moments) suffices
-        self._P, repairs = psd_repair(F @ self._P @ F.T + Q)
-        x_new = np.array(fx)  # owned: the constraints write into it
-        self._x = x_new
-        self._constrain()
-        return StepInfo(repairs=repairs)
+        # psd_repair symmetrises, so the raw F P F^T + Q (predict_moments) suffices;
+        # ndarray.dot is the same BLAS product as @ with less call overhead
+        self._P, repairs = psd_repair(F.dot(self._P).dot(F.T) + Q)
+        self._x = np.array(fx)  # owned: the constraints write into it
+        if self._constrained:
+            self._constrain()
+        return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         x0, P0 = self._x, self._P
@@ -144,18 +148,15 @@ class ExtendedKalmanFilter(Estimator):
             y_lin = np.asarray(measurement.h(xi)) + H @ (x0 - xi)
             res = condition_on(x0, P0, y, y_lin, H, R)
         self._P, repairs = psd_repair(res.P, symmetric=True)
-        self._x = np.array(res.x)
-        self._constrain()
+        self._x = res.x  # a new array from the kernel (the constraints write into it)
+        if self._constrained:
+            self._constrain()
         # innovation statistics refer to the prior linearisation (the standard NIS)
-        return StepInfo(
-            innovation=first.innovation,
-            innovation_cov=first.S,
-            nis=float(first.nis),
-            repairs=repairs,
-        )
+        return _step_info(True, first.innovation, first.S, float(first.nis), _NAN, False, repairs)
 
     def _estimate(self) -> Gaussian:
-        return Gaussian._trusted(self._x, self._P)
+        # the filter never writes into its arrays after this (each step makes new ones)
+        return Gaussian._owned(self._x, self._P)
 
 
 def make(

@@ -38,13 +38,15 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from estimators.base import Estimator, StepInfo
+from estimators.base import Estimator, StepInfo, _step_info
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import nis, predict_moments, psd_repair, symmetrize
+from estimators.kalman import _eye, nis, predict_moments, psd_repair, symmetrize
 
 __all__ = ["FLSConfig", "FixedLagSmoother", "SmoothedWindow", "make"]
+
+_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -126,7 +128,7 @@ def _process_error(
     k0, k1 = this.keys()
     x0 = values.atVector(k0)
     x1 = values.atVector(k1)
-    if np.array_equal(x0, cache[0]):
+    if (x0 == cache[0]).all():  # np.array_equal for two (n,) arrays, cheaper
         fx, F = cache[1], cache[2]
     elif H is None:
         return x1 - np.asarray(dynamics.f(x0, u), dtype=np.float64)
@@ -135,7 +137,7 @@ def _process_error(
     if H is None:
         return x1 - fx
     H[0] = -F
-    H[1] = np.eye(x0.shape[0])
+    H[1] = _eye(x0.shape[0])
     return x1 - fx
 
 
@@ -207,28 +209,28 @@ class FixedLagSmoother(Estimator):
         self._stamps = {}
         key = X(self._k)
         mean = np.array(self._smoother.calculateEstimateVector(key), dtype=np.float64)
-        cov = symmetrize(np.array(self._smoother.marginalCovariance(key), dtype=np.float64))
-        self._est = Gaussian._trusted(mean, cov)
+        cov = symmetrize(np.asarray(self._smoother.marginalCovariance(key), dtype=np.float64))
+        self._est = Gaussian._owned(mean, cov)
         self._dirty = False
 
-    def _predict(self, u: FloatArray) -> StepInfo:
+    def _predict(self, u: FloatArray) -> StepInfo | None:
         self._flush()
-        x, P = np.array(self._est.mean), np.array(self._est.cov)
+        x, P = self._est.mean, self._est.cov  # read only
         # Linearise at iSAM2's linearisation point of x[k] (the value inserted for
         # it), where the new process factor is linearised too: one model pass serves
         # both. x_pred = f(x_lin) + F (x - x_lin) is exact for linear dynamics.
         x_lin = self._x_lin
         f_lin, F = f_and_jacobian(self.dynamics, x_lin, u)
         Q = np.array(self.dynamics.process_noise(x, u), dtype=np.float64)
-        x_pred, P_pred = predict_moments(f_lin + F @ (x - x_lin), P, F, Q)
-        P_pred, repairs = psd_repair(P_pred)
+        x_pred, P_pred = predict_moments(f_lin + F.dot(x - x_lin), P, F, Q)
+        P_pred, repairs = psd_repair(P_pred, symmetric=True)  # predict_moments symmetrised
         k1 = self._k + 1
         cache = (x_lin, f_lin, F)
         self._graph.add(
             gtsam.CustomFactor(
                 _covariance_model(Q),
                 [X(self._k), X(k1)],
-                partial(_process_error, self.dynamics, np.array(u), cache),
+                partial(_process_error, self.dynamics, u, cache),  # u: owned (m,) array
             )
         )
         self._values.insert(X(k1), x_pred)
@@ -238,17 +240,16 @@ class FixedLagSmoother(Estimator):
         self._pred = (x_pred, P_pred)
         self._dirty = True
         # until the smoother runs, the estimate is the linearised prediction
-        self._est = Gaussian._trusted(x_pred, P_pred)
-        return StepInfo(repairs=repairs)
+        self._est = Gaussian._owned(x_pred, P_pred)  # neither is written to again
+        return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         cfg: FLSConfig = self.config
-        x_pred = np.array(self._est.mean)
-        P_pred = np.array(self._est.cov)
+        x_pred, P_pred = self._est.mean, self._est.cov  # read only
         R = np.asarray(measurement.noise(x_pred), dtype=np.float64)
         H = np.asarray(measurement.jacobian(x_pred), dtype=np.float64)
         e = y - np.asarray(measurement.h(x_pred), dtype=np.float64)
-        S = symmetrize(H @ P_pred @ H.T + R)
+        S = symmetrize(H.dot(P_pred).dot(H.T) + R)
         model = _covariance_model(R)
         if cfg.huber_k is not None:
             model = gtsam.noiseModel.Robust.Create(
@@ -256,11 +257,18 @@ class FixedLagSmoother(Estimator):
             )
         self._graph.add(
             gtsam.CustomFactor(
-                model, [X(self._k)], partial(_measurement_error, measurement, np.array(y))
+                model,
+                [X(self._k)],
+                partial(_measurement_error, measurement, y),  # y: owned
             )
         )
         self._dirty = True
-        return StepInfo(innovation=e, innovation_cov=S, nis=float(nis(e, S)))
+        if S.shape == (1, 1) and S[0, 0] > 0.0:
+            e0 = float(e[0])
+            v = e0 * (e0 / float(S[0, 0]))  # nis(e, S) for a scalar measurement
+        else:
+            v = float(nis(e, S))  # raises for an S that is not positive definite
+        return _step_info(True, e, S, v, _NAN, False, 0)
 
     def _estimate(self) -> Gaussian:
         self._flush()

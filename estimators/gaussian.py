@@ -87,6 +87,27 @@ class Gaussian:
         object.__setattr__(g, "cov", _readonly(np.array(cov, dtype=np.float64)))
         return g
 
+    @classmethod
+    def _owned(cls, mean: FloatArray, cov: FloatArray) -> Gaussian:
+        """Build without validation or copies from float64 arrays handed over for good.
+
+        For estimator internals on the per-step path: the caller must not write to
+        ``mean`` or ``cov`` afterwards (their write flags are cleared, so an attempt
+        raises). Arrays that are views of another array, or not float64, are copied
+        so the result cannot change behind the caller's back.
+        """
+        if mean.base is not None or mean.dtype != np.float64:
+            mean = np.array(mean, dtype=np.float64)
+        if cov.base is not None or cov.dtype != np.float64:
+            cov = np.array(cov, dtype=np.float64)
+        mean.flags.writeable = False
+        cov.flags.writeable = False
+        g = object.__new__(cls)
+        _set = object.__setattr__
+        _set(g, "mean", mean)
+        _set(g, "cov", cov)
+        return g
+
     @property
     def dim(self) -> int:
         """Dimension ``n``."""

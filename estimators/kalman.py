@@ -40,7 +40,11 @@ def _T(A: FloatArray) -> FloatArray:
 
 def symmetrize(P: FloatArray) -> FloatArray:
     """Return ``(P + P^T) / 2`` (over the last two axes)."""
-    return 0.5 * (P + _T(P))
+    S = P + _T(P)
+    if S.dtype == np.float64:
+        S *= 0.5  # in place: the same rounding as 0.5 * S, one temporary fewer
+        return S
+    return 0.5 * S
 
 
 def chol_solve(S: FloatArray, B: FloatArray) -> FloatArray:
@@ -97,7 +101,8 @@ def predict_moments(
         The dynamics evaluated at the current mean.
     P, F, Q : ndarray, shape (..., n, n)
     """
-    P_new = F @ P @ _T(F) + Q
+    # ndarray.dot on one belief: the same BLAS product as @, with less call overhead
+    P_new = F.dot(P).dot(F.T) + Q if P.ndim == 2 else F @ P @ _T(F) + Q
     return np.array(f_x, dtype=np.float64), symmetrize(P_new)
 
 
@@ -138,8 +143,11 @@ def condition_on(
     H : ndarray, shape (..., p, n)
     R : ndarray, shape (..., p, p)
     """
-    if P.ndim == 2 and H.shape[0] == 1:
-        return _condition_scalar(x, P, y, y_pred, H, R)
+    if H.shape[-2] == 1:
+        if P.ndim == 2:
+            return _condition_scalar(x, P, y, y_pred, H, R)
+        if P.ndim == 3 and H.ndim == 3 and R.ndim == 3:
+            return _condition_scalar_batch(x, P, y, y_pred, H, R)
     HP = H @ P
     S = symmetrize(HP @ _T(H) + R)
     Kt = chol_solve(S, HP)  # (..., p, n) = K^T
@@ -164,20 +172,54 @@ def joseph_update(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) ->
 def _condition_scalar(
     x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
 ) -> Conditioned:
-    """:func:`condition_on` for one belief and a scalar measurement (same formulas)."""
+    """:func:`condition_on` for one belief and a scalar measurement (same formulas).
+
+    ``S`` is a scalar, so its Cholesky factor is ``sqrt(S)`` and the solve is a
+    division. Products use ``ndarray.dot`` (the same BLAS call as ``@``, cheaper to
+    call) and outer products are written as ``(n, 1) . (1, n)`` products.
+    """
+    n = P.shape[0]
     h = H[0]
-    hp = h @ P  # (n,) = H P
+    hp = h.dot(P)  # (n,) = H P
     r = float(R[0, 0])
-    s = float(hp @ h) + r  # S = H P H^T + R; its Cholesky factor is sqrt(s)
+    s = float(hp.dot(h)) + r  # S = H P H^T + R
     if not s > 0.0:
         raise EstimatorError("innovation covariance is not positive definite")
     k = hp / s  # K = P H^T / S
     e = y - y_pred
     e0 = float(e[0])
-    kc = k[:, None]
-    A = _eye(P.shape[0]) - kc * h  # I - K H
-    P_new = A @ P @ A.T + (r * kc) * k  # Joseph form
-    return Conditioned(x + k * e0, 0.5 * (P_new + P_new.T), e, np.array([[s]]), e0 * e0 / s)
+    kc = k.reshape(n, 1)
+    A = _eye(n) - kc.dot(h.reshape(1, n))  # I - K H
+    P_new = A.dot(P).dot(A.T)
+    P_new += (r * kc).dot(k.reshape(1, n))  # Joseph form: + K R K^T
+    P_new = symmetrize(P_new)
+    x_new = k * e0
+    x_new += x
+    return Conditioned(x_new, P_new, e, np.array([[s]]), e0 * e0 / s)
+
+
+def _condition_scalar_batch(
+    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
+) -> Conditioned:
+    """:func:`condition_on` for a batch ``(B, ...)`` of beliefs, each with a scalar measurement.
+
+    The same formulas and values as the general path: products over an inner
+    dimension of one (``K e``, ``K H``, ``K R K^T``, ``e^T S^-1 e``) are single
+    multiplications, written element-wise instead of as batched matrix products,
+    and the 1x1 ``S`` is symmetric as computed.
+    """
+    HP = H @ P  # (B, 1, n)
+    S = HP @ _T(H) + R  # (B, 1, 1)
+    if not np.all(S > 0.0):
+        raise EstimatorError("innovation covariance is not positive definite")
+    Kt = HP / S  # (B, 1, n) = K^T
+    K = _T(Kt)  # (B, n, 1)
+    e = y - y_pred  # (B, 1)
+    x_new = x + Kt[:, 0, :] * e
+    A = _eye(P.shape[-1]) - K * H  # I - K H
+    P_new = symmetrize(A @ P @ _T(A) + (K * R) * Kt)  # Joseph form
+    nis_val = (e * (e / S[:, 0, :]))[:, 0]
+    return Conditioned(x_new, P_new, e, S, nis_val)
 
 
 _EYES: dict[int, FloatArray] = {}
@@ -218,7 +260,7 @@ def psd_repair(
     if not symmetric:
         P = symmetrize(P)
     n = P.shape[-1]
-    if P.ndim == 2 and n > 2:
+    if n > 2 and P.ndim == 2:
         # positive definite (the usual case): one LAPACK Cholesky, no eigen-solve
         if _dpotrf(P, lower=1, clean=0, overwrite_a=0)[1] == 0:
             return P, 0

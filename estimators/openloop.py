@@ -14,12 +14,14 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo
+from estimators.base import Estimator, StepInfo, _step_info
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
 from estimators.kalman import nis, predict_moments, psd_repair, symmetrize
 
 __all__ = ["OpenLoop", "OpenLoopConfig", "make"]
+
+_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -44,25 +46,31 @@ class OpenLoop(Estimator):
         self._x = np.array(prior.mean)
         self._P = np.array(prior.cov)
 
-    def _predict(self, u: FloatArray) -> StepInfo:
+    def _predict(self, u: FloatArray) -> StepInfo | None:
         fx, F = f_and_jacobian(self.dynamics, self._x, u)
         Q = np.asarray(self.dynamics.process_noise(self._x, u))
         self._x, P = predict_moments(fx, self._P, F, Q)
-        self._P, repairs = psd_repair(P)
-        return StepInfo(repairs=repairs)
+        self._P, repairs = psd_repair(P, symmetric=True)  # predict_moments symmetrised
+        return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
-        H = np.asarray(measurement.jacobian(self._x))
-        S = symmetrize(H @ self._P @ H.T + np.asarray(measurement.noise(self._x)))
-        e = y - np.asarray(measurement.h(self._x))
-        try:
-            v = float(nis(e, S))
-        except ValueError:
-            v = float("nan")
-        return StepInfo(updated=False, innovation=e, innovation_cov=S, nis=v)
+        x, P = self._x, self._P
+        H = np.asarray(measurement.jacobian(x))
+        S = symmetrize(H.dot(P).dot(H.T) + np.asarray(measurement.noise(x)))
+        e = y - np.asarray(measurement.h(x))
+        if S.shape == (1, 1):
+            s, e0 = float(S[0, 0]), float(e[0])
+            v = e0 * (e0 / s) if s > 0.0 else _NAN  # nis(e, S) for a scalar measurement
+        else:
+            try:
+                v = float(nis(e, S))
+            except ValueError:
+                v = _NAN
+        return _step_info(False, e, S, v, _NAN, False, 0)
 
     def _estimate(self) -> Gaussian:
-        return Gaussian._trusted(self._x, self._P)
+        # the filter never writes into its arrays after this (each step makes new ones)
+        return Gaussian._owned(self._x, self._P)
 
 
 def make(

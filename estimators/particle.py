@@ -98,6 +98,23 @@ def _batched_chol(M: FloatArray) -> tuple[FloatArray, bool]:
         return V * np.sqrt(np.maximum(lam, 0.0))[..., None, :], False
 
 
+def _noise(M: FloatArray, z: FloatArray) -> FloatArray:
+    """Draws ``L_i z_i`` with ``L_i L_i^T = M_i``, from standard normals ``z (N, n)``.
+
+    ``M`` is ``(n, n)`` (one covariance for every particle) or ``(N, n, n)``. When
+    every ``M_i`` is diagonal with a positive diagonal (the usual state-dependent
+    process noise), ``L_i`` is the square root of that diagonal: the product is
+    then an element-wise one, with the values the Cholesky route gives, without
+    factorising ``N`` matrices.
+    """
+    if M.ndim == 3 and M.shape[0] == z.shape[0] and M.strides[0] != 0:
+        d = np.diagonal(M, axis1=1, axis2=2)
+        if np.count_nonzero(M) == d.size and (d > 0.0).all():
+            return z * np.sqrt(d)
+    L, single = _batched_chol(M)
+    return z @ L.T if single else (L @ z[..., None])[..., 0]
+
+
 def _chol1(M: FloatArray) -> FloatArray:
     try:
         return np.linalg.cholesky(M)
@@ -177,9 +194,9 @@ class ParticleFilter(Estimator):
         X = self._X
         mean_next = np.asarray(self.dynamics.f(X, u), dtype=np.float64)
         at = X if cfg.process_noise_at == "particles" else np.exp(self._logw) @ X
-        L, single = _batched_chol(np.asarray(self.dynamics.process_noise(at, u), dtype=np.float64))
+        Q = np.asarray(self.dynamics.process_noise(at, u), dtype=np.float64)
         z = self.rng.standard_normal(X.shape)
-        self._X = mean_next + (z @ L.T if single else (L @ z[..., None])[..., 0])
+        self._X = mean_next + _noise(Q, z)
         if not np.all(np.isfinite(self._X)):
             raise EstimatorError("pf: dynamics produced NaN or inf particles")
         return StepInfo(ess=self._ess(), resampled=resampled)

@@ -25,18 +25,20 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
-import scipy.linalg
 from filterpy.kalman import MerweScaledSigmaPoints
 from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 from filterpy.kalman import unscented_transform as _ut
+from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from estimators.base import Estimator, StepInfo
+from estimators.base import Estimator, StepInfo, _step_info
 from estimators.errors import EstimatorConfigError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement
 from estimators.kalman import chol_solve, nis, psd_repair, symmetrize
 
 __all__ = ["UKFConfig", "UnscentedKalmanFilter", "make"]
+
+_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -65,46 +67,92 @@ class UKFConfig:
 
 
 def _sqrt_psd(P: FloatArray) -> FloatArray:
-    """Upper factor ``U`` with ``U^T U = P``; falls back to a symmetric root when singular."""
-    try:
-        return scipy.linalg.cholesky(P, lower=False, check_finite=False)
-    except np.linalg.LinAlgError:
-        lam, V = np.linalg.eigh(symmetrize(P))
-        return (V * np.sqrt(np.maximum(lam, 0.0))) @ V.T
+    """Upper factor ``U`` with ``U^T U = P``; falls back to a symmetric root when singular.
+
+    The LAPACK call ``scipy.linalg.cholesky(P, lower=False, check_finite=False)``
+    makes, without its argument handling (a few microseconds per call).
+    """
+    U, info = _dpotrf(P, lower=0, clean=1, overwrite_a=0)
+    if info == 0:
+        return U
+    lam, V = np.linalg.eigh(symmetrize(P))
+    return (V * np.sqrt(np.maximum(lam, 0.0))) @ V.T
 
 
 class _BatchedUKF(_FilterpyUKF):
-    """filterpy's UKF with batched sigma-point propagation and a Cholesky update."""
+    """filterpy's UKF with batched sigma-point propagation and a Cholesky update.
+
+    ``predict`` runs filterpy's steps (sigma points, batched ``f``, filterpy's
+    unscented transform, sigma points re-drawn from the prediction) with the sigma
+    points built in one array operation instead of filterpy's per-point loop; the
+    values are the same as ``MerweScaledSigmaPoints.sigma_points``.
+    """
 
     def __init__(self, dynamics: Any, n: int, p: int, points: MerweScaledSigmaPoints) -> None:
         super().__init__(
             dim_x=n, dim_z=p, dt=dynamics.dt_s, hx=None, fx=None, points=points, sqrt_fn=_sqrt_psd
         )
         self._dynamics = dynamics
+        lambda_ = points.alpha**2 * (n + points.kappa) - n  # as in sigma_points
+        self._scale = lambda_ + n
+
+    def _sigma_points(self, x: FloatArray, P: FloatArray) -> FloatArray:
+        """``points_fn.sigma_points(x, P)``: rows ``x``, ``x + U[k]``, ``x - U[k]``."""
+        n = x.shape[0]
+        U = _sqrt_psd(self._scale * P)
+        sigmas = np.empty((2 * n + 1, n))
+        sigmas[0] = x
+        np.subtract(x, -U, out=sigmas[1 : n + 1])
+        np.subtract(x, U, out=sigmas[n + 1 :])
+        return sigmas
 
     def compute_process_sigmas(self, dt: float, fx: Any = None, **fx_args: Any) -> None:
-        sigmas = self.points_fn.sigma_points(self.x, self.P)
-        self.sigmas_f = np.asarray(self._dynamics.f(sigmas, fx_args["u"]), dtype=np.float64)
+        sigmas = self._sigma_points(self.x, self.P)
+        u = fx_args["u"]
+        # One input for every point, tiled to (2n + 1, m): models must broadcast a (m,)
+        # input, but matching leading axes are the cheap case for array code (the
+        # NSS spends about 8 us broadcasting otherwise).
+        U = np.empty((sigmas.shape[0], u.shape[-1]))
+        U[:] = u
+        self.sigmas_f = np.asarray(self._dynamics.f(sigmas, U), dtype=np.float64)
+
+    def predict(
+        self, dt: float | None = None, UT: Any = None, fx: Any = None, **fx_args: Any
+    ) -> None:
+        self.compute_process_sigmas(dt, fx, **fx_args)
+        self.x, self.P = _ut(self.sigmas_f, self.Wm, self.Wc, self.Q)
+        # filterpy 2.0 re-draws the sigma points from the predicted mean and covariance
+        self.sigmas_f = self._sigma_points(self.x, self.P)
+        self.x_prior, self.P_prior = self.x, self.P  # never written in place
 
     def update_batched(
         self, z: FloatArray, R: FloatArray, measurement: Measurement
-    ) -> tuple[FloatArray, FloatArray, int]:
-        sigmas_h = np.atleast_2d(np.asarray(measurement.h(self.sigmas_f), dtype=np.float64))
+    ) -> tuple[FloatArray, FloatArray, float, int]:
+        """Condition on ``z``; returns the innovation, ``S``, the NIS and the repairs."""
+        sigmas_h = np.asarray(measurement.h(self.sigmas_f), dtype=np.float64)
+        if sigmas_h.ndim < 2:
+            sigmas_h = np.atleast_2d(sigmas_h)
         zp, S = _ut(sigmas_h, self.Wm, self.Wc, R)
         S = symmetrize(S)
         dx = self.sigmas_f - self.x
         dz = sigmas_h - zp
-        Pxz = (dx * self.Wc[:, None]).T @ dz  # (n, p)
+        Pxz = (dx * self.Wc[:, None]).T.dot(dz)  # (n, p)
         Kt = chol_solve(S, Pxz.T)  # S K^T = Pxz^T
+        K = Kt.T
         e = z - zp
-        self.x = self.x + Kt.T @ e
-        P, repairs = psd_repair(self.P - Kt.T @ S @ Kt)
+        self.x = self.x + K.dot(e)
+        P, repairs = psd_repair(self.P - K.dot(S).dot(Kt))
         self.P = P
         self.S = S
         self.y = e
-        self.K = Kt.T
-        self.x_post, self.P_post = self.x.copy(), self.P.copy()
-        return e, S, repairs
+        self.K = K
+        self.x_post, self.P_post = self.x, self.P  # never written in place
+        if S.shape == (1, 1):
+            e0 = float(e[0])
+            v = e0 * (e0 / float(S[0, 0]))  # nis(e, S): chol_solve checked S > 0
+        else:
+            v = float(nis(e, S))
+        return e, S, v, repairs
 
 
 class UnscentedKalmanFilter(Estimator):
@@ -145,20 +193,21 @@ class UnscentedKalmanFilter(Estimator):
         self._kf.x = np.array(prior.mean)
         self._kf.P = np.array(prior.cov)
 
-    def _predict(self, u: FloatArray) -> StepInfo:
+    def _predict(self, u: FloatArray) -> StepInfo | None:
         kf = self._kf
         kf.Q = np.array(self.dynamics.process_noise(kf.x, u), dtype=np.float64)
         kf.predict(u=u)
         kf.P, repairs = psd_repair(kf.P)
-        return StepInfo(repairs=repairs)
+        return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         R = np.asarray(measurement.noise(self._kf.x), dtype=np.float64)
-        e, S, repairs = self._kf.update_batched(y, R, measurement)
-        return StepInfo(innovation=e, innovation_cov=S, nis=float(nis(e, S)), repairs=repairs)
+        e, S, v, repairs = self._kf.update_batched(y, R, measurement)
+        return _step_info(True, e, S, v, _NAN, False, repairs)
 
     def _estimate(self) -> Gaussian:
-        return Gaussian._trusted(self._kf.x, self._kf.P)
+        # the adapter never writes into x or P after this (each step makes new ones)
+        return Gaussian._owned(self._kf.x, self._kf.P)
 
 
 def make(

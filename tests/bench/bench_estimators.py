@@ -87,6 +87,21 @@ def _median_per_step(run: Callable[[], int], repeats: int = 3) -> float:
     return statistics.median(times)
 
 
+def _interleaved(runs: dict[str, Callable[[], int]], repeats: int = 5) -> dict[str, float]:
+    """Median seconds per step of each run, the runs interleaved repeat by repeat.
+
+    Interleaving spreads the machine's load drift (other processes share the cores)
+    over all of them, so their ratios are meaningful even when absolute times are not.
+    """
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(repeats):
+        for name, run in runs.items():
+            t0 = time.perf_counter()
+            n = run()
+            times[name].append((time.perf_counter() - t0) / n)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
 def _estimator_loop(est, prior, u, y, steps=STEPS):
     def run() -> int:
         est.reset(prior)
@@ -105,7 +120,6 @@ def test_ekf_per_step(model):
     from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
 
     dyn, meas, prior, u, y = model
-    ours = _median_per_step(_estimator_loop(create("ekf", dyn, meas), prior, u, y))
 
     class NonlinearEKF(FilterpyEKF):
         def predict_x(self, u=0):
@@ -128,21 +142,38 @@ def test_ekf_per_step(model):
             )
         return STEPS
 
-    theirs = _median_per_step(peer)
     x = prior.mean
-    model_call = _median_per_step(lambda: [dyn.f_and_jacobian(x, 70.0) for _ in range(500)]
-                                  and 500)  # fmt: skip
-    q_call = _median_per_step(lambda: [dyn.process_noise(x, 70.0) for _ in range(500)] and 500)
-    print(f"EKF (ours)            {_us(ours)}")
-    print(f"EKF (filterpy, peer)  {_us(theirs)}")
-    print(f"  model alone: f_and_jacobian {_us(model_call)}, process_noise {_us(q_call)}")
+    ua = np.array([70.0])
+
+    def model_only() -> int:  # what one EKF step asks of the models
+        for _ in range(STEPS):
+            dyn.f_and_jacobian(x, ua)
+            dyn.process_noise(x, ua)
+            meas.jacobian(x), meas.noise(x), meas.h(x)
+        return STEPS
+
+    t = _interleaved(
+        {
+            "ours": _estimator_loop(create("ekf", dyn, meas), prior, u, y),
+            "openloop": _estimator_loop(create("openloop", dyn, meas), prior, u, y),
+            "peer": peer,
+            "model": model_only,
+            "fj": lambda: [dyn.f_and_jacobian(x, ua) for _ in range(STEPS)] and STEPS,
+            "q": lambda: [dyn.process_noise(x, ua) for _ in range(STEPS)] and STEPS,
+        }
+    )
+    print(f"EKF (ours)            {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
+    print(f"EKF (filterpy, peer)  {_us(t['peer'])}")
+    print(f"open loop (ours)      {_us(t['openloop'])}")
+    print(f"  models alone        {_us(t['model'])}  (f_and_jacobian {_us(t['fj'])}, "
+          f"process_noise {_us(t['q'])})")  # fmt: skip
+    print(f"  EKF overhead        {_us(t['ours'] - t['model'])}")
 
 
 def test_ukf_per_step(model):
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
     dyn, meas, prior, u, y = model
-    ours = _median_per_step(_estimator_loop(create("ukf", dyn, meas), prior, u, y))
 
     def peer() -> int:
         pts = MerweScaledSigmaPoints(dyn.dim, alpha=1.0, beta=2.0, kappa=0.0)
@@ -156,9 +187,26 @@ def test_ukf_per_step(model):
             kf.update(np.array([y[k]]), R=meas.noise(kf.x))
         return STEPS
 
-    theirs = _median_per_step(peer)
-    print(f"UKF (ours, batched)   {_us(ours)}")
-    print(f"UKF (filterpy, peer)  {_us(theirs)}")
+    sig = prior.mean + np.zeros((2 * dyn.dim + 1, dyn.dim))
+    U = np.full((sig.shape[0], 1), 70.0)
+    x, ua = prior.mean, np.array([70.0])
+
+    def model_only() -> int:  # one batched f over the sigma points and Q at the mean
+        for _ in range(STEPS):
+            dyn.f(sig, U)
+            dyn.process_noise(x, ua)
+        return STEPS
+
+    t = _interleaved(
+        {
+            "ours": _estimator_loop(create("ukf", dyn, meas), prior, u, y),
+            "peer": peer,
+            "model": model_only,
+        }
+    )
+    print(f"UKF (ours, batched)   {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
+    print(f"UKF (filterpy, peer)  {_us(t['peer'])}")
+    print(f"  models alone        {_us(t['model'])}  (f on {sig.shape[0]} points, Q at the mean)")
 
 
 def test_pf_10k_particles(model):
@@ -173,9 +221,11 @@ def test_pf_10k_particles(model):
         out[at] = _median_per_step(_estimator_loop(est, prior, u, y, steps), repeats=2)
     X = prior.mean + np.zeros((10_000, dyn.dim))
     mlp = _median_per_step(lambda: [dyn.f(X, 70.0) for _ in range(10)] and 10)
+    q = _median_per_step(lambda: [dyn.process_noise(X, 70.0) for _ in range(10)] and 10)
     print(f"PF 10k, Q per particle {out['particles'] * 1e3:8.2f} ms/step")
     print(f"PF 10k, Q at the mean  {out['mean'] * 1e3:8.2f} ms/step")
     print(f"  MLP alone, f on 10k  {mlp * 1e3:8.2f} ms/call")
+    print(f"  Q on 10k particles   {q * 1e3:8.2f} ms/call (the model re-runs f for it)")
 
 
 def test_fls_lag20_with_marginal(model):

@@ -1,0 +1,91 @@
+"""The per-step fast paths give exactly what the general code gives."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg
+from filterpy.kalman import MerweScaledSigmaPoints
+
+from estimators import Gaussian, StepInfo
+from estimators.base import _step_info
+from estimators.kalman import _T, chol_solve, joseph_update, symmetrize
+from estimators.particle import _batched_chol, _noise
+from estimators.ukf import UKFConfig, UnscentedKalmanFilter, _sqrt_psd
+from tests.estimators.conftest import DoseToy, RelativeCem
+
+
+def _spd(rng, n, batch=()):
+    A = rng.normal(size=(*batch, n, n))
+    return A @ np.swapaxes(A, -1, -2) + 0.1 * np.eye(n)
+
+
+def test_owned_gaussian_is_read_only_and_copies_views():
+    mean, cov = np.array([1.0, 2.0]), np.eye(2)
+    g = Gaussian._owned(mean, cov)
+    assert g.mean is mean and g.cov is cov
+    assert not mean.flags.writeable and not cov.flags.writeable
+    base = np.zeros((2, 2))
+    view = Gaussian._owned(base[0], base)
+    assert view.mean.base is None
+    base_w = np.zeros((3, 2))
+    Gaussian._owned(base_w[1], np.eye(2))
+    assert base_w.flags.writeable  # the view was copied, its base left alone
+
+
+def test_step_info_fast_constructor_equals_dataclass():
+    e, S = np.ones(1), np.ones((1, 1))
+    args = (True, e, S, 2.0, 0.5, True, 3)
+    fast, slow = _step_info(*args), StepInfo(*args)
+    assert fast == slow and type(fast) is StepInfo
+    with pytest.raises(AttributeError):
+        fast.nis = 1.0  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("batch", [(), (6,)])
+def test_scalar_conditioning_equals_general_formulas_bitwise(rng, batch):
+    from estimators.kalman import condition_on
+
+    n = 4
+    x, P = rng.normal(size=(*batch, n)), _spd(rng, n, batch)
+    H, R = rng.normal(size=(*batch, 1, n)), 0.3 + rng.random(size=(*batch, 1, 1))
+    y = rng.normal(size=(*batch, 1))
+    y_pred = (H @ x[..., None])[..., 0]
+    res = condition_on(x, P, y, y_pred, H, R)
+    # the general (p x p) path, written out
+    HP = H @ P
+    S = symmetrize(HP @ _T(H) + R)
+    K = _T(chol_solve(S, HP))
+    e = y - y_pred
+    np.testing.assert_array_equal(res.x, x + (K @ e[..., :, None])[..., 0])
+    np.testing.assert_array_equal(res.P, joseph_update(P, K, H, R))
+    np.testing.assert_array_equal(res.S, S)
+    nis = (e[..., None, :] @ chol_solve(S, e[..., :, None]))[..., 0, 0]
+    np.testing.assert_array_equal(res.nis, nis)
+
+
+def test_diagonal_process_noise_draws_equal_cholesky_draws(rng):
+    N, n = 50, 4
+    d = rng.random((N, n)) + 1e-3
+    Q = np.zeros((N, n, n))
+    Q[:, np.arange(n), np.arange(n)] = d
+    z = rng.standard_normal((N, n))
+    L, single = _batched_chol(Q)
+    assert not single
+    np.testing.assert_array_equal(_noise(Q, z), (L @ z[..., None])[..., 0])
+    full = _spd(rng, n, (N,))  # not diagonal: the general route
+    L, _ = _batched_chol(full)
+    np.testing.assert_array_equal(_noise(full, z), (L @ z[..., None])[..., 0])
+
+
+def test_ukf_sigma_points_and_root_equal_filterpy_and_scipy(rng):
+    n = 3
+    P, x = _spd(rng, n), rng.normal(size=n)
+    np.testing.assert_array_equal(
+        _sqrt_psd(P), scipy.linalg.cholesky(P, lower=False, check_finite=False)
+    )
+    ukf = UnscentedKalmanFilter(DoseToy(), RelativeCem(), UKFConfig(alpha=0.7, kappa=1.0))
+    kf = ukf._kf
+    ref = MerweScaledSigmaPoints(2, alpha=0.7, beta=2.0, kappa=1.0, sqrt_method=_sqrt_psd)
+    P2, x2 = P[:2, :2], x[:2]
+    np.testing.assert_array_equal(kf._sigma_points(x2, P2), ref.sigma_points(x2, P2))
