@@ -92,8 +92,10 @@ def forecast_peak(
         model_var[i] = P_model[0, 0]
         # Conduction after a stop gives one peak: once every point has fallen for
         # two steps running, the peaks are behind us and the rest can be skipped.
-        if i >= continue_steps + 2 and np.all(traj[i] < traj[i - 1]) and np.all(
-            traj[i - 1] < traj[i - 2]
+        if (
+            i >= continue_steps + 2
+            and np.all(traj[i] < traj[i - 1])
+            and np.all(traj[i - 1] < traj[i - 2])
         ):
             n_done = i + 1
             break
