@@ -41,6 +41,10 @@ _SHAPE_1 = (1,)
 BLOCK = 512
 
 
+#: Batches at least this large are remembered for the next process_noise call.
+_MEMO_MIN = 256
+
+
 class _OneScratch:
     """Vectors and views for the one-state path (one set per thread)."""
 
@@ -298,7 +302,16 @@ class NSSDynamics:
             Q[1, 1] = r * r + self._q_abs2
             return Q
         X, U, lead = self._flat(x, u)
-        xn = self._batch(X, U, jac=False)[0]
+        last = getattr(self._local, "last_batch", None)
+        if (
+            last is not None
+            and last[0].shape == X.shape
+            and np.array_equal(last[0], X)
+            and np.array_equal(last[1], U)
+        ):
+            xn = last[2]  # a particle filter asks for Q right after f at the same states
+        else:
+            xn = self._batch(X, U, jac=False)[0]
         n = self.dim
         return self.noise.matrix(xn[:, 1] - X[:, 1]).reshape(*lead, n, n)
 
@@ -409,6 +422,9 @@ class NSSDynamics:
         for i in range(0, N, BLOCK):
             j = min(i + BLOCK, N)
             self._block(X[i:j], U[i:j], xn[i:j], None if J is None else J[i:j], s)
+        if N >= _MEMO_MIN:
+            # Remember this pass (copies: callers own the arrays) for process_noise.
+            self._local.last_batch = (X.copy(), U.copy(), xn.copy())
         return xn, J
 
     def _block(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from nss.checkpoint import NSSCheckpoint
@@ -47,7 +47,10 @@ def test_jacobian_matches_autograd_and_central_differences(case) -> None:
     Fx, Gu = Fx.detach(), Gu.detach()
     np.testing.assert_allclose(F, Fx.numpy(), rtol=1e-10, atol=1e-10 * (1 + np.abs(F).max()))
     np.testing.assert_allclose(G[:, 0], Gu.numpy(), rtol=1e-10, atol=1e-10 * (1 + np.abs(G).max()))
-    # Central differences with a per-coordinate step (CEM spans decades).
+    # Central differences with a per-coordinate step (CEM spans decades). They are
+    # meaningless across the dose rate's kink at 43 C (R switches there).
+    T_mean = 0.5 * (x[0] + dyn.f(x, u)[0])
+    assume(abs(T_mean - 43.0) > 1e-2)
     h = 1e-6 * np.maximum(np.abs(x), 1.0)
     h[1] = 1e-5 * (x[1] + 0.1)
     Fd = np.empty_like(F)
@@ -255,3 +258,24 @@ def test_fast_paths_fresh_outputs_pickle_and_threads() -> None:
     x = X[0].copy()
     x[1] = np.inf
     assert np.isfinite(dyn.f(x, U[0])[[0, 2, 3]]).all()
+
+
+def test_process_noise_after_f_reuses_the_pass_exactly() -> None:
+    """A particle filter asks for Q right after f at the same states: same values, cheaper."""
+    import nss
+
+    dyn = nss.load_dynamics("default")
+    rng = np.random.default_rng(7)
+    X = np.tile(dyn.rest_state(), (600, 1))
+    X[:, 0] += rng.normal(0.0, 2.0, 600)
+    X[:, 1] = rng.uniform(0.0, 5.0, 600)
+    u = np.array([60.0])
+    cold = dyn.process_noise(X, u)
+    out = dyn.f(X, u)
+    out += 1.0  # the caller owns f's output; the remembered pass must not change
+    np.testing.assert_array_equal(dyn.process_noise(X, u), cold)
+    X2 = X.copy()
+    X2[3, 0] += 0.5  # different states: a fresh pass, matching a one-state evaluation
+    np.testing.assert_allclose(
+        dyn.process_noise(X2, u)[3], dyn.process_noise(X2[3], u), rtol=1e-12, atol=0
+    )
