@@ -164,12 +164,13 @@ class _Recorder:
 
 
 def _estimate_series(est: Any, prior: Gaussian, u: np.ndarray, y: np.ndarray) -> dict:
-    rec = _Recorder(u.size)
+    """Run ``est`` over inputs ``u`` (K,) and measurements ``y`` (K+1,; y[0] unused)."""
     est.reset(prior)
-    rec.record(0, est.estimate)
-    for k in range(u.size):
-        g = est.step(np.array([u[k]]), np.array([y[k + 1]]))
-        rec.record(k + 1, g, est.last_step.nis)
+    traj = est.run(u[:, None], y[1:, None])
+    rec = _Recorder(u.size)
+    rec.mean[:] = traj.means[:, :2]
+    rec.cov[:] = traj.covs[:, :2, :2]
+    rec.nis[:] = traj.nis
     return rec.arrays()
 
 
