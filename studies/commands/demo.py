@@ -35,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--particles",
         type=int,
-        default=250,
-        help="particles of the particle filter (default 250; the fig9 study uses 1000)",
+        default=500,
+        help="particles of the particle filter (default 500; the fig9 study uses 1000)",
     )
     parser.add_argument(
         "--estimators",
@@ -51,7 +51,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def demo_study(
     runs: int = 5,
     steps: int = 150,
-    particles: int = 250,
+    particles: int = 500,
     estimators: list[str] | None = None,
     model: str | None = None,
 ):
