@@ -174,6 +174,26 @@ def _estimate_series(est: Any, prior: Gaussian, u: np.ndarray, y: np.ndarray) ->
     return rec.arrays()
 
 
+def _metrics(
+    t: np.ndarray, arrays: dict, stop_index: int | None, T_limit_C: float, reason: int
+) -> dict[str, float]:
+    m = run_metrics(
+        RunSeries(
+            t,
+            arrays["T_true_C"],
+            arrays["cem_true_min"],
+            arrays["T_mean_C"],
+            arrays["cem_mean_min"],
+            arrays["cov"],
+            arrays["nis"],
+            stop_index,
+            T_limit_C,
+        )
+    )
+    m["stop_reason"] = float(reason)  # 0 none, 1 temperature, 2 necrosis
+    return m
+
+
 def _open_loop(spec: RunSpec) -> RunResult:
     study, cond = spec.study, spec.condition
     K = study.steps
@@ -194,21 +214,7 @@ def _open_loop(spec: RunSpec) -> RunResult:
         arrays = _estimate_series(est, prior, u[:K], y)
         arrays.update(u_C=u, T_true_C=T_true, cem_true_min=cem_true, y_cem_min=y)
         series[e.label] = arrays
-        m = run_metrics(
-            RunSeries(
-                t,
-                T_true,
-                cem_true,
-                arrays["T_mean_C"],
-                arrays["cem_mean_min"],
-                arrays["cov"],
-                arrays["nis"],
-                stop_index,
-                study.stop.T_limit_C,
-            )
-        )
-        m["stop_reason"] = 0.0
-        metrics[e.label] = m
+        metrics[e.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason=0)
     return RunResult(cond.name, spec.run_index, series, metrics, t)
 
 
@@ -309,21 +315,7 @@ def _closed_loop(spec: RunSpec) -> RunResult:
             spec, label, est, rule, responses, plant, factors, dynamics
         )
         series[label] = arrays
-        m = run_metrics(
-            RunSeries(
-                t,
-                arrays["T_true_C"],
-                arrays["cem_true_min"],
-                arrays["T_mean_C"],
-                arrays["cem_mean_min"],
-                arrays["cov"],
-                arrays["nis"],
-                stop_index,
-                study.stop.T_limit_C,
-            )
-        )
-        m["stop_reason"] = float(reason)
-        metrics[label] = m
+        metrics[label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason)
     return RunResult(cond.name, spec.run_index, series, metrics, t)
 
 
