@@ -1,5 +1,6 @@
 # Everything a fresh clone needs: `make demo` and `make test` create .venv on first use.
 PYTHON ?= python3
+PYTEST_ARGS ?=
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -18,8 +19,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/necrotherm demo
 
+# pytest exits 5 when it selects no test: report it, but it is not a failure.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS); rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "pytest selected no tests"; else exit $$rc; fi
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
