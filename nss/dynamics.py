@@ -54,6 +54,8 @@ class _OneScratch:
         #: ``[h_last, 1, x, u]``: input of the output layer; ``z[wl:]`` feeds the first.
         self.z = np.zeros(wl + n + 2)
         self.z[wl] = 1.0
+        #: ``(x bytes, u, dose step)`` of the last evaluation, for process_noise.
+        self.last: tuple[bytes, float, float] | None = None
         self.y = self.z[wl:]
         self.zx = self.z[wl + 1 : wl + 1 + n]
         self.p = [np.empty(w) for w in widths]
@@ -296,7 +298,12 @@ class NSSDynamics:
         one = self._as_one(x, u)
         if one is not None:
             xv = one[0]
-            d = float(self._one(xv, one[1], jac=False)[0][1]) - float(xv[1])
+            last = getattr(self._local, "one", None)
+            last = getattr(last, "last", None)
+            if last is not None and last[1] == one[1] and last[0] == xv.tobytes():
+                d = last[2]
+            else:
+                d = float(self._one(xv, one[1], jac=False)[0][1]) - float(xv[1])
             Q = self._Q0.copy()
             r = self._q_rel * d
             Q[1, 1] = r * r + self._q_abs2
@@ -385,6 +392,8 @@ class NSSDynamics:
             a = -0.5 * logR
         inc = self._dt_min * math.exp(lr)
         xn[1] = c + inc
+        # An EKF asks for Q(x, u) right after f at the same state: remember the dose step.
+        s.last = (x.tobytes(), u, float(xn[1]) - float(x[1]))
         if not jac:
             return xn, None
         S, D, E, Wb = s.S, s.D, s.E, self._Wback

@@ -279,3 +279,20 @@ def test_process_noise_after_f_reuses_the_pass_exactly() -> None:
     np.testing.assert_allclose(
         dyn.process_noise(X2, u)[3], dyn.process_noise(X2[3], u), rtol=1e-12, atol=0
     )
+
+
+def test_one_state_process_noise_after_f_is_unchanged() -> None:
+    """The one-state memo of the dose step gives exactly the cold value."""
+    import nss
+
+    warm, cold = nss.load_dynamics("default"), nss.load_dynamics("default")
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        x = warm.rest_state()
+        x[0], x[1] = rng.uniform(37.0, 60.0), rng.uniform(0.0, 50.0)
+        x[2:] = rng.normal(0.0, 1.0, warm.dim - 2)
+        u = np.array([rng.uniform(37.0, 70.0)])
+        warm.f_and_jacobian(x, u)
+        np.testing.assert_array_equal(warm.process_noise(x, u), cold.process_noise(x, u))
+        warm.f(x + 1e-3, u)  # a different state in between: no stale reuse
+        np.testing.assert_array_equal(warm.process_noise(x, u), cold.process_noise(x, u))
