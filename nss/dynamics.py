@@ -18,7 +18,6 @@ step, for one state or for thousands of particles):
 
 from __future__ import annotations
 
-import math
 import threading
 from collections.abc import Sequence
 from typing import Any
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from nss import kernels
 from nss.architecture import NSSArchitecture
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
@@ -43,34 +43,6 @@ BLOCK = 512
 
 #: Batches at least this large are remembered for the next process_noise call.
 _MEMO_MIN = 256
-
-
-class _OneScratch:
-    """Vectors and views for the one-state path (one set per thread)."""
-
-    def __init__(self, dyn: NSSDynamics) -> None:
-        n, widths = dyn.dim, dyn._hidden
-        wl = widths[-1]
-        #: ``[h_last, 1, x, u]``: input of the output layer; ``z[wl:]`` feeds the first.
-        self.z = np.zeros(wl + n + 2)
-        self.z[wl] = 1.0
-        #: ``(x bytes, u, dose step)`` of the last evaluation, for process_noise.
-        self.last: tuple[bytes, float, float] | None = None
-        self.y = self.z[wl:]
-        self.zx = self.z[wl + 1 : wl + 1 + n]
-        self.p = [np.empty(w) for w in widths]
-        hs = [np.ones(w + 1) for w in widths[:-1]] + [self.z[: wl + 1]]
-        self.h_aug = hs  # [tanh(.), 1] per hidden layer (inputs of the next layer)
-        self.h = [a[:-1] for a in hs]
-        self.S = [np.empty(w) for w in widths]
-        self.E = [np.empty((n, w)) for w in widths[:-1]]
-        D0 = np.zeros((n, widths[0] + n))
-        D0[:, widths[0] :] = np.eye(n)  # the direct (bypass + residual) block
-        self.D0 = D0
-        self.D = [D0[:, : widths[0]]] + [np.empty((n, w)) for w in widths[1:]]
-        self.Mfix = np.eye(n)  # dose-row correction of [F | G]
-        self.Efix = np.zeros((n, n + 1))
-        self.Efix[1, 1] = 1.0
 
 
 class _BatchScratch:
@@ -226,7 +198,22 @@ class NSSDynamics:
         self._Wback = [np.ascontiguousarray(W) for W in self._W[-2:0:-1]]  # (out, in)
         self._A1Jh = np.ascontiguousarray(A1[1:].T)  # (h1, n + 1)
         self._Jdir = np.ascontiguousarray(out[wl + 1 :].T)  # (n, n + 1) direct part
-        self._A1J = np.ascontiguousarray(np.vstack([self._A1Jh, self._Jdir]))
+        #: The same matrices packed for the compiled one-state kernels.
+        mats = [self._A1, *self._Wa, self._Wlast, self._Wout, *self._Wback, self._A1Jh, self._Jdir]
+        flat, layout = kernels.pack(mats)
+        R = (0.0, 0.0) if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1]))
+        params = np.zeros(kernels.N_PARAMS)
+        params[:] = (
+            nm.cem_eps_min,
+            arch.dose_breakpoint_C,
+            R[0],
+            R[1],
+            float(self._log_R is not None),
+            float(arch.dose_input),
+            self._dt_min,
+            len(self._hidden),
+        )
+        self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
         self._bp = float(arch.dose_breakpoint_C)
         self._R = (
             (float(self._log_R[0]), float(self._log_R[1])) if self._log_R is not None else None
@@ -298,8 +285,7 @@ class NSSDynamics:
         one = self._as_one(x, u)
         if one is not None:
             xv = one[0]
-            last = getattr(self._local, "one", None)
-            last = getattr(last, "last", None)
+            last = getattr(self._local, "one_last", None)
             if last is not None and last[1] == one[1] and last[0] == xv.tobytes():
                 d = last[2]
             else:
@@ -364,57 +350,14 @@ class NSSDynamics:
 
     # -- kernels -------------------------------------------------------------------
     def _one(self, x: FloatArray, u: float, jac: bool) -> tuple[FloatArray, FloatArray | None]:
-        """One state: ``x_next (n,)`` and, with ``jac``, ``[F | G] (n, n + 1)``."""
-        try:
-            s = self._local.one
-        except AttributeError:
-            s = self._local.one = _OneScratch(self)
-        dot, tanh = np.dot, np.tanh
-        y = s.y
-        s.zx[:] = x
-        y[-1] = u
-        T, c = float(x[0]), float(x[1])
-        # The dose enters only as log(CEM + eps); its row is zero otherwise.
-        y[2] = math.log(c + self._eps) if self._dose_input else 0.0
-        p, h, ha = s.p, s.h, s.h_aug
-        dot(y, self._A1, out=p[0])
-        tanh(p[0], out=h[0])
-        for k, W in enumerate(self._Wa):
-            dot(ha[k], W, out=p[k + 1])
-            tanh(p[k + 1], out=h[k + 1])
-        xn = dot(s.z, self._Wlast)
-        T_next, lr = float(xn[0]), float(xn[1])
-        a = 0.0  # -(d log rate / d Tm) / 2
-        if self._R is not None:
-            Tm = 0.5 * (T + T_next)
-            logR = self._R[1] if Tm >= self._bp else self._R[0]
-            lr += (self._bp - Tm) * logR
-            a = -0.5 * logR
-        inc = self._dt_min * math.exp(lr)
-        xn[1] = c + inc
+        """One state: ``x_next (n,)`` and, with ``jac``, ``[F | G] (n, n + 1)`` (compiled)."""
+        k = self._kernel_args
+        if jac:
+            xn, J = kernels.fj_one(x, u, *k)
+        else:
+            xn, J = kernels.f_one(x, u, *k), None
         # An EKF asks for Q(x, u) right after f at the same state: remember the dose step.
-        s.last = (x.tobytes(), u, float(xn[1]) - float(x[1]))
-        if not jac:
-            return xn, None
-        S, D, E, Wb = s.S, s.D, s.E, self._Wback
-        L = len(S) - 1
-        np.square(h[L], out=S[L])
-        np.subtract(1.0, S[L], out=S[L])
-        np.multiply(self._Wout, S[L], out=D[L])
-        for k in range(L - 1, -1, -1):
-            dot(D[k + 1], Wb[L - 1 - k], out=E[k])
-            np.square(h[k], out=S[k])
-            np.subtract(1.0, S[k], out=S[k])
-            np.multiply(E[k], S[k], out=D[k])
-        J = dot(s.D0, self._A1J)  # d [T_next, log rate, ., z_next] / d [x, u]
-        if self._dose_input:
-            J[:, 1] *= 1.0 / (c + self._eps)
-        # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
-        Mf, Ef = s.Mfix, s.Efix
-        Mf[1, 1] = inc
-        Mf[1, 0] = Ef[1, 0] = a * inc
-        J = dot(Mf, J)
-        J += Ef
+        self._local.one_last = (x.tobytes(), u, float(xn[1]) - float(x[1]))
         return xn, J
 
     def _batch(

@@ -219,10 +219,11 @@ def test_fast_paths_equal_plain_reference_batch_equals_loop() -> None:
                 _close(F1, Fr)
                 _close(G1, Gr)
                 np.testing.assert_array_equal(dyn.f(X[i], u), x1)
-            # one state == the same state inside a batch
-            _close(xb[i], x1, 1e-13)
-            _close(Fb[i], F1, 1e-13)
-            _close(Gb[i], G1, 1e-13)
+            # one state (compiled loops) == the same state inside a batch (BLAS products):
+            # two summation orders, so the tolerance of the reference comparison.
+            _close(xb[i], x1)
+            _close(Fb[i], F1)
+            _close(Gb[i], G1)
             # process noise: ProcessNoise.matrix of the predicted increment
             Qr = dyn.noise.matrix(np.float64(fr[1]) - X[i, 1])
             Q1 = dyn.process_noise(X[i], U[i])
