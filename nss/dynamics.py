@@ -9,8 +9,8 @@ step, for one state or for thousands of particles):
   ``[T, log dose rate, z...]``; every bias is one more weight row acting on a
   constant 1 kept at the end of each activation buffer. The results equal the
   plain layer-by-layer equations to rounding (about 1e-15 relative).
-- One state (``x (n,)``, scalar or ``(1,)`` input) runs on preallocated
-  per-thread vectors with ``out=`` and Python floats for the scalar tail.
+- One state (``x (n,)``, scalar or ``(1,)`` input) runs in one compiled call
+  (:mod:`nss.kernels`, numba) on the same folded matrices.
 - Batches run in blocks of :data:`BLOCK` states on preallocated per-thread
   buffers (no large temporaries), the Jacobian by reverse-mode chain rule from
   the few outputs as 2-D ``matmul`` products over ``(block * n, width)``.
