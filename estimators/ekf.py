@@ -26,7 +26,8 @@ from typing import ClassVar
 import numpy as np
 
 from estimators.base import Estimator, StepInfo, _step_info
-from estimators.errors import EstimatorConfigError
+from estimators.compiled import condition_scalar, predict_cov
+from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
 from estimators.kalman import condition_on, psd_repair
@@ -34,6 +35,7 @@ from estimators.kalman import condition_on, psd_repair
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
 _NAN = float("nan")
+_F64 = np.dtype(np.float64)
 
 
 def _indices(value: tuple[int, ...], name: str) -> tuple[int, ...]:
@@ -128,9 +130,12 @@ class ExtendedKalmanFilter(Estimator):
         Q = np.asarray(self.dynamics.process_noise(x, u))
         if self._nondec.size:
             self._floor = x[self._nondec].copy()
-        # psd_repair symmetrises, so the raw F P F^T + Q (predict_moments) suffices;
-        # ndarray.dot is the same BLAS product as @ with less call overhead
-        self._P, repairs = psd_repair(F.dot(self._P).dot(F.T) + Q)
+        if F.dtype == _F64 and Q.dtype == _F64 and F.ndim == 2 and Q.ndim == 2:
+            # one compiled call: F P F^T + Q symmetrised, with a Cholesky check
+            P, pd = predict_cov(F, self._P, Q)
+            self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
+        else:
+            self._P, repairs = psd_repair(F.dot(self._P).dot(F.T) + Q)
         self._x = np.array(fx)  # owned: the constraints write into it
         if self._constrained:
             self._constrain()
@@ -138,9 +143,12 @@ class ExtendedKalmanFilter(Estimator):
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         x0, P0 = self._x, self._P
-        H = np.asarray(measurement.jacobian(x0))
-        R = np.asarray(measurement.noise(x0))
-        res = first = condition_on(x0, P0, y, np.asarray(measurement.h(x0)), H, R)
+        H = np.asarray(measurement.jacobian(x0), dtype=_F64)
+        R = np.asarray(measurement.noise(x0), dtype=_F64)
+        y_pred = np.asarray(measurement.h(x0), dtype=_F64)
+        if self.config.iterations == 1 and H.shape == (1, self._n) and R.shape == (1, 1):
+            return self._update_scalar(y - y_pred, H, R)
+        res = first = condition_on(x0, P0, y, y_pred, H, R)
         for _ in range(self.config.iterations - 1):
             xi = res.x
             H = np.asarray(measurement.jacobian(xi))
@@ -153,6 +161,18 @@ class ExtendedKalmanFilter(Estimator):
             self._constrain()
         # innovation statistics refer to the prior linearisation (the standard NIS)
         return _step_info(True, first.innovation, first.S, float(first.nis), _NAN, False, repairs)
+
+    def _update_scalar(self, e: FloatArray, H: FloatArray, R: FloatArray) -> StepInfo:
+        """The standard update for one scalar measurement, in one compiled call."""
+        e0 = float(e[0])
+        x, P, s, pd = condition_scalar(self._x, self._P, e0, H[0], float(R[0, 0]))
+        if not s > 0.0:
+            raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
+        self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
+        self._x = x
+        if self._constrained:
+            self._constrain()
+        return _step_info(True, e, np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
 
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba.core.runtime.nrt import MemInfo as _NumbaMemInfo
 from scipy.special import ndtri
 
 from estimators.errors import EstimatorError
@@ -94,11 +95,14 @@ class Gaussian:
         For estimator internals on the per-step path: the caller must not write to
         ``mean`` or ``cov`` afterwards (their write flags are cleared, so an attempt
         raises). Arrays that are views of another array, or not float64, are copied
-        so the result cannot change behind the caller's back.
+        so the result cannot change behind the caller's back; an array returned by a
+        compiled kernel owns its buffer through numba's ``MemInfo`` and is not copied.
         """
-        if mean.base is not None or mean.dtype != np.float64:
+        b = mean.base
+        if (b is not None and type(b) is not _NumbaMemInfo) or mean.dtype != np.float64:
             mean = np.array(mean, dtype=np.float64)
-        if cov.base is not None or cov.dtype != np.float64:
+        b = cov.base
+        if (b is not None and type(b) is not _NumbaMemInfo) or cov.dtype != np.float64:
             cov = np.array(cov, dtype=np.float64)
         mean.flags.writeable = False
         cov.flags.writeable = False

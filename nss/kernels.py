@@ -47,6 +47,14 @@ def pack(mats: Sequence[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
     return flat, layout
 
 
+@numba.njit(cache=True, inline="always")
+def _tanh(v: float) -> float:
+    """``tanh(v)`` from ``expm1`` (faster than libm's tanh here; within 2 ulp of it)."""
+    e = math.expm1(-2.0 * abs(v))
+    t = -e / (2.0 + e)
+    return t if v >= 0.0 else -t
+
+
 @numba.njit(cache=True, inline="always", fastmath=_FAST)
 def _mat(w: FloatArray, layout: NDArray[np.int64], i: int) -> FloatArray:
     o, r, c = layout[i, 0], layout[i, 1], layout[i, 2]
@@ -64,7 +72,7 @@ def _tanh_layer(inp: FloatArray, W: FloatArray, out: FloatArray) -> None:
         for j in range(m):
             out[j] += a * W[i, j]
     for j in range(m):
-        out[j] = math.tanh(out[j])
+        out[j] = _tanh(out[j])
 
 
 @numba.njit(cache=True, fastmath=_FAST)
@@ -101,7 +109,7 @@ def _forward(
         for j in range(h1):
             h[j] += a * A1[i, j]
     for j in range(h1):
-        h[j] = math.tanh(h[j])
+        h[j] = _tanh(h[j])
     off = h1
     for k in range(L - 1):
         W = _mat(w, layout, 1 + k)
@@ -178,12 +186,7 @@ def fj_one(
     for k in range(L - 2, -1, -1):
         Wb = _mat(w, layout, L + 2 + (L - 2 - k))  # (out, in) of layer k -> k + 1
         m = Wb.shape[1]
-        E = np.zeros((n, m))
-        for j in range(Wb.shape[0]):
-            for r in range(n):
-                a = D[r, j]
-                for i in range(m):
-                    E[r, i] += a * Wb[j, i]
+        E = np.dot(D, Wb)
         hk = hbuf[offs[k] : offs[k + 1]]
         for r in range(n):
             for i in range(m):

@@ -1,0 +1,145 @@
+"""Compiled (numba) Kalman kernels for one belief, the per-step path of the Gaussian filters.
+
+A predict or a scalar update of a small belief costs a few hundred flops, far less
+than the dozen numpy calls (and their temporaries) that :mod:`estimators.kalman`
+spends on it. These kernels do the same arithmetic in one call each, with the same
+formulas: ``F P F^T + Q`` symmetrised, and the Joseph-form update. Each also tries
+a Cholesky factorisation of its result and reports whether it succeeded, so the
+caller runs :func:`estimators.kalman.psd_repair` (an eigen-solve) only when the
+matrix is not positive definite.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["condition_scalar", "predict_cov"]
+
+FloatArray = NDArray[np.float64]
+
+
+@numba.njit(cache=True)
+def _is_pd(A: FloatArray) -> bool:
+    """Whether the symmetric ``A`` has a Cholesky factor (is positive definite)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = np.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return True
+
+
+@numba.njit(cache=True)
+def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray, bool]:
+    """``(F P F^T + Q)`` symmetrised, and whether it is positive definite.
+
+    Parameters
+    ----------
+    F, P, Q : ndarray, shape (n, n)
+
+    Returns
+    -------
+    P_new : ndarray, shape (n, n)
+    pd : bool
+    """
+    n = P.shape[0]
+    FP = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            a = F[i, k]
+            for j in range(n):
+                FP[i, j] += a * P[k, j]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            s = Q[i, j]
+            for k in range(n):
+                s += FP[i, k] * F[j, k]
+            out[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = s
+            out[j, i] = s
+    return out, _is_pd(out)
+
+
+@numba.njit(cache=True)
+def condition_scalar(
+    x: FloatArray, P: FloatArray, e: float, h: FloatArray, r: float
+) -> tuple[FloatArray, FloatArray, float, bool]:
+    """Condition ``N(x, P)`` on one scalar measurement with innovation ``e``.
+
+    ``S = h P h^T + r``, ``K = P h^T / S``, ``x' = x + K e`` and the Joseph form
+    ``(I - K h) P (I - K h)^T + r K K^T``, symmetrised.
+
+    Parameters
+    ----------
+    x : ndarray, shape (n,)
+    P : ndarray, shape (n, n)
+    e : float
+        Innovation ``y - h(x)``.
+    h : ndarray, shape (n,)
+        Measurement Jacobian (the one row of ``H``).
+    r : float
+        Measurement variance.
+
+    Returns
+    -------
+    x_new, P_new, S, pd
+        Posterior mean and covariance, the innovation variance (not positive:
+        nothing else is meaningful; the caller raises), and whether ``P_new`` is
+        positive definite.
+    """
+    n = x.shape[0]
+    hp = np.zeros(n)  # h P
+    for k in range(n):
+        a = h[k]
+        for j in range(n):
+            hp[j] += a * P[k, j]
+    s = r
+    for j in range(n):
+        s += hp[j] * h[j]
+    x_new = np.empty(n)
+    P_new = np.empty((n, n))
+    if not s > 0.0:
+        return x_new, P_new, s, False
+    K = hp / s
+    for i in range(n):
+        x_new[i] = x[i] + K[i] * e
+    # A = I - K h; A P A^T = P - K (hP) - (hP)^T K^T + S K K^T with P symmetric, but
+    # the explicit product keeps the Joseph form's PSD guarantee under round-off.
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
+    AP = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            a = A[i, k]
+            for j in range(n):
+                AP[i, j] += a * P[k, j]
+    for i in range(n):
+        for j in range(n):
+            v = r * K[i] * K[j]
+            for k in range(n):
+                v += AP[i, k] * A[j, k]
+            P_new[i, j] = v
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (P_new[i, j] + P_new[j, i])
+            P_new[i, j] = v
+            P_new[j, i] = v
+    return x_new, P_new, s, _is_pd(P_new)
