@@ -1,0 +1,73 @@
+"""Compiled one-belief kernels equal the numpy kernels of estimators.kalman."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimators.compiled import condition_scalar, predict_cov
+from estimators.kalman import condition_on, predict_moments
+
+
+def _spd(rng: np.random.Generator, n: int) -> np.ndarray:
+    A = rng.normal(size=(n, n))
+    return A @ A.T + 0.1 * np.eye(n)
+
+
+def test_predict_cov_equals_predict_moments_and_flags_indefinite() -> None:
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 5, 7):
+        F, P, Q = rng.normal(size=(n, n)), _spd(rng, n), _spd(rng, n)
+        got, pd = predict_cov(F, P, Q)
+        _, ref = predict_moments(np.zeros(n), P, F, Q)
+        np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * np.abs(ref).max())
+        np.testing.assert_array_equal(got, got.T)
+        assert pd
+        # a non-contiguous F (the NSS hands out a view of [F | G]) gives the same
+        FG = np.hstack([F, np.ones((n, 1))])
+        np.testing.assert_array_equal(predict_cov(FG[:, :n], P, Q)[0], got)
+    Q = -np.eye(3)  # F P F^T + Q indefinite: flagged, so the caller repairs it
+    assert not predict_cov(np.zeros((3, 3)), np.eye(3), Q)[1]
+
+
+def test_condition_scalar_equals_condition_on() -> None:
+    rng = np.random.default_rng(1)
+    for n in (1, 3, 5):
+        x, P = rng.normal(size=n), _spd(rng, n)
+        h, r, y, yp = rng.normal(size=n), 0.3, 1.7, 0.2
+        xn, Pn, s, pd = condition_scalar(x, P, y - yp, h, r)
+        ref = condition_on(x, P, np.array([y]), np.array([yp]), h[None, :], np.array([[r]]))
+        np.testing.assert_allclose(xn, ref.x, rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(Pn, ref.P, rtol=1e-12, atol=1e-13 * np.abs(ref.P).max())
+        assert abs(s - ref.S[0, 0]) <= 1e-13 * s
+        np.testing.assert_array_equal(Pn, Pn.T)
+        assert pd
+    # a non-positive innovation variance is reported through S, nothing else is used
+    assert not condition_scalar(np.zeros(2), np.zeros((2, 2)), 1.0, np.ones(2), 0.0)[2] > 0.0
+
+
+def test_ekf_repairs_an_indefinite_prediction_and_counts_it() -> None:
+    from estimators import Gaussian, create
+    from estimators.linear import LinearMeasurement
+
+    class BadNoise:  # a user model whose Q is indefinite
+        state_names = ("a", "b")
+        dt_s = 1.0
+        dim = 2
+
+        def f(self, x, u):
+            return np.asarray(x, dtype=float)
+
+        def jacobian(self, x, u):
+            return np.eye(2), np.zeros((2, 1))
+
+        def process_noise(self, x, u):
+            return np.diag([0.1, -5.0])
+
+    ekf = create("ekf", BadNoise(), LinearMeasurement([[1.0, 0.0]], [[1.0]]))
+    ekf.reset(Gaussian(np.zeros(2), np.eye(2)))
+    ekf.predict(0.0)
+    assert ekf.last_step.repairs == 1
+    lam = np.linalg.eigvalsh(ekf.estimate.cov)
+    np.testing.assert_allclose(lam, [0.0, 1.1], atol=1e-12)
+    ekf.update(0.5)
+    assert ekf.last_step.repairs == 1 and ekf.last_step.updated
