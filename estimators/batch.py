@@ -2,9 +2,10 @@
 
 :class:`BatchEKF` holds ``B`` beliefs (means ``(B, n)``, covariances ``(B, n, n)``)
 and advances all of them with one batched call of each model function per step, using
-the same kernels (:mod:`estimators.kalman`) as :class:`~estimators.ekf.ExtendedKalmanFilter`.
+the same formulas as :class:`~estimators.ekf.ExtendedKalmanFilter`.
 Run ``b`` of a ``BatchEKF`` equals an ``ExtendedKalmanFilter`` (default config) fed the
-same inputs and measurements, to round-off.
+same inputs and measurements, to round-off (with a scalar measurement both run the
+same compiled per-belief kernels of :mod:`estimators.compiled`).
 
 It is not an :class:`~estimators.base.Estimator` (whose beliefs are single
 Gaussians); it has the same verbs over a batch axis.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimators.compiled import condition_scalar_batch, predict_cov_batch
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import ArrayLike, Dynamics, FloatArray, Measurement, f_and_jacobian
@@ -112,11 +114,28 @@ class BatchEKF:
         if not np.all(np.isfinite(ua)):
             raise EstimatorError("BatchEKF.predict: u contains NaN or inf")
         fx, F = f_and_jacobian(self.dynamics, x, ua)
-        Q = self.dynamics.process_noise(x, ua)
-        x_new, P_new = predict_moments(fx, P, F, np.asarray(Q))
-        self._P, r = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
+        Q = np.asarray(self.dynamics.process_noise(x, ua))
+        B, n = x.shape
+        if F.shape == Q.shape == (B, n, n) and Q.dtype == np.float64:
+            # one compiled pass: F P F^T + Q and a Cholesky check per run
+            P_new, pd = predict_cov_batch(F, P, Q)
+            r = self._repair_where(P_new, pd)
+            x_new = np.array(fx, dtype=np.float64)
+        else:
+            x_new, P_new = predict_moments(fx, P, F, Q)
+            P_new, r = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
+        self._P = P_new
         self._x = x_new
         self.repairs += r
+
+    @staticmethod
+    def _repair_where(P: FloatArray, pd: np.ndarray) -> int:
+        """Run :func:`psd_repair` (in place) on the matrices that are not positive definite."""
+        if pd.all():
+            return 0
+        bad = np.flatnonzero(~pd)
+        P[bad], r = psd_repair(P[bad], symmetric=True)
+        return r
 
     def update(self, y: ArrayLike) -> None:
         """Condition every run on its row of ``y (B, p)`` (or ``(B,)`` for p = 1).
@@ -137,19 +156,30 @@ class BatchEKF:
             return
         all_seen = bool(seen.all())
         xs, Ps, ys = (x, P, ya) if all_seen else (x[seen], P[seen], ya[seen])
-        H = np.asarray(self.measurement.jacobian(xs))
-        R = np.asarray(self.measurement.noise(xs))
-        res = condition_on(xs, Ps, ys, np.asarray(self.measurement.h(xs)), H, R)
-        P_post, r = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
+        H = np.asarray(self.measurement.jacobian(xs), dtype=np.float64)
+        R = np.asarray(self.measurement.noise(xs), dtype=np.float64)
+        y_pred = np.asarray(self.measurement.h(xs), dtype=np.float64)
+        Bs, n = xs.shape
+        if self._p == 1 and H.shape == (Bs, 1, n) and R.shape == (Bs, 1, 1):
+            e = (ys - y_pred)[:, 0]
+            x_post, P_post, S, pd = condition_scalar_batch(xs, Ps, e, H[:, 0, :], R[:, 0, 0])
+            if not np.all(S > 0.0):
+                raise EstimatorError("innovation covariance is not positive definite")
+            r = self._repair_where(P_post, pd)
+            nis = e * (e / S)
+        else:
+            res = condition_on(xs, Ps, ys, y_pred, H, R)
+            P_post, r = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
+            x_post, nis = res.x, np.asarray(res.nis, dtype=np.float64)
         self.repairs += r
         if all_seen:
-            self._x, self._P = res.x, P_post
-            self.nis = np.asarray(res.nis, dtype=np.float64)
+            self._x, self._P = x_post, P_post
+            self.nis = nis
         else:
             self._x = x.copy()
             self._P = P.copy()
-            self._x[seen], self._P[seen] = res.x, P_post
-            self.nis[seen] = res.nis
+            self._x[seen], self._P[seen] = x_post, P_post
+            self.nis[seen] = nis
 
     def step(self, u: ArrayLike, y: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """``predict(u)`` then ``update(y)``; returns ``(means, covs)``."""

@@ -15,7 +15,12 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["condition_scalar", "predict_cov"]
+__all__ = [
+    "condition_scalar",
+    "condition_scalar_batch",
+    "predict_cov",
+    "predict_cov_batch",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -41,6 +46,79 @@ def _is_pd(A: FloatArray) -> bool:
     return True
 
 
+@numba.njit(cache=True, inline="always")
+def _predict_cov_into(F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArray) -> bool:
+    n = P.shape[0]
+    FP = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            a = F[i, k]
+            for j in range(n):
+                FP[i, j] += a * P[k, j]
+    for i in range(n):
+        for j in range(n):
+            s = Q[i, j]
+            for k in range(n):
+                s += FP[i, k] * F[j, k]
+            out[i, j] = s
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (out[i, j] + out[j, i])
+            out[i, j] = s
+            out[j, i] = s
+    return _is_pd(out)
+
+
+@numba.njit(cache=True, inline="always")
+def _condition_scalar_into(
+    x: FloatArray,
+    P: FloatArray,
+    e: float,
+    h: FloatArray,
+    r: float,
+    x_new: FloatArray,
+    P_new: FloatArray,
+) -> tuple[float, bool]:
+    n = x.shape[0]
+    hp = np.zeros(n)  # h P
+    for k in range(n):
+        a = h[k]
+        for j in range(n):
+            hp[j] += a * P[k, j]
+    s = r
+    for j in range(n):
+        s += hp[j] * h[j]
+    if not s > 0.0:
+        return s, False
+    K = hp / s
+    for i in range(n):
+        x_new[i] = x[i] + K[i] * e
+    # The explicit (I - K h) P (I - K h)^T keeps the Joseph form's PSD guarantee
+    # under round-off (the expanded P - K hP - ... does not).
+    A = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
+    AP = np.zeros((n, n))
+    for i in range(n):
+        for k in range(n):
+            a = A[i, k]
+            for j in range(n):
+                AP[i, j] += a * P[k, j]
+    for i in range(n):
+        for j in range(n):
+            v = r * K[i] * K[j]
+            for k in range(n):
+                v += AP[i, k] * A[j, k]
+            P_new[i, j] = v
+    for i in range(n):
+        for j in range(i + 1, n):
+            v = 0.5 * (P_new[i, j] + P_new[j, i])
+            P_new[i, j] = v
+            P_new[j, i] = v
+    return s, _is_pd(P_new)
+
+
 @numba.njit(cache=True)
 def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray, bool]:
     """``(F P F^T + Q)`` symmetrised, and whether it is positive definite.
@@ -54,26 +132,21 @@ def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray
     P_new : ndarray, shape (n, n)
     pd : bool
     """
-    n = P.shape[0]
-    FP = np.zeros((n, n))
-    for i in range(n):
-        for k in range(n):
-            a = F[i, k]
-            for j in range(n):
-                FP[i, j] += a * P[k, j]
-    out = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            s = Q[i, j]
-            for k in range(n):
-                s += FP[i, k] * F[j, k]
-            out[i, j] = s
-    for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (out[i, j] + out[j, i])
-            out[i, j] = s
-            out[j, i] = s
-    return out, _is_pd(out)
+    out = np.empty(P.shape)
+    pd = _predict_cov_into(F, P, Q, out)
+    return out, pd
+
+
+@numba.njit(cache=True)
+def predict_cov_batch(
+    F: FloatArray, P: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """:func:`predict_cov` for ``(B, n, n)`` stacks; ``pd`` has shape (B,)."""
+    out = np.empty(P.shape)
+    pd = np.empty(P.shape[0], dtype=np.bool_)
+    for b in range(P.shape[0]):
+        pd[b] = _predict_cov_into(F[b], P[b], Q[b], out[b])
+    return out, pd
 
 
 @numba.njit(cache=True)
@@ -99,47 +172,27 @@ def condition_scalar(
     Returns
     -------
     x_new, P_new, S, pd
-        Posterior mean and covariance, the innovation variance (not positive:
-        nothing else is meaningful; the caller raises), and whether ``P_new`` is
-        positive definite.
+        Posterior mean and covariance, the innovation variance (when it is not
+        positive nothing else is meaningful and the caller raises), and whether
+        ``P_new`` is positive definite.
     """
-    n = x.shape[0]
-    hp = np.zeros(n)  # h P
-    for k in range(n):
-        a = h[k]
-        for j in range(n):
-            hp[j] += a * P[k, j]
-    s = r
-    for j in range(n):
-        s += hp[j] * h[j]
-    x_new = np.empty(n)
-    P_new = np.empty((n, n))
-    if not s > 0.0:
-        return x_new, P_new, s, False
-    K = hp / s
-    for i in range(n):
-        x_new[i] = x[i] + K[i] * e
-    # A = I - K h; A P A^T = P - K (hP) - (hP)^T K^T + S K K^T with P symmetric, but
-    # the explicit product keeps the Joseph form's PSD guarantee under round-off.
-    A = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
-    AP = np.zeros((n, n))
-    for i in range(n):
-        for k in range(n):
-            a = A[i, k]
-            for j in range(n):
-                AP[i, j] += a * P[k, j]
-    for i in range(n):
-        for j in range(n):
-            v = r * K[i] * K[j]
-            for k in range(n):
-                v += AP[i, k] * A[j, k]
-            P_new[i, j] = v
-    for i in range(n):
-        for j in range(i + 1, n):
-            v = 0.5 * (P_new[i, j] + P_new[j, i])
-            P_new[i, j] = v
-            P_new[j, i] = v
-    return x_new, P_new, s, _is_pd(P_new)
+    x_new = np.empty(x.shape[0])
+    P_new = np.empty(P.shape)
+    s, pd = _condition_scalar_into(x, P, e, h, r, x_new, P_new)
+    return x_new, P_new, s, pd
+
+
+@numba.njit(cache=True)
+def condition_scalar_batch(
+    x: FloatArray, P: FloatArray, e: FloatArray, h: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """:func:`condition_scalar` for ``B`` beliefs: ``x (B, n)``, ``P (B, n, n)``,
+    ``e (B,)``, ``h (B, n)``, ``r (B,)``; ``S`` and ``pd`` have shape (B,)."""
+    B = x.shape[0]
+    x_new = np.empty(x.shape)
+    P_new = np.empty(P.shape)
+    S = np.empty(B)
+    pd = np.empty(B, dtype=np.bool_)
+    for b in range(B):
+        S[b], pd[b] = _condition_scalar_into(x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b])
+    return x_new, P_new, S, pd

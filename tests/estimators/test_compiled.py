@@ -71,3 +71,26 @@ def test_ekf_repairs_an_indefinite_prediction_and_counts_it() -> None:
     np.testing.assert_allclose(lam, [0.0, 1.1], atol=1e-12)
     ekf.update(0.5)
     assert ekf.last_step.repairs == 1 and ekf.last_step.updated
+
+
+def test_batch_kernels_equal_the_one_belief_kernels_bitwise() -> None:
+    from estimators.compiled import condition_scalar_batch, predict_cov_batch
+
+    rng = np.random.default_rng(2)
+    B, n = 6, 4
+    F = rng.normal(size=(B, n, n))
+    P = np.stack([_spd(rng, n) for _ in range(B)])
+    Q = np.stack([_spd(rng, n) for _ in range(B)])
+    Q[2] = -10.0 * np.eye(n)  # one indefinite prediction in the batch
+    Pb, pdb = predict_cov_batch(F, P, Q)
+    x, h = rng.normal(size=(B, n)), rng.normal(size=(B, n))
+    e, r = rng.normal(size=B), rng.uniform(0.1, 1.0, B)
+    xb, Pcb, Sb, pdc = condition_scalar_batch(x, P, e, h, r)
+    for b in range(B):
+        P1, pd1 = predict_cov(F[b], P[b], Q[b])
+        np.testing.assert_array_equal(Pb[b], P1)
+        assert pdb[b] == pd1 == (b != 2)
+        x1, Pc1, s1, pdc1 = condition_scalar(x[b], P[b], e[b], h[b], r[b])
+        np.testing.assert_array_equal(xb[b], x1)
+        np.testing.assert_array_equal(Pcb[b], Pc1)
+        assert Sb[b] == s1 and pdc[b] == pdc1
