@@ -12,8 +12,10 @@ step, for one state or for thousands of particles):
 - One state (``x (n,)``, scalar or ``(1,)`` input) runs in one compiled call
   (:mod:`nss.kernels`, numba) on the same folded matrices.
 - Batches run in blocks of :data:`BLOCK` states on preallocated per-thread
-  buffers (no large temporaries), the Jacobian by reverse-mode chain rule from
-  the few outputs as 2-D ``matmul`` products over ``(block * n, width)``.
+  buffers (no large temporaries): the forward pass as numpy/BLAS products and
+  vectorised ``tanh``; the Jacobian (reverse-mode chain rule from the few
+  outputs, as BLAS products over ``(states * n, width)``) in one compiled call
+  per block (:func:`nss.kernels.jacobian_block`).
 """
 
 from __future__ import annotations
@@ -55,9 +57,8 @@ class _BatchScratch:
         self.z[:, wl] = 1.0
         self.p = [np.empty((B, w)) for w in widths]
         self.h_aug = [np.ones((B, w + 1)) for w in widths[:-1]]
-        self.S = [np.empty((B, w)) for w in widths]
-        self.D = [np.empty((B, n, w)) for w in widths]
         self.lr = np.empty(B)
+        self.a_half = np.empty(B)
 
 
 #: Largest ``m * n * k`` of one BLAS product: OpenBLAS runs bigger ones multi-threaded,
@@ -421,24 +422,10 @@ class NSSDynamics:
         np.add(X[:, 1], inc, out=xn[:, 1])
         if J is None:
             return
-        S = [v[:B] for v in s.S]
-        D = [v[:B] for v in s.D]
-        L = len(S) - 1
-        np.square(hs[L], out=S[L])
-        np.subtract(1.0, S[L], out=S[L])
-        np.multiply(self._Wout, S[L][:, None, :], out=D[L])
-        for k in range(L - 1, -1, -1):
-            _mm(D[k + 1].reshape(B * n, -1), self._Wback[L - 1 - k], D[k].reshape(B * n, -1))
-            np.square(hs[k], out=S[k])
-            np.subtract(1.0, S[k], out=S[k])
-            np.multiply(D[k], S[k][:, None, :], out=D[k])
-        _mm(D[0].reshape(B * n, -1), self._A1Jh, J.reshape(B * n, n + 1))
-        J += self._Jdir
-        if self._dose_input:
-            J[:, :, 1] *= (1.0 / (X[:, 1] + self._eps))[:, None]
-        J1 = J[:, 1, :]
-        if a is not None:
-            J1 += a[:, None] * J[:, 0, :]
-            J1[:, 0] += a
-        J1 *= inc[:, None]
-        J1[:, 1] += 1.0
+        half = s.a_half[:B]
+        if a is None:
+            half[:] = 0.0
+        else:
+            half[:] = a
+        w, layout, params, _ = self._kernel_args
+        kernels.jacobian_block(tuple(hs), w, layout, params, X, inc, half, J)

@@ -212,3 +212,71 @@ def fj_one(
     J[1, 0] += a_half * inc
     J[1, 1] += 1.0
     return xn, J
+
+
+#: Rows (states * n) per BLAS product in :func:`jacobian_block`: ``rows * 64 * 32``
+#: stays below 2**18, from which OpenBLAS goes multi-threaded (up to 50x slower on
+#: a busy machine, measured).
+_JAC_CHUNK_ROWS = 125
+
+
+@numba.njit(cache=True, fastmath=_FAST)
+def jacobian_block(
+    hs: tuple[FloatArray, ...],
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    X: FloatArray,
+    inc: FloatArray,
+    a_half: FloatArray,
+    J: FloatArray,
+) -> None:
+    """``[F | G]`` of a block of states into ``J (B, n, n + 1)``, from the forward pass.
+
+    ``hs`` holds each hidden layer's activations ``(B, width)``; ``inc`` the dose
+    steps and ``a_half`` the ``-log R / 2`` of each state (zeros without a structured
+    dose). Reverse mode: the rows of the ``n`` outputs are pulled back through the
+    layers as ``(states * n, width)`` BLAS products, the ``1 - tanh^2`` factors
+    applied in the same pass over each product's rows.
+    """
+    B, n = X.shape
+    L = len(hs)
+    Wout = _mat(w, layout, L + 1)
+    A1Jh = _mat(w, layout, 2 * L + 1)
+    Jdir = _mat(w, layout, 2 * L + 2)
+    wl = Wout.shape[1]
+    step = max(1, _JAC_CHUNK_ROWS // n)
+    for b0 in range(0, B, step):
+        nb = min(step, B - b0)
+        D = np.empty((nb * n, wl))
+        hl = hs[L - 1]
+        for b in range(nb):
+            for j in range(wl):
+                sj = 1.0 - hl[b0 + b, j] * hl[b0 + b, j]
+                for r in range(n):
+                    D[b * n + r, j] = Wout[r, j] * sj
+        for k in range(L - 2, -1, -1):
+            E = np.dot(D, _mat(w, layout, L + 2 + (L - 2 - k)))
+            hk = hs[k]
+            m = E.shape[1]
+            for b in range(nb):
+                for i in range(m):
+                    si = 1.0 - hk[b0 + b, i] * hk[b0 + b, i]
+                    for r in range(n):
+                        E[b * n + r, i] *= si
+            D = E
+        Jc = np.dot(D, A1Jh)
+        for b in range(nb):
+            g = b0 + b
+            for r in range(n):
+                for c in range(n + 1):
+                    J[g, r, c] = Jc[b * n + r, c] + Jdir[r, c]
+            if params[_DOSE_IN] != 0.0:
+                sc = 1.0 / (X[g, 1] + params[_EPS])
+                for r in range(n):
+                    J[g, r, 1] *= sc
+            # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+            for c in range(n + 1):
+                J[g, 1, c] = inc[g] * (J[g, 1, c] + a_half[g] * J[g, 0, c])
+            J[g, 1, 0] += a_half[g] * inc[g]
+            J[g, 1, 1] += 1.0
