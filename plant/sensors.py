@@ -134,12 +134,20 @@ class CemMeasurement:
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """dh/dx, shape (..., 1, n)."""
         x = np.asarray(x, dtype=float)
+        if x.ndim == 1:  # one state (a filter's per-step call): skip the general indexing
+            H = np.zeros((1, x.shape[0]))
+            H[0, 1] = 1.0
+            return H
         H = np.zeros((*x.shape[:-1], 1, x.shape[-1]))
         H[..., 0, 1] = 1.0
         return H
 
     def noise(self, x: np.ndarray) -> np.ndarray:
         """Measurement noise covariance R(x), shape (..., 1, 1)."""
-        cem = np.asarray(x, dtype=float)[..., 1]
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:  # one state, in Python floats (same arithmetic)
+            c = float(x[1])
+            return np.array([[self.rel_std**2 * (c * c + self.floor_min**2)]])
+        cem = x[..., 1]
         var = self.rel_std**2 * (cem**2 + self.floor_min**2)
         return var[..., None, None]

@@ -63,3 +63,13 @@ def test_bad_sensor_settings() -> None:
         CemSensor(noise="laplace")
     with pytest.raises(ConfigError):
         CemSensor(dropout_prob=1.0)
+
+
+def test_measurement_model_one_state_equals_its_row_in_a_batch() -> None:
+    m = CemMeasurement.for_sensor(0.2)
+    X = np.random.default_rng(5).uniform(0.0, 50.0, (9, 5))
+    R, H, h = m.noise(X), m.jacobian(X), m.h(X)
+    for i in range(len(X)):
+        np.testing.assert_array_equal(m.noise(X[i]), R[i])
+        np.testing.assert_array_equal(m.jacobian(X[i]), H[i])
+        np.testing.assert_array_equal(m.h(X[i]), h[i])
