@@ -26,11 +26,11 @@ from typing import ClassVar
 import numpy as np
 
 from estimators.base import Estimator, StepInfo, _step_info
-from estimators.compiled import condition_scalar, predict_cov
+from estimators.compiled import condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import condition_on, psd_repair
+from estimators.kalman import condition_on, predict_repaired, psd_repair
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
@@ -130,13 +130,8 @@ class ExtendedKalmanFilter(Estimator):
         Q = np.asarray(self.dynamics.process_noise(x, u))
         if self._nondec.size:
             self._floor = x[self._nondec].copy()
-        if F.dtype == _F64 and Q.dtype == _F64 and F.ndim == 2 and Q.ndim == 2:
-            # one compiled call: F P F^T + Q symmetrised, with a Cholesky check
-            P, pd = predict_cov(F, self._P, Q)
-            self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
-        else:
-            self._P, repairs = psd_repair(F.dot(self._P).dot(F.T) + Q)
-        self._x = np.array(fx)  # owned: the constraints write into it
+        # x: a new array (the constraints write into it)
+        self._x, self._P, repairs = predict_repaired(fx, self._P, F, Q)
         if self._constrained:
             self._constrain()
         return StepInfo(repairs=repairs) if repairs else None

@@ -42,7 +42,7 @@ from estimators.base import Estimator, StepInfo, _step_info
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import _eye, nis, predict_moments, psd_repair, symmetrize
+from estimators.kalman import _eye, nis, predict_repaired, symmetrize
 
 __all__ = ["FLSConfig", "FixedLagSmoother", "SmoothedWindow", "make"]
 
@@ -222,8 +222,7 @@ class FixedLagSmoother(Estimator):
         x_lin = self._x_lin
         f_lin, F = f_and_jacobian(self.dynamics, x_lin, u)
         Q = np.array(self.dynamics.process_noise(x, u), dtype=np.float64)
-        x_pred, P_pred = predict_moments(f_lin + F.dot(x - x_lin), P, F, Q)
-        P_pred, repairs = psd_repair(P_pred, symmetric=True)  # predict_moments symmetrised
+        x_pred, P_pred, repairs = predict_repaired(f_lin + F.dot(x - x_lin), P, F, Q)
         k1 = self._k + 1
         cache = (x_lin, f_lin, F)
         self._graph.add(

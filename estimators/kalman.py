@@ -19,6 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
+from estimators.compiled import predict_cov
 from estimators.errors import EstimatorError
 from estimators.interfaces import FloatArray
 
@@ -29,6 +30,7 @@ __all__ = [
     "joseph_update",
     "nis",
     "predict_moments",
+    "predict_repaired",
     "psd_repair",
     "symmetrize",
 ]
@@ -104,6 +106,37 @@ def predict_moments(
     # ndarray.dot on one belief: the same BLAS product as @, with less call overhead
     P_new = F.dot(P).dot(F.T) + Q if P.ndim == 2 else F @ P @ _T(F) + Q
     return np.array(f_x, dtype=np.float64), symmetrize(P_new)
+
+
+_F64 = np.dtype(np.float64)
+
+
+def predict_repaired(
+    f_x: FloatArray, P: FloatArray, F: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, FloatArray, int]:
+    """:func:`predict_moments` followed by :func:`psd_repair`, for one belief.
+
+    The per-step predict of the Gaussian filters: with float64 ``(n, n)`` matrices
+    it runs as one compiled call (:func:`estimators.compiled.predict_cov`) and the
+    eigen-solve of the repair only when the result is not positive definite.
+
+    Returns
+    -------
+    x_new : ndarray, shape (n,)
+        A new float64 array (the caller may write to it).
+    P_new : ndarray, shape (n, n)
+    repairs : int
+    """
+    if F.dtype == _F64 and Q.dtype == _F64 and P.ndim == F.ndim == Q.ndim == 2:
+        P_new, pd = predict_cov(F, P, Q)
+        x_new = np.array(f_x, dtype=np.float64)
+        if pd:
+            return x_new, P_new, 0
+        P_new, repairs = psd_repair(P_new, symmetric=True)
+        return x_new, P_new, repairs
+    x_new, P_new = predict_moments(f_x, P, F, Q)
+    P_new, repairs = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
+    return x_new, P_new, repairs
 
 
 class Conditioned(NamedTuple):

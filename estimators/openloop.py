@@ -17,7 +17,7 @@ import numpy as np
 from estimators.base import Estimator, StepInfo, _step_info
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import nis, predict_moments, psd_repair, symmetrize
+from estimators.kalman import nis, predict_repaired, symmetrize
 
 __all__ = ["OpenLoop", "OpenLoopConfig", "make"]
 
@@ -49,8 +49,7 @@ class OpenLoop(Estimator):
     def _predict(self, u: FloatArray) -> StepInfo | None:
         fx, F = f_and_jacobian(self.dynamics, self._x, u)
         Q = np.asarray(self.dynamics.process_noise(self._x, u))
-        self._x, P = predict_moments(fx, self._P, F, Q)
-        self._P, repairs = psd_repair(P, symmetric=True)  # predict_moments symmetrised
+        self._x, self._P, repairs = predict_repaired(fx, self._P, F, Q)
         return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:

@@ -116,6 +116,17 @@ def _us(s: float) -> str:
     return f"{s * 1e6:8.1f} us/step"
 
 
+def _scaled_target(target_s: float, peer_here_s: float, peer_issue_s: float) -> str:
+    """The issue's target scaled by how much slower the peer runs here than it quotes.
+
+    The issue's absolute targets come with the peer's time on the machine they were
+    set on; the ratio of the peer's two times says how much slower this machine is.
+    """
+    f = peer_here_s / peer_issue_s
+    scaled = target_s * f * 1e6
+    return f"  target {target_s * 1e6:.0f} us x {f:.2f} (peer here / issue's) = {scaled:.0f} us"
+
+
 def test_ekf_per_step(model):
     from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
 
@@ -168,6 +179,7 @@ def test_ekf_per_step(model):
     print(f"  models alone        {_us(t['model'])}  (f_and_jacobian {_us(t['fj'])}, "
           f"process_noise {_us(t['q'])})")  # fmt: skip
     print(f"  EKF overhead        {_us(t['ours'] - t['model'])}")
+    print(_scaled_target(15e-6, t["peer"], 35e-6))
 
 
 def test_ukf_per_step(model):
@@ -207,6 +219,7 @@ def test_ukf_per_step(model):
     print(f"UKF (ours, batched)   {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
     print(f"UKF (filterpy, peer)  {_us(t['peer'])}")
     print(f"  models alone        {_us(t['model'])}  (f on {sig.shape[0]} points, Q at the mean)")
+    print(_scaled_target(80e-6, t["peer"], 120e-6))
 
 
 def test_pf_10k_particles(model):
@@ -225,7 +238,9 @@ def test_pf_10k_particles(model):
     print(f"PF 10k, Q per particle {out['particles'] * 1e3:8.2f} ms/step")
     print(f"PF 10k, Q at the mean  {out['mean'] * 1e3:8.2f} ms/step")
     print(f"  MLP alone, f on 10k  {mlp * 1e3:8.2f} ms/call")
-    print(f"  Q on 10k particles   {q * 1e3:8.2f} ms/call (the model re-runs f for it)")
+    print(f"  Q on 10k particles   {q * 1e3:8.2f} ms/call (no f pass remembered for these states)")
+    f = mlp / 3.7e-3
+    print(f"  target 5 ms x {f:.2f} (MLP alone here / issue's 3.7 ms) = {5.0 * f:.1f} ms")
 
 
 def test_fls_lag20_with_marginal(model):
