@@ -2,7 +2,7 @@
 
 Predict: each particle moves through ``f`` (one batched call) plus a draw from
 ``N(0, Q(x, u))``. Update: log-weights gain ``log N(y; h(x_i), R(x_i))`` (one batched
-call each); weights are normalised with ``logsumexp``. Resampling is deferred to the
+call each); weights are normalised with a log-sum-exp. Resampling is deferred to the
 start of the next predict and happens only when the effective sample size fell below
 ``resample_threshold * n_particles``; the estimate after an update is therefore the
 weighted mean and covariance of the (not yet resampled) particles, which has the
@@ -27,7 +27,6 @@ from dataclasses import dataclass
 from typing import ClassVar, Literal
 
 import numpy as np
-from scipy.special import logsumexp
 
 from estimators.base import Estimator, StepInfo
 from estimators.errors import EstimatorConfigError, EstimatorError
@@ -98,6 +97,18 @@ def _batched_chol(M: FloatArray) -> tuple[FloatArray, bool]:
         return V * np.sqrt(np.maximum(lam, 0.0))[..., None, :], False
 
 
+def _logsumexp(a: FloatArray) -> float:
+    """``log(sum(exp(a)))`` of a 1-D array, shifted by its maximum (no overflow).
+
+    scipy's ``logsumexp`` gives the same value with several times the overhead
+    (array-API dispatch), which at 10,000 particles is a tenth of a PF step.
+    """
+    m = float(np.max(a))
+    if not math.isfinite(m):
+        return m  # all -inf (every weight zero), or a +inf / NaN weight
+    return m + math.log(float(np.sum(np.exp(a - m))))
+
+
 def _noise(M: FloatArray, z: FloatArray) -> FloatArray:
     """Draws ``L_i z_i`` with ``L_i L_i^T = M_i``, from standard normals ``z (N, n)``.
 
@@ -153,6 +164,7 @@ class ParticleFilter(Estimator):
     ) -> None:
         super().__init__(dynamics, measurement, config, rng)
         self._resample = get_resampler(self.config.resampler)
+        self._ess_value: float | None = None
 
     @property
     def particles(self) -> FloatArray:
@@ -169,14 +181,18 @@ class ParticleFilter(Estimator):
         return v
 
     def _ess(self) -> float:
-        w = np.exp(self._logw)
-        return float(1.0 / np.dot(w, w))
+        """Effective sample size of the current weights (kept until they change)."""
+        if self._ess_value is None:
+            w = np.exp(self._logw)
+            self._ess_value = float(1.0 / np.dot(w, w))
+        return self._ess_value
 
     def _reset(self, prior: Gaussian) -> None:
         N, n = self.config.n_particles, self._n
         L = _chol1(np.array(prior.cov))
         self._X = prior.mean + self.rng.standard_normal((N, n)) @ L.T
         self._logw = np.full(N, -math.log(N))
+        self._ess_value = None
 
     def _predict(self, u: FloatArray) -> StepInfo:
         cfg: PFConfig = self.config
@@ -186,6 +202,7 @@ class ParticleFilter(Estimator):
             idx = self._resample(self._logw, self.rng)
             self._X = self._X[idx]
             self._logw = np.full(N, -math.log(N))
+            self._ess_value = None
             resampled = True
             if cfg.roughening > 0.0:
                 spread = np.ptp(self._X, axis=0)
@@ -222,10 +239,11 @@ class ParticleFilter(Estimator):
         d = hx - h_mean
         S = (d * w_prior[:, None]).T @ d + np.einsum("i,ijk->jk", w_prior, R)
         logw = self._logw + loglik
-        c = logsumexp(logw)
+        c = _logsumexp(logw)
         if not np.isfinite(c):
             raise EstimatorError("pf: every particle has zero likelihood (weights collapsed)")
         self._logw = logw - c
+        self._ess_value = None
         e = y - h_mean
         try:
             nis_val = float(nis(e, S))

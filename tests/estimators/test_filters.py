@@ -288,3 +288,15 @@ def test_batch_ekf_per_run_priors_and_errors(dose_toy):
     b.predict([70.0, 37.0])
     b.update([np.nan, np.nan])
     assert np.all(np.isnan(b.nis))
+
+
+def test_pf_logsumexp_equals_scipy() -> None:
+    from scipy.special import logsumexp
+
+    from estimators.particle import _logsumexp
+
+    rng = np.random.default_rng(8)
+    for a in (rng.normal(0, 50, 1000), np.array([-1e300, 0.0]), np.full(5, -800.0)):
+        assert _logsumexp(a) == pytest.approx(float(logsumexp(a)), rel=1e-14, abs=1e-12)
+    assert _logsumexp(np.full(3, -np.inf)) == -np.inf
+    assert np.isnan(_logsumexp(np.array([0.0, np.nan])))
