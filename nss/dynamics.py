@@ -9,13 +9,12 @@ step, for one state or for thousands of particles):
   ``[T, log dose rate, z...]``; every bias is one more weight row acting on a
   constant 1 kept at the end of each activation buffer. The results equal the
   plain layer-by-layer equations to rounding (about 1e-15 relative).
-- One state (``x (n,)``, scalar or ``(1,)`` input) runs in one compiled call
-  (:mod:`nss.kernels`, numba) on the same folded matrices.
-- Batches run in blocks of :data:`BLOCK` states on preallocated per-thread
-  buffers (no large temporaries): the forward pass as numpy/BLAS products and
-  vectorised ``tanh``; the Jacobian (reverse-mode chain rule from the few
-  outputs, as BLAS products over ``(states * n, width)``) in one compiled call
-  per block (:func:`nss.kernels.jacobian_block`).
+- Everything runs in compiled kernels (:mod:`nss.kernels`, numba) on these
+  matrices: one state in one call; a batch in chunks of :data:`BLOCK` states
+  (BLAS products per chunk, the bias, ``tanh`` and its derivative fused in one
+  pass over each), spread over :attr:`NSSDynamics.threads` threads from
+  :data:`PARALLEL_MIN_STATES` states on. The Jacobian is the reverse-mode chain
+  rule from the few outputs.
 """
 
 from __future__ import annotations
@@ -24,6 +23,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -33,50 +33,24 @@ from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
 
-__all__ = ["BLOCK", "NSSDynamics"]
+__all__ = ["BLOCK", "PARALLEL_MIN_STATES", "NSSDynamics"]
 
 FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
 _SHAPE_1 = (1,)
 
-#: States per block of the batched kernels (keeps every buffer in cache-sized pieces).
-BLOCK = 512
+#: States per chunk of the compiled batched kernels (:data:`nss.kernels.CHUNK`).
+BLOCK = kernels.CHUNK
+
+#: Batches from this many states on run on several threads (:attr:`NSSDynamics.threads`).
+PARALLEL_MIN_STATES = 8 * BLOCK
+
+#: numba's workqueue threading layer must not be entered from two threads at once.
+_PARALLEL_LOCK = threading.Lock()
 
 
 #: Batches at least this large are remembered for the next process_noise call.
 _MEMO_MIN = 256
-
-
-class _BatchScratch:
-    """Block buffers for the batched path (one set per thread)."""
-
-    def __init__(self, dyn: NSSDynamics, B: int) -> None:
-        n, widths = dyn.dim, dyn._hidden
-        wl = widths[-1]
-        self.z = np.zeros((B, wl + n + 2))
-        self.z[:, wl] = 1.0
-        self.p = [np.empty((B, w)) for w in widths]
-        self.h_aug = [np.ones((B, w + 1)) for w in widths[:-1]]
-        self.lr = np.empty(B)
-        self.a_half = np.empty(B)
-
-
-#: Largest ``m * n * k`` of one BLAS product: OpenBLAS runs bigger ones multi-threaded,
-#: which on a busy machine costs up to 50x; stacked products this size stay single-threaded.
-_MNK_MAX = 1 << 18
-
-
-def _mm(A: FloatArray, W: FloatArray, out: FloatArray) -> None:
-    """``out = A @ W`` for 2-D ``A (r, k)``, as stacked products of bounded size."""
-    r, k = A.shape
-    rows = max(1, _MNK_MAX // (k * W.shape[1]))
-    full = r - r % rows
-    if full > rows:
-        np.matmul(A[:full].reshape(-1, rows, k), W, out=out[:full].reshape(-1, rows, W.shape[1]))
-        if full < r:
-            np.matmul(A[full:], W, out=out[full:])
-    else:
-        np.matmul(A, W, out=out)
 
 
 class NSSDynamics:
@@ -106,6 +80,8 @@ class NSSDynamics:
         Step [s].
     noise
         Process-noise model.
+    threads
+        See :attr:`threads`.
     """
 
     def __init__(
@@ -117,7 +93,10 @@ class NSSDynamics:
         log_R: ArrayLike | None,
         dt_s: float,
         noise: ProcessNoise,
+        *,
+        threads: int | None = None,
     ) -> None:
+        self.threads = threads  # type: ignore[assignment]
         shapes = arch.layer_shapes()
         if len(layers) != len(shapes):
             raise DataError(f"expected {len(shapes)} layers, got {len(layers)}")
@@ -201,6 +180,9 @@ class NSSDynamics:
         self._Jdir = np.ascontiguousarray(out[wl + 1 :].T)  # (n, n + 1) direct part
         #: The same matrices packed for the compiled one-state kernels.
         mats = [self._A1, *self._Wa, self._Wlast, self._Wout, *self._Wback, self._A1Jh, self._Jdir]
+        # ... and, for the batched kernels, weights and biases apart (contiguous operands)
+        mats += [W[:-1] for W in self._Wa] + [W[-1:] for W in self._Wa]
+        mats += [out[:wl], out[wl:]]
         flat, layout = kernels.pack(mats)
         R = (0.0, 0.0) if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1]))
         params = np.zeros(kernels.N_PARAMS)
@@ -239,6 +221,22 @@ class NSSDynamics:
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
+
+    @property
+    def threads(self) -> int:
+        """Threads of the large batched evaluations.
+
+        Default: the calling thread's ``numba.get_num_threads()`` (all cores unless
+        set lower, as the study executors' workers do). The results do not depend
+        on it, bit for bit.
+        """
+        return numba.get_num_threads() if self._threads is None else self._threads
+
+    @threads.setter
+    def threads(self, value: int | None) -> None:
+        if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {value!r}")
+        self._threads = None if value is None else int(value)
 
     # -- protocol -----------------------------------------------------------------
     @property
@@ -364,68 +362,25 @@ class NSSDynamics:
     def _batch(
         self, X: FloatArray, U: FloatArray, jac: bool
     ) -> tuple[FloatArray, FloatArray | None]:
-        """``x_next (N, n)`` and, with ``jac``, ``[F | G] (N, n, n + 1)``, in blocks."""
+        """``x_next (N, n)`` and, with ``jac``, ``[F | G] (N, n, n + 1)`` (compiled, in chunks)."""
         N, n = X.shape
+        X = np.ascontiguousarray(X)
+        U = np.ascontiguousarray(U)
         xn = np.empty((N, n))
-        J = np.empty((N, n, n + 1)) if jac else None
-        try:
-            s = self._local.batch
-        except AttributeError:
-            s = self._local.batch = _BatchScratch(self, BLOCK)
-        for i in range(0, N, BLOCK):
-            j = min(i + BLOCK, N)
-            self._block(X[i:j], U[i:j], xn[i:j], None if J is None else J[i:j], s)
+        J = np.empty((N if jac else 0, n, n + 1))
+        w, layout, params, _ = self._kernel_args
+        threads = min(self.threads, numba.config.NUMBA_NUM_THREADS)
+        if N >= PARALLEL_MIN_STATES and threads > 1:
+            with _PARALLEL_LOCK:
+                before = numba.get_num_threads()
+                numba.set_num_threads(threads)
+                try:
+                    kernels.batch_parallel(X, U, w, layout, params, xn, J, jac)
+                finally:
+                    numba.set_num_threads(before)
+        else:
+            kernels.batch_serial(X, U, w, layout, params, xn, J, jac)
         if N >= _MEMO_MIN:
             # Remember this pass (copies: callers own the arrays) for process_noise.
             self._local.last_batch = (X.copy(), U.copy(), xn.copy())
-        return xn, J
-
-    def _block(
-        self,
-        X: FloatArray,
-        U: FloatArray,
-        xn: FloatArray,
-        J: FloatArray | None,
-        s: _BatchScratch,
-    ) -> None:
-        B, n = X.shape
-        tanh = np.tanh
-        wl = self._hidden[-1]
-        z = s.z[:B]
-        z[:, wl + 1 : wl + 1 + n] = X
-        z[:, -1] = U
-        if self._dose_input:
-            np.add(X[:, 1], self._eps, out=z[:, wl + 2])
-            np.log(z[:, wl + 2], out=z[:, wl + 2])
-        else:
-            z[:, wl + 2] = 0.0
-        p = [a[:B] for a in s.p]
-        hs = [a[:B, :-1] for a in s.h_aug] + [z[:, :wl]]
-        ha = [a[:B] for a in s.h_aug]
-        _mm(z[:, wl:], self._A1, p[0])
-        tanh(p[0], out=hs[0])
-        for k, W in enumerate(self._Wa):
-            _mm(ha[k], W, p[k + 1])
-            tanh(p[k + 1], out=hs[k + 1])
-        _mm(z, self._Wlast, xn)
-        T = X[:, 0]
-        lr = s.lr[:B]
-        lr[:] = xn[:, 1]
-        a: FloatArray | None = None
-        if self._R is not None:
-            Tm = 0.5 * (T + xn[:, 0])
-            logR = np.where(Tm >= self._bp, self._R[1], self._R[0])
-            lr += (self._bp - Tm) * logR
-            a = -0.5 * logR
-        inc = np.exp(lr, out=lr)
-        inc *= self._dt_min
-        np.add(X[:, 1], inc, out=xn[:, 1])
-        if J is None:
-            return
-        half = s.a_half[:B]
-        if a is None:
-            half[:] = 0.0
-        else:
-            half[:] = a
-        w, layout, params, _ = self._kernel_args
-        kernels.jacobian_block(tuple(hs), w, layout, params, X, inc, half, J)
+        return xn, (J if jac else None)

@@ -20,7 +20,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["f_one", "fj_one", "pack"]
+__all__ = ["CHUNK", "batch_parallel", "batch_serial", "f_one", "fj_one", "pack"]
 
 FloatArray = NDArray[np.float64]
 
@@ -31,6 +31,8 @@ N_PARAMS = 8
 #: Reassociation and FMA contraction let the loops vectorise; no finite-math flags
 #: (a non-finite dose must propagate, not be assumed away).
 _FAST = {"reassoc", "contract"}
+#: numpy's error model: no ZeroDivisionError checks, which keep loops from vectorising.
+_JIT = {"cache": True, "fastmath": _FAST, "error_model": "numpy"}
 
 
 def pack(mats: Sequence[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
@@ -47,21 +49,62 @@ def pack(mats: Sequence[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
     return flat, layout
 
 
-@numba.njit(cache=True, inline="always")
-def _tanh(v: float) -> float:
-    """``tanh(v)`` from ``expm1`` (faster than libm's tanh here; within 2 ulp of it)."""
-    e = math.expm1(-2.0 * abs(v))
-    t = -e / (2.0 + e)
-    return t if v >= 0.0 else -t
+# tanh for |x| < 0.625: x + x^3 P(x^2) / Q(x^2) (Cephes' tanh.c coefficients).
+_TP0, _TP1, _TP2 = -9.64399179425052238628e-1, -9.92877231001918586564e1, -1.61468768441708447952e3
+_TQ0, _TQ1, _TQ2 = 1.12811678491632931402e2, 2.23548839060100448583e3, 4.84406305325125486048e3
+_LOG2E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FAST)
+@numba.njit(cache=True, inline="always", fastmath={"contract"}, error_model="numpy")
+def _tanh(x: float) -> float:
+    """``tanh(x)`` without branches or calls, so that loops over it vectorise.
+
+    Below ``|x| = 0.625`` Cephes' rational form; above, ``1 - 2 / (exp(2|x|) + 1)``
+    with ``exp`` by range reduction (``2^k e^r``, ``|r| <= ln 2 / 2``, Taylor series
+    to ``r^13``, ``2^k`` by its bits); ``|x| >= 19.0625`` rounds to 1. Both branches
+    are evaluated and one is selected. Measured: within 4e-16 relative of
+    ``np.tanh`` (2 ulp) over [-25, 25].
+    """
+    a = abs(x)
+    z = a * a
+    small = a + a * z * ((_TP0 * z + _TP1) * z + _TP2) / (((z + _TQ0) * z + _TQ1) * z + _TQ2)
+    y = 2.0 * min(a, 19.0625)
+    k = np.floor(y * _LOG2E + 0.5)
+    r = (y - k * _LN2_HI) - k * _LN2_LO
+    p = 1.0 / 6227020800.0
+    p = p * r + 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    ki = np.int64(k)  # 0 <= k <= 55
+    s = 2.0 if ki & 1 else 1.0
+    s *= 4.0 if ki & 2 else 1.0
+    s *= 16.0 if ki & 4 else 1.0
+    s *= 256.0 if ki & 8 else 1.0
+    s *= 65536.0 if ki & 16 else 1.0
+    s *= 4294967296.0 if ki & 32 else 1.0
+    big = 1.0 - 2.0 / (p * s + 1.0)
+    t = small if a < 0.625 else big
+    return t if x >= 0.0 else -t
+
+
+@numba.njit(inline="always", **_JIT)
 def _mat(w: FloatArray, layout: NDArray[np.int64], i: int) -> FloatArray:
     o, r, c = layout[i, 0], layout[i, 1], layout[i, 2]
     return w[o : o + r * c].reshape((r, c))
 
 
-@numba.njit(cache=True, inline="always", fastmath=_FAST)
+@numba.njit(inline="always", **_JIT)
 def _tanh_layer(inp: FloatArray, W: FloatArray, out: FloatArray) -> None:
     """``out = tanh(inp @ W[:-1] + W[-1])`` (bias as the last row)."""
     k, m = W.shape[0] - 1, W.shape[1]
@@ -75,7 +118,7 @@ def _tanh_layer(inp: FloatArray, W: FloatArray, out: FloatArray) -> None:
         out[j] = _tanh(out[j])
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(**_JIT)
 def _forward(
     x: FloatArray,
     u: float,
@@ -141,7 +184,7 @@ def _forward(
     return inc, a_half
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(**_JIT)
 def f_one(
     x: FloatArray,
     u: float,
@@ -156,7 +199,7 @@ def f_one(
     return xn
 
 
-@numba.njit(cache=True, fastmath=_FAST)
+@numba.njit(**_JIT)
 def fj_one(
     x: FloatArray,
     u: float,
@@ -214,69 +257,145 @@ def fj_one(
     return xn, J
 
 
-#: Rows (states * n) per BLAS product in :func:`jacobian_block`: ``rows * 64 * 32``
-#: stays below 2**18, from which OpenBLAS goes multi-threaded (up to 50x slower on
-#: a busy machine, measured).
-_JAC_CHUNK_ROWS = 125
+#: States per chunk of the batched kernels. The Jacobian's products have
+#: ``CHUNK * n`` rows; ``rows * 64 * 32`` stays below 2**18, from which OpenBLAS goes
+#: multi-threaded inside each call (up to 50x slower on a busy machine, measured).
+CHUNK = 25
 
 
-@numba.njit(cache=True, fastmath=_FAST)
-def jacobian_block(
-    hs: tuple[FloatArray, ...],
+@numba.njit(**_JIT)
+def _chunk(
+    X: FloatArray,
+    U: FloatArray,
     w: FloatArray,
     layout: NDArray[np.int64],
     params: FloatArray,
-    X: FloatArray,
-    inc: FloatArray,
-    a_half: FloatArray,
+    XN: FloatArray,
     J: FloatArray,
+    jac: bool,
+    i0: int,
+    m: int,
 ) -> None:
-    """``[F | G]`` of a block of states into ``J (B, n, n + 1)``, from the forward pass.
+    """States ``i0 .. i0 + m`` of a batch: ``XN`` rows and, with ``jac``, ``J`` rows.
 
-    ``hs`` holds each hidden layer's activations ``(B, width)``; ``inc`` the dose
-    steps and ``a_half`` the ``-log R / 2`` of each state (zeros without a structured
-    dose). Reverse mode: the rows of the ``n`` outputs are pulled back through the
-    layers as ``(states * n, width)`` BLAS products, the ``1 - tanh^2`` factors
-    applied in the same pass over each product's rows.
+    Forward: ``(m, width)`` BLAS products with the bias and ``tanh`` in one pass
+    over each. Jacobian: reverse mode, the ``n`` output rows of every state pulled
+    back through the layers as ``(m * n, width)`` BLAS products, the ``1 - tanh^2``
+    factors applied in one pass over each product.
     """
-    B, n = X.shape
-    L = len(hs)
+    n = X.shape[1]
+    L = int(params[_N_HIDDEN])
+    Y = np.empty((m, n + 2))  # [1, T, log(CEM + eps) or 0, z..., u]
+    for b in range(m):
+        Y[b, 0] = 1.0
+        for i in range(n):
+            Y[b, 1 + i] = X[i0 + b, i]
+        Y[b, 2] = math.log(X[i0 + b, 1] + params[_EPS]) if params[_DOSE_IN] != 0.0 else 0.0
+        Y[b, n + 1] = U[i0 + b]
+    H = np.dot(Y, _mat(w, layout, 0))
+    r0, c0 = H.shape
+    for b in range(r0):
+        for j in range(c0):
+            H[b, j] = _tanh(H[b, j])
+    acts = [H]
+    for k in range(L - 1):
+        H2 = np.dot(H, _mat(w, layout, 2 * L + 3 + k))
+        bias = _mat(w, layout, 3 * L + 2 + k)
+        r2, c2 = H2.shape
+        for b in range(r2):
+            for j in range(c2):
+                H2[b, j] = _tanh(H2[b, j] + bias[0, j])
+        acts.append(H2)
+        H = H2
+    O = np.dot(H, _mat(w, layout, 4 * L + 1)) + np.dot(Y, _mat(w, layout, 4 * L + 2))
+    has_R = params[_HAS_R] != 0.0
+    inc = np.empty(m)
+    a_half = np.zeros(m)
+    for b in range(m):
+        g = i0 + b
+        for j in range(n):
+            XN[g, j] = O[b, j]
+        lr = O[b, 1]
+        if has_R:
+            Tm = 0.5 * (X[g, 0] + O[b, 0])
+            logR = params[_R1] if Tm >= params[_BP] else params[_R0]
+            lr += (params[_BP] - Tm) * logR
+            a_half[b] = -0.5 * logR
+        inc[b] = params[_DT_MIN] * math.exp(lr)
+        XN[g, 1] = X[g, 1] + inc[b]
+    if not jac:
+        return
     Wout = _mat(w, layout, L + 1)
-    A1Jh = _mat(w, layout, 2 * L + 1)
-    Jdir = _mat(w, layout, 2 * L + 2)
     wl = Wout.shape[1]
-    step = max(1, _JAC_CHUNK_ROWS // n)
-    for b0 in range(0, B, step):
-        nb = min(step, B - b0)
-        D = np.empty((nb * n, wl))
-        hl = hs[L - 1]
-        for b in range(nb):
-            for j in range(wl):
-                sj = 1.0 - hl[b0 + b, j] * hl[b0 + b, j]
-                for r in range(n):
-                    D[b * n + r, j] = Wout[r, j] * sj
-        for k in range(L - 2, -1, -1):
-            E = np.dot(D, _mat(w, layout, L + 2 + (L - 2 - k)))
-            hk = hs[k]
-            m = E.shape[1]
-            for b in range(nb):
-                for i in range(m):
-                    si = 1.0 - hk[b0 + b, i] * hk[b0 + b, i]
-                    for r in range(n):
-                        E[b * n + r, i] *= si
-            D = E
-        Jc = np.dot(D, A1Jh)
-        for b in range(nb):
-            g = b0 + b
+    D = np.empty((m * n, wl))
+    hl = acts[L - 1]
+    for b in range(m):
+        for j in range(wl):
+            sj = 1.0 - hl[b, j] * hl[b, j]
             for r in range(n):
-                for c in range(n + 1):
-                    J[g, r, c] = Jc[b * n + r, c] + Jdir[r, c]
-            if params[_DOSE_IN] != 0.0:
-                sc = 1.0 / (X[g, 1] + params[_EPS])
+                D[b * n + r, j] = Wout[r, j] * sj
+    for k in range(L - 2, -1, -1):
+        E = np.dot(D, _mat(w, layout, L + 2 + (L - 2 - k)))
+        hk = acts[k]
+        mk = E.shape[1]
+        for b in range(m):
+            for i in range(mk):
+                si = 1.0 - hk[b, i] * hk[b, i]
                 for r in range(n):
-                    J[g, r, 1] *= sc
-            # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+                    E[b * n + r, i] *= si
+        D = E
+    Jc = np.dot(D, _mat(w, layout, 2 * L + 1))
+    Jdir = _mat(w, layout, 2 * L + 2)
+    for b in range(m):
+        g = i0 + b
+        for r in range(n):
             for c in range(n + 1):
-                J[g, 1, c] = inc[g] * (J[g, 1, c] + a_half[g] * J[g, 0, c])
-            J[g, 1, 0] += a_half[g] * inc[g]
-            J[g, 1, 1] += 1.0
+                J[g, r, c] = Jc[b * n + r, c] + Jdir[r, c]
+        if params[_DOSE_IN] != 0.0:
+            sc = 1.0 / (X[g, 1] + params[_EPS])
+            for r in range(n):
+                J[g, r, 1] *= sc
+        # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+        for c in range(n + 1):
+            J[g, 1, c] = inc[b] * (J[g, 1, c] + a_half[b] * J[g, 0, c])
+        J[g, 1, 0] += a_half[b] * inc[b]
+        J[g, 1, 1] += 1.0
+
+
+@numba.njit(**_JIT)
+def batch_serial(
+    X: FloatArray,
+    U: FloatArray,
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    XN: FloatArray,
+    J: FloatArray,
+    jac: bool,
+) -> None:
+    """``XN (N, n)`` and, with ``jac``, ``J (N, n, n + 1)`` of a batch, chunk after chunk."""
+    N = X.shape[0]
+    for i0 in range(0, N, CHUNK):
+        _chunk(X, U, w, layout, params, XN, J, jac, i0, min(CHUNK, N - i0))
+
+
+@numba.njit(cache=True, parallel=True)
+def batch_parallel(
+    X: FloatArray,
+    U: FloatArray,
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    XN: FloatArray,
+    J: FloatArray,
+    jac: bool,
+) -> None:
+    """:func:`batch_serial` with the chunks spread over numba's threads.
+
+    The chunks are the same whatever the thread count, so are the results, bit for bit.
+    """
+    N = X.shape[0]
+    n_chunks = (N + CHUNK - 1) // CHUNK
+    for c in numba.prange(n_chunks):
+        i0 = c * CHUNK
+        _chunk(X, U, w, layout, params, XN, J, jac, i0, min(CHUNK, N - i0))

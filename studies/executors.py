@@ -22,6 +22,19 @@ R = TypeVar("R")
 EXECUTORS = ("local", "process", "ray")
 
 
+def _single_threaded(fn: Callable[[S], R], spec: S) -> R:
+    """``fn(spec)`` with numba's parallel kernels on one thread.
+
+    Pool workers already occupy the cores; a model that spread its batches over
+    all of them in every worker would oversubscribe the machine. Results do not
+    depend on the thread count.
+    """
+    import numba
+
+    numba.set_num_threads(1)
+    return fn(spec)
+
+
 class LocalExecutor:
     """Serial, in this process."""
 
@@ -34,7 +47,11 @@ class LocalExecutor:
 
 
 class ProcessExecutor:
-    """A pool of worker processes (spawned, so no state leaks from the parent)."""
+    """A pool of worker processes (spawned, so no state leaks from the parent).
+
+    Each run is single-threaded (see :func:`_single_threaded`): the pool supplies
+    the parallelism.
+    """
 
     name = "process"
 
@@ -49,7 +66,7 @@ class ProcessExecutor:
             queue = iter(enumerate(specs))
             try:
                 for i, spec in queue:
-                    pending[pool.submit(fn, spec)] = i
+                    pending[pool.submit(_single_threaded, fn, spec)] = i
                     if len(pending) >= 2 * self.workers:
                         break
                 while pending:
@@ -59,14 +76,14 @@ class ProcessExecutor:
                         yield i, fut.result()
                         nxt = next(queue, None)
                         if nxt is not None:
-                            pending[pool.submit(fn, nxt[1])] = nxt[0]
+                            pending[pool.submit(_single_threaded, fn, nxt[1])] = nxt[0]
             finally:
                 for fut in pending:
                     fut.cancel()
 
 
 class RayExecutor:
-    """Ray tasks on a cluster (``address``) or on a local one started here."""
+    """Ray tasks on a cluster (``address``) or on a local one started here (one thread each)."""
 
     name = "ray"
 
@@ -87,8 +104,8 @@ class RayExecutor:
     def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
         """Yield ``(index, fn(spec))`` as tasks finish."""
         ray = self._ray
-        remote = ray.remote(fn)
-        refs = {remote.remote(spec): i for i, spec in enumerate(specs)}
+        remote = ray.remote(_single_threaded)
+        refs = {remote.remote(fn, spec): i for i, spec in enumerate(specs)}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
             for ref in done:

@@ -297,3 +297,28 @@ def test_one_state_process_noise_after_f_is_unchanged() -> None:
         np.testing.assert_array_equal(warm.process_noise(x, u), cold.process_noise(x, u))
         warm.f(x + 1e-3, u)  # a different state in between: no stale reuse
         np.testing.assert_array_equal(warm.process_noise(x, u), cold.process_noise(x, u))
+
+
+def test_batches_are_bitwise_the_same_on_any_number_of_threads() -> None:
+    import pickle
+
+    import pytest
+
+    from nss import load_dynamics
+    from nss.dynamics import PARALLEL_MIN_STATES
+
+    dyn = load_dynamics("default")
+    rng = np.random.default_rng(9)
+    X, U = _random_states(dyn, PARALLEL_MIN_STATES + 13, rng)
+    dyn.threads = 1
+    one = dyn.f_and_jacobian(X, U)
+    for threads in (2, 3, None):
+        dyn.threads = threads
+        for a, b in zip(dyn.f_and_jacobian(X, U), one, strict=True):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(dyn.f(X, U), one[0])
+    dyn.threads = 2
+    assert pickle.loads(pickle.dumps(dyn)).threads == 2
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises((ValueError, TypeError)):
+            dyn.threads = bad  # type: ignore[assignment]

@@ -170,3 +170,15 @@ def test_bad_study_files_exit_2_with_one_line(tmp_path, capsys, content, message
 def test_bad_runs_override(tmp_path, capsys) -> None:
     assert main(["study", "fig6", "--runs", "0", "--out", str(tmp_path / "o")]) == 2
     assert "--runs must be >= 1" in capsys.readouterr().err
+
+
+def _numba_threads(_: object) -> int:
+    import numba
+
+    return numba.get_num_threads()
+
+
+def test_pool_workers_run_single_threaded() -> None:
+    """Each worker gets one core's worth of numba threads: the pool is the parallelism."""
+    results = dict(make_executor("process", 2).map(_numba_threads, [0, 1, 2]))
+    assert results == {0: 1, 1: 1, 2: 1}
