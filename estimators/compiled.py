@@ -25,11 +25,13 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 
-@numba.njit(cache=True)
-def _is_pd(A: FloatArray) -> bool:
-    """Whether the symmetric ``A`` has a Cholesky factor (is positive definite)."""
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _is_pd(A: FloatArray, L: FloatArray) -> bool:
+    """Whether the symmetric ``A`` has a Cholesky factor (is positive definite).
+
+    ``L (n, n)`` is scratch; only its lower triangle is written and read.
+    """
     n = A.shape[0]
-    L = np.zeros((n, n))
     for j in range(n):
         d = A[j, j]
         for k in range(j):
@@ -46,10 +48,13 @@ def _is_pd(A: FloatArray) -> bool:
     return True
 
 
-@numba.njit(cache=True, inline="always")
-def _predict_cov_into(F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArray) -> bool:
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _predict_cov_into(
+    F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArray, FP: FloatArray
+) -> bool:
+    """``out = sym(F P F^T + Q)``; returns whether it is positive definite (``FP``: scratch)."""
     n = P.shape[0]
-    FP = np.zeros((n, n))
+    FP[:, :] = 0.0
     for i in range(n):
         for k in range(n):
             a = F[i, k]
@@ -66,10 +71,10 @@ def _predict_cov_into(F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArr
             s = 0.5 * (out[i, j] + out[j, i])
             out[i, j] = s
             out[j, i] = s
-    return _is_pd(out)
+    return _is_pd(out, FP)
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _condition_scalar_into(
     x: FloatArray,
     P: FloatArray,
@@ -78,9 +83,15 @@ def _condition_scalar_into(
     r: float,
     x_new: FloatArray,
     P_new: FloatArray,
+    hp: FloatArray,
+    K: FloatArray,
+    A: FloatArray,
+    AP: FloatArray,
 ) -> tuple[float, bool]:
+    """The scalar update into ``x_new``, ``P_new``; ``hp``, ``K`` (n,), ``A``, ``AP``
+    (n, n) are scratch. Returns ``(S, pd)``."""
     n = x.shape[0]
-    hp = np.zeros(n)  # h P
+    hp[:] = 0.0  # h P
     for k in range(n):
         a = h[k]
         for j in range(n):
@@ -90,16 +101,16 @@ def _condition_scalar_into(
         s += hp[j] * h[j]
     if not s > 0.0:
         return s, False
-    K = hp / s
+    for i in range(n):
+        K[i] = hp[i] / s
     for i in range(n):
         x_new[i] = x[i] + K[i] * e
     # The explicit (I - K h) P (I - K h)^T keeps the Joseph form's PSD guarantee
     # under round-off (the expanded P - K hP - ... does not).
-    A = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
-    AP = np.zeros((n, n))
+    AP[:, :] = 0.0
     for i in range(n):
         for k in range(n):
             a = A[i, k]
@@ -116,10 +127,10 @@ def _condition_scalar_into(
             v = 0.5 * (P_new[i, j] + P_new[j, i])
             P_new[i, j] = v
             P_new[j, i] = v
-    return s, _is_pd(P_new)
+    return s, _is_pd(P_new, AP)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray, bool]:
     """``(F P F^T + Q)`` symmetrised, and whether it is positive definite.
 
@@ -133,23 +144,24 @@ def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray
     pd : bool
     """
     out = np.empty(P.shape)
-    pd = _predict_cov_into(F, P, Q, out)
+    pd = _predict_cov_into(F, P, Q, out, np.empty(P.shape))
     return out, pd
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def predict_cov_batch(
     F: FloatArray, P: FloatArray, Q: FloatArray
 ) -> tuple[FloatArray, NDArray[np.bool_]]:
     """:func:`predict_cov` for ``(B, n, n)`` stacks; ``pd`` has shape (B,)."""
     out = np.empty(P.shape)
     pd = np.empty(P.shape[0], dtype=np.bool_)
+    FP = np.empty(P.shape[1:])
     for b in range(P.shape[0]):
-        pd[b] = _predict_cov_into(F[b], P[b], Q[b], out[b])
+        pd[b] = _predict_cov_into(F[b], P[b], Q[b], out[b], FP)
     return out, pd
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def condition_scalar(
     x: FloatArray, P: FloatArray, e: float, h: FloatArray, r: float
 ) -> tuple[FloatArray, FloatArray, float, bool]:
@@ -176,13 +188,16 @@ def condition_scalar(
         positive nothing else is meaningful and the caller raises), and whether
         ``P_new`` is positive definite.
     """
-    x_new = np.empty(x.shape[0])
+    n = x.shape[0]
+    x_new = np.empty(n)
     P_new = np.empty(P.shape)
-    s, pd = _condition_scalar_into(x, P, e, h, r, x_new, P_new)
+    s, pd = _condition_scalar_into(
+        x, P, e, h, r, x_new, P_new, np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
+    )
     return x_new, P_new, s, pd
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def condition_scalar_batch(
     x: FloatArray, P: FloatArray, e: FloatArray, h: FloatArray, r: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
@@ -193,6 +208,10 @@ def condition_scalar_batch(
     P_new = np.empty(P.shape)
     S = np.empty(B)
     pd = np.empty(B, dtype=np.bool_)
+    n = x.shape[1]
+    hp, K, A, AP = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
     for b in range(B):
-        S[b], pd[b] = _condition_scalar_into(x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b])
+        S[b], pd[b] = _condition_scalar_into(
+            x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], hp, K, A, AP
+        )
     return x_new, P_new, S, pd

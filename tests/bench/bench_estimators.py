@@ -305,7 +305,8 @@ def test_batch_ekf_throughput(model, B):
             bekf.update(Y[k])
         return B * steps
 
-    per = _median_per_step(run, repeats=2)
+    run()  # compiles the kernels for these shapes (cached on disk afterwards)
+    per = _median_per_step(run, repeats=3)
     X = prior.mean + np.zeros((B, dyn.dim))
     uu = np.full((B, 1), 70.0)
     model_only = _median_per_step(
