@@ -1,14 +1,22 @@
-"""Compiled (numba) per-state kernels of :class:`nss.dynamics.NSSDynamics`.
+"""Compiled (numba) kernels of :class:`nss.dynamics.NSSDynamics`.
 
-One state's ``f`` and ``[F | G]`` cost a few thousand multiply-adds, far less than
-the overhead of the twenty-odd numpy calls the same equations take; these loops
-run them in one compiled call. Batches of many states stay on BLAS products
-(:meth:`NSSDynamics._batch`), which beat per-state loops from a few dozen states on.
+Two forms of the same equations (those of :class:`nss.model.NSSNet`, folded as
+described in :mod:`nss.dynamics`):
+
+- one state (:func:`f_one`, :func:`fj_one`): plain loops over the weights, in one
+  call; a few thousand multiply-adds cost less than the dispatch of the twenty-odd
+  numpy calls they used to take, and these loops beat BLAS at one state (measured:
+  ``f`` about 2.5 us against 5 us through the chunked form);
+- batches (:func:`batch_serial`, :func:`batch_parallel`): chunks of :data:`CHUNK`
+  states, each a few BLAS products with the bias, ``tanh`` and ``1 - tanh^2`` applied
+  in one pass over each product; the chunks are spread over numba's threads.
+
+One state and the same state inside a batch agree to rounding (about 1e-13
+relative, tested), not bit for bit: the sums run in different orders.
 
 The folded weights of one model are packed into one flat float64 array with a
 layout table (``(offset, rows, cols)`` per matrix), so a call passes a handful of
-arguments (numba's dispatch cost grows with their number). The equations are those
-of the numpy path, term for term; results agree with it to rounding.
+arguments (numba's dispatch cost grows with their number).
 """
 
 from __future__ import annotations
