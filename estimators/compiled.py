@@ -49,28 +49,35 @@ def _is_pd(A: FloatArray, L: FloatArray) -> bool:
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _predict_cov_into(
-    F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArray, FP: FloatArray
-) -> bool:
-    """``out = sym(F P F^T + Q)``; returns whether it is positive definite (``FP``: scratch)."""
+def _add_sandwich_sym(M: FloatArray, P: FloatArray, out: FloatArray, MP: FloatArray) -> None:
+    """``out += M P M^T``, then ``out = (out + out^T) / 2`` (``MP (n, n)``: scratch)."""
     n = P.shape[0]
-    FP[:, :] = 0.0
+    MP[:, :] = 0.0
     for i in range(n):
         for k in range(n):
-            a = F[i, k]
+            a = M[i, k]
             for j in range(n):
-                FP[i, j] += a * P[k, j]
+                MP[i, j] += a * P[k, j]
     for i in range(n):
         for j in range(n):
-            s = Q[i, j]
+            s = out[i, j]
             for k in range(n):
-                s += FP[i, k] * F[j, k]
+                s += MP[i, k] * M[j, k]
             out[i, j] = s
     for i in range(n):
         for j in range(i + 1, n):
             s = 0.5 * (out[i, j] + out[j, i])
             out[i, j] = s
             out[j, i] = s
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _predict_cov_into(
+    F: FloatArray, P: FloatArray, Q: FloatArray, out: FloatArray, FP: FloatArray
+) -> bool:
+    """``out = sym(F P F^T + Q)``; returns whether it is positive definite (``FP``: scratch)."""
+    out[:, :] = Q
+    _add_sandwich_sym(F, P, out, FP)
     return _is_pd(out, FP)
 
 
@@ -110,23 +117,10 @@ def _condition_scalar_into(
     for i in range(n):
         for j in range(n):
             A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
-    AP[:, :] = 0.0
-    for i in range(n):
-        for k in range(n):
-            a = A[i, k]
-            for j in range(n):
-                AP[i, j] += a * P[k, j]
     for i in range(n):
         for j in range(n):
-            v = r * K[i] * K[j]
-            for k in range(n):
-                v += AP[i, k] * A[j, k]
-            P_new[i, j] = v
-    for i in range(n):
-        for j in range(i + 1, n):
-            v = 0.5 * (P_new[i, j] + P_new[j, i])
-            P_new[i, j] = v
-            P_new[j, i] = v
+            P_new[i, j] = r * K[i] * K[j]
+    _add_sandwich_sym(A, P, P_new, AP)
     return s, _is_pd(P_new, AP)
 
 
