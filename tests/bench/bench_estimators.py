@@ -239,8 +239,7 @@ def test_pf_10k_particles(model):
     print(f"PF 10k, Q at the mean  {out['mean'] * 1e3:8.2f} ms/step")
     print(f"  MLP alone, f on 10k  {mlp * 1e3:8.2f} ms/call")
     print(f"  Q on 10k particles   {q * 1e3:8.2f} ms/call (no f pass remembered for these states)")
-    f = mlp / 3.7e-3
-    print(f"  target 5 ms x {f:.2f} (MLP alone here / issue's 3.7 ms) = {5.0 * f:.1f} ms")
+    print("  target 5 ms (the MLP alone is ours, so no peer to scale it by)")
 
 
 def test_fls_lag20_with_marginal(model):
