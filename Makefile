@@ -12,6 +12,8 @@ $(STAMP): pyproject.toml
 	# torch first, pinned: a looser request makes pip fetch a multi-GB CUDA build.
 	$(BIN)/pip install --disable-pip-version-check -q torch==2.13.0
 	$(BIN)/pip install --disable-pip-version-check -q -e '.[dev]'
+	# compile the numba kernels once, so the first demo or study does not wait for it
+	$(BIN)/python -m studies.warmup
 	touch $(STAMP)
 
 install: $(STAMP)

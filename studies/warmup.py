@@ -1,0 +1,66 @@
+"""Compile (and cache on disk) the numba kernels the estimators run on the shipped model.
+
+numba compiles a kernel on its first call and caches the machine code next to the
+sources; without this step the first study or demo after an install spends about
+twenty seconds compiling. ``make`` runs it once after installing:
+
+    python -m studies.warmup
+
+Every call below runs the argument types the estimators pass (one state, a batch
+serially and over threads, the Kalman kernels with the NSS's Jacobian views).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["warm_up"]
+
+
+def warm_up() -> float:
+    """Compile every kernel the built-in estimators use on the shipped model; seconds taken."""
+    from estimators import Gaussian, create
+    from nss import load_dynamics
+    from nss.dynamics import PARALLEL_MIN_STATES
+    from plant.sensors import CemMeasurement
+
+    t0 = time.perf_counter()
+    dyn = load_dynamics("default")
+    meas = CemMeasurement.for_sensor(0.2)
+    x0 = dyn.rest_state()
+    prior = Gaussian(x0, np.diag([0.25, 1e-6] + [1e-4] * (dyn.dim - 2)))
+    rng = np.random.default_rng(0)
+    for name in ("openloop", "ekf", "ukf", "pf", "fls"):
+        est = create(name, dyn, meas, None, rng if name == "pf" else None)
+        est.reset(prior)
+        est.step(70.0, 0.1)
+    # read-only arrays (an estimate's mean is one) are a type of their own to numba
+    x_ro = x0.copy()
+    x_ro.flags.writeable = False
+    dyn.f(x_ro, 70.0)
+    dyn.f_and_jacobian(x_ro, 70.0)
+    X = np.tile(x0, (PARALLEL_MIN_STATES, 1))
+    X_ro = X.copy()
+    X_ro.flags.writeable = False
+    for threads in (1, 2):
+        dyn.threads = threads
+        for states in (X, X_ro):
+            dyn.f_and_jacobian(states, 70.0)
+            dyn.f(states, 70.0)
+    from estimators import BatchEKF
+
+    batch = BatchEKF(dyn, meas)
+    batch.reset(prior, batch=3)
+    batch.step(np.full(3, 70.0), np.full(3, 0.1))
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    """Entry point of ``python -m studies.warmup``."""
+    print(f"compiled the estimators' kernels in {warm_up():.0f} s (cached for later runs)")
+
+
+if __name__ == "__main__":
+    main()
