@@ -197,13 +197,7 @@ class NSSDynamics:
             len(self._hidden),
         )
         self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
-        self._bp = float(arch.dose_breakpoint_C)
-        self._R = (
-            (float(self._log_R[0]), float(self._log_R[1])) if self._log_R is not None else None
-        )
-        self._eps = float(nm.cem_eps_min)
         self._shape1 = (n,)
-        self._dose_input = bool(arch.dose_input)
         # Process noise: constant diagonal, dose entry set per call (as ProcessNoise.matrix).
         q = self.noise
         self._Q0 = np.zeros((n, n))
