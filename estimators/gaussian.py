@@ -11,11 +11,18 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba.core.runtime.nrt import MemInfo as _NumbaMemInfo
 from scipy.special import ndtri
 
 from estimators.errors import EstimatorError
 from estimators.interfaces import ArrayLike, FloatArray
+
+try:  # the owner of an array a compiled kernel returned (numba internals: guarded)
+    from numba.core.runtime.nrt import MemInfo as _NumbaMemInfo
+except ImportError:  # pragma: no cover - then such arrays are copied, as any foreign buffer
+
+    class _NumbaMemInfo:  # type: ignore[no-redef]
+        """Stand-in that no array's base is an instance of."""
+
 
 __all__ = ["Gaussian", "Trajectory"]
 
