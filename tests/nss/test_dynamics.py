@@ -201,7 +201,7 @@ def test_fast_paths_equal_plain_reference_batch_equals_loop() -> None:
     rng = np.random.default_rng(3)
     dyns = [*DYNS.values(), load_dynamics("default"), load_dynamics("paper")]
     for dyn in dyns:
-        N = BLOCK + 37  # two blocks, the second partial
+        N = BLOCK + 37  # several chunks of the batched kernels, the last one partial
         X, U = _random_states(dyn, N, rng)
         xb, Fb, Gb = dyn.f_and_jacobian(X, U)
         Qb = dyn.process_noise(X, U)
