@@ -10,9 +10,20 @@ scalar becomes ``(1,)``), so a model must broadcast the leading axes of ``u``
 against those of ``x``: ``f(x[(N, n)], u[(m,)])`` is a batch of ``N`` states under
 one input.
 
-Optional extension: a ``Dynamics`` may also define
-``f_and_jacobian(x, u) -> (f, F, G)``, computing both in one pass. The Gaussian
-filters use it when present (:func:`f_and_jacobian`); nothing requires it.
+Optional extensions, used by the Gaussian filters when present and required by
+nothing (a model that can compute several quantities in one pass saves the filter
+one call per quantity; the results must equal those of the plain methods):
+
+- ``Dynamics.f_and_jacobian(x, u) -> (f, F, G)`` (see :func:`f_and_jacobian`);
+- ``Dynamics.linearize(x, u) -> (f, F, Q)``: the next state, ``df/dx`` and the
+  process noise, everything an EKF predict needs (see :func:`linearize_dynamics`);
+- ``Measurement.linearize(x) -> (h, H, R)``: the predicted measurement, ``dh/dx``
+  and the noise covariance, everything an EKF update needs (see
+  :func:`linearize_measurement`).
+
+The extensions return float64 ndarrays (they are on the per-step path, so the
+filters do not convert them); :func:`estimators.testing.check_models` checks them
+against the plain methods.
 
 ``runtime_checkable`` only checks that the attributes exist; the conformance suite
 (:mod:`estimators.testing`) checks the shapes on real calls.
@@ -25,7 +36,15 @@ from typing import Any, Protocol, TypeAlias, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["ArrayLike", "Dynamics", "FloatArray", "Measurement", "f_and_jacobian"]
+__all__ = [
+    "ArrayLike",
+    "Dynamics",
+    "FloatArray",
+    "Measurement",
+    "f_and_jacobian",
+    "linearize_dynamics",
+    "linearize_measurement",
+]
 
 FloatArray: TypeAlias = npt.NDArray[np.float64]
 """A float64 numpy array; shapes are given in docstrings."""
@@ -101,3 +120,28 @@ def f_and_jacobian(dynamics: Dynamics, x: FloatArray, u: Any) -> tuple[FloatArra
         return np.asarray(fx, dtype=np.float64), np.asarray(F, dtype=np.float64)
     F, _ = dynamics.jacobian(x, u)
     return np.asarray(dynamics.f(x, u), dtype=np.float64), np.asarray(F, dtype=np.float64)
+
+
+def linearize_dynamics(
+    dynamics: Dynamics, x: FloatArray, u: Any
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(f(x, u), df/dx, Q(x, u))``, in one model call when the dynamics offer ``linearize``."""
+    lin = getattr(dynamics, "linearize", None)
+    if lin is not None:
+        return lin(x, u)  # type: ignore[no-any-return]
+    fx, F = f_and_jacobian(dynamics, x, u)
+    return fx, F, np.asarray(dynamics.process_noise(x, u), dtype=np.float64)
+
+
+def linearize_measurement(
+    measurement: Measurement, x: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(h(x), dh/dx, R(x))``, in one call when the measurement offers ``linearize``."""
+    lin = getattr(measurement, "linearize", None)
+    if lin is not None:
+        return lin(x)  # type: ignore[no-any-return]
+    return (
+        np.asarray(measurement.h(x), dtype=np.float64),
+        np.asarray(measurement.jacobian(x), dtype=np.float64),
+        np.asarray(measurement.noise(x), dtype=np.float64),
+    )

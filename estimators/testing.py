@@ -1,4 +1,5 @@
-"""Public conformance suite for estimators: :func:`check_estimator`.
+"""Public conformance suite for estimators: :func:`check_estimator`, and for
+models' optional one-pass methods: :func:`check_models`.
 
 Every registered estimator passes it, and plug-in authors run it in their own
 tests::
@@ -52,6 +53,7 @@ __all__ = [
     "Check",
     "LinearProblem",
     "check_estimator",
+    "check_models",
     "kalman_reference",
     "linear_problem",
     "rts_reference",
@@ -167,6 +169,78 @@ def _run(est: Estimator, problem: LinearProblem) -> tuple[np.ndarray, np.ndarray
     est.reset(problem.prior)
     traj = est.run(problem.u, problem.y)
     return np.array(traj.means), np.array(traj.covs)
+
+
+def check_models(
+    dynamics: Any,
+    measurement: Any,
+    x: np.ndarray,
+    u: Any,
+    *,
+    rtol: float = 1e-12,
+) -> list[str]:
+    """Check a model's optional one-pass methods against its plain methods.
+
+    The Gaussian filters call ``Dynamics.f_and_jacobian``, ``Dynamics.linearize``
+    and ``Measurement.linearize`` (see :mod:`estimators.interfaces`) instead of the
+    plain methods when a model has them, without converting what they return;
+    this checks that each present one returns float64 arrays equal to what the
+    plain methods give, for one state ``x (n,)`` and, with ``x (N, n)``, a batch.
+
+    Parameters
+    ----------
+    dynamics, measurement
+        The models.
+    x : ndarray, shape (n,) or (N, n)
+        State(s) to evaluate at.
+    u
+        Input accepted by ``dynamics`` with ``x``.
+    rtol : float
+        Relative tolerance (with an absolute floor of ``rtol``).
+
+    Returns
+    -------
+    list of str
+        The names of the optional methods that were found and checked.
+
+    Raises
+    ------
+    AssertionError
+        If one returns something else than the plain methods.
+    """
+    checked: list[str] = []
+    F_plain, _ = dynamics.jacobian(x, u)
+    plain = {
+        "f": dynamics.f(x, u),
+        "F": F_plain,
+        "Q": dynamics.process_noise(x, u),
+        "h": measurement.h(x),
+        "H": measurement.jacobian(x),
+        "R": measurement.noise(x),
+    }
+
+    def same(got: Any, key: str, method: str) -> None:
+        if not (isinstance(got, np.ndarray) and got.dtype == np.float64):
+            raise AssertionError(f"{method}: {key} is not a float64 ndarray ({type(got).__name__})")
+        ref = np.asarray(plain[key], dtype=np.float64)
+        if got.shape != ref.shape:
+            raise AssertionError(f"{method}: {key} has shape {got.shape}, plain {ref.shape}")
+        _close(got, ref, rtol, f"{method}: {key}")
+
+    if hasattr(dynamics, "f_and_jacobian"):
+        fx, F, _ = dynamics.f_and_jacobian(x, u)
+        same(fx, "f", "f_and_jacobian")
+        same(F, "F", "f_and_jacobian")
+        checked.append("Dynamics.f_and_jacobian")
+    if hasattr(dynamics, "linearize"):
+        for got, key in zip(dynamics.linearize(x, u), "fFQ", strict=True):
+            same(got, key, "Dynamics.linearize")
+        checked.append("Dynamics.linearize")
+    if hasattr(measurement, "linearize"):
+        for got, key in zip(measurement.linearize(x), "hHR", strict=True):
+            same(got, key, "Measurement.linearize")
+        checked.append("Measurement.linearize")
+    return checked
 
 
 def check_estimator(
@@ -298,6 +372,11 @@ def check_estimator(
             b.predict(problem.u[k])
             b.update(problem.y[k])
             _same(ga, b.estimate, f"step {k}")
+            ia, ib = a.last_step, b.last_step
+            for field in ("updated", "nis", "ess", "resampled", "repairs"):
+                va, vb = getattr(ia, field), getattr(ib, field)
+                if not (va == vb or (va != va and vb != vb)):  # NaN equals NaN here
+                    raise AssertionError(f"last_step.{field} at step {k}: {va} vs {vb}")
 
     def reset_reruns_identically() -> None:
         est = build()

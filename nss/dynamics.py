@@ -62,9 +62,8 @@ class NSSDynamics:
     ``jacobian`` (analytic) and ``process_noise``. The equations are those of
     :class:`nss.model.NSSNet`; every method is vectorised over leading axes.
 
-    The returned ``F`` and ``G`` of one call are views of one fresh
-    ``(..., n, n + 1)`` array (``F`` is not C-contiguous). Instances are safe to
-    share between threads (scratch buffers are per thread).
+    The arrays one call returns are views of one fresh array (for a batch, ``F`` is
+    not C-contiguous). Instances are safe to share between threads.
 
     Parameters
     ----------
@@ -183,6 +182,15 @@ class NSSDynamics:
         # ... and, for the batched kernels, weights and biases apart (contiguous operands)
         mats += [W[:-1] for W in self._Wa] + [W[-1:] for W in self._Wa]
         mats += [out[:wl], out[wl:]]
+        # Process noise: constant diagonal, dose entry set per call (as ProcessNoise.matrix).
+        q = self.noise
+        self._Q0 = np.zeros((n, n))
+        self._Q0[0, 0] = q.T_std_C**2
+        for i in range(q.n_latent):
+            self._Q0[2 + i, 2 + i] = q.latent_std**2
+        self._q_rel = q.cem_rel_std
+        self._q_abs2 = q.cem_abs_std_min**2
+        mats.append(self._Q0)
         flat, layout = kernels.pack(mats)
         R = (0.0, 0.0) if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1]))
         params = np.zeros(kernels.N_PARAMS)
@@ -195,17 +203,11 @@ class NSSDynamics:
             float(arch.dose_input),
             self._dt_min,
             len(self._hidden),
+            self._q_rel,
+            self._q_abs2,
         )
         self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
         self._shape1 = (n,)
-        # Process noise: constant diagonal, dose entry set per call (as ProcessNoise.matrix).
-        q = self.noise
-        self._Q0 = np.zeros((n, n))
-        self._Q0[0, 0] = q.T_std_C**2
-        for i in range(q.n_latent):
-            self._Q0[2 + i, 2 + i] = q.latent_std**2
-        self._q_rel = q.cem_rel_std
-        self._q_abs2 = q.cem_abs_std_min**2
 
     def __getstate__(self) -> dict[str, Any]:
         state = self.__dict__.copy()
@@ -248,7 +250,7 @@ class NSSDynamics:
         """Next state ``(..., n)`` from ``x (..., n)`` and ``u`` (``(...)`` or ``(..., 1)``) [C]."""
         one = self._as_one(x, u)
         if one is not None:
-            return self._one(one[0], one[1], jac=False)[0]
+            return self._f_one(one[0], one[1])
         X, U, lead = self._flat(x, u)
         return self._batch(X, U, jac=False)[0].reshape(*lead, self.dim)
 
@@ -260,18 +262,37 @@ class NSSDynamics:
     def f_and_jacobian(
         self, x: ArrayLike, u: ArrayLike
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``f``, ``F`` and ``G`` in one pass (what an EKF predict needs)."""
+        """``f``, ``F`` and ``G`` in one pass."""
         one = self._as_one(x, u)
         if one is not None:
-            xn, J = self._one(one[0], one[1], jac=True)
-            n = xn.shape[0]
-            return xn, J[:, :n], J[:, n:]  # type: ignore[index]
+            out = self._one_packed(one[0], one[1])
+            n = out.shape[1]
+            return out[0], out[1 : n + 1], out[n + 1 : n + 2].T
         n = self.dim
         X, U, lead = self._flat(x, u)
         xn, J = self._batch(X, U, jac=True)
         assert J is not None
         J = J.reshape(*lead, n, n + 1)
         return xn.reshape(*lead, n), J[..., :n], J[..., n:]
+
+    def linearize(self, x: ArrayLike, u: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f (..., n)``, ``F = df/dx (..., n, n)`` and ``Q (..., n, n)`` in one pass.
+
+        What an EKF predict needs (the optional ``Dynamics.linearize`` of
+        :mod:`estimators.interfaces`); for one state, one compiled call.
+        """
+        one = self._as_one(x, u)
+        if one is not None:
+            out = kernels.fj_one(one[0], one[1], *self._kernel_args)
+            n = out.shape[1]
+            return out[0], out[1 : n + 1], out[n + 2 :]
+        n = self.dim
+        X, U, lead = self._flat(x, u)
+        xn, J = self._batch(X, U, jac=True)
+        assert J is not None
+        Q = self.noise.matrix(xn[:, 1] - X[:, 1])
+        F = J[:, :, :n]
+        return xn.reshape(*lead, n), F.reshape(*lead, n, n), Q.reshape(*lead, n, n)
 
     def process_noise(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Process-noise covariance ``Q (..., n, n)`` (see :class:`nss.noise.ProcessNoise`)."""
@@ -282,7 +303,7 @@ class NSSDynamics:
             if last is not None and last[1] == one[1] and last[0] == xv.tobytes():
                 d = last[2]
             else:
-                d = float(self._one(xv, one[1], jac=False)[0][1]) - float(xv[1])
+                d = float(self._f_one(xv, one[1])[1]) - float(xv[1])
             Q = self._Q0.copy()
             r = self._q_rel * d
             Q[1, 1] = r * r + self._q_abs2
@@ -319,8 +340,10 @@ class NSSDynamics:
             return None
         tu = type(u)
         if tu is np.ndarray:
-            if u.shape == _SHAPE_1 or u.shape == ():
-                return x, float(u.reshape(()))
+            if u.shape == _SHAPE_1:
+                return x, float(u[0])
+            if u.shape == ():
+                return x, float(u)
             return None
         if tu is float or tu is int or tu is np.float64:
             return x, float(u)
@@ -342,16 +365,18 @@ class NSSDynamics:
         return X.reshape(-1, n), U.reshape(-1), lead
 
     # -- kernels -------------------------------------------------------------------
-    def _one(self, x: FloatArray, u: float, jac: bool) -> tuple[FloatArray, FloatArray | None]:
-        """One state: ``x_next (n,)`` and, with ``jac``, ``[F | G] (n, n + 1)`` (compiled)."""
-        k = self._kernel_args
-        if jac:
-            xn, J = kernels.fj_one(x, u, *k)
-        else:
-            xn, J = kernels.f_one(x, u, *k), None
+    def _f_one(self, x: FloatArray, u: float) -> FloatArray:
+        """One state: ``x_next (n,)`` (compiled); remembers the dose step."""
+        xn = kernels.f_one(x, u, *self._kernel_args)
         # An EKF asks for Q(x, u) right after f at the same state: remember the dose step.
         self._local.one_last = (x.tobytes(), u, float(xn[1]) - float(x[1]))
-        return xn, J
+        return xn
+
+    def _one_packed(self, x: FloatArray, u: float) -> FloatArray:
+        """:func:`nss.kernels.fj_one` at one state (rows: f, F, G^T, Q); remembers the dose step."""
+        out = kernels.fj_one(x, u, *self._kernel_args)
+        self._local.one_last = (x.tobytes(), u, float(out[0, 1]) - float(x[1]))
+        return out
 
     def _batch(
         self, X: FloatArray, U: FloatArray, jac: bool

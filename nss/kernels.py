@@ -33,8 +33,8 @@ __all__ = ["CHUNK", "batch_parallel", "batch_serial", "f_one", "fj_one", "pack"]
 FloatArray = NDArray[np.float64]
 
 # Scalar slots of the ``params`` vector.
-_EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN = range(8)
-N_PARAMS = 8
+_EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN, _Q_REL, _Q_ABS2 = range(10)
+N_PARAMS = 10
 
 #: Reassociation and FMA contraction let the loops vectorise; no finite-math flags
 #: (a non-finite dose must propagate, not be assumed away).
@@ -215,12 +215,19 @@ def fj_one(
     layout: NDArray[np.int64],
     params: FloatArray,
     hsize: int,
-) -> tuple[FloatArray, FloatArray]:
-    """``x_next (n,)`` and ``[F | G] (n, n + 1)`` of one state, reverse-mode chain rule."""
+) -> FloatArray:
+    """Everything an EKF predict needs at one state, packed in one ``(2n + 2, n)`` array.
+
+    Rows: ``0`` the next state; ``1 .. n`` ``F = df/dx``; ``n + 1`` ``G^T = (df/du)^T``;
+    ``n + 2 .. 2n + 1`` the process noise ``Q``. One returned array, because numba
+    boxes each returned array at a cost comparable to this kernel's arithmetic.
+    The Jacobian is the reverse-mode chain rule from the ``n`` outputs.
+    """
     n = x.shape[0]
     L = int(params[_N_HIDDEN])
     hbuf = np.empty(hsize)
-    xn = np.empty(n)
+    out = np.empty((2 * n + 2, n))
+    xn = out[0]
     inc, a_half = _forward(x, u, w, layout, params, hbuf, xn)
     # Offsets of each hidden layer's activations in hbuf.
     offs = np.empty(L + 1, dtype=np.int64)
@@ -245,14 +252,11 @@ def fj_one(
         D = E
     A1Jh = _mat(w, layout, 2 * L + 1)  # (h1, n + 1)
     Jdir = _mat(w, layout, 2 * L + 2)  # (n, n + 1)
-    J = np.empty((n, n + 1))
+    # J[r, c] = d f_r / d [x, u]_c, written as F (rows 1..n) and G^T (row n + 1)
+    J = np.dot(D, A1Jh)
     for r in range(n):
         for c in range(n + 1):
-            J[r, c] = Jdir[r, c]
-        for j in range(A1Jh.shape[0]):
-            a = D[r, j]
-            for c in range(n + 1):
-                J[r, c] += a * A1Jh[j, c]
+            J[r, c] += Jdir[r, c]
     if params[_DOSE_IN] != 0.0:
         sc = 1.0 / (x[1] + params[_EPS])
         for r in range(n):
@@ -262,7 +266,20 @@ def fj_one(
         J[1, c] = inc * (J[1, c] + a_half * J[0, c])
     J[1, 0] += a_half * inc
     J[1, 1] += 1.0
-    return xn, J
+    for r in range(n):
+        for c in range(n):
+            out[1 + r, c] = J[r, c]
+        out[n + 1, r] = J[r, n]
+    # Q: the constant matrix with the dose entry set from the step's dose increment
+    # (the formula of NSSDynamics.process_noise; equal to it to rounding).
+    Q0 = _mat(w, layout, 4 * L + 3)
+    for r in range(n):
+        for c in range(n):
+            out[n + 2 + r, c] = Q0[r, c]
+    d = xn[1] - x[1]
+    q = params[_Q_REL] * d
+    out[n + 3, 1] = q * q + params[_Q_ABS2]
+    return out
 
 
 #: States per chunk of the batched kernels. The Jacobian's products have

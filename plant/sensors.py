@@ -142,6 +142,24 @@ class CemMeasurement:
         H[..., 0, 1] = 1.0
         return H
 
+    def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``h(x)``, ``dh/dx`` and ``R(x)`` in one call (what an EKF update needs).
+
+        The optional ``Measurement.linearize`` of :mod:`estimators.interfaces`;
+        equal to :meth:`h`, :meth:`jacobian` and :meth:`noise` (the first a copy).
+        """
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:  # one state (a filter's per-step call), in Python floats
+            c = float(x[1])
+            y = np.empty(1)
+            y[0] = c
+            H = np.zeros((1, x.shape[0]))
+            H[0, 1] = 1.0
+            R = np.empty((1, 1))
+            R[0, 0] = self.rel_std**2 * (c * c + self.floor_min**2)
+            return y, H, R
+        return self.h(x).copy(), self.jacobian(x), self.noise(x)
+
     def noise(self, x: np.ndarray) -> np.ndarray:
         """Measurement noise covariance R(x), shape (..., 1, 1)."""
         x = np.asarray(x, dtype=float)

@@ -53,6 +53,15 @@ class InflatedNoise:
             return self._base.f_and_jacobian(x, u)
         return (self._base.f(x, u), *self._base.jacobian(x, u))
 
+    def linearize(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``f``, ``F`` and this model's ``Q`` in one pass (see ``Dynamics.linearize``)."""
+        if hasattr(self._base, "linearize"):
+            fx, F, Q = self._base.linearize(x, u)
+        else:
+            fx, F = self._base.f(x, u), self._base.jacobian(x, u)[0]
+            Q = self._base.process_noise(x, u)
+        return fx, F, self.scale * np.asarray(Q) + self._extra
+
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""
         return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra

@@ -322,3 +322,37 @@ def test_batches_are_bitwise_the_same_on_any_number_of_threads() -> None:
     for bad in (0, -1, 1.5, True, "2"):
         with pytest.raises((ValueError, TypeError)):
             dyn.threads = bad  # type: ignore[assignment]
+
+
+def test_one_pass_methods_equal_the_plain_methods() -> None:
+    """f_and_jacobian / linearize (and CemMeasurement.linearize) pass check_models, for
+    every architecture, one state and a batch, and through the studies' noise wrapper."""
+    from estimators.testing import check_models
+    from plant.sensors import CemMeasurement
+    from studies.wiring import InflatedNoise
+
+    meas = CemMeasurement.for_sensor(0.2)
+    rng = np.random.default_rng(4)
+    for dyn in DYNS.values():
+        X = np.column_stack(
+            [
+                rng.uniform(37, 65, 40),
+                10.0 ** rng.uniform(-4, 2, 40),
+                rng.normal(size=(40, dyn.dim - 2)),
+            ]
+        )
+        U = rng.uniform(37, 70, (40, 1))
+        for model in (dyn, InflatedNoise(dyn, 1.5, 0.01)):
+            for x, u in ((X[0], U[0]), (X[1], float(U[1, 0])), (X, U)):
+                checked = check_models(model, meas, x, u)
+                assert checked == [
+                    "Dynamics.f_and_jacobian",
+                    "Dynamics.linearize",
+                    "Measurement.linearize",
+                ]
+        # one state through the packed kernel equals the same state in a batch
+        fb, Fb, Qb = dyn.linearize(X, U)
+        f1, F1, Q1 = dyn.linearize(X[7], U[7])
+        np.testing.assert_allclose(f1, fb[7], rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(F1, Fb[7], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(Q1, Qb[7], rtol=1e-12, atol=1e-18)
