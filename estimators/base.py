@@ -15,6 +15,14 @@ implements four private hooks:
 ``_estimate()``
     return the current belief as a :class:`Gaussian`.
 
+One optional hook, for estimators that can fuse the two halves of a step:
+
+``_step(u, y, measurement)``
+    ``_predict(u)`` then ``_update(y, measurement)``, returning the step's merged
+    :class:`StepInfo`; :meth:`Estimator.step` calls it when ``y`` has an observed
+    component. The default does exactly that; an override must give the same
+    result (the conformance suite checks ``step`` against ``predict`` + ``update``).
+
 Only :meth:`Estimator.run` has a default built on :meth:`Estimator.step`; nothing
 defaults back to ``run``.
 
@@ -218,6 +226,25 @@ class Estimator(ABC):
     def _estimate(self) -> Gaussian:
         """Return the current belief."""
 
+    def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
+        """``_predict(u)`` then ``_update(y, measurement)``; their merged diagnostics."""
+        before = self._predict(u)
+        return self._merged(_EMPTY if before is None else before, self._update(y, measurement))
+
+    def _merged(self, before: StepInfo, info: StepInfo) -> StepInfo:
+        """The diagnostics of a step from those of its predict and its update."""
+        if before is _EMPTY and info.updated == self.uses_measurements:
+            return info  # nothing to merge from the predict
+        return _step_info(
+            self.uses_measurements,
+            info.innovation,
+            info.innovation_cov,
+            info.nis,
+            info.ess if info.ess == info.ess else before.ess,  # NaN: keep predict's ESS
+            info.resampled or before.resampled,
+            info.repairs + before.repairs,
+        )
+
     # ----------------------------------------------------------------- public
     def reset(self, prior: Gaussian, *, rng: np.random.Generator | None = None) -> None:
         """Start (again) from ``prior``; also rewinds (or replaces) the random stream.
@@ -270,44 +297,36 @@ class Estimator(ABC):
         """
         if not self._ready:
             self._require_ready()
+        ya, meas = self._observed(y)
+        before = self._last
+        if ya is None:
+            if before.updated:
+                self._last = dataclasses.replace(before, updated=False)
+            return
+        self._last = self._merged(before, self._update(ya, meas))
+
+    def _observed(self, y: ArrayLike) -> tuple[FloatArray | None, Measurement]:
+        """``(y, measurement)`` restricted to the observed components (``None``: all missing)."""
         ya = np.array(y, dtype=np.float64, ndmin=1)
         if ya.shape != self._yshape:
             raise EstimatorError(f"{self.name}: y must have shape ({self._p},), got {ya.shape}")
-        before = self._last
         meas: Measurement = self.measurement
         if self._p == 1:  # scalar fast path: missing, finite or inf
             v = float(ya[0])
             if v != v:
-                if before.updated:
-                    self._last = dataclasses.replace(before, updated=False)
-                return
+                return None, meas
             if math.isinf(v):
                 raise EstimatorError(f"{self.name}: y contains inf")
-        else:
-            missing = np.isnan(ya)
-            if not np.isfinite(ya[~missing]).all():
-                raise EstimatorError(f"{self.name}: y contains inf")
-            if missing.all():
-                if before.updated:
-                    self._last = dataclasses.replace(before, updated=False)
-                return
-            if missing.any():
-                idx = np.flatnonzero(~missing)
-                meas = _ObservedSubset(self.measurement, idx)  # type: ignore[assignment]
-                ya = ya[idx]
-        info = self._update(ya, meas)
-        if before is _EMPTY and info.updated == self.uses_measurements:
-            self._last = info  # nothing to merge from the predict
-            return
-        self._last = _step_info(
-            self.uses_measurements,
-            info.innovation,
-            info.innovation_cov,
-            info.nis,
-            info.ess if info.ess == info.ess else before.ess,  # NaN: keep predict's ESS
-            info.resampled or before.resampled,
-            info.repairs + before.repairs,
-        )
+            return ya, meas
+        missing = np.isnan(ya)
+        if not np.isfinite(ya[~missing]).all():
+            raise EstimatorError(f"{self.name}: y contains inf")
+        if missing.all():
+            return None, meas
+        if missing.any():
+            idx = np.flatnonzero(~missing)
+            return ya[idx], _ObservedSubset(self.measurement, idx)  # type: ignore[return-value]
+        return ya, meas
 
     @property
     def estimate(self) -> Gaussian:
@@ -326,8 +345,15 @@ class Estimator(ABC):
 
         ``step(u[k], y[k+1])`` turns the estimate of ``x[k]`` into that of ``x[k+1]``.
         """
-        self.predict(u)
-        self.update(y)
+        if not self._ready:
+            self._require_ready()
+        ua = self._input(u)
+        ya, meas = self._observed(y)
+        if ya is None:
+            info = self._predict(ua)
+            self._last = _EMPTY if info is None else info
+        else:
+            self._last = self._step(ua, ya, meas)
         return self._estimate()
 
     def run(self, u_seq: ArrayLike, y_seq: ArrayLike) -> Trajectory:

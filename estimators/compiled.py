@@ -11,18 +11,31 @@ matrix is not positive definite.
 
 from __future__ import annotations
 
+import functools
+
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "PARALLEL_MIN_BATCH",
     "condition_scalar",
     "condition_scalar_batch",
+    "condition_scalar_batch_parallel",
+    "parallel_safe",
+    "predict_condition_scalar",
     "predict_cov",
     "predict_cov_batch",
+    "predict_cov_batch_parallel",
 ]
 
 FloatArray = NDArray[np.float64]
+
+#: Batches from this many beliefs on may run on several threads (:func:`parallel_safe`).
+PARALLEL_MIN_BATCH = 256
+
+#: Beliefs per task of the parallel batch kernels (scratch is allocated per task).
+_TASK = 64
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -209,3 +222,104 @@ def condition_scalar_batch(
             x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], hp, K, A, AP
         )
     return x_new, P_new, S, pd
+
+
+@numba.njit(cache=True, error_model="numpy")
+def predict_condition_scalar(
+    x_pred: FloatArray,
+    P: FloatArray,
+    F: FloatArray,
+    Q: FloatArray,
+    e: float,
+    h: FloatArray,
+    r: float,
+) -> tuple[FloatArray, FloatArray, float, int]:
+    """A whole EKF step in one call: :func:`predict_cov`, then :func:`condition_scalar`.
+
+    The same arithmetic as the two calls, in the same order (bit for bit).
+
+    Parameters
+    ----------
+    x_pred : ndarray, shape (n,)
+        The predicted mean ``f(x, u)``.
+    P, F, Q : ndarray, shape (n, n)
+        The current covariance, ``df/dx`` and the process noise.
+    e, h, r
+        As for :func:`condition_scalar`, at ``x_pred``.
+
+    Returns
+    -------
+    x_new, P_new, S, status
+        ``status`` 0: done, ``P_new`` positive definite; 1: done, ``P_new`` not
+        positive definite; 2: the predicted covariance is not positive definite,
+        nothing else was computed (the caller repairs it and updates separately);
+        3: ``S`` is not positive.
+    """
+    n = x_pred.shape[0]
+    P_pred = np.empty(P.shape)
+    A = np.empty((n, n))
+    if not _predict_cov_into(F, P, Q, P_pred, A):
+        return x_pred, P_pred, np.nan, 2
+    x_new = np.empty(n)
+    P_new = np.empty(P.shape)
+    s, pd = _condition_scalar_into(
+        x_pred, P_pred, e, h, r, x_new, P_new, np.empty(n), np.empty(n), A, np.empty((n, n))
+    )
+    if not s > 0.0:
+        return x_new, P_new, s, 3
+    return x_new, P_new, s, 0 if pd else 1
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def predict_cov_batch_parallel(
+    F: FloatArray, P: FloatArray, Q: FloatArray
+) -> tuple[FloatArray, NDArray[np.bool_]]:
+    """:func:`predict_cov_batch` spread over numba's threads (the same results, bit for bit)."""
+    B = P.shape[0]
+    out = np.empty(P.shape)
+    pd = np.empty(B, dtype=np.bool_)
+    for t in numba.prange((B + _TASK - 1) // _TASK):
+        FP = np.empty(P.shape[1:])
+        for b in range(t * _TASK, min(B, (t + 1) * _TASK)):
+            pd[b] = _predict_cov_into(F[b], P[b], Q[b], out[b], FP)
+    return out, pd
+
+
+@numba.njit(cache=True, parallel=True, error_model="numpy")
+def condition_scalar_batch_parallel(
+    x: FloatArray, P: FloatArray, e: FloatArray, h: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, NDArray[np.bool_]]:
+    """:func:`condition_scalar_batch` spread over numba's threads (bit for bit the same)."""
+    B, n = x.shape
+    x_new = np.empty(x.shape)
+    P_new = np.empty(P.shape)
+    S = np.empty(B)
+    pd = np.empty(B, dtype=np.bool_)
+    for t in numba.prange((B + _TASK - 1) // _TASK):
+        hp, K, A, AP = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
+        for b in range(t * _TASK, min(B, (t + 1) * _TASK)):
+            S[b], pd[b] = _condition_scalar_into(
+                x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], hp, K, A, AP
+            )
+    return x_new, P_new, S, pd
+
+
+@numba.njit(cache=True, parallel=True)
+def _start_threads(a: FloatArray) -> float:
+    s = 0.0
+    for i in numba.prange(a.shape[0]):
+        s += a[i]
+    return s
+
+
+@functools.cache
+def parallel_safe() -> bool:
+    """Whether numba's threading layer may be entered from several Python threads at once.
+
+    The parallel kernels are used only then: the fallback layer (``workqueue``, used
+    where neither OpenMP nor TBB is available) aborts the process on concurrent
+    use, while the ``omp`` and ``tbb`` layers are thread-safe. The layer is known
+    once a parallel kernel has run, so the first call runs a trivial one.
+    """
+    _start_threads(np.zeros(2))
+    return str(numba.threading_layer()) != "workqueue"

@@ -25,17 +25,23 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo, _step_info
-from estimators.compiled import condition_scalar
+from estimators.base import _EMPTY, Estimator, StepInfo, _step_info
+from estimators.compiled import condition_scalar, predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
-from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import condition_on, predict_repaired, psd_repair
+from estimators.interfaces import (
+    Dynamics,
+    FloatArray,
+    Measurement,
+    linearize_dynamics,
+    linearize_measurement,
+)
+from estimators.kalman import condition_on, kernel_operands, predict_repaired, psd_repair
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
 _NAN = float("nan")
-_F64 = np.dtype(np.float64)
+_SHAPE_11 = (1, 1)
 
 
 def _indices(value: tuple[int, ...], name: str) -> tuple[int, ...]:
@@ -112,6 +118,8 @@ class ExtendedKalmanFilter(Estimator):
         self._nonneg = np.array(cfg.nonnegative_states, dtype=np.intp)
         self._nondec = np.array(cfg.nondecreasing_states, dtype=np.intp)
         self._constrained = bool(self._nonneg.size or self._nondec.size)
+        self._iterations = cfg.iterations
+        self._H_shape = (1, self._n)
 
     def _constrain(self) -> None:
         if self._nondec.size:
@@ -125,11 +133,12 @@ class ExtendedKalmanFilter(Estimator):
         self._floor = self._x[self._nondec].copy()
 
     def _predict(self, u: FloatArray) -> StepInfo | None:
-        x = self._x
-        fx, F = f_and_jacobian(self.dynamics, x, u)
-        Q = np.asarray(self.dynamics.process_noise(x, u))
+        return self._predict_with(*linearize_dynamics(self.dynamics, self._x, u))
+
+    def _predict_with(self, fx: FloatArray, F: FloatArray, Q: FloatArray) -> StepInfo | None:
+        """The predict from the dynamics linearised at the current mean."""
         if self._nondec.size:
-            self._floor = x[self._nondec].copy()
+            self._floor = self._x[self._nondec].copy()
         # x: a new array (the constraints write into it)
         self._x, self._P, repairs = predict_repaired(fx, self._P, F, Q)
         if self._constrained:
@@ -137,19 +146,25 @@ class ExtendedKalmanFilter(Estimator):
         return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
+        return self._update_with(y, measurement, *linearize_measurement(measurement, self._x))
+
+    def _update_with(
+        self,
+        y: FloatArray,
+        measurement: Measurement,
+        y_pred: FloatArray,
+        H: FloatArray,
+        R: FloatArray,
+    ) -> StepInfo:
+        """The update from the measurement linearised at the current mean."""
+        if self._scalar_update(H, R):
+            return self._update_scalar(float(y[0]) - float(y_pred[0]), H, R)
         x0, P0 = self._x, self._P
-        H = np.asarray(measurement.jacobian(x0), dtype=_F64)
-        R = np.asarray(measurement.noise(x0), dtype=_F64)
-        y_pred = np.asarray(measurement.h(x0), dtype=_F64)
-        if self.config.iterations == 1 and H.shape == (1, self._n) and R.shape == (1, 1):
-            return self._update_scalar(y - y_pred, H, R)
         res = first = condition_on(x0, P0, y, y_pred, H, R)
-        for _ in range(self.config.iterations - 1):
+        for _ in range(self._iterations - 1):
             xi = res.x
-            H = np.asarray(measurement.jacobian(xi))
-            R = np.asarray(measurement.noise(xi))
-            y_lin = np.asarray(measurement.h(xi)) + H @ (x0 - xi)
-            res = condition_on(x0, P0, y, y_lin, H, R)
+            h_i, H, R = linearize_measurement(measurement, xi)
+            res = condition_on(x0, P0, y, h_i + H @ (x0 - xi), H, R)
         self._P, repairs = psd_repair(res.P, symmetric=True)
         self._x = res.x  # a new array from the kernel (the constraints write into it)
         if self._constrained:
@@ -157,9 +172,12 @@ class ExtendedKalmanFilter(Estimator):
         # innovation statistics refer to the prior linearisation (the standard NIS)
         return _step_info(True, first.innovation, first.S, float(first.nis), _NAN, False, repairs)
 
-    def _update_scalar(self, e: FloatArray, H: FloatArray, R: FloatArray) -> StepInfo:
-        """The standard update for one scalar measurement, in one compiled call."""
-        e0 = float(e[0])
+    def _scalar_update(self, H: FloatArray, R: FloatArray) -> bool:
+        """Whether the update is the compiled one: one scalar measurement, no iterations."""
+        return self._iterations == 1 and H.shape == self._H_shape and R.shape == _SHAPE_11
+
+    def _update_scalar(self, e0: float, H: FloatArray, R: FloatArray) -> StepInfo:
+        """The standard update for one scalar measurement (innovation ``e0``), compiled."""
         x, P, s, pd = condition_scalar(self._x, self._P, e0, H[0], float(R[0, 0]))
         if not s > 0.0:
             raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
@@ -167,7 +185,40 @@ class ExtendedKalmanFilter(Estimator):
         self._x = x
         if self._constrained:
             self._constrain()
-        return _step_info(True, e, np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+        return _step_info(True, np.array([e0]), np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+
+    def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
+        """Predict and update, in one compiled call for the standard scalar-measurement EKF.
+
+        The same arithmetic as ``_predict`` then ``_update`` (bit for bit); the model
+        evaluations are shared with the two-call path it falls back to.
+        """
+        fx, F, Q = linearize_dynamics(self.dynamics, self._x, u)
+        if self._constrained:  # the update linearises at the constrained prediction
+            before = self._predict_with(fx, F, Q)
+            return self._merged(_EMPTY if before is None else before, self._update(y, measurement))
+        lin = linearize_measurement(measurement, fx)
+        y_pred, H, R = lin
+        P = self._P
+        if (
+            self._iterations == 1
+            and H.shape == self._H_shape
+            and R.shape == _SHAPE_11
+            and kernel_operands(F, P, Q)
+        ):
+            e0 = float(y[0]) - float(y_pred[0])
+            x, P_new, s, status = predict_condition_scalar(fx, P, F, Q, e0, H[0], float(R[0, 0]))
+            if status == 3:
+                raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
+            if status != 2:  # 2: the prediction needs a repair; the two-call path does it
+                self._P, repairs = (P_new, 0) if status == 0 else psd_repair(P_new, symmetric=True)
+                self._x = x
+                e = np.array([e0])
+                return _step_info(True, e, np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+        before = self._predict_with(fx, F, Q)
+        return self._merged(
+            _EMPTY if before is None else before, self._update_with(y, measurement, *lin)
+        )
 
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)

@@ -27,6 +27,7 @@ except ImportError:  # pragma: no cover - then such arrays are copied, as any fo
 __all__ = ["Gaussian", "Trajectory"]
 
 _SYM_RTOL = 1e-8
+_F64 = np.dtype(np.float64)
 
 
 def _frozen(a: ArrayLike, name: str) -> FloatArray:
@@ -106,13 +107,13 @@ class Gaussian:
         compiled kernel owns its buffer through numba's ``MemInfo`` and is not copied.
         """
         b = mean.base
-        if (b is not None and type(b) is not _NumbaMemInfo) or mean.dtype != np.float64:
+        if (b is not None and type(b) is not _NumbaMemInfo) or mean.dtype != _F64:
             mean = np.array(mean, dtype=np.float64)
         b = cov.base
-        if (b is not None and type(b) is not _NumbaMemInfo) or cov.dtype != np.float64:
+        if (b is not None and type(b) is not _NumbaMemInfo) or cov.dtype != _F64:
             cov = np.array(cov, dtype=np.float64)
-        mean.flags.writeable = False
-        cov.flags.writeable = False
+        mean.setflags(write=False)
+        cov.setflags(write=False)
         g = object.__new__(cls)
         _set = object.__setattr__
         _set(g, "mean", mean)

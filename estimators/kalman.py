@@ -28,6 +28,7 @@ __all__ = [
     "chol_solve",
     "condition_on",
     "joseph_update",
+    "kernel_operands",
     "nis",
     "predict_moments",
     "predict_repaired",
@@ -111,6 +112,15 @@ def predict_moments(
 _F64 = np.dtype(np.float64)
 
 
+def kernel_operands(F: FloatArray, P: FloatArray, Q: FloatArray) -> bool:
+    """Whether ``F`` and ``Q`` suit the compiled one-belief kernels with a filter's ``P``.
+
+    ``P`` is the filter's own float64 ``(n, n)`` covariance; ``F`` and ``Q`` from the
+    model must be float64 of its shape (the kernels do not check bounds).
+    """
+    return P.ndim == 2 and F.dtype == _F64 and Q.dtype == _F64 and F.shape == P.shape == Q.shape
+
+
 def predict_repaired(
     f_x: FloatArray, P: FloatArray, F: FloatArray, Q: FloatArray
 ) -> tuple[FloatArray, FloatArray, int]:
@@ -127,7 +137,7 @@ def predict_repaired(
     P_new : ndarray, shape (n, n)
     repairs : int
     """
-    if F.dtype == _F64 and Q.dtype == _F64 and P.ndim == F.ndim == Q.ndim == 2:
+    if kernel_operands(F, P, Q):
         P_new, pd = predict_cov(F, P, Q)
         x_new = np.array(f_x, dtype=np.float64)
         if pd:

@@ -16,7 +16,13 @@ import numpy as np
 
 from estimators.base import Estimator, StepInfo, _step_info
 from estimators.gaussian import Gaussian
-from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
+from estimators.interfaces import (
+    Dynamics,
+    FloatArray,
+    Measurement,
+    linearize_dynamics,
+    linearize_measurement,
+)
 from estimators.kalman import nis, predict_repaired, symmetrize
 
 __all__ = ["OpenLoop", "OpenLoopConfig", "make"]
@@ -47,16 +53,14 @@ class OpenLoop(Estimator):
         self._P = np.array(prior.cov)
 
     def _predict(self, u: FloatArray) -> StepInfo | None:
-        fx, F = f_and_jacobian(self.dynamics, self._x, u)
-        Q = np.asarray(self.dynamics.process_noise(self._x, u))
+        fx, F, Q = linearize_dynamics(self.dynamics, self._x, u)
         self._x, self._P, repairs = predict_repaired(fx, self._P, F, Q)
         return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
-        x, P = self._x, self._P
-        H = np.asarray(measurement.jacobian(x))
-        S = symmetrize(H.dot(P).dot(H.T) + np.asarray(measurement.noise(x)))
-        e = y - np.asarray(measurement.h(x))
+        y_pred, H, R = linearize_measurement(measurement, self._x)
+        S = symmetrize(H.dot(self._P).dot(H.T) + R)
+        e = y - y_pred
         if S.shape == (1, 1):
             s, e0 = float(S[0, 0]), float(e[0])
             v = e0 * (e0 / s) if s > 0.0 else _NAN  # nis(e, S) for a scalar measurement

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimators.compiled import condition_scalar, predict_cov
+from estimators.compiled import condition_scalar, predict_condition_scalar, predict_cov
 from estimators.kalman import condition_on, predict_moments
 
 
@@ -71,6 +71,34 @@ def test_ekf_repairs_an_indefinite_prediction_and_counts_it() -> None:
     np.testing.assert_allclose(lam, [0.0, 1.1], atol=1e-12)
     ekf.update(0.5)
     assert ekf.last_step.repairs == 1 and ekf.last_step.updated
+    two_calls = ekf.estimate
+    # step() takes the fused kernel, which hands an indefinite prediction back to the
+    # two-call path: the same estimate and the same count
+    ekf.reset(Gaussian(np.zeros(2), np.eye(2)))
+    fused = ekf.step(0.0, 0.5)
+    assert ekf.last_step.repairs == 1 and ekf.last_step.updated
+    np.testing.assert_array_equal(fused.mean, two_calls.mean)
+    np.testing.assert_array_equal(fused.cov, two_calls.cov)
+
+
+def test_fused_step_kernel_is_predict_then_condition_bitwise() -> None:
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 5):
+        F, P, Q = rng.normal(size=(n, n)), _spd(rng, n), _spd(rng, n)
+        x_pred, h, e, r = rng.normal(size=n), rng.normal(size=n), 0.7, 0.2
+        x, Pn, s, status = predict_condition_scalar(x_pred, P, F, Q, e, h, r)
+        P_pred, pd = predict_cov(F, P, Q)
+        x2, P2, s2, pd2 = condition_scalar(x_pred, P_pred, e, h, r)
+        assert pd and pd2 and status == 0
+        np.testing.assert_array_equal(x, x2)
+        np.testing.assert_array_equal(Pn, P2)
+        assert s == s2
+    eye = np.eye(2)
+    # an indefinite prediction: status 2, nothing conditioned
+    assert predict_condition_scalar(np.zeros(2), eye, eye, -5.0 * eye, 0.1, np.ones(2), 1.0)[3] == 2
+    # a non-positive innovation variance: status 3
+    zero = np.zeros((2, 2))
+    assert predict_condition_scalar(np.zeros(2), eye, eye, zero, 0.1, np.ones(2), -5.0)[3] == 3
 
 
 def test_batch_kernels_equal_the_one_belief_kernels_bitwise() -> None:
@@ -109,3 +137,63 @@ def test_owned_gaussian_keeps_kernel_buffers_and_copies_views() -> None:
     assert h.cov is not view and h.cov.base is None
     base[0, 0] = 5.0  # the owner of the view changes: the Gaussian does not
     assert h.cov[0, 0] == 1.0
+
+
+def test_parallel_batch_kernels_equal_the_serial_ones_bitwise() -> None:
+    import numba
+
+    from estimators.compiled import (
+        condition_scalar_batch,
+        condition_scalar_batch_parallel,
+        parallel_safe,
+        predict_cov_batch,
+        predict_cov_batch_parallel,
+    )
+
+    assert isinstance(parallel_safe(), bool)
+    rng = np.random.default_rng(5)
+    B, n = 300, 5  # several tasks of 64, the last one partial
+    F = rng.normal(size=(B, n, n))
+    P = np.stack([_spd(rng, n) for _ in range(B)])
+    Q = np.stack([_spd(rng, n) for _ in range(B)])
+    Q[77] = -10.0 * np.eye(n)
+    x, h = rng.normal(size=(B, n)), rng.normal(size=(B, n))
+    e, r = rng.normal(size=B), rng.uniform(0.1, 1.0, B)
+    before = numba.get_num_threads()
+    try:
+        for threads in sorted({1, numba.config.NUMBA_NUM_THREADS}):
+            numba.set_num_threads(threads)
+            pred = predict_cov_batch_parallel(F, P, Q)
+            for a, b in zip(pred, predict_cov_batch(F, P, Q), strict=True):
+                np.testing.assert_array_equal(a, b)
+            par = condition_scalar_batch_parallel(x, P, e, h, r)
+            for a, b in zip(par, condition_scalar_batch(x, P, e, h, r), strict=True):
+                np.testing.assert_array_equal(a, b)
+    finally:
+        numba.set_num_threads(before)
+    assert not predict_cov_batch_parallel(F, P, Q)[1][77]
+
+
+def test_batch_ekf_from_two_threads_at_once_gives_the_serial_results() -> None:
+    """BatchEKF's parallel kernels (and the NSS's) may be entered from two threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from estimators import BatchEKF, Gaussian
+    from estimators.linear import LinearDynamics, LinearMeasurement
+
+    n, B = 3, 600
+    dyn = LinearDynamics(0.9 * np.eye(n), np.ones((n, 1)), 0.01 * np.eye(n))
+    meas = LinearMeasurement([[0.0, 1.0, 0.0]], [[0.1]])
+    ys = np.random.default_rng(6).normal(size=(8, B))
+
+    def run(_: int) -> np.ndarray:
+        bekf = BatchEKF(dyn, meas)
+        bekf.reset(Gaussian(np.zeros(n), np.eye(n)), batch=B)
+        for y in ys:
+            bekf.step(np.ones(B), y)
+        return bekf.covs
+
+    serial = run(0)
+    with ThreadPoolExecutor(2) as pool:
+        for covs in pool.map(run, range(4)):
+            np.testing.assert_array_equal(covs, serial)

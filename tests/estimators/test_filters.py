@@ -300,3 +300,89 @@ def test_pf_logsumexp_equals_scipy() -> None:
         assert _logsumexp(a) == pytest.approx(float(logsumexp(a)), rel=1e-14, abs=1e-12)
     assert _logsumexp(np.full(3, -np.inf)) == -np.inf
     assert np.isnan(_logsumexp(np.array([0.0, np.nan])))
+
+
+class _LinearizedLinear(LinearDynamics):
+    """LinearDynamics with the optional one-pass ``linearize``; counts its calls."""
+
+    calls = 0
+
+    def linearize(self, x, u):
+        type(self).calls += 1
+        return self.f(x, u), self.jacobian(x, u)[0], self.process_noise(x, u)
+
+
+class _LinearizedMeasurement(LinearMeasurement):
+    """LinearMeasurement with the optional one-pass ``linearize``; counts its calls."""
+
+    calls = 0
+
+    def linearize(self, x):
+        type(self).calls += 1
+        return np.array(self.h(x)), self.jacobian(x), self.noise(x)
+
+
+@pytest.mark.parametrize("name", ["ekf", "openloop", "fls"])
+def test_optional_linearize_extensions_are_used_and_exact(name):
+    from estimators.testing import linear_problem
+
+    prob = linear_problem(np.random.default_rng(9))
+    d, m = prob.dynamics, prob.measurement
+    lin_d = _LinearizedLinear(d.A, d.B, d.Q, d.c)
+    lin_m = _LinearizedMeasurement(m.H, m.R)
+    _LinearizedLinear.calls = _LinearizedMeasurement.calls = 0
+    outs = []
+    for dyn, meas in ((d, m), (lin_d, lin_m)):
+        est = create(name, dyn, meas)
+        est.reset(prob.prior)
+        outs.append(est.run(prob.u, prob.y))
+    if name == "ekf":  # the EKF asks each model once per step through the extensions
+        assert _LinearizedLinear.calls == len(prob.u)
+        assert _LinearizedMeasurement.calls == np.isfinite(prob.y[:, 0]).sum()
+    np.testing.assert_allclose(outs[0].means, outs[1].means, rtol=1e-12)
+    np.testing.assert_allclose(outs[0].covs, outs[1].covs, rtol=1e-12)
+    np.testing.assert_allclose(outs[0].nis, outs[1].nis, rtol=1e-12)
+
+
+def test_check_models_accepts_exact_extensions_and_names_a_wrong_one():
+    from estimators.testing import check_models, linear_problem
+
+    prob = linear_problem(np.random.default_rng(10))
+    d, m = prob.dynamics, prob.measurement
+    x = np.array([0.3, -0.2])
+    assert check_models(d, m, x, 1.0) == []  # no optional methods: nothing to check
+    lin_d = _LinearizedLinear(d.A, d.B, d.Q, d.c)
+    lin_m = _LinearizedMeasurement(m.H, m.R)
+    assert check_models(lin_d, lin_m, x, 1.0) == ["Dynamics.linearize", "Measurement.linearize"]
+    assert check_models(lin_d, lin_m, np.stack([x, 2 * x]), np.ones((2, 1)))
+
+    class WrongQ(_LinearizedLinear):
+        def linearize(self, x, u):
+            fx, F, Q = super().linearize(x, u)
+            return fx, F, 2.0 * Q
+
+    with pytest.raises(AssertionError, match=r"Dynamics\.linearize: Q"):
+        check_models(WrongQ(d.A, d.B, d.Q, d.c), m, x, 1.0)
+
+    class ListH(_LinearizedMeasurement):
+        def linearize(self, x):
+            h, H, R = super().linearize(x)
+            return h, H.tolist(), R
+
+    with pytest.raises(AssertionError, match="H is not a float64 ndarray"):
+        check_models(d, ListH(m.H, m.R), x, 1.0)
+
+
+@pytest.mark.parametrize("name", ["ekf", "ukf", "pf", "fls", "openloop"])
+def test_step_rejects_a_bad_measurement_before_predicting(name):
+    from estimators.testing import linear_problem
+
+    prob = linear_problem(np.random.default_rng(11))
+    est = create(name, prob.dynamics, prob.measurement, rng=np.random.default_rng(0))
+    est.reset(prob.prior)
+    before = est.estimate
+    for bad in (np.inf, [1.0, 2.0]):
+        with pytest.raises(ValueError):
+            est.step(1.0, bad)
+        np.testing.assert_array_equal(est.estimate.mean, before.mean)  # no half step
+        np.testing.assert_array_equal(est.estimate.cov, before.cov)
