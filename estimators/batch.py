@@ -13,15 +13,35 @@ Gaussians); it has the same verbs over a batch axis.
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
-from estimators.compiled import condition_scalar_batch, predict_cov_batch
+from estimators.compiled import (
+    PARALLEL_MIN_BATCH,
+    condition_scalar_batch,
+    condition_scalar_batch_parallel,
+    parallel_safe,
+    predict_cov_batch,
+    predict_cov_batch_parallel,
+)
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
-from estimators.interfaces import ArrayLike, Dynamics, FloatArray, Measurement, f_and_jacobian
+from estimators.interfaces import (
+    ArrayLike,
+    Dynamics,
+    FloatArray,
+    Measurement,
+    linearize_dynamics,
+    linearize_measurement,
+)
 from estimators.kalman import condition_on, predict_moments, psd_repair
 
 __all__ = ["BatchEKF"]
+
+
+def _parallel(batch: int) -> bool:
+    """Whether a batch of this size runs on numba's threads (results are the same either way)."""
+    return batch >= PARALLEL_MIN_BATCH and numba.get_num_threads() > 1 and parallel_safe()
 
 
 class BatchEKF:
@@ -113,12 +133,12 @@ class BatchEKF:
             raise EstimatorError(f"BatchEKF.predict: u must be (B,) or (B, m), got {ua.shape}")
         if not np.all(np.isfinite(ua)):
             raise EstimatorError("BatchEKF.predict: u contains NaN or inf")
-        fx, F = f_and_jacobian(self.dynamics, x, ua)
-        Q = np.asarray(self.dynamics.process_noise(x, ua))
+        fx, F, Q = linearize_dynamics(self.dynamics, x, ua)
         B, n = x.shape
         if F.shape == Q.shape == (B, n, n) and Q.dtype == np.float64:
             # one compiled pass: F P F^T + Q and a Cholesky check per run
-            P_new, pd = predict_cov_batch(F, P, Q)
+            kernel = predict_cov_batch_parallel if _parallel(B) else predict_cov_batch
+            P_new, pd = kernel(F, P, Q)
             r = self._repair_where(P_new, pd)
             x_new = np.array(fx, dtype=np.float64)
         else:
@@ -156,13 +176,12 @@ class BatchEKF:
             return
         all_seen = bool(seen.all())
         xs, Ps, ys = (x, P, ya) if all_seen else (x[seen], P[seen], ya[seen])
-        H = np.asarray(self.measurement.jacobian(xs), dtype=np.float64)
-        R = np.asarray(self.measurement.noise(xs), dtype=np.float64)
-        y_pred = np.asarray(self.measurement.h(xs), dtype=np.float64)
+        y_pred, H, R = linearize_measurement(self.measurement, xs)
         Bs, n = xs.shape
         if self._p == 1 and H.shape == (Bs, 1, n) and R.shape == (Bs, 1, 1):
             e = (ys - y_pred)[:, 0]
-            x_post, P_post, S, pd = condition_scalar_batch(xs, Ps, e, H[:, 0, :], R[:, 0, 0])
+            kernel = condition_scalar_batch_parallel if _parallel(Bs) else condition_scalar_batch
+            x_post, P_post, S, pd = kernel(xs, Ps, e, H[:, 0, :], R[:, 0, 0])
             if not np.all(S > 0.0):
                 raise EstimatorError("innovation covariance is not positive definite")
             r = self._repair_where(P_post, pd)

@@ -35,12 +35,18 @@ def warm_up() -> float:
     for name in ("openloop", "ekf", "ukf", "pf", "fls"):
         est = create(name, dyn, meas, None, rng if name == "pf" else None)
         est.reset(prior)
-        est.step(70.0, 0.1)
+        # later steps see read-only arrays (the estimates handed out), a type of their
+        # own to numba; a missing measurement and predict/update apart take other kernels
+        for y in (0.1, 0.1, float("nan"), 0.1):
+            est.step(70.0, y)
+        est.predict(70.0)
+        est.update(0.1)
     # read-only arrays (an estimate's mean is one) are a type of their own to numba
     x_ro = x0.copy()
     x_ro.flags.writeable = False
     dyn.f(x_ro, 70.0)
     dyn.f_and_jacobian(x_ro, 70.0)
+    dyn.linearize(x_ro, 70.0)
     X = np.tile(x0, (PARALLEL_MIN_STATES, 1))
     X_ro = X.copy()
     X_ro.flags.writeable = False
@@ -50,10 +56,13 @@ def warm_up() -> float:
             dyn.f_and_jacobian(states, 70.0)
             dyn.f(states, 70.0)
     from estimators import BatchEKF
+    from estimators.compiled import PARALLEL_MIN_BATCH
 
     batch = BatchEKF(dyn, meas)
-    batch.reset(prior, batch=3)
-    batch.step(np.full(3, 70.0), np.full(3, 0.1))
+    for size in (3, PARALLEL_MIN_BATCH):  # serial and parallel Kalman kernels
+        batch.reset(prior, batch=size)
+        for _ in range(2):  # the second step sees the first one's kernel outputs
+            batch.step(np.full(size, 70.0), np.full(size, 0.1))
     return time.perf_counter() - t0
 
 

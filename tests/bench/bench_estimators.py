@@ -158,9 +158,8 @@ def test_ekf_per_step(model):
 
     def model_only() -> int:  # what one EKF step asks of the models
         for _ in range(STEPS):
-            dyn.f_and_jacobian(x, ua)
-            dyn.process_noise(x, ua)
-            meas.jacobian(x), meas.noise(x), meas.h(x)
+            dyn.linearize(x, ua)
+            meas.linearize(x)
         return STEPS
 
     t = _interleaved(
@@ -169,15 +168,15 @@ def test_ekf_per_step(model):
             "openloop": _estimator_loop(create("openloop", dyn, meas), prior, u, y),
             "peer": peer,
             "model": model_only,
+            "lin": lambda: [dyn.linearize(x, ua) for _ in range(STEPS)] and STEPS,
             "fj": lambda: [dyn.f_and_jacobian(x, ua) for _ in range(STEPS)] and STEPS,
-            "q": lambda: [dyn.process_noise(x, ua) for _ in range(STEPS)] and STEPS,
         }
     )
     print(f"EKF (ours)            {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
     print(f"EKF (filterpy, peer)  {_us(t['peer'])}")
     print(f"open loop (ours)      {_us(t['openloop'])}")
-    print(f"  models alone        {_us(t['model'])}  (f_and_jacobian {_us(t['fj'])}, "
-          f"process_noise {_us(t['q'])})")  # fmt: skip
+    print(f"  models alone        {_us(t['model'])}  (NSS linearize {_us(t['lin'])}, "
+          f"f_and_jacobian {_us(t['fj'])})")  # fmt: skip
     print(f"  EKF overhead        {_us(t['ours'] - t['model'])}")
     print(_scaled_target(15e-6, t["peer"], 35e-6))
 
@@ -308,12 +307,10 @@ def test_batch_ekf_throughput(model, B):
     per = _median_per_step(run, repeats=3)
     X = prior.mean + np.zeros((B, dyn.dim))
     uu = np.full((B, 1), 70.0)
-    model_only = _median_per_step(
-        lambda: (dyn.f_and_jacobian(X, uu), dyn.process_noise(X, uu)) and B, repeats=3
-    )
+    model_only = _median_per_step(lambda: dyn.linearize(X, uu) and B, repeats=3)
     single = _median_per_step(_estimator_loop(create("ekf", dyn, meas), prior, u, y))
-    print(f"BatchEKF B={B:<6}         {1.0 / per:12,.0f} filter-steps/s")
-    print(f"  model alone (f+F, Q)   {1.0 / model_only:12,.0f} states/s (the bound)")
+    print(f"BatchEKF B={B:<6}         {1.0 / per:12,.0f} filter-steps/s (target 500,000)")
+    print(f"  model alone (f, F, Q)  {1.0 / model_only:12,.0f} states/s (the bound)")
     print(f"  EKF one run            {1.0 / single:12,.0f} filter-steps/s")
 
 
