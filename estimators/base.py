@@ -282,6 +282,12 @@ class Estimator(ABC):
 
     def _input(self, u: ArrayLike) -> FloatArray:
         """``u`` as an owned float64 array of shape (m,), checked finite."""
+        if type(u) is float or type(u) is np.float64:  # the usual scalar input
+            if not math.isfinite(u):
+                raise EstimatorError(f"{self.name}: u contains NaN or inf")
+            ua = np.empty(1)
+            ua[0] = u
+            return ua
         ua = np.array(u, dtype=np.float64, ndmin=1)
         if ua.ndim != 1:
             raise EstimatorError(f"{self.name}: u must be a scalar or 1-D, got shape {ua.shape}")
@@ -307,6 +313,14 @@ class Estimator(ABC):
 
     def _observed(self, y: ArrayLike) -> tuple[FloatArray | None, Measurement]:
         """``(y, measurement)`` restricted to the observed components (``None``: all missing)."""
+        if self._p == 1 and (type(y) is float or type(y) is np.float64):  # the usual scalar
+            if y != y:
+                return None, self.measurement
+            if math.isinf(y):
+                raise EstimatorError(f"{self.name}: y contains inf")
+            ya = np.empty(1)
+            ya[0] = y
+            return ya, self.measurement
         ya = np.array(y, dtype=np.float64, ndmin=1)
         if ya.shape != self._yshape:
             raise EstimatorError(f"{self.name}: y must have shape ({self._p},), got {ya.shape}")
@@ -344,6 +358,8 @@ class Estimator(ABC):
         """``predict(u)`` then ``update(y)``; returns the new :attr:`estimate`.
 
         ``step(u[k], y[k+1])`` turns the estimate of ``x[k]`` into that of ``x[k+1]``.
+        Both arguments are checked before anything changes, so a bad ``y`` raises
+        without a half-done step.
         """
         if not self._ready:
             self._require_ready()

@@ -374,15 +374,28 @@ def test_check_models_accepts_exact_extensions_and_names_a_wrong_one():
 
 
 @pytest.mark.parametrize("name", ["ekf", "ukf", "pf", "fls", "openloop"])
-def test_step_rejects_a_bad_measurement_before_predicting(name):
+def test_step_checks_its_inputs_before_predicting(name):
     from estimators.testing import linear_problem
 
     prob = linear_problem(np.random.default_rng(11))
     est = create(name, prob.dynamics, prob.measurement, rng=np.random.default_rng(0))
     est.reset(prob.prior)
     before = est.estimate
-    for bad in (np.inf, [1.0, 2.0]):
-        with pytest.raises(ValueError):
+    for bad in (np.inf, np.float64(-np.inf), [1.0, 2.0]):
+        with pytest.raises(ValueError, match="y "):
             est.step(1.0, bad)
         np.testing.assert_array_equal(est.estimate.mean, before.mean)  # no half step
         np.testing.assert_array_equal(est.estimate.cov, before.cov)
+    for bad_u in (np.nan, np.float64(np.inf), [1.0, np.nan]):
+        with pytest.raises(ValueError, match="u contains NaN or inf"):
+            est.step(bad_u, 1.0)
+    # scalars of either float type take the same path as arrays
+    a = create(name, prob.dynamics, prob.measurement, rng=np.random.default_rng(0))
+    b = create(name, prob.dynamics, prob.measurement, rng=np.random.default_rng(0))
+    a.reset(prob.prior)
+    b.reset(prob.prior)
+    for k in range(4):
+        ga = a.step(float(prob.u[k]), np.float64(prob.y[k, 0]))
+        gb = b.step(np.array([prob.u[k]]), prob.y[k])
+        np.testing.assert_array_equal(ga.mean, gb.mean)
+        np.testing.assert_array_equal(ga.cov, gb.cov)
