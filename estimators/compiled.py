@@ -22,6 +22,7 @@ __all__ = [
     "condition_scalar",
     "condition_scalar_batch",
     "condition_scalar_batch_parallel",
+    "diagonal_noise",
     "parallel_safe",
     "predict_condition_scalar",
     "predict_cov",
@@ -323,3 +324,26 @@ def parallel_safe() -> bool:
     """
     _start_threads(np.zeros(2))
     return str(numba.threading_layer()) != "workqueue"
+
+
+@numba.njit(cache=True, error_model="numpy")
+def diagonal_noise(M: FloatArray, z: FloatArray) -> tuple[FloatArray, bool]:
+    """``z_i * sqrt(diag(M_i))`` for ``M (N, n, n)``, ``z (N, n)``, in one pass over ``M``.
+
+    Returns ``(draws, True)`` when every ``M_i`` is diagonal with a positive
+    diagonal (then ``sqrt(diag)`` is the Cholesky factor, and the draws are those of
+    the Cholesky route, bit for bit); otherwise ``(partial, False)`` and the caller
+    factorises.
+    """
+    N, n = z.shape
+    out = np.empty((N, n))
+    for i in range(N):
+        for r in range(n):
+            for c in range(n):
+                if c != r and M[i, r, c] != 0.0:
+                    return out, False
+            d = M[i, r, r]
+            if not d > 0.0:
+                return out, False
+            out[i, r] = z[i, r] * np.sqrt(d)
+    return out, True

@@ -29,6 +29,7 @@ from typing import ClassVar, Literal
 import numpy as np
 
 from estimators.base import Estimator, StepInfo
+from estimators.compiled import diagonal_noise
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement
@@ -118,10 +119,10 @@ def _noise(M: FloatArray, z: FloatArray) -> FloatArray:
     then an element-wise one, with the values the Cholesky route gives, without
     factorising ``N`` matrices.
     """
-    if M.ndim == 3 and M.shape[0] == z.shape[0] and M.strides[0] != 0:
-        d = np.diagonal(M, axis1=1, axis2=2)
-        if np.count_nonzero(M) == d.size and (d > 0.0).all():
-            return z * np.sqrt(d)
+    if M.ndim == 3 and M.shape == (*z.shape, z.shape[1]) and M.strides[0] != 0:
+        draws, diagonal = diagonal_noise(M, z)  # one compiled pass
+        if diagonal:
+            return draws
     L, single = _batched_chol(M)
     return z @ L.T if single else (L @ z[..., None])[..., 0]
 

@@ -76,6 +76,15 @@ def test_diagonal_process_noise_draws_equal_cholesky_draws(rng):
     full = _spd(rng, n, (N,))  # not diagonal: the general route
     L, _ = _batched_chol(full)
     np.testing.assert_array_equal(_noise(full, z), (L @ z[..., None])[..., 0])
+    # one non-diagonal matrix, the last, sends the whole batch the general way
+    last = Q.copy()
+    last[-1] = full[-1]
+    L, _ = _batched_chol(last)
+    np.testing.assert_array_equal(_noise(last, z), (L @ z[..., None])[..., 0])
+    zero = Q.copy()
+    zero[-1, 2, 2] = 0.0  # a zero variance: PSD, not PD; Cholesky's repair decides
+    L, _ = _batched_chol(zero)
+    np.testing.assert_allclose(_noise(zero, z), (L @ z[..., None])[..., 0], rtol=1e-12)
 
 
 def test_ukf_sigma_points_and_root_equal_filterpy_and_scipy(rng):
