@@ -290,7 +290,7 @@ class NSSDynamics:
         X, U, lead = self._flat(x, u)
         xn, J = self._batch(X, U, jac=True)
         assert J is not None
-        Q = self.noise.matrix(xn[:, 1] - X[:, 1])
+        Q = self._noise_batch(xn[:, 1] - X[:, 1])
         F = J[:, :, :n]
         return xn.reshape(*lead, n), F.reshape(*lead, n, n), Q.reshape(*lead, n, n)
 
@@ -320,7 +320,13 @@ class NSSDynamics:
         else:
             xn = self._batch(X, U, jac=False)[0]
         n = self.dim
-        return self.noise.matrix(xn[:, 1] - X[:, 1]).reshape(*lead, n, n)
+        return self._noise_batch(xn[:, 1] - X[:, 1]).reshape(*lead, n, n)
+
+    def _noise_batch(self, dcem_min: FloatArray) -> FloatArray:
+        """``Q (N, n, n)`` from the dose increments ``(N,)``: ``self.noise.matrix``, compiled."""
+        return kernels.process_noise_batch(
+            np.ascontiguousarray(dcem_min), self._Q0, self._q_rel, self._q_abs2
+        )
 
     def rollout(self, x0: ArrayLike, u_C: ArrayLike) -> FloatArray:
         """States ``(..., K+1, n)`` from ``x0 (..., n)`` under ``u_C (..., K)``."""

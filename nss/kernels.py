@@ -28,7 +28,15 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CHUNK", "batch_parallel", "batch_serial", "f_one", "fj_one", "pack"]
+__all__ = [
+    "CHUNK",
+    "batch_parallel",
+    "batch_serial",
+    "f_one",
+    "fj_one",
+    "pack",
+    "process_noise_batch",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -424,3 +432,21 @@ def batch_parallel(
     for c in numba.prange(n_chunks):
         i0 = c * CHUNK
         _chunk(X, U, w, layout, params, XN, J, jac, i0, min(CHUNK, N - i0))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def process_noise_batch(d: FloatArray, Q0: FloatArray, q_rel: float, q_abs2: float) -> FloatArray:
+    """``Q (N, n, n)``: ``Q0`` with the dose entry ``(q_rel d_i)^2 + q_abs2`` per state.
+
+    ``d (N,)`` are the predicted dose increments. The arithmetic of
+    :meth:`nss.noise.ProcessNoise.matrix` (no fused multiply-add), in one pass.
+    """
+    N, n = d.shape[0], Q0.shape[0]
+    Q = np.empty((N, n, n))
+    for i in range(N):
+        for r in range(n):
+            for c in range(n):
+                Q[i, r, c] = Q0[r, c]
+        q = q_rel * d[i]
+        Q[i, 1, 1] = q * q + q_abs2
+    return Q

@@ -356,3 +356,19 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
         np.testing.assert_allclose(f1, fb[7], rtol=1e-13, atol=1e-13)
         np.testing.assert_allclose(F1, Fb[7], rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(Q1, Qb[7], rtol=1e-12, atol=1e-18)
+
+
+def test_batched_process_noise_is_the_noise_models_matrix_bitwise() -> None:
+    rng = np.random.default_rng(12)
+    for dyn in DYNS.values():
+        X = np.column_stack(
+            [
+                rng.uniform(37, 65, 300),
+                10.0 ** rng.uniform(-4, 2, 300),
+                rng.normal(size=(300, dyn.dim - 2)),
+            ]
+        )
+        U = rng.uniform(37, 70, 300)
+        d = dyn.f(X, U)[:, 1] - X[:, 1]
+        np.testing.assert_array_equal(dyn.process_noise(X, U), dyn.noise.matrix(d))
+        np.testing.assert_array_equal(dyn.linearize(X, U)[2], dyn.noise.matrix(d))
