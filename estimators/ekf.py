@@ -200,12 +200,7 @@ class ExtendedKalmanFilter(Estimator):
         lin = linearize_measurement(measurement, fx)
         y_pred, H, R = lin
         P = self._P
-        if (
-            self._iterations == 1
-            and H.shape == self._H_shape
-            and R.shape == _SHAPE_11
-            and kernel_operands(F, P, Q)
-        ):
+        if self._scalar_update(H, R) and kernel_operands(F, P, Q):
             e0 = float(y[0]) - float(y_pred[0])
             x, P_new, s, status = predict_condition_scalar(fx, P, F, Q, e0, H[0], float(R[0, 0]))
             if status == 3:

@@ -334,14 +334,8 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
     meas = CemMeasurement.for_sensor(0.2)
     rng = np.random.default_rng(4)
     for dyn in DYNS.values():
-        X = np.column_stack(
-            [
-                rng.uniform(37, 65, 40),
-                10.0 ** rng.uniform(-4, 2, 40),
-                rng.normal(size=(40, dyn.dim - 2)),
-            ]
-        )
-        U = rng.uniform(37, 70, (40, 1))
+        X, U = _random_states(dyn, 40, rng)
+        U = U[:, None]
         for model in (dyn, InflatedNoise(dyn, 1.5, 0.01)):
             for x, u in ((X[0], U[0]), (X[1], float(U[1, 0])), (X, U)):
                 checked = check_models(model, meas, x, u)
@@ -361,14 +355,7 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
 def test_batched_process_noise_is_the_noise_models_matrix_bitwise() -> None:
     rng = np.random.default_rng(12)
     for dyn in DYNS.values():
-        X = np.column_stack(
-            [
-                rng.uniform(37, 65, 300),
-                10.0 ** rng.uniform(-4, 2, 300),
-                rng.normal(size=(300, dyn.dim - 2)),
-            ]
-        )
-        U = rng.uniform(37, 70, 300)
+        X, U = _random_states(dyn, 300, rng)
         d = dyn.f(X, U)[:, 1] - X[:, 1]
         np.testing.assert_array_equal(dyn.process_noise(X, U), dyn.noise.matrix(d))
         np.testing.assert_array_equal(dyn.linearize(X, U)[2], dyn.noise.matrix(d))
