@@ -30,7 +30,7 @@ test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
 
 bench: $(STAMP)
-	$(BIN)/python -m pytest -q -m bench tests/bench -p no:cacheprovider
+	$(BIN)/python -m pytest -q -s -m bench tests/bench -p no:cacheprovider
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
