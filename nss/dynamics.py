@@ -62,8 +62,8 @@ class NSSDynamics:
     ``jacobian`` (analytic) and ``process_noise``. The equations are those of
     :class:`nss.model.NSSNet`; every method is vectorised over leading axes.
 
-    The arrays one call returns are views of one fresh array (for a batch, ``F`` is
-    not C-contiguous). Instances are safe to share between threads.
+    The arrays one call returns are fresh (some are views of one fresh array; for a
+    batch, ``F`` is not C-contiguous). Instances are safe to share between threads.
 
     Parameters
     ----------
