@@ -224,20 +224,32 @@ def test_ukf_per_step(model):
 def test_pf_10k_particles(model):
     dyn, meas, prior, u, y = model
     steps = 20
-    out = {}
+    runs = {}
     for at in ("particles", "mean"):
         est = create(
             "pf", dyn, meas, {"n_particles": 10_000, "process_noise_at": at},
             np.random.default_rng(0),
         )  # fmt: skip
-        out[at] = _median_per_step(_estimator_loop(est, prior, u, y, steps), repeats=2)
+        runs[at] = _estimator_loop(est, prior, u, y, steps)
     X = prior.mean + np.zeros((10_000, dyn.dim))
-    mlp = _median_per_step(lambda: [dyn.f(X, 70.0) for _ in range(10)] and 10)
-    q = _median_per_step(lambda: [dyn.process_noise(X, 70.0) for _ in range(10)] and 10)
-    print(f"PF 10k, Q per particle {out['particles'] * 1e3:8.2f} ms/step")
-    print(f"PF 10k, Q at the mean  {out['mean'] * 1e3:8.2f} ms/step")
-    print(f"  MLP alone, f on 10k  {mlp * 1e3:8.2f} ms/call")
-    print(f"  Q on 10k particles   {q * 1e3:8.2f} ms/call (no f pass remembered for these states)")
+
+    def mlp() -> int:
+        for _ in range(10):
+            dyn.f(X, 70.0)
+        return 10
+
+    def q() -> int:  # right after an f pass at the same states, as in the filter
+        for _ in range(10):
+            dyn.f(X, 70.0)
+            dyn.process_noise(X, 70.0)
+        return 10
+
+    t = _interleaved({**runs, "mlp": mlp, "q": q})
+    print(f"PF 10k, Q per particle {t['particles'] * 1e3:8.2f} ms/step (the default)")
+    print(f"PF 10k, Q at the mean  {t['mean'] * 1e3:8.2f} ms/step")
+    print(f"  MLP alone, f on 10k  {t['mlp'] * 1e3:8.2f} ms/call")
+    q_ms = (t["q"] - t["mlp"]) * 1e3
+    print(f"  Q on 10k particles   {q_ms:8.2f} ms/call (after f at the same states)")
     print("  target 5 ms (the MLP alone is ours, so no peer to scale it by)")
 
 
