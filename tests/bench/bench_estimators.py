@@ -87,11 +87,15 @@ def _median_per_step(run: Callable[[], int], repeats: int = 3) -> float:
     return statistics.median(times)
 
 
-def _interleaved(runs: dict[str, Callable[[], int]], repeats: int = 5) -> dict[str, float]:
-    """Median seconds per step of each run, the runs interleaved repeat by repeat.
+def _interleaved(
+    runs: dict[str, Callable[[], int]], repeats: int = 5
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Median and minimum seconds per step of each run, interleaved repeat by repeat.
 
     Interleaving spreads the machine's load drift (other processes share the cores)
     over all of them, so their ratios are meaningful even when absolute times are not.
+    The minimum is the least disturbed repeat (what ``timeit`` reports); the
+    median is what a run typically takes here.
     """
     times: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(repeats):
@@ -99,7 +103,8 @@ def _interleaved(runs: dict[str, Callable[[], int]], repeats: int = 5) -> dict[s
             t0 = time.perf_counter()
             n = run()
             times[name].append((time.perf_counter() - t0) / n)
-    return {name: statistics.median(ts) for name, ts in times.items()}
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+    return med, {name: min(ts) for name, ts in times.items()}
 
 
 def _estimator_loop(est, prior, u, y, steps=STEPS):
@@ -112,8 +117,9 @@ def _estimator_loop(est, prior, u, y, steps=STEPS):
     return run
 
 
-def _us(s: float) -> str:
-    return f"{s * 1e6:8.1f} us/step"
+def _us(s: float, best: float | None = None) -> str:
+    low = "" if best is None else f" (min {best * 1e6:.1f})"
+    return f"{s * 1e6:8.1f} us/step{low}"
 
 
 def _scaled_target(target_s: float, peer_here_s: float, peer_issue_s: float) -> str:
@@ -162,7 +168,7 @@ def test_ekf_per_step(model):
             meas.linearize(x)
         return STEPS
 
-    t = _interleaved(
+    t, low = _interleaved(
         {
             "ours": _estimator_loop(create("ekf", dyn, meas), prior, u, y),
             "openloop": _estimator_loop(create("openloop", dyn, meas), prior, u, y),
@@ -172,8 +178,9 @@ def test_ekf_per_step(model):
             "fj": lambda: [dyn.f_and_jacobian(x, ua) for _ in range(STEPS)] and STEPS,
         }
     )
-    print(f"EKF (ours)            {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
-    print(f"EKF (filterpy, peer)  {_us(t['peer'])}")
+    print(f"EKF (ours)            {_us(t['ours'], low['ours'])}  "
+          f"({t['peer'] / t['ours']:.2f}x filterpy)")  # fmt: skip
+    print(f"EKF (filterpy, peer)  {_us(t['peer'], low['peer'])}")
     print(f"open loop (ours)      {_us(t['openloop'])}")
     print(f"  models alone        {_us(t['model'])}  (NSS linearize {_us(t['lin'])}, "
           f"f_and_jacobian {_us(t['fj'])})")  # fmt: skip
@@ -208,15 +215,16 @@ def test_ukf_per_step(model):
             dyn.process_noise(x, ua)
         return STEPS
 
-    t = _interleaved(
+    t, low = _interleaved(
         {
             "ours": _estimator_loop(create("ukf", dyn, meas), prior, u, y),
             "peer": peer,
             "model": model_only,
         }
     )
-    print(f"UKF (ours, batched)   {_us(t['ours'])}  ({t['peer'] / t['ours']:.2f}x filterpy)")
-    print(f"UKF (filterpy, peer)  {_us(t['peer'])}")
+    print(f"UKF (ours, batched)   {_us(t['ours'], low['ours'])}  "
+          f"({t['peer'] / t['ours']:.2f}x filterpy)")  # fmt: skip
+    print(f"UKF (filterpy, peer)  {_us(t['peer'], low['peer'])}")
     print(f"  models alone        {_us(t['model'])}  (f on {sig.shape[0]} points, Q at the mean)")
     print(_scaled_target(80e-6, t["peer"], 120e-6))
 
@@ -244,11 +252,15 @@ def test_pf_10k_particles(model):
             dyn.process_noise(X, 70.0)
         return 10
 
-    t = _interleaved({**runs, "mlp": mlp, "q": q})
-    print(f"PF 10k, Q per particle {t['particles'] * 1e3:8.2f} ms/step (the default)")
-    print(f"PF 10k, Q at the mean  {t['mean'] * 1e3:8.2f} ms/step")
-    print(f"  MLP alone, f on 10k  {t['mlp'] * 1e3:8.2f} ms/call")
-    q_ms = (t["q"] - t["mlp"]) * 1e3
+    t, low = _interleaved({**runs, "mlp": mlp, "q": q})
+
+    def ms(name: str) -> str:
+        return f"{t[name] * 1e3:8.2f} ms (min {low[name] * 1e3:.2f})"
+
+    print(f"PF 10k, Q per particle {ms('particles')}/step (the default)")
+    print(f"PF 10k, Q at the mean  {ms('mean')}/step")
+    print(f"  MLP alone, f on 10k  {ms('mlp')}/call")
+    q_ms = (low["q"] - low["mlp"]) * 1e3
     print(f"  Q on 10k particles   {q_ms:8.2f} ms/call (after f at the same states)")
     print("  target 5 ms (the MLP alone is ours, so no peer to scale it by)")
 
