@@ -166,6 +166,7 @@ class ParticleFilter(Estimator):
         super().__init__(dynamics, measurement, config, rng)
         self._resample = get_resampler(self.config.resampler)
         self._ess_value: float | None = None
+        self._w: FloatArray | None = None
 
     @property
     def particles(self) -> FloatArray:
@@ -181,10 +182,22 @@ class ParticleFilter(Estimator):
         v.setflags(write=False)
         return v
 
+    def _set_log_weights(self, logw: FloatArray) -> None:
+        """Replace the normalised log-weights (and forget what was derived from them)."""
+        self._logw = logw
+        self._w = None
+        self._ess_value = None
+
+    def _weights(self) -> FloatArray:
+        """``exp(log-weights)``, kept until they change (read only by convention)."""
+        if self._w is None:
+            self._w = np.exp(self._logw)
+        return self._w
+
     def _ess(self) -> float:
         """Effective sample size of the current weights (kept until they change)."""
         if self._ess_value is None:
-            w = np.exp(self._logw)
+            w = self._weights()
             self._ess_value = float(1.0 / np.dot(w, w))
         return self._ess_value
 
@@ -192,8 +205,7 @@ class ParticleFilter(Estimator):
         N, n = self.config.n_particles, self._n
         L = _chol1(np.array(prior.cov))
         self._X = prior.mean + self.rng.standard_normal((N, n)) @ L.T
-        self._logw = np.full(N, -math.log(N))
-        self._ess_value = None
+        self._set_log_weights(np.full(N, -math.log(N)))
 
     def _predict(self, u: FloatArray) -> StepInfo:
         cfg: PFConfig = self.config
@@ -202,8 +214,7 @@ class ParticleFilter(Estimator):
         if self._ess() < cfg.resample_threshold * N:
             idx = self._resample(self._logw, self.rng)
             self._X = self._X[idx]
-            self._logw = np.full(N, -math.log(N))
-            self._ess_value = None
+            self._set_log_weights(np.full(N, -math.log(N)))
             resampled = True
             if cfg.roughening > 0.0:
                 spread = np.ptp(self._X, axis=0)
@@ -211,7 +222,7 @@ class ParticleFilter(Estimator):
                 self._X = self._X + self.rng.standard_normal(self._X.shape) * sd
         X = self._X
         mean_next = np.asarray(self.dynamics.f(X, u), dtype=np.float64)
-        at = X if cfg.process_noise_at == "particles" else np.exp(self._logw) @ X
+        at = X if cfg.process_noise_at == "particles" else self._weights() @ X
         Q = np.asarray(self.dynamics.process_noise(at, u), dtype=np.float64)
         z = self.rng.standard_normal(X.shape)
         self._X = mean_next + _noise(Q, z)
@@ -234,7 +245,7 @@ class ParticleFilter(Estimator):
             z = np.linalg.solve(L, r[..., None])[..., 0]
             logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
             loglik = -0.5 * (np.sum(z * z, axis=-1) + logdet + p * math.log(2.0 * math.pi))
-        w_prior = np.exp(self._logw)
+        w_prior = self._weights()
         # predictive moments of h(x) under the prior weights, for innovation and NIS
         h_mean = w_prior @ hx
         d = hx - h_mean
@@ -243,8 +254,7 @@ class ParticleFilter(Estimator):
         c = _logsumexp(logw)
         if not np.isfinite(c):
             raise EstimatorError("pf: every particle has zero likelihood (weights collapsed)")
-        self._logw = logw - c
-        self._ess_value = None
+        self._set_log_weights(logw - c)
         e = y - h_mean
         try:
             nis_val = float(nis(e, S))
@@ -253,7 +263,7 @@ class ParticleFilter(Estimator):
         return StepInfo(innovation=e, innovation_cov=S, nis=nis_val, ess=self._ess())
 
     def _estimate(self) -> Gaussian:
-        w = np.exp(self._logw)
+        w = self._weights()
         mean = w @ self._X
         d = self._X - mean
         cov, _ = psd_repair((d * w[:, None]).T @ d)
