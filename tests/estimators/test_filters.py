@@ -399,3 +399,39 @@ def test_step_checks_its_inputs_before_predicting(name):
         gb = b.step(np.array([prob.u[k]]), prob.y[k])
         np.testing.assert_array_equal(ga.mean, gb.mean)
         np.testing.assert_array_equal(ga.cov, gb.cov)
+
+
+def test_batch_ekf_gives_the_same_numbers_with_and_without_threads(dose_toy, rng, monkeypatch):
+    """Above PARALLEL_MIN_BATCH runs the Kalman kernels go parallel, unless numba's
+    threading layer is not thread-safe (then, as here when forced, they stay serial)."""
+    import numba
+
+    import estimators.batch as batch_module
+    from estimators.compiled import PARALLEL_MIN_BATCH
+
+    dyn, meas = dose_toy
+    B, K = PARALLEL_MIN_BATCH + 7, 20
+    u = np.where(np.arange(K)[None, :] < rng.integers(5, 15, B)[:, None], 70.0, 37.0)
+    ys = np.abs(rng.normal(0.5, 0.3, (B, K)))
+    ys[rng.random((B, K)) < 0.2] = np.nan
+
+    def run() -> tuple[np.ndarray, np.ndarray]:
+        b = BatchEKF(dyn, meas)
+        b.reset(PRIOR, batch=B)
+        for k in range(K):
+            b.step(u[:, k], ys[:, k])
+        return b.means, b.covs
+
+    calls = []
+    kernel = batch_module.predict_cov_batch_parallel
+    monkeypatch.setattr(
+        batch_module, "predict_cov_batch_parallel", lambda *a: calls.append(1) or kernel(*a)
+    )
+    threaded = run()
+    if numba.get_num_threads() > 1 and batch_module.parallel_safe():
+        assert len(calls) == K  # the parallel kernel did run
+    monkeypatch.setattr(batch_module, "parallel_safe", lambda: False)
+    serial = run()
+    assert len(calls) <= K  # ... and not once it was ruled out
+    for a, b in zip(threaded, serial, strict=True):
+        np.testing.assert_array_equal(a, b)
