@@ -430,8 +430,9 @@ def test_batch_ekf_gives_the_same_numbers_with_and_without_threads(dose_toy, rng
     threaded = run()
     if numba.get_num_threads() > 1 and batch_module.parallel_safe():
         assert len(calls) == K  # the parallel kernel did run
+    n_threaded = len(calls)
     monkeypatch.setattr(batch_module, "parallel_safe", lambda: False)
     serial = run()
-    assert len(calls) <= K  # ... and not once it was ruled out
+    assert len(calls) == n_threaded  # ... and not once it was ruled out
     for a, b in zip(threaded, serial, strict=True):
         np.testing.assert_array_equal(a, b)
