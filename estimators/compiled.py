@@ -1,4 +1,4 @@
-"""Compiled (numba) Kalman kernels for one belief, the per-step path of the Gaussian filters.
+"""Compiled (numba) Kalman kernels: the per-step path of the Gaussian filters.
 
 A predict or a scalar update of a small belief costs a few hundred flops, far less
 than the dozen numpy calls (and their temporaries) that :mod:`estimators.kalman`
@@ -7,6 +7,11 @@ formulas: ``F P F^T + Q`` symmetrised, and the Joseph-form update. Each also tri
 a Cholesky factorisation of its result and reports whether it succeeded, so the
 caller runs :func:`estimators.kalman.psd_repair` (an eigen-solve) only when the
 matrix is not positive definite.
+
+Also here: a whole EKF step in one call (:func:`predict_condition_scalar`), the same
+kernels over batches of beliefs, serial and on numba's threads (for
+:class:`estimators.BatchEKF`; :func:`parallel_safe` says when the threaded ones may be
+used), and the particle filter's diagonal process-noise draws (:func:`diagonal_noise`).
 """
 
 from __future__ import annotations
