@@ -228,11 +228,12 @@ class Estimator(ABC):
 
     def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
         """``_predict(u)`` then ``_update(y, measurement)``; their merged diagnostics."""
-        before = self._predict(u)
-        return self._merged(_EMPTY if before is None else before, self._update(y, measurement))
+        return self._merged(self._predict(u), self._update(y, measurement))
 
-    def _merged(self, before: StepInfo, info: StepInfo) -> StepInfo:
-        """The diagnostics of a step from those of its predict and its update."""
+    def _merged(self, before: StepInfo | None, info: StepInfo) -> StepInfo:
+        """The diagnostics of a step from those of its predict (None: nothing) and update."""
+        if before is None:
+            before = _EMPTY
         if before is _EMPTY and info.updated == self.uses_measurements:
             return info  # nothing to merge from the predict
         return _step_info(

@@ -25,7 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import _EMPTY, Estimator, StepInfo, _step_info
+from estimators.base import Estimator, StepInfo, _step_info
 from estimators.compiled import condition_scalar, predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
@@ -179,6 +179,12 @@ class ExtendedKalmanFilter(Estimator):
     def _update_scalar(self, e0: float, H: FloatArray, R: FloatArray) -> StepInfo:
         """The standard update for one scalar measurement (innovation ``e0``), compiled."""
         x, P, s, pd = condition_scalar(self._x, self._P, e0, H[0], float(R[0, 0]))
+        return self._accept_scalar(x, P, pd, e0, s)
+
+    def _accept_scalar(
+        self, x: FloatArray, P: FloatArray, pd: bool, e0: float, s: float
+    ) -> StepInfo:
+        """Take a compiled scalar update's posterior (``pd``: ``P`` positive definite)."""
         if not s > 0.0:
             raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
         self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
@@ -195,25 +201,17 @@ class ExtendedKalmanFilter(Estimator):
         """
         fx, F, Q = linearize_dynamics(self.dynamics, self._x, u)
         if self._constrained:  # the update linearises at the constrained prediction
-            before = self._predict_with(fx, F, Q)
-            return self._merged(_EMPTY if before is None else before, self._update(y, measurement))
+            return self._merged(self._predict_with(fx, F, Q), self._update(y, measurement))
         lin = linearize_measurement(measurement, fx)
         y_pred, H, R = lin
         P = self._P
         if self._scalar_update(H, R) and kernel_operands(F, P, Q):
             e0 = float(y[0]) - float(y_pred[0])
             x, P_new, s, status = predict_condition_scalar(fx, P, F, Q, e0, H[0], float(R[0, 0]))
-            if status == 3:
-                raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
             if status != 2:  # 2: the prediction needs a repair; the two-call path does it
-                self._P, repairs = (P_new, 0) if status == 0 else psd_repair(P_new, symmetric=True)
-                self._x = x
-                e = np.array([e0])
-                return _step_info(True, e, np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+                return self._accept_scalar(x, P_new, status == 0, e0, s)
         before = self._predict_with(fx, F, Q)
-        return self._merged(
-            _EMPTY if before is None else before, self._update_with(y, measurement, *lin)
-        )
+        return self._merged(before, self._update_with(y, measurement, *lin))
 
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)

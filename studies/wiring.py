@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from estimators.interfaces import linearize_dynamics
+
 __all__ = ["InflatedNoise", "assumed_dynamics", "build_dynamics"]
 
 
@@ -55,12 +57,8 @@ class InflatedNoise:
 
     def linearize(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f``, ``F`` and this model's ``Q`` in one pass (see ``Dynamics.linearize``)."""
-        if hasattr(self._base, "linearize"):
-            fx, F, Q = self._base.linearize(x, u)
-        else:
-            fx, F = self._base.f(x, u), self._base.jacobian(x, u)[0]
-            Q = self._base.process_noise(x, u)
-        return fx, F, self.scale * np.asarray(Q) + self._extra
+        fx, F, Q = linearize_dynamics(self._base, x, u)
+        return fx, F, self.scale * Q + self._extra
 
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""
