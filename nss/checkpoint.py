@@ -25,7 +25,7 @@ from nss.dynamics import NSSDynamics
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
-from plant.io import atomic_write_bytes
+from plant.io import check_output, write_output_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
     from nss.model import NSSNet
@@ -183,7 +183,11 @@ def _package_version() -> str:
 
 
 def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
-    """Write ``path`` (.safetensors) and its JSON metadata atomically; returns ``path``."""
+    """Write ``path`` (.safetensors) and its JSON metadata; returns ``path``.
+
+    Both follow the output-path policy of :func:`plant.io.check_output` (atomic
+    for regular files), and both paths are checked before either is written.
+    """
     from safetensors.numpy import save as st_save
 
     path = Path(path)
@@ -217,8 +221,9 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
     }
     text = json.dumps(_clean(meta), indent=2, sort_keys=True) + "\n"
-    atomic_write_bytes(path, blob)
-    atomic_write_bytes(metadata_path(path), text.encode())
+    targets = check_output(path), check_output(metadata_path(path))
+    write_output_bytes(targets[0], blob)
+    write_output_bytes(targets[1], text.encode())
     return path
 
 

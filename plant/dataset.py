@@ -24,7 +24,7 @@ from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, sim
 from plant.dose import CemParameters, cumulative_cem43
 from plant.errors import DataError
 from plant.geometry import Domain
-from plant.io import atomic_write_bytes
+from plant.io import write_output_bytes
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.tissue import BRAIN, TissueProperties
 
@@ -254,7 +254,7 @@ def make_extended_dataset(
 
 
 def save_dataset(path: str | Path, dataset: Dataset) -> Path:
-    """Write ``dataset`` as ``.npz`` with JSON metadata, atomically."""
+    """Write ``dataset`` as ``.npz`` with JSON metadata (atomically for a regular file)."""
     meta = {**dataset.meta, "content_hash": dataset.content_hash}
     buf = io.BytesIO()
     np.savez_compressed(
@@ -267,7 +267,7 @@ def save_dataset(path: str | Path, dataset: Dataset) -> Path:
         name=np.str_(dataset.name),
         meta_json=np.str_(json.dumps(meta, sort_keys=True, default=str)),
     )
-    return atomic_write_bytes(path, buf.getvalue())
+    return write_output_bytes(path, buf.getvalue())
 
 
 def load_dataset(path: str | Path) -> Dataset:

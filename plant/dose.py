@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.validation import check_finite, check_relative_error
 
 __all__ = [
     "ABLATION_THRESHOLD_MIN",
@@ -58,13 +59,19 @@ class CemParameters:
     breakpoint_C: float = 43.0
 
     def __post_init__(self) -> None:
+        check_finite("breakpoint_C", self.breakpoint_C)
         if not (0 < self.R_low < 1 and 0 < self.R_high < 1):
             raise ConfigError(
                 f"R_low and R_high must lie in (0, 1), got {self.R_low}, {self.R_high}"
             )
 
     def with_errors(self, d_R: float = 0.0) -> CemParameters:
-        """Copy with ``R_high`` scaled by ``1 + d_R`` (the paper's necrosis-model error)."""
+        """Copy with ``R_high`` scaled by ``1 + d_R`` (the paper's necrosis-model error).
+
+        ``d_R`` must keep ``R_high (1 + d_R)`` inside (0, 1): a base of 1 or more
+        would make hotter tissue accumulate less dose.
+        """
+        check_relative_error("d_R", d_R, upper=1.0 / self.R_high - 1.0)
         return CemParameters(
             R_low=self.R_low, R_high=self.R_high * (1.0 + d_R), breakpoint_C=self.breakpoint_C
         )

@@ -1,4 +1,4 @@
-"""Atomic file output and the CSV schema of ``simulate`` / ``estimate`` files."""
+"""File output under one policy, and the CSV schema of ``simulate`` / ``estimate`` files."""
 
 from __future__ import annotations
 
@@ -7,7 +7,10 @@ import csv
 import io
 import os
 import secrets
+import stat
+import sys
 from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,81 +19,181 @@ from plant.errors import DataError
 
 __all__ = [
     "SIMULATE_COLUMNS",
-    "atomic_path",
-    "atomic_write_bytes",
-    "atomic_write_text",
-    "check_writable",
+    "STDOUT",
+    "OutputTarget",
+    "check_output",
+    "output_file",
     "read_csv_columns",
     "write_csv_columns",
+    "write_output_bytes",
+    "write_output_text",
 ]
 
 SIMULATE_COLUMNS = ("t_s", "u_C", "T_C", "CEM_min", "y_CEM_min")
 
 
-def check_writable(path: str | os.PathLike[str]) -> Path:
-    """Fail early, with one line, when ``path`` cannot be written.
+#: The path that means standard output, for outputs that allow it (CSV files).
+STDOUT = "-"
+
+
+@dataclass(frozen=True, slots=True)
+class OutputTarget:
+    """Where an output goes and how it is written (see :func:`check_output`).
+
+    Attributes
+    ----------
+    path
+        What the user gave.
+    target
+        The file that receives the bytes: ``path`` itself, or a symlink's target.
+    mode
+        ``"atomic"`` (a regular file or a new path: temporary file beside the
+        target, then a rename), ``"direct"`` (an existing character device or
+        FIFO, opened and written in place) or ``"stdout"``.
+    """
+
+    path: Path
+    target: Path
+    mode: str
+
+
+def _probe_directory(directory: Path, out: Path) -> None:
+    """Create and remove a file in ``directory``: the only check a read-only mount cannot fool."""
+    probe = directory / f".{out.name}.{secrets.token_hex(6)}.probe"
+    try:
+        os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
+    except OSError as exc:
+        raise DataError(f"cannot write {out}: {exc.strerror or exc} in {directory}") from None
+    probe.unlink(missing_ok=True)
+
+
+def check_output(
+    path: str | os.PathLike[str], *, allow_stdout: bool = False, make_parents: bool = False
+) -> OutputTarget:
+    """Decide how ``path`` is written, failing with one line when it cannot be.
+
+    The project's output-path policy, applied by every command that writes a file:
+
+    - a regular file or a new path is written atomically (temporary file beside
+      it, then a rename), so a reader never sees half a file and an interrupted
+      write leaves the old one intact;
+    - a symlink is resolved and its target written atomically; the link stays;
+    - an existing character device or FIFO (``/dev/null``, a named pipe) is
+      written directly, never replaced;
+    - ``-`` is standard output where ``allow_stdout`` (CSV outputs);
+    - anything else (a directory, a socket or block device, a missing or
+      read-only directory, no permission) raises :class:`DataError`.
 
     Parameters
     ----------
     path
-        File that is about to be written.
+        The output path the user gave.
+    allow_stdout
+        Accept ``-`` for standard output.
+    make_parents
+        Create missing parent directories (they stay if the command fails later).
 
     Returns
     -------
-    Path
-        The path, resolved.
+    OutputTarget
+        The checked target; pass it (or the path) to :func:`output_file`.
     """
-    out = Path(path)
-    parent = out.parent if str(out.parent) else Path(".")
-    if out.is_dir():
-        raise DataError(f"output path {out} is a directory")
+    text = os.fspath(path)
+    if text == STDOUT:
+        if not allow_stdout:
+            raise DataError("'-' (standard output) is not accepted for this output")
+        return OutputTarget(Path(STDOUT), Path(STDOUT), "stdout")
+    if not text:
+        raise DataError("the output path is empty")
+    out = Path(text)
+    target = Path(os.path.realpath(out)) if out.is_symlink() else out
+    try:
+        st = target.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as exc:
+        raise DataError(f"cannot write {out}: {exc.strerror or exc}") from None
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        if stat.S_ISDIR(st.st_mode):
+            raise DataError(f"output path {out} is a directory")
+        if not (stat.S_ISCHR(st.st_mode) or stat.S_ISFIFO(st.st_mode)):
+            raise DataError(f"cannot write {out}: not a regular file, device or FIFO")
+        if not os.access(target, os.W_OK):
+            raise DataError(f"cannot write {out}: permission denied")
+        return OutputTarget(out, target, "direct")
+    parent = target.parent
+    if make_parents and not parent.exists():
+        try:
+            parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise DataError(f"cannot create directory {parent}: {exc.strerror or exc}") from None
     if not parent.is_dir():
-        raise DataError(f"cannot write {out}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise DataError(f"cannot write {out}: directory {parent} is not writable")
-    return out
+        what = "is not a directory" if parent.exists() else "does not exist"
+        raise DataError(f"cannot write {out}: {parent} {what}")
+    _probe_directory(parent, out)
+    return OutputTarget(out, target, "atomic")
 
 
 @contextlib.contextmanager
-def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; rename it over ``path`` on success.
+def output_file(path: str | os.PathLike[str] | OutputTarget) -> Iterator[Path]:
+    """Yield the path to write ``path``'s content to, following :func:`check_output`.
 
-    Nothing is left behind when the body raises, and a reader never sees a
-    half-written file.
+    For an atomic target this is a temporary file beside it, renamed over the
+    target when the body returns and removed when it raises (a reader never sees
+    a half-written file). For a device or FIFO it is the target itself.
+    Standard output has no path: use :func:`write_output_bytes`.
     """
-    out = check_writable(path)
+    out = path if isinstance(path, OutputTarget) else check_output(path)
+    if out.mode == "stdout":
+        raise DataError("standard output cannot be written through a path")
+    if out.mode == "direct":
+        yield out.target
+        return
     # Not tempfile.mkstemp: its files are mode 0600; this one gets the usual umask.
-    tmp_path = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
-    os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    tmp_path = out.target.parent / f".{out.target.name}.{secrets.token_hex(6)}.tmp"
+    try:
+        os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
+    except OSError as exc:
+        raise DataError(f"cannot write {out.path}: {exc.strerror or exc}") from None
     try:
         yield tmp_path
-        os.replace(tmp_path, out)
+        os.replace(tmp_path, out.target)
     except BaseException:
         tmp_path.unlink(missing_ok=True)
         raise
 
 
-def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
-    """Write ``data`` to ``path`` atomically (temporary file, then rename)."""
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-    return Path(path)
+def write_output_bytes(path: str | os.PathLike[str] | OutputTarget, data: bytes) -> Path:
+    """Write ``data`` to ``path`` under the output-path policy (:func:`check_output`)."""
+    out = path if isinstance(path, OutputTarget) else check_output(path)
+    if out.mode == "stdout":
+        sys.stdout.flush()
+        sys.stdout.buffer.write(data)
+        sys.stdout.buffer.flush()
+        return out.path
+    try:
+        with output_file(out) as tmp:
+            tmp.write_bytes(data)
+    except OSError as exc:
+        raise DataError(f"cannot write {out.path}: {exc.strerror or exc}") from None
+    return out.path
 
 
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically."""
-    return atomic_write_bytes(path, text.encode("utf-8"))
+def write_output_text(path: str | os.PathLike[str] | OutputTarget, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` under the output-path policy."""
+    return write_output_bytes(path, text.encode("utf-8"))
 
 
 def write_csv_columns(
-    path: str | os.PathLike[str],
+    path: str | os.PathLike[str] | OutputTarget,
     columns: Mapping[str, np.ndarray],
     *,
     fmt: str = "{:.10g}",
 ) -> Path:
-    """Write equal-length 1-D columns as CSV with a header, atomically.
+    """Write equal-length 1-D columns as CSV with a header, under the output-path policy.
 
-    NaN values are written as empty fields (a missing sample).
+    NaN values are written as empty fields (a missing sample). ``path`` may be
+    an :class:`OutputTarget` from :func:`check_output` (``-`` for standard output).
     """
     names = list(columns)
     arrays = [np.asarray(columns[n], dtype=float) for n in names]
@@ -102,7 +205,7 @@ def write_csv_columns(
     writer.writerow(names)
     for row in zip(*arrays, strict=True):
         writer.writerow(["" if np.isnan(v) else fmt.format(v) for v in row])
-    return atomic_write_text(path, buf.getvalue())
+    return write_output_text(path, buf.getvalue())
 
 
 def read_csv_columns(

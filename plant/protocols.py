@@ -17,11 +17,13 @@ Each protocol is a frozen dataclass with ``values(steps, dt_s)`` returning
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.validation import check_finite, check_seed
 
 __all__ = [
     "DEVICE_MAX_C",
@@ -42,6 +44,7 @@ DEVICE_MAX_C = 70.0
 
 
 def _check_level(name: str, value: float) -> None:
+    check_finite(name, value)
     if not DEVICE_MIN_C <= value <= DEVICE_MAX_C:
         raise ConfigError(
             f"{name} {value:g} C is outside the device range [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C"
@@ -49,6 +52,7 @@ def _check_level(name: str, value: float) -> None:
 
 
 def _check_time(name: str, value: float) -> None:
+    check_finite(name, value)
     if not value >= 0:
         raise ConfigError(f"{name} must be >= 0 s, got {value:g}")
 
@@ -121,6 +125,7 @@ class Pulses(Protocol):
     level_C: float = DEVICE_MAX_C
 
     def __post_init__(self) -> None:
+        check_finite("pulse on time", self.on_s)
         if not self.on_s > 0:
             raise ConfigError(f"pulse on time must be > 0 s, got {self.on_s:g}")
         _check_time("pulse off time", self.off_s)
@@ -148,6 +153,7 @@ class Ramp(Protocol):
     def __post_init__(self) -> None:
         _check_level("ramp start", self.from_C)
         _check_level("ramp end", self.to_C)
+        check_finite("ramp duration", self.duration_s)
         if not self.duration_s > 0:
             raise ConfigError(f"ramp duration must be > 0 s, got {self.duration_s:g}")
         _check_time("ramp hold", self.hold_s)
@@ -172,6 +178,8 @@ class Piecewise(Protocol):
             raise ConfigError("piecewise needs as many times as values, at least one")
         if np.any(np.diff(self.times_s) <= 0):
             raise ConfigError("piecewise times must increase strictly")
+        for t in self.times_s:
+            check_finite("piecewise time", t)
         for v in self.values_C:
             _check_level("piecewise value", v)
 
@@ -188,6 +196,8 @@ class RandomLevels(Protocol):
     hold_s: float = 25.0
 
     def __post_init__(self) -> None:
+        check_seed("random protocol seed", self.seed)
+        check_finite("random hold", self.hold_s)
         if not self.hold_s > 0:
             raise ConfigError(f"random hold must be > 0 s, got {self.hold_s:g}")
 
@@ -219,6 +229,17 @@ def parse(spec: str) -> Protocol:
     ConfigError
         Unknown kind, malformed arguments, or a temperature outside [37, 70] C.
     """
+    if not isinstance(spec, str):
+        raise ConfigError(f"a protocol is a string such as 'step-off:100', got {spec!r}")
+    try:
+        return _parse(spec)
+    except ConfigError as exc:
+        if str(exc).startswith("protocol") or str(exc).startswith("unknown protocol"):
+            raise
+        raise ConfigError(f"protocol {spec.strip()!r}: {exc}") from None
+
+
+def _parse(spec: str) -> Protocol:
     kind, _, body = spec.strip().partition(":")
     kind = kind.strip().lower()
     if kind == "step-off":
@@ -227,7 +248,7 @@ def parse(spec: str) -> Protocol:
         return Constant(*_numbers(kind, body, 1, 1))
     if kind == "pulses":
         n = _numbers(kind, body, 3, 4)
-        if n[2] != int(n[2]):
+        if not (math.isfinite(n[2]) and n[2] == int(n[2])):
             raise ConfigError(f"protocol pulses: count must be an integer, got {n[2]:g}")
         return Pulses(n[0], n[1], int(n[2]), *n[3:])
     if kind == "ramp":
@@ -242,7 +263,7 @@ def parse(spec: str) -> Protocol:
         return Piecewise(times, values)
     if kind == "random":
         n = _numbers(kind, body, 1, 2)
-        return RandomLevels(int(n[0]), *n[1:])
+        return RandomLevels(check_seed("random protocol seed", n[0]), *n[1:])
     raise ConfigError(
         f"unknown protocol {kind!r}; "
         "choose from step-off, constant, pulses, ramp, piecewise, random"

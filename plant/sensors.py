@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant.errors import ConfigError
+from plant.validation import check_fraction, check_positive, check_sensor_factors
 
 __all__ = ["CemMeasurement", "CemSensor"]
 
@@ -45,14 +46,10 @@ class CemSensor:
     dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.random_halfwidth < 0:
-            raise ConfigError(f"random_halfwidth must be >= 0, got {self.random_halfwidth}")
         if self.noise not in _NOISE_KINDS:
             raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
-        if not 0.0 <= self.dropout_prob < 1.0:
-            raise ConfigError(f"dropout_prob must lie in [0, 1), got {self.dropout_prob}")
-        if not self.shift > -1.0:
-            raise ConfigError(f"shift must be > -1, got {self.shift}")
+        check_sensor_factors(self.random_halfwidth, self.shift, self.noise)
+        check_fraction("dropout_prob", self.dropout_prob)
 
     @property
     def rel_std(self) -> float:
@@ -103,10 +100,8 @@ class CemMeasurement:
     output_names: tuple[str, ...] = ("CEM_min",)
 
     def __post_init__(self) -> None:
-        if not self.rel_std > 0:
-            raise ConfigError(f"rel_std must be positive, got {self.rel_std}")
-        if not self.floor_min > 0:
-            raise ConfigError(f"floor_min must be positive, got {self.floor_min}")
+        check_positive("rel_std", self.rel_std)
+        check_positive("floor_min", self.floor_min)
 
     @classmethod
     def for_sensor(

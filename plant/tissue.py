@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from plant.errors import ConfigError
+from plant.validation import check_finite, check_relative_error
 
 __all__ = ["BRAIN", "TissueProperties"]
 
@@ -47,8 +48,10 @@ class TissueProperties:
     Q_W_per_m3: float = 0.0
 
     def __post_init__(self) -> None:
+        for name in ("T_blood_C", "perfusion_kg_per_m3_s", "Q_W_per_m3"):
+            check_finite(f"tissue {name}", getattr(self, name))
         for name in ("k_W_per_m_C", "rho_kg_per_m3", "c_J_per_kg_C", "c_blood_J_per_kg_C"):
-            value = getattr(self, name)
+            value = check_finite(f"tissue {name}", getattr(self, name))
             if not value > 0:
                 raise ConfigError(f"tissue {name} must be positive, got {value}")
         if self.perfusion_kg_per_m3_s < 0:
@@ -77,8 +80,7 @@ class TissueProperties:
         perfusion and Q) stays the same. This is how modelling errors reach the
         plant: as a new instance, never by mutation.
         """
-        if not 1.0 + d_alpha > 0:
-            raise ConfigError(f"d_alpha must be > -1, got {d_alpha}")
+        check_relative_error("d_alpha", d_alpha)
         return dataclasses.replace(self, k_W_per_m_C=self.k_W_per_m_C * (1.0 + d_alpha))
 
 

@@ -39,8 +39,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from plant.dose import CemParameters
 from plant.errors import ConfigError
+from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.protocols import parse as parse_protocol
+from plant.sensors import CemSensor
+from plant.tissue import BRAIN
+from plant.validation import (
+    check_count,
+    check_finite,
+    check_nonnegative,
+    check_positive,
+    check_seed,
+)
 
 __all__ = [
     "Condition",
@@ -56,6 +67,10 @@ __all__ = [
 ]
 
 _PRESETS = Path(__file__).parent / "presets"
+# Bounds that keep one run's arrays and one study's files within a workstation's means.
+_MAX_STEPS = 1_000_000
+_MAX_RUNS = 1_000_000
+_MAX_CELLS = 5_000
 _RUN_KINDS = ("open_loop", "closed_loop")
 _STOP_RULES = ("paper", "predictive")
 
@@ -99,15 +114,20 @@ class Condition:
     protocol: str = "step-off:100"
 
     def __post_init__(self) -> None:
-        if self.d_alpha <= -1 or self.d_R <= -1:
-            raise ConfigError("d_alpha and d_R must be > -1")
-        if self.random_halfwidth < 0:
-            raise ConfigError(f"random_halfwidth must be >= 0, got {self.random_halfwidth}")
-        if self.noise not in ("uniform", "gaussian"):
-            raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
-        if not 0 <= self.dropout_prob < 1:
-            raise ConfigError(f"dropout_prob must lie in [0, 1), got {self.dropout_prob}")
+        # The plant's and the sensor's own checks: one place per concept.
+        BRAIN.with_errors(self.d_alpha)
+        CemParameters().with_errors(self.d_R)
+        CemSensor(
+            random_halfwidth=self.random_halfwidth,
+            shift=self.shift,
+            noise=self.noise,
+            dropout_prob=self.dropout_prob,
+        )
+        if not isinstance(self.protocol, str):
+            raise ConfigError(f"protocol must be a string, got {self.protocol!r}")
         parse_protocol(self.protocol)
+        if not isinstance(self.name, str):
+            raise ConfigError(f"condition name must be a string, got {self.name!r}")
         if not self.name:
             object.__setattr__(self, "name", self.default_name())
         if not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
@@ -191,8 +211,16 @@ class StopRule:
         bad = [r for r in self.rules if r not in _STOP_RULES]
         if bad or not self.rules:
             raise ConfigError(f"stop rules must be from {', '.join(_STOP_RULES)}, got {bad}")
-        if self.buffer_C < 0 or self.margin_C < 0 or self.z < 0 or self.horizon_s <= 0:
-            raise ConfigError("buffer_C, margin_C and z must be >= 0 and horizon_s > 0")
+        check_finite("[stop] T_limit_C", self.T_limit_C)
+        for name in ("buffer_C", "margin_C", "z", "cem_target_min"):
+            check_nonnegative(f"[stop] {name}", getattr(self, name))
+        check_positive("[stop] horizon_s", self.horizon_s)
+        level = check_finite("[stop] level_C", self.level_C)
+        if not DEVICE_MIN_C <= level <= DEVICE_MAX_C:
+            raise ConfigError(
+                f"[stop] level_C must lie in the device range [{DEVICE_MIN_C:g}, "
+                f"{DEVICE_MAX_C:g}] C, got {level:g}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -202,6 +230,10 @@ class MeasurementModel:
     rel_std: float = 0.2 / 3**0.5
     floor_min: float = 0.005
 
+    def __post_init__(self) -> None:
+        check_positive("[measurement] rel_std", self.rel_std)
+        check_positive("[measurement] floor_min", self.floor_min)
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorSpec:
@@ -209,6 +241,10 @@ class PriorSpec:
 
     T_std_C: float = 0.5
     cem_std_min: float = 0.01
+
+    def __post_init__(self) -> None:
+        check_nonnegative("[prior] T_std_C", self.T_std_C)
+        check_nonnegative("[prior] cem_std_min", self.cem_std_min)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -218,6 +254,11 @@ class PlantSpec:
     dim: int = 2
     cells_x: int = 200
     depth_m: float = 0.005
+
+    def __post_init__(self) -> None:
+        check_count("[plant] dim", self.dim, minimum=1, maximum=2)
+        check_count("[plant] cells_x", self.cells_x, minimum=2, maximum=_MAX_CELLS)
+        check_positive("[plant] depth_m", self.depth_m)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -269,16 +310,19 @@ class StudyConfig:
     plant: PlantSpec = field(default_factory=PlantSpec)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
+            raise ConfigError(f"study name {self.name!r} may use letters, digits and _.+-= only")
         if self.kind not in _RUN_KINDS:
             raise ConfigError(f"kind must be open_loop or closed_loop, got {self.kind!r}")
-        if self.runs < 1:
-            raise ConfigError(f"runs must be >= 1, got {self.runs}")
-        if not self.q_scale > 0 or self.latent_std < 0:
-            raise ConfigError(
-                f"q_scale must be > 0 and latent_std >= 0, got {self.q_scale}, {self.latent_std}"
-            )
-        if self.steps < 2:
-            raise ConfigError(f"steps must be >= 2, got {self.steps}")
+        if not isinstance(self.model, str) or not self.model:
+            raise ConfigError(f"model must be a shipped name or a path, got {self.model!r}")
+        check_count("runs", self.runs, minimum=1, maximum=_MAX_RUNS)
+        check_seed("seed", self.seed)
+        check_count("steps", self.steps, minimum=2, maximum=_MAX_STEPS)
+        check_count("representative_runs", self.representative_runs, minimum=0)
+        check_positive("q_scale", self.q_scale)
+        check_nonnegative("latent_std", self.latent_std)
+        check_nonnegative("eval_until_s", self.eval_until_s)
         if not self.conditions or not self.estimators:
             raise ConfigError("a study needs at least one condition and one estimator")
         for what, items in (

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError, DataError
-from plant.io import atomic_path, atomic_write_text
+from plant.io import output_file, write_output_text
 from studies.config import StudyConfig
 from studies.metrics import aggregate, nees, per_step_consistency
 from studies.runs import RunResult, execute_run, make_specs
@@ -69,7 +69,7 @@ def save_run(path: Path, result: RunResult) -> None:
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(json.dumps(meta)), **arrays)
-    with atomic_path(path) as tmp:
+    with output_file(path) as tmp:
         tmp.write_bytes(buf.getvalue())
 
 
@@ -126,7 +126,7 @@ def _write_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
             )
         if old.get("fingerprint") != study.fingerprint():
             raise ConfigError(f"cannot resume: {out_dir} holds a different study configuration")
-    atomic_write_text(path, json.dumps(record, indent=2, default=str))
+    write_output_text(path, json.dumps(record, indent=2, default=str))
 
 
 def _consistency(runs: list[RunResult], label: str) -> dict[str, dict[str, float]]:
@@ -208,7 +208,7 @@ def write_outputs(results: StudyResults) -> None:
     from studies.report import render_report
 
     out = results.out_dir
-    atomic_write_text(
+    write_output_text(
         out / "summary.json",
         json.dumps(
             _json_safe(
@@ -221,8 +221,8 @@ def write_outputs(results: StudyResults) -> None:
             indent=2,
         ),
     )
-    atomic_write_text(out / "runs.csv", _runs_csv(results.runs))
-    atomic_write_text(out / "report.md", render_report(results))
+    write_output_text(out / "runs.csv", _runs_csv(results.runs))
+    write_output_text(out / "report.md", render_report(results))
 
 
 def load_results(study: StudyConfig, out_dir: Path) -> StudyResults:

@@ -1,25 +1,83 @@
-"""Helpers shared by the subcommands: output paths and plant options."""
+"""Helpers shared by the subcommands: option types, output paths and plant options."""
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
+from collections.abc import Callable
 
-from plant.errors import DataError
+from plant import validation
+from plant.errors import ConfigError
 
-__all__ = ["add_executor_arguments", "add_plant_arguments", "output_path", "plant_from_args"]
+__all__ = [
+    "add_executor_arguments",
+    "add_plant_arguments",
+    "check_sensor_options",
+    "count",
+    "dose_error",
+    "finite",
+    "fraction",
+    "nonnegative",
+    "plant_from_args",
+    "positive",
+    "relative_error",
+    "seed",
+]
 
 
-def output_path(path: str | Path) -> Path:
-    """Create the parent directory of an output file if needed; one-line error otherwise."""
-    out = Path(path)
+def _option_type(check: Callable[[str, object], object], parse: type, what: str):
+    """An argparse ``type=`` that parses the text, then applies a :mod:`plant.validation` check.
+
+    The check gets the name ``"value"``; argparse puts the option's name in front,
+    so a rejection reads ``argument --seed: value must be an integer >= 0, got -1``.
+    """
+
+    def convert(text: str) -> object:
+        try:
+            value = parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        try:
+            return check("value", value)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = what
+    return convert
+
+
+#: Option types: the same checks as the dataclasses behind each option.
+seed = _option_type(validation.check_seed, int, "an integer seed >= 0")
+finite = _option_type(validation.check_finite, float, "a number")
+positive = _option_type(validation.check_positive, float, "a number > 0")
+nonnegative = _option_type(validation.check_nonnegative, float, "a number >= 0")
+fraction = _option_type(validation.check_fraction, float, "a probability in [0, 1)")
+relative_error = _option_type(validation.check_relative_error, float, "a relative error > -1")
+
+
+def count(minimum: int = 1, maximum: int | None = None):
+    """An argparse ``type=`` for an integer in ``[minimum, maximum]``."""
+
+    def check(name: str, value: object) -> int:
+        return validation.check_count(name, value, minimum=minimum, maximum=maximum)
+
+    return _option_type(check, int, "an integer")
+
+
+def dose_error(text: str) -> float:
+    """``--r-error``: the relative error of R_high, which must keep R_high below 1."""
+    from plant.dose import CemParameters
+
+    value = finite(text)
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DataError(f"cannot create directory {out.parent}: {exc.strerror}") from None
-    if out.is_dir():
-        raise DataError(f"output path {out} is a directory")
-    return out
+        CemParameters().with_errors(value)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc).replace("d_R", "value")) from None
+    return value
+
+
+def check_sensor_options(random: float, shift: float, noise: str) -> None:
+    """The sensor's joint rule on ``--random`` and ``--shift`` (doses stay positive)."""
+    validation.check_sensor_factors(random, shift, noise, names=("--random", "--shift"))
 
 
 def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,7 +89,10 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
         help="where runs execute (default: process pool)",
     )
     parser.add_argument(
-        "--workers", type=int, default=None, help="worker processes (default: all cores)"
+        "--workers",
+        type=count(1, 1024),
+        default=None,
+        help="worker processes (default: all cores)",
     )
     parser.add_argument("--address", default=None, help="Ray cluster address (ray executor)")
 
@@ -42,17 +103,22 @@ def add_plant_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--dim", type=int, choices=(1, 2), default=2, help="FEM domain: 1D line or 2D (default)"
     )
-    g.add_argument("--cells-x", type=int, default=200, help="cells along the depth (default 200)")
+    g.add_argument(
+        "--cells-x",
+        type=count(2, 5000),
+        default=200,
+        help="cells along the depth (default 200)",
+    )
     g.add_argument(
         "--conductivity",
-        type=float,
+        type=positive,
         default=0.51,
         metavar="K",
         help="tissue conductivity k in W/m/C (default 0.51, brain)",
     )
     g.add_argument(
         "--perfusion",
-        type=float,
+        type=nonnegative,
         default=0.0,
         metavar="W",
         help="blood perfusion w_b in kg/m3/s (default 0)",

@@ -40,12 +40,13 @@ def run(args: argparse.Namespace) -> int:
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
     from plant.errors import ConfigError
-    from studies.commands._common import output_path, plant_from_args
+    from plant.io import check_output
+    from studies.commands._common import plant_from_args
 
     if args.steps < 1 or args.episodes < 1:
         raise ConfigError("--steps and --episodes must be >= 1")
     plant = plant_from_args(args)
-    out = output_path(args.out)
+    out = check_output(args.out, make_parents=True)
     start = time.perf_counter()
     common = {"steps": args.steps, "depth_m": args.depth_mm / 1000.0, "method": args.method}
     parts = []
@@ -56,12 +57,12 @@ def run(args: argparse.Namespace) -> int:
             make_extended_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
         )
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
-    save_dataset(out, ds)
+    save_dataset(out.path, ds)
     elapsed = time.perf_counter() - start
     print(
         f"{ds.name}: {ds.n_episodes} episodes x {ds.n_steps} steps at {ds.depth_m * 1000:g} mm "
         f"({plant.domain.n_nodes}-node {plant.domain.dim}D FEM, {args.method}) in {elapsed:.2f} s"
     )
     print(f"T range [{ds.T_C.min():.2f}, {ds.T_C.max():.2f}] C, CEM max {ds.cem_min.max():.4g} min")
-    print(f"content hash {ds.content_hash[:16]}; wrote {out}")
+    print(f"content hash {ds.content_hash[:16]}; wrote {out.path}")
     return 0

@@ -15,11 +15,15 @@ import argparse
 HELP = "estimate T and CEM from a CSV of t_s,u_C,y_CEM_min with a registered estimator"
 
 INPUT_COLUMNS = ("t_s", "u_C", "y_CEM_min")
+#: A prior mean of the target's temperature outside living tissue's range is a typo.
+_PRIOR_T_RANGE_C = (30.0, 70.0)
 OUTPUT_COLUMNS = ("t_s", "T_mean_C", "T_std_C", "CEM_mean_min", "CEM_std_min")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
+    from studies.commands._common import finite, nonnegative, positive, seed
+
     parser.add_argument("csv", help="input CSV with columns t_s,u_C,y_CEM_min")
     parser.add_argument(
         "--estimator", default="ekf", help="registered name (see `necrotherm estimators`)"
@@ -37,10 +41,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="estimator setting, repeatable (e.g. --config n_particles=5000)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of stochastic estimators")
+    parser.add_argument("--seed", type=seed, default=0, help="seed of stochastic estimators")
     parser.add_argument(
         "--random-halfwidth",
-        type=float,
+        type=nonnegative,
         default=0.2,
         metavar="R",
         help="assumed sensor random error half-width, e.g. 0.2 for +-20%% (default 0.2)",
@@ -52,32 +56,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="assumed distribution of the sensor's random error",
     )
     parser.add_argument(
-        "--prior-T", type=float, default=37.0, metavar="C", help="prior mean of T (default 37)"
+        "--prior-T", type=finite, default=37.0, metavar="C", help="prior mean of T (default 37)"
     )
     parser.add_argument(
-        "--prior-T-std", type=float, default=0.5, metavar="C", help="prior std of T (default 0.5)"
+        "--prior-T-std",
+        type=nonnegative,
+        default=0.5,
+        metavar="C",
+        help="prior std of T (default 0.5)",
     )
     parser.add_argument(
         "--prior-CEM-std",
-        type=float,
+        type=nonnegative,
         default=1e-3,
         metavar="MIN",
         help="prior std of CEM around 0 (default 1e-3)",
     )
     parser.add_argument(
         "--q-scale",
-        type=float,
+        type=positive,
         default=1.0,
         help="factor on the model's process noise (filter tuning; default 1)",
     )
     parser.add_argument(
         "--latent-std",
-        type=float,
+        type=nonnegative,
         default=0.01,
         help="process-noise std of the model's latent states (default 0.01; 0 keeps the "
         "model's own, which leaves filters unable to absorb modelling errors)",
     )
-    parser.add_argument("--out", required=True, help="output CSV file")
+    parser.add_argument(
+        "--allow-raw-doses",
+        action="store_true",
+        help="pass negative or implausibly large measured doses to the estimator unchanged "
+        "(by default they are an error naming the row)",
+    )
+    parser.add_argument(
+        "--out", required=True, help="output CSV file ('-': standard output, summary on stderr)"
+    )
 
 
 def _parse_config(items: list[str]) -> dict[str, str]:
@@ -94,7 +110,42 @@ def _parse_config(items: list[str]) -> dict[str, str]:
     return out
 
 
-def _check_inputs(cols: dict, path: str, dt_s: float):
+def max_plausible_dose_min(duration_s: float) -> float:
+    """Twice the CEM43 that 70 C (the device's maximum) delivers over ``duration_s``.
+
+    No tissue under the probe is hotter than its surface, so a measured dose
+    above what the hottest input gives over the whole record is a unit or
+    transcription error; the factor 2 leaves room for a sensor's relative error.
+    """
+    from plant.dose import CemParameters, cem43_rate_per_min
+    from plant.protocols import DEVICE_MAX_C
+
+    return 2.0 * float(cem43_rate_per_min(DEVICE_MAX_C, CemParameters())) * duration_s / 60.0
+
+
+def _check_doses(t, y, path: str) -> None:
+    import numpy as np
+
+    from plant.errors import DataError
+
+    negative = np.flatnonzero(y < 0)
+    if negative.size:
+        k = int(negative[0])
+        raise DataError(
+            f"{path}:{k + 2}: y_CEM_min {y[k]:g} is negative (a dose is >= 0; "
+            "--allow-raw-doses passes it through)"
+        )
+    limit = max_plausible_dose_min(float(t[-1] - t[0]))
+    absurd = np.flatnonzero(y > limit)
+    if absurd.size:
+        k = int(absurd[0])
+        raise DataError(
+            f"{path}:{k + 2}: y_CEM_min {y[k]:g} exceeds {limit:.4g} min, twice what 70 C "
+            "delivers over the whole record (--allow-raw-doses passes it through)"
+        )
+
+
+def _check_inputs(cols: dict, path: str, dt_s: float, *, allow_raw_doses: bool = False):
     import numpy as np
 
     from plant.errors import DataError
@@ -124,7 +175,10 @@ def _check_inputs(cols: dict, path: str, dt_s: float):
     except ValueError as exc:
         raise DataError(f"{path}: {exc}") from None
     if np.any(np.isinf(y)):
-        raise DataError(f"{path}: y_CEM_min has infinite values")
+        k = int(np.argmax(np.isinf(y)))
+        raise DataError(f"{path}:{k + 2}: y_CEM_min is infinite")
+    if not allow_raw_doses:
+        _check_doses(t, y, path)
     return t, u, y
 
 
@@ -139,20 +193,24 @@ def _load_model(name: str, q_scale: float, latent_std: float):
 
 def run(args: argparse.Namespace) -> int:
     """Estimate and write the CSV; prints a one-line summary."""
+    import sys
+
     import numpy as np
 
     from estimators import EstimatorError, Gaussian, create
     from plant.errors import ConfigError, DataError
-    from plant.io import check_writable, read_csv_columns, write_csv_columns
+    from plant.io import check_output, read_csv_columns, write_csv_columns
     from plant.sensors import CemMeasurement
 
     config = _parse_config(args.config)
-    for name in ("prior_T_std", "prior_CEM_std"):
-        if not getattr(args, name) >= 0:
-            raise ConfigError(f"--{name.replace('_', '-')} must be >= 0")
     if not 0 <= args.random_halfwidth < 1:
         raise ConfigError(f"--random-halfwidth must be in [0, 1), got {args.random_halfwidth}")
-    check_writable(args.out)
+    if not _PRIOR_T_RANGE_C[0] <= args.prior_T <= _PRIOR_T_RANGE_C[1]:
+        raise ConfigError(
+            f"--prior-T must lie in [{_PRIOR_T_RANGE_C[0]:g}, {_PRIOR_T_RANGE_C[1]:g}] C, "
+            f"got {args.prior_T:g}"
+        )
+    out = check_output(args.out, allow_stdout=True, make_parents=True)
     cols = read_csv_columns(args.csv, INPUT_COLUMNS)
     dynamics = _load_model(args.model, args.q_scale, args.latent_std)
     names = tuple(dynamics.state_names)
@@ -160,7 +218,9 @@ def run(args: argparse.Namespace) -> int:
         i_T, i_cem = names.index("T_C"), names.index("CEM_min")
     except ValueError:
         raise ConfigError(f"model states {names} lack T_C and CEM_min") from None
-    t, u, y = _check_inputs(cols, args.csv, float(dynamics.dt_s))
+    t, u, y = _check_inputs(
+        cols, args.csv, float(dynamics.dt_s), allow_raw_doses=args.allow_raw_doses
+    )
     measurement = CemMeasurement.for_sensor(args.random_halfwidth, noise=args.noise)
 
     n = int(dynamics.dim)
@@ -183,7 +243,7 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"{args.estimator} failed on {args.csv}: {exc}") from None
     stds = traj.stds
     write_csv_columns(
-        args.out,
+        out,
         {
             "t_s": t,
             "T_mean_C": traj.means[:, i_T],
@@ -193,9 +253,12 @@ def run(args: argparse.Namespace) -> int:
         },
     )
     n_missing = int(np.count_nonzero(np.isnan(y[1:])))
+    # With the CSV on standard output, the human summary goes to stderr.
+    report = sys.stderr if out.mode == "stdout" else sys.stdout
     print(
         f"{args.estimator} over {len(t)} rows ({n_missing} missing y): final T "
-        f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min"
+        f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min",
+        file=report,
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {'standard output' if out.mode == 'stdout' else out.path}", file=report)
     return 0

@@ -11,7 +11,17 @@ _REPORT_TIMES_S = (0, 25, 50, 75, 100, 125, 150, 200, 300, 400, 500)
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import add_plant_arguments
+    from studies.commands._common import (
+        add_plant_arguments,
+        count,
+        dose_error,
+        fraction,
+        nonnegative,
+        positive,
+        relative_error,
+        seed,
+    )
+    from studies.commands._common import finite as finite_number
 
     parser.add_argument(
         "--protocol",
@@ -19,32 +29,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="input protocol, e.g. step-off:100, constant:55, pulses:40,40,3, "
         "ramp:37,70,150 (default step-off:100)",
     )
-    parser.add_argument("--steps", type=int, default=500, help="number of 1 s steps (default 500)")
     parser.add_argument(
-        "--depth-mm", type=float, default=5.0, help="target depth in mm (default 5)"
+        "--steps",
+        type=count(1, 1_000_000),
+        default=500,
+        help="number of 1 s steps (default 500)",
+    )
+    parser.add_argument(
+        "--depth-mm", type=positive, default=5.0, help="target depth in mm (default 5)"
     )
     parser.add_argument(
         "--alpha-error",
-        type=float,
+        type=relative_error,
         default=0.0,
         metavar="D",
         help="relative diffusivity error of the plant, e.g. 0.2",
     )
     parser.add_argument(
         "--r-error",
-        type=float,
+        type=dose_error,
         default=0.0,
         metavar="D",
         help="relative error of R_high in the plant's CEM43, e.g. -0.2",
     )
     parser.add_argument(
         "--random",
-        type=float,
+        type=nonnegative,
         default=0.0,
         metavar="R",
         help="sensor random error half-width, e.g. 0.2 for +-20%%",
     )
-    parser.add_argument("--shift", type=float, default=0.0, help="sensor constant relative shift")
+    parser.add_argument(
+        "--shift", type=finite_number, default=0.0, help="sensor constant relative shift"
+    )
     parser.add_argument(
         "--noise",
         choices=("uniform", "gaussian"),
@@ -53,28 +70,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--dropout",
-        type=float,
+        type=fraction,
         default=0.0,
         metavar="P",
         help="probability of a missing measurement",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
+    parser.add_argument("--seed", type=seed, default=0, help="seed of the sensor noise")
     add_plant_arguments(parser)
-    parser.add_argument("--out", required=True, help="output CSV file")
+    parser.add_argument(
+        "--out", required=True, help="output CSV file ('-': standard output, summary on stderr)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write the CSV; prints a short table."""
+    import sys
+
     import numpy as np
 
     from plant import CemSensor, parse_protocol, simulate_at_depth
-    from plant.errors import ConfigError
-    from plant.io import write_csv_columns
+    from plant.io import check_output, write_csv_columns
     from plant.protocols import validate_inputs
-    from studies.commands._common import output_path, plant_from_args
+    from studies.commands._common import check_sensor_options, plant_from_args
 
-    if args.steps < 1:
-        raise ConfigError(f"--steps must be >= 1, got {args.steps}")
+    check_sensor_options(args.random, args.shift, args.noise)
     plant = plant_from_args(args, d_alpha=args.alpha_error, d_R=args.r_error)
     sensor = CemSensor(
         random_halfwidth=args.random, shift=args.shift, noise=args.noise, dropout_prob=args.dropout
@@ -82,22 +101,30 @@ def run(args: argparse.Namespace) -> int:
     u_rows = validate_inputs(
         parse_protocol(args.protocol).values(args.steps + 1, plant.scheme.dt_s)
     )
-    out = output_path(args.out)
+    out = check_output(args.out, allow_stdout=True, make_parents=True)
     T, cem = simulate_at_depth(u_rows[:-1], args.depth_mm / 1000.0, plant)
     y = sensor.sample(cem, np.random.default_rng(args.seed))
     t = np.arange(args.steps + 1) * plant.scheme.dt_s
     write_csv_columns(out, {"t_s": t, "u_C": u_rows, "T_C": T, "CEM_min": cem, "y_CEM_min": y})
 
+    # With the CSV on standard output, the human summary goes to stderr.
+    report = sys.stderr if out.mode == "stdout" else sys.stdout
     print(
         f"{args.protocol} at {args.depth_mm:g} mm ({plant.domain.dim}D FEM, "
-        f"{plant.domain.n_nodes} nodes, dt {plant.scheme.dt_s:g} s)"
+        f"{plant.domain.n_nodes} nodes, dt {plant.scheme.dt_s:g} s)",
+        file=report,
     )
-    print(f"{'t_s':>6} {'u_C':>6} {'T_C':>8} {'CEM_min':>10} {'y_CEM_min':>10}")
+    print(f"{'t_s':>6} {'u_C':>6} {'T_C':>8} {'CEM_min':>10} {'y_CEM_min':>10}", file=report)
     for ts in _REPORT_TIMES_S:
         k = round(ts / plant.scheme.dt_s)
         if k <= args.steps:
-            print(f"{t[k]:6.0f} {u_rows[k]:6.1f} {T[k]:8.3f} {cem[k]:10.4g} {y[k]:10.4g}")
+            print(
+                f"{t[k]:6.0f} {u_rows[k]:6.1f} {T[k]:8.3f} {cem[k]:10.4g} {y[k]:10.4g}",
+                file=report,
+            )
     k_peak = int(np.argmax(T))
-    print(f"peak T {T[k_peak]:.3f} C at {t[k_peak]:.0f} s; final CEM {cem[-1]:.4g} min")
-    print(f"wrote {out}")
+    print(
+        f"peak T {T[k_peak]:.3f} C at {t[k_peak]:.0f} s; final CEM {cem[-1]:.4g} min", file=report
+    )
+    print(f"wrote {'standard output' if out.mode == 'stdout' else out.path}", file=report)
     return 0

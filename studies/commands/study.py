@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from plant.errors import ConfigError
-    from plant.io import atomic_write_text
+    from plant.io import write_output_text
     from studies.config import load_study
     from studies.executors import make_executor
     from studies.montecarlo import run_study
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
             f"condition(s), {study.runs} run(s), {study.kind.replace('_', ' ')}"
         )
     if len(studies) > 1:
-        atomic_write_text(
+        write_output_text(
             out / "report.md", "\n".join([f"# Studies of `{args.study}`", "", *index, ""])
         )
         print(f"wrote {out}/report.md (an index of the {len(studies)} studies)")

@@ -57,11 +57,11 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from nss.architecture import NSSArchitecture
-    from nss.checkpoint import CheckpointError, NSSCheckpoint, save
+    from nss.checkpoint import CheckpointError, NSSCheckpoint, metadata_path, save
     from nss.training import EpochInfo, TrainingConfig, Trajectories, train
     from plant.dataset import load_dataset
     from plant.errors import ConfigError
-    from studies.commands._common import output_path
+    from plant.io import check_output
 
     out = Path(args.out)
     if out.suffix != ".safetensors":
@@ -82,9 +82,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = replace(cfg, warmup_epochs=args.warmup_epochs)
     if args.max_minutes is not None:
         cfg = replace(cfg, max_seconds=args.max_minutes * 60.0)
+    check_output(out, make_parents=True)
+    check_output(metadata_path(out))
     datasets = [load_dataset(p) for p in args.data]
     data = Trajectories.from_dataset(*datasets)
-    out = output_path(out)
 
     torch.set_num_threads(args.threads)
     bar = (

@@ -121,6 +121,11 @@ def test_bad_input_is_one_line_exit_2_no_file(tmp_path, capsys, toy_model, t, u,
         (["--config", "iterations"], "expects KEY=VALUE"),
         (["--config", "iterations=x"], "must be an integer"),
         (["--random-halfwidth", "-0.1"], "--random-halfwidth"),
+        (["--seed", "-2"], "argument --seed: value must be an integer >= 0"),
+        (["--prior-T", "nan"], "argument --prior-T: value must be a finite number"),
+        (["--prior-T", "370"], "--prior-T must lie in [30, 70] C"),
+        (["--prior-T-std", "inf"], "argument --prior-T-std: value must be a finite number"),
+        (["--q-scale", "0"], "argument --q-scale: value must be > 0"),
     ],
 )
 def test_bad_options_exit_2(tmp_path, capsys, toy_model, sim_csv, extra, message):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from plant.errors import ConfigError
@@ -50,7 +52,28 @@ def test_fingerprint_ignores_runs_only() -> None:
     ("raw", "message"),
     [
         ({"runz": 3}, "unknown key 'runz' in study"),
-        ({"runs": -1}, "runs must be >= 1"),
+        ({"runs": -1}, "runs must be an integer in [1, "),
+        ({"seed": -1}, "seed must be an integer >= 0"),
+        ({"steps": 10**9}, "steps must be an integer in [2, "),
+        ({"q_scale": float("inf")}, "q_scale must be a finite number"),
+        ({"eval_until_s": float("nan")}, "eval_until_s must be a finite number"),
+        ({"conditions": [{"d_alpha": float("inf")}]}, "d_alpha must be a finite number"),
+        ({"conditions": [{"d_alpha": -1.0}]}, "d_alpha must lie in (-1, inf)"),
+        ({"conditions": [{"d_R": 1.5}]}, "d_R must lie in (-1, 1)"),
+        ({"conditions": [{"d_R": "big"}]}, "d_R must be a number"),
+        ({"conditions": [{"random_halfwidth": 5}]}, "gives negative sensed doses"),
+        ({"conditions": [{"shift": -0.6, "random_halfwidth": 0.5}]}, "negative sensed doses"),
+        ({"conditions": [{"noise": "gaussian", "random_halfwidth": 0.4}]}, "Gaussian noise"),
+        ({"conditions": [{"dropout_prob": float("nan")}]}, "dropout_prob must be a finite"),
+        ({"conditions": [{"protocol": "step-off:inf"}]}, "t_off must be a finite number"),
+        ({"conditions": [{"protocol": "random:-2"}]}, "seed must be an integer >= 0"),
+        ({"conditions": [{"protocol": 5}]}, "protocol must be a string"),
+        ({"stop": {"level_C": 90.0}}, "level_C must lie in the device range"),
+        ({"stop": {"horizon_s": float("inf")}}, "horizon_s must be a finite number"),
+        ({"prior": {"T_std_C": float("nan")}}, "T_std_C must be a finite number"),
+        ({"measurement": {"rel_std": 0.0}}, "rel_std must be > 0"),
+        ({"plant": {"dim": 3}}, "dim must be an integer in [1, 2]"),
+        ({"name": "a/b"}, "study name 'a/b'"),
         ({"runs": 2.5}, "runs must be an integer"),
         ({"kind": "sideways"}, "kind must be"),
         ({"conditions": [{"d_alfa": 0.1}]}, "unknown key 'd_alfa' in conditions[0]"),
@@ -62,7 +85,7 @@ def test_fingerprint_ignores_runs_only() -> None:
     ],
 )
 def test_bad_study_dicts(raw: dict, message: str) -> None:
-    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         study_from_dict(raw)
 
 
