@@ -6,6 +6,7 @@ import contextlib
 import csv
 import io
 import os
+import re
 import secrets
 import stat
 import sys
@@ -22,8 +23,10 @@ __all__ = [
     "STDOUT",
     "OutputTarget",
     "check_output",
+    "check_output_directory",
     "output_file",
     "read_csv_columns",
+    "remove_stale_temporaries",
     "write_csv_columns",
     "write_output_bytes",
     "write_output_text",
@@ -59,7 +62,7 @@ class OutputTarget:
 
 def _probe_directory(directory: Path, out: Path) -> None:
     """Create and remove a file in ``directory``: the only check a read-only mount cannot fool."""
-    probe = directory / f".{out.name}.{secrets.token_hex(6)}.probe"
+    probe = _temporary_name(directory / out.name, "probe")
     try:
         os.close(os.open(probe, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
     except OSError as exc:
@@ -134,6 +137,54 @@ def check_output(
     return OutputTarget(out, target, "atomic")
 
 
+_TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{12}\.(tmp|probe)$")
+
+
+def _temporary_name(target: Path, kind: str) -> Path:
+    """``.NAME.<12 hex>.tmp`` beside ``target``: hidden, unique, recognisable."""
+    return target.parent / f".{target.name}.{secrets.token_hex(6)}.{kind}"
+
+
+def remove_stale_temporaries(directory: str | os.PathLike[str]) -> list[Path]:
+    """Delete the temporaries an interrupted write left under ``directory``.
+
+    A write killed by SIGKILL (or a power cut) cannot clean up after itself;
+    a resumed study calls this first. Only files named as :func:`output_file`
+    names its temporaries are touched.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed = []
+    for path in sorted(Path(directory).rglob(".*")):
+        if _TEMPORARY.match(path.name) and path.is_file() and not path.is_symlink():
+            path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
+def check_output_directory(path: str | os.PathLike[str]) -> Path:
+    """Create ``path`` as a directory if needed and check that files can be made in it.
+
+    Raises
+    ------
+    DataError
+        One line when ``path`` is something other than a directory, cannot be
+        created, or is read-only.
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"output directory {out} exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DataError(f"cannot create directory {out}: {exc.strerror or exc}") from None
+    _probe_directory(out, out / "output")
+    return out
+
+
 @contextlib.contextmanager
 def output_file(path: str | os.PathLike[str] | OutputTarget) -> Iterator[Path]:
     """Yield the path to write ``path``'s content to, following :func:`check_output`.
@@ -150,7 +201,7 @@ def output_file(path: str | os.PathLike[str] | OutputTarget) -> Iterator[Path]:
         yield out.target
         return
     # Not tempfile.mkstemp: its files are mode 0600; this one gets the usual umask.
-    tmp_path = out.target.parent / f".{out.target.name}.{secrets.token_hex(6)}.tmp"
+    tmp_path = _temporary_name(out.target, "tmp")
     try:
         os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o666))
     except OSError as exc:

@@ -75,8 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help (0) or a usage error, already printed (2)
         return exc.code if isinstance(exc.code, int) else 2
+    from studies.interrupts import Terminated, exit_code, signals_as_exceptions
+
     try:
-        return int(args._run(args) or 0)
+        with signals_as_exceptions():
+            return int(args._run(args) or 0)
     except ValueError as exc:
         # Input errors raised on purpose by any part of the project (plant's
         # NecrothermError family, estimators' EstimatorError, nss' CheckpointError)
@@ -85,9 +88,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"necrotherm {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as exc:
+        # Files being written were discarded by the output-path policy's cleanup.
         print(f"necrotherm {args.command}: interrupted", file=sys.stderr)
-        return 130
+        return exit_code(exc)
 
 
 if __name__ == "__main__":  # pragma: no cover

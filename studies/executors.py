@@ -14,6 +14,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any, TypeVar
 
 from plant.errors import ConfigError
+from studies.interrupts import ignore_interrupts
 
 __all__ = ["EXECUTORS", "make_executor"]
 
@@ -59,9 +60,15 @@ class ProcessExecutor:
         self.workers = workers or os.cpu_count() or 1
 
     def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
-        """Yield ``(index, fn(spec))`` as runs finish; at most 2 x workers in flight."""
+        """Yield ``(index, fn(spec))`` as runs finish; at most 2 x workers in flight.
+
+        Closing the iterator early (the caller was interrupted) cancels the runs
+        not yet started and waits for the ones running; workers ignore SIGINT.
+        """
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=ctx, initializer=ignore_interrupts
+        ) as pool:
             pending: dict[Any, int] = {}
             queue = iter(enumerate(specs))
             try:
@@ -106,10 +113,14 @@ class RayExecutor:
         ray = self._ray
         remote = ray.remote(_single_threaded)
         refs = {remote.remote(fn, spec): i for i, spec in enumerate(specs)}
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                yield refs.pop(ref), ray.get(ref)
+        try:
+            while refs:
+                done, _ = ray.wait(list(refs), num_returns=1)
+                for ref in done:
+                    yield refs.pop(ref), ray.get(ref)
+        finally:  # closed early (interrupted): do not leave tasks running on the cluster
+            for ref in refs:
+                ray.cancel(ref)
 
 
 def make_executor(name: str, workers: int | None = None, address: str | None = None) -> Any:

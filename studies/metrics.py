@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import stats
@@ -130,13 +131,25 @@ def run_metrics(s: RunSeries) -> dict[str, float]:
     }
 
 
-def aggregate(values: Sequence[Mapping[str, float]]) -> dict[str, dict[str, float]]:
-    """Mean, std, min, max, worst and count of each metric over runs (NaNs ignored)."""
-    out: dict[str, dict[str, float]] = {}
+def aggregate(values: Sequence[Mapping[str, float | str]]) -> dict[str, dict[str, Any]]:
+    """Mean, std, min, max, worst and count of each metric over runs (NaNs ignored).
+
+    A categorical metric (its values are names, such as ``stop_reason``) is
+    counted instead: ``{"counts": {name: runs, ...}, "n": runs}``, names sorted.
+    """
+    out: dict[str, dict[str, Any]] = {}
     if not values:
         return out
     for key in values[0]:
-        arr = np.array([v[key] for v in values], dtype=float)
+        column = [v[key] for v in values]
+        if any(isinstance(x, str) for x in column):
+            names = sorted({str(x) for x in column})
+            out[key] = {
+                "counts": {n: sum(1 for x in column if str(x) == n) for n in names},
+                "n": len(column),
+            }
+            continue
+        arr = np.array(column, dtype=float)
         finite = arr[np.isfinite(arr)]
         if finite.size == 0:
             out[key] = {

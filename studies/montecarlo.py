@@ -9,8 +9,11 @@ Output directory layout::
                         worst, n) and NEES/NIS consistency against chi-square bands
     report.md           tables and a verdict per condition
 
-A killed study resumes with ``resume=True``: finished runs are read back, the rest
-are run, and the numbers equal those of an uninterrupted study.
+A killed study resumes with ``resume=True``: finished runs are read back, the
+temporaries a killed write left are removed, the rest are run, and the numbers
+equal those of an uninterrupted study. An interrupt (KeyboardInterrupt, or
+:class:`studies.interrupts.Terminated` for SIGTERM) raised while a run is being
+saved discards that run's temporary, so a run file is either whole or absent.
 """
 
 from __future__ import annotations
@@ -27,10 +30,10 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError, DataError
-from plant.io import output_file, write_output_text
+from plant.io import output_file, remove_stale_temporaries, write_output_text
 from studies.config import StudyConfig
 from studies.metrics import aggregate, nees, per_step_consistency
-from studies.runs import RunResult, execute_run, make_specs
+from studies.runs import STOP_REASONS, RunResult, execute_run, make_specs
 
 __all__ = [
     "StudyResults",
@@ -86,7 +89,16 @@ def load_run(path: Path) -> RunResult:
             t = z["t_s"]
     except (OSError, KeyError, ValueError) as exc:
         raise DataError(f"cannot read run file {path}: {exc}") from None
-    return RunResult(meta["condition"], int(meta["run"]), series, meta["metrics"], t)
+    return RunResult(meta["condition"], int(meta["run"]), series, _named(meta["metrics"]), t)
+
+
+def _named(metrics: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Run files of version 0.1.0 coded ``stop_reason`` as 0/1/2; read them as names."""
+    for m in metrics.values():
+        code = m.get("stop_reason")
+        if isinstance(code, (int, float)) and code in (0, 1, 2):
+            m["stop_reason"] = STOP_REASONS[int(code)]
+    return metrics
 
 
 @dataclass(frozen=True)
@@ -187,10 +199,17 @@ def _runs_csv(runs: Sequence[RunResult]) -> str:
                     r.condition,
                     r.run,
                     label,
-                    *("" if math.isnan(m[k]) else f"{m[k]:.6g}" for k in keys),
+                    *(_csv_field(m[k]) for k in keys),
                 ]
             )
     return buf.getvalue()
+
+
+def _csv_field(value: float | str) -> str:
+    """A metric in runs.csv: a name as it is, a number to 6 digits, NaN as empty."""
+    if isinstance(value, str):
+        return value
+    return "" if math.isnan(value) else f"{value:.6g}"
 
 
 def _json_safe(obj: Any) -> Any:
@@ -267,6 +286,8 @@ def run_study(
     except OSError as exc:
         raise DataError(f"cannot create {out}: {exc.strerror}") from None
     _write_study_json(out, study, resume)
+    if resume:  # what a SIGKILL mid-write left behind
+        remove_stale_temporaries(out)
     specs = make_specs(study)
     todo = [s for s in specs if not run_path(out, s.condition.name, s.run_index).exists()]
     done = len(specs) - len(todo)

@@ -64,7 +64,6 @@ _CLOSED_METRICS = (
     "cem_delivered_min",
     "max_err_before_stop_C",
 )
-_REASONS = {1: "temperature", 2: "necrosis"}
 _PROFILE_FRAMES = 200
 
 
@@ -330,7 +329,7 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         stop_t = m.get("stop_time_s", float("nan"))
         if np.isfinite(stop_t):
             k = int(np.searchsorted(t, stop_t))
-            reason = _REASONS.get(int(m.get("stop_reason", 0)), "stop")
+            reason = m.get("stop_reason", "stop")
             events.append((k, "WARN", f"{label}: stop ({reason}) at t = {stop_t:g} s"))
         if closed or label == labels[0]:
             hit = np.flatnonzero(s["cem_true_min"] >= _ABLATED_MIN)

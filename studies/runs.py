@@ -29,10 +29,13 @@ from studies.metrics import RunSeries, run_metrics
 from studies.safety import paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 
-__all__ = ["ORACLE", "RunResult", "RunSpec", "execute_run", "make_specs"]
+__all__ = ["ORACLE", "STOP_REASONS", "RunResult", "RunSpec", "execute_run", "make_specs"]
 
 #: Label of the closed-loop reference that stops on the true plant's forecast.
 ORACLE = "oracle"
+#: Why a closed-loop controller switched the device off (a name, never averaged):
+#: not at all, a temperature rule, or the measured dose reaching the target.
+STOP_REASONS = ("none", "temperature", "necrosis")
 _OFF_C = 37.0
 
 
@@ -76,13 +79,13 @@ class RunResult:
         ``cov`` (K+1, 2, 2), ``nis`` (K+1,).
     metrics
         Per controller label: :func:`studies.metrics.run_metrics` plus
-        ``stop_reason`` coded as 0 none, 1 temperature, 2 necrosis.
+        ``stop_reason``, one of :data:`STOP_REASONS`.
     """
 
     condition: str
     run: int
     series: dict[str, dict[str, np.ndarray]]
-    metrics: dict[str, dict[str, float]]
+    metrics: dict[str, dict[str, float | str]]
     t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
@@ -175,9 +178,9 @@ def _estimate_series(est: Any, prior: Gaussian, u: np.ndarray, y: np.ndarray) ->
 
 
 def _metrics(
-    t: np.ndarray, arrays: dict, stop_index: int | None, T_limit_C: float, reason: int
-) -> dict[str, float]:
-    m = run_metrics(
+    t: np.ndarray, arrays: dict, stop_index: int | None, T_limit_C: float, reason: str
+) -> dict[str, float | str]:
+    metrics = run_metrics(
         RunSeries(
             t,
             arrays["T_true_C"],
@@ -190,7 +193,8 @@ def _metrics(
             T_limit_C,
         )
     )
-    m["stop_reason"] = float(reason)  # 0 none, 1 temperature, 2 necrosis
+    m: dict[str, float | str] = dict(metrics)
+    m["stop_reason"] = reason
     return m
 
 
@@ -214,7 +218,7 @@ def _open_loop(spec: RunSpec) -> RunResult:
         arrays = _estimate_series(est, prior, u[:K], y)
         arrays.update(u_C=u, T_true_C=T_true, cem_true_min=cem_true, y_cem_min=y)
         series[e.label] = arrays
-        metrics[e.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason=0)
+        metrics[e.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason="none")
     return RunResult(cond.name, spec.run_index, series, metrics, t)
 
 
@@ -227,8 +231,8 @@ def _closed_loop_controller(
     plant: PlantConfig,
     factors: np.ndarray,
     dynamics: Any,
-) -> tuple[dict[str, np.ndarray], int | None, int]:
-    """Drive one plant rollout; returns arrays, stop index and stop reason code."""
+) -> tuple[dict[str, np.ndarray], int | None, str]:
+    """Drive one plant rollout; returns arrays, stop index and stop reason."""
     study = spec.study
     stop_cfg = study.stop
     K, dt = study.steps, plant.scheme.dt_s
@@ -245,7 +249,7 @@ def _closed_loop_controller(
     if est is not None:
         est.reset(_prior(study, dynamics.dim))
         rec.record(0, est.estimate)
-    stopped, stop_index, reason = False, None, 0
+    stopped, stop_index, reason = False, None, "none"
     for k in range(K):
         u[k] = _OFF_C if stopped else stop_cfg.level_C
         T[k + 1] = truth.step(u[k])[0, 0]
@@ -257,7 +261,7 @@ def _closed_loop_controller(
         if stopped:
             continue
         if stop_cfg.cem_target_min > 0 and y[k + 1] >= stop_cfg.cem_target_min:
-            stopped, reason = True, 2
+            stopped, reason = True, "necrosis"
         elif rule == "paper":
             stopped = paper_rule(g.mean[0], stop_cfg.T_limit_C, stop_cfg.buffer_C)
         elif rule == "predictive":
@@ -277,7 +281,8 @@ def _closed_loop_controller(
             future = truth.forecast(plan[: truth.max_steps - truth.k])[0, :, 0]
             stopped = future.max() >= stop_cfg.T_limit_C
         if stopped:
-            reason = reason or 1
+            if reason == "none":
+                reason = "temperature"
             stop_index = k + 1
     u[K] = _OFF_C if stopped else stop_cfg.level_C
     arrays = (

@@ -9,7 +9,7 @@ HELP = "build the paper's 500-episode dataset (or the extended one) as .npz"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import add_plant_arguments
+    from studies.commands._common import add_plant_arguments, count, positive, seed
 
     parser.add_argument(
         "--kind",
@@ -19,11 +19,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "levels, ramps, pulses in [37, 70] C; both: concatenated",
     )
     parser.add_argument(
-        "--episodes", type=int, default=500, help="episodes of the extended dataset (default 500)"
+        "--episodes",
+        type=count(1, 1_000_000),
+        default=500,
+        help="episodes of the extended dataset (default 500)",
     )
-    parser.add_argument("--steps", type=int, default=500, help="steps per episode (default 500)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the extended dataset")
-    parser.add_argument("--depth-mm", type=float, default=5.0, help="target depth in mm")
+    parser.add_argument(
+        "--steps", type=count(1, 1_000_000), default=500, help="steps per episode (default 500)"
+    )
+    parser.add_argument("--seed", type=seed, default=0, help="seed of the extended dataset")
+    parser.add_argument("--depth-mm", type=positive, default=5.0, help="target depth in mm")
     parser.add_argument(
         "--method",
         choices=("superposition", "direct"),
@@ -39,12 +44,9 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
-    from plant.errors import ConfigError
     from plant.io import check_output
     from studies.commands._common import plant_from_args
 
-    if args.steps < 1 or args.episodes < 1:
-        raise ConfigError("--steps and --episodes must be >= 1")
     plant = plant_from_args(args)
     out = check_output(args.out, make_parents=True)
     start = time.perf_counter()

@@ -20,21 +20,23 @@ DEMO_NAME = "demo"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import add_executor_arguments
+    from studies.commands._common import add_executor_arguments, count
 
     parser.add_argument(
         "--out", default=DEFAULT_OUT, help=f"output directory (default: ./{DEFAULT_OUT})"
     )
-    parser.add_argument("--runs", type=int, default=5, help="Monte Carlo runs (default 5)")
+    parser.add_argument(
+        "--runs", type=count(1, 1_000_000), default=5, help="Monte Carlo runs (default 5)"
+    )
     parser.add_argument(
         "--steps",
-        type=int,
+        type=count(2, 1_000_000),
         default=150,
         help="steps of 1 s per run (default 150: the stop comes near 60 s, the peak ~15 s later)",
     )
     parser.add_argument(
         "--particles",
-        type=int,
+        type=count(1, 10_000_000),
         default=500,
         help="particles of the particle filter (default 500; the fig9 study uses 1000)",
     )
@@ -114,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from plant.io import check_output_directory
     from studies.commands.study import _check_estimators
     from studies.executors import make_executor
     from studies.montecarlo import run_study
@@ -125,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     _check_estimators([study])
     out = Path(args.out)
     _check_replaceable(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    check_output_directory(out.parent)
     tag = uuid.uuid4().hex[:8]
     tmp = out.parent / f".{out.name}.new-{tag}"
     start = time.perf_counter()

@@ -9,14 +9,16 @@ HELP = "run a Monte Carlo study: a preset (fig5..fig9, paper, sweep) or a TOML f
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import add_executor_arguments
+    from studies.commands._common import add_executor_arguments, count
 
     parser.add_argument(
         "study",
         metavar="NAME|FILE.toml",
         help="preset name (fig5, fig6, fig7, fig8, fig9, paper, sweep) or a file",
     )
-    parser.add_argument("--runs", type=int, default=None, help="runs per condition (override)")
+    parser.add_argument(
+        "--runs", type=count(1, 1_000_000), default=None, help="runs per condition (override)"
+    )
     add_executor_arguments(parser)
     parser.add_argument(
         "--resume",
@@ -31,26 +33,61 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run every study of the preset/file and print a summary per study."""
-    from pathlib import Path
+    import sys
 
+    from plant.io import check_output_directory, write_output_text
+    from studies.config import load_study
+    from studies.interrupts import Terminated, exit_code
+
+    studies = load_study(args.study)
+    if args.runs is not None:
+        studies = [s.with_runs(args.runs) for s in studies]
+    _check_estimators(studies)
+    out = check_output_directory(args.out)
+    counts = _RunCounts(sum(s.runs * len(s.conditions) for s in studies))
+    try:
+        index = _run_studies(args, studies, out, counts)
+    except (KeyboardInterrupt, Terminated) as exc:
+        # The run being saved was discarded whole (plant.io.output_file); the rest are on disk.
+        print(
+            f"necrotherm study: interrupted after {counts.done} of {counts.total} runs; "
+            "--resume continues",
+            file=sys.stderr,
+        )
+        return exit_code(exc)
+    if len(studies) > 1:
+        write_output_text(
+            out / "report.md", "\n".join([f"# Studies of `{args.study}`", "", *index, ""])
+        )
+        print(f"wrote {out}/report.md (an index of the {len(studies)} studies)")
+    return 0
+
+
+class _RunCounts:
+    """Runs finished over all the studies of one command (for the interrupt message)."""
+
+    def __init__(self, total: int) -> None:
+        self.total = total
+        self.done = 0
+        self._before = 0  # runs of the studies already finished
+
+    def study_progress(self, done: int) -> None:
+        self.done = self._before + done
+
+    def study_finished(self, runs: int) -> None:
+        self._before += runs
+        self.done = self._before
+
+
+def _run_studies(args, studies, out, counts: _RunCounts) -> list[str]:
     from tqdm import tqdm
 
-    from plant.errors import ConfigError
-    from plant.io import write_output_text
-    from studies.config import load_study
     from studies.executors import make_executor
     from studies.montecarlo import run_study
     from studies.outputs import finish_study
     from studies.tables import summary_table
 
-    studies = load_study(args.study)
-    if args.runs is not None:
-        if args.runs < 1:
-            raise ConfigError(f"--runs must be >= 1, got {args.runs}")
-        studies = [s.with_runs(args.runs) for s in studies]
-    _check_estimators(studies)
     executor = make_executor(args.executor, args.workers, args.address)
-    out = Path(args.out)
     index: list[str] = []
     for study in studies:
         target = out / study.name if len(studies) > 1 else out
@@ -63,6 +100,7 @@ def run(args: argparse.Namespace) -> int:
         ) as bar:
 
             def progress(done: int, total: int, bar=bar) -> None:
+                counts.study_progress(done)
                 bar.total = total
                 bar.n = done
                 bar.refresh()
@@ -70,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             results = run_study(
                 study, target, executor=executor, resume=args.resume, on_run=progress
             )
+        counts.study_finished(study.runs * len(study.conditions))
         finish_study(results, recording=not args.no_recording)
         print(summary_table(results))
         print(f"wrote {target}/summary.json, runs.csv, report.md")
@@ -77,12 +116,7 @@ def run(args: argparse.Namespace) -> int:
             f"- [{study.name}]({study.name}/report.md): {len(study.conditions)} "
             f"condition(s), {study.runs} run(s), {study.kind.replace('_', ' ')}"
         )
-    if len(studies) > 1:
-        write_output_text(
-            out / "report.md", "\n".join([f"# Studies of `{args.study}`", "", *index, ""])
-        )
-        print(f"wrote {out}/report.md (an index of the {len(studies)} studies)")
-    return 0
+    return index
 
 
 def _check_estimators(studies) -> None:

@@ -19,6 +19,8 @@ PRESETS: dict[str, dict[str, object]] = {
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
+    from studies.commands._common import count, positive, seed
+
     parser.add_argument(
         "--data",
         required=True,
@@ -38,13 +40,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="default",
         help="training schedule (default: default)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    parser.add_argument("--epochs", type=int, help="full-episode rollout epochs (override)")
-    parser.add_argument("--warmup-epochs", type=int, help="truncated-rollout epochs (override)")
-    parser.add_argument("--latent", type=int, default=3, help="latent states (default 3)")
+    parser.add_argument("--seed", type=seed, default=0, help="training seed (default 0)")
+    parser.add_argument(
+        "--epochs", type=count(0, 1_000_000), help="full-episode rollout epochs (override)"
+    )
+    parser.add_argument(
+        "--warmup-epochs", type=count(0, 1_000_000), help="truncated-rollout epochs (override)"
+    )
+    parser.add_argument("--latent", type=count(0, 64), default=3, help="latent states (default 3)")
     parser.add_argument("--hidden", default="32,64,32", help="hidden widths (default 32,64,32)")
-    parser.add_argument("--max-minutes", type=float, help="stop training after this long")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--max-minutes", type=positive, help="stop training after this long")
+    parser.add_argument(
+        "--threads", type=count(1, 1024), default=1, help="torch threads (default 1)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -72,8 +80,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--hidden must be comma-separated integers, got {args.hidden!r}"
         ) from None
-    if args.threads < 1:
-        raise ConfigError("--threads must be >= 1")
     arch = NSSArchitecture(hidden=hidden, n_latent=args.latent, dose_input=args.latent == 0)
     cfg = replace(TrainingConfig(seed=args.seed), **PRESETS[args.preset])  # type: ignore[arg-type]
     if args.epochs is not None:

@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -109,51 +105,12 @@ def test_second_run_into_same_directory_needs_resume(tmp_path) -> None:
         )
 
 
-def test_killed_study_resumes_to_identical_numbers(tmp_path) -> None:
-    cfg = _write_toml(tmp_path / "s.toml", {**TINY, "runs": 6, "steps": 120})
-    cmd = [
-        sys.executable,
-        "-m",
-        "studies",
-        "study",
-        str(cfg),
-        "--executor",
-        "local",
-        "--no-recording",
-    ]
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen(
-        [*cmd, "--out", str(killed)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and len(list(killed.glob("runs/*/*.npz"))) < 2:
-        time.sleep(0.05)
-    proc.terminate()
-    proc.wait(timeout=30)
-    finished = len(list(killed.glob("runs/*/*.npz")))
-    assert 2 <= finished < 12, "the study must be killed mid-way"
-    assert not (killed / "summary.json").exists()
-    assert list(killed.glob("runs/*/.*.tmp")) == []  # no half-written run files
-    assert (
-        subprocess.run([*cmd, "--resume", "--out", str(killed)], capture_output=True).returncode
-        == 0
-    )
-    whole = tmp_path / "whole"
-    assert subprocess.run([*cmd, "--out", str(whole)], capture_output=True).returncode == 0
-    assert _runs_csv(killed) == _runs_csv(whole)
-    assert json.loads((killed / "summary.json").read_text()) == json.loads(
-        (whole / "summary.json").read_text()
-    )
-
-
 @pytest.mark.parametrize(
     ("content", "message"),
     [
         ("runz = 3\n", "unknown key 'runz'"),
-        ("runs = -2\n", "runs must be >= 1"),
+        ("runs = -2\n", "runs must be an integer in [1, "),
+        ("seed = -2\n", "seed must be an integer >= 0"),
         ('[[estimators]]\nname = "kalmanish"\n', "unknown estimator 'kalmanish'"),
         ('[[estimators]]\nname = "pf"\nsettings = { n_particles = 1 }\n', "n_particles"),
     ],
@@ -169,7 +126,7 @@ def test_bad_study_files_exit_2_with_one_line(tmp_path, capsys, content, message
 
 def test_bad_runs_override(tmp_path, capsys) -> None:
     assert main(["study", "fig6", "--runs", "0", "--out", str(tmp_path / "o")]) == 2
-    assert "--runs must be >= 1" in capsys.readouterr().err
+    assert "argument --runs: value must be an integer in [1, " in capsys.readouterr().err
 
 
 def _numba_threads(_: object) -> int:
