@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 import types
 import typing
 from collections.abc import Callable, Mapping
@@ -278,7 +279,7 @@ def make_config(config_type: type | None, config: Any, *, name: str = "estimator
     String values (from ``--config key=value``) are converted to each field's type:
     ``int``, ``float``, ``bool`` (true/false/1/0/yes/no/on/off), ``str``, ``Literal``
     choices, ``X | None`` (``none``) and ``tuple[T, ...]`` (comma separated, e.g.
-    ``1,2``; empty for ``()``). Unknown keys are rejected.
+    ``1,2``; empty for ``()``). Unknown keys and non-finite numbers are rejected.
 
     Raises
     ------
@@ -315,6 +316,9 @@ def make_config(config_type: type | None, config: Any, *, name: str = "estimator
             value = _convert(value, tp, f"{name}.{key}")
         elif isinstance(value, list) and get_origin(tp) is tuple:
             value = tuple(value)
+        if isinstance(value, float) and not math.isfinite(value):
+            # No estimator setting is meaningful at NaN or infinity; one check for all.
+            raise EstimatorConfigError(f"{name}.{key} must be a finite number, got {value}")
         kwargs[key] = value
     try:
         return config_type(**kwargs)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
+import typing
 from functools import partial
 from pathlib import Path
 
@@ -75,6 +77,18 @@ def test_config_from_strings_is_typed():
 def test_bad_configs_give_one_line_errors(problem, config, message):
     with pytest.raises(EstimatorConfigError, match=message) as info:
         create("ekf", problem.dynamics, problem.measurement, config)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["pf", "ukf", "fls"])
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", float("nan"), float("inf")])
+def test_non_finite_float_settings_are_rejected_for_every_estimator(problem, name, value):
+    """Whatever the float field, NaN and infinities are refused by name, as text or number."""
+    config_type = registry.get(name).config_type
+    hints = typing.get_type_hints(config_type)
+    key = next(f.name for f in dataclasses.fields(config_type) if hints[f.name] is float)
+    with pytest.raises(EstimatorConfigError, match=f"{name}.{key} must be a finite number") as info:
+        create(name, problem.dynamics, problem.measurement, {key: value})
     assert "\n" not in str(info.value)
 
 
