@@ -70,6 +70,34 @@ def _probe_directory(directory: Path, out: Path) -> None:
     probe.unlink(missing_ok=True)
 
 
+def _is_standard_output(st: os.stat_result) -> bool:
+    """Whether ``st`` is the file behind this process's file descriptor 1."""
+    try:
+        fd1 = os.fstat(1)
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) == (fd1.st_dev, fd1.st_ino)
+
+
+def _is_descriptor_link(path: Path) -> bool:
+    """Whether ``path``'s chain of symlinks passes through ``/proc/*/fd`` or ``/dev/fd``.
+
+    ``/dev/stdout`` is such a link: it names an open file descriptor, whatever
+    file (or pipe) is behind it.
+    """
+    current = path
+    for _ in range(40):  # the kernel's own limit on a chain of links
+        parts = Path(os.path.abspath(current)).parts
+        if parts[1:2] == ("dev",) and parts[2:3] == ("fd",):
+            return True
+        if len(parts) > 3 and parts[1] == "proc" and parts[3] == "fd":
+            return True
+        if not current.is_symlink():
+            return False
+        current = current.parent / os.readlink(current)
+    return False
+
+
 def check_output(
     path: str | os.PathLike[str], *, allow_stdout: bool = False, make_parents: bool = False
 ) -> OutputTarget:
@@ -83,7 +111,10 @@ def check_output(
     - a symlink is resolved and its target written atomically; the link stays;
     - an existing character device or FIFO (``/dev/null``, a named pipe) is
       written directly, never replaced;
-    - ``-`` is standard output where ``allow_stdout`` (CSV outputs);
+    - ``-`` is standard output where ``allow_stdout`` (CSV outputs), and so is
+      any path naming the file already open as standard output (``/dev/stdout``,
+      or the file stdout was redirected to), so that what the command prints goes
+      to stderr instead of colliding with the data;
     - anything else (a directory, a socket or block device, a missing or
       read-only directory, no permission) raises :class:`DataError`.
 
@@ -109,21 +140,30 @@ def check_output(
     if not text:
         raise DataError("the output path is empty")
     out = Path(text)
-    target = Path(os.path.realpath(out)) if out.is_symlink() else out
     try:
-        st = target.stat()
+        st = out.stat()  # through any symlinks
     except FileNotFoundError:
         st = None
     except OSError as exc:
         raise DataError(f"cannot write {out}: {exc.strerror or exc}") from None
+    target = Path(os.path.realpath(out)) if out.is_symlink() else out
+    if st is not None and allow_stdout and _is_standard_output(st):
+        # /dev/stdout, or the file the shell redirected stdout to: writing it by name
+        # would reopen it at offset 0 and collide with what the command prints.
+        return OutputTarget(out, out, "stdout")
     if st is not None and not stat.S_ISREG(st.st_mode):
         if stat.S_ISDIR(st.st_mode):
             raise DataError(f"output path {out} is a directory")
         if not (stat.S_ISCHR(st.st_mode) or stat.S_ISFIFO(st.st_mode)):
             raise DataError(f"cannot write {out}: not a regular file, device or FIFO")
-        if not os.access(target, os.W_OK):
+        if not os.access(out, os.W_OK):
             raise DataError(f"cannot write {out}: permission denied")
-        return OutputTarget(out, target, "direct")
+        # Opened by the name given: /dev/stdout's link into /proc resolves to no path.
+        return OutputTarget(out, out, "direct")
+    if st is not None and out.is_symlink() and _is_descriptor_link(out):
+        # /dev/stdout (or /dev/fd/N) redirected to a file: write into the open file,
+        # as the shell expects, rather than replace the file behind its back.
+        return OutputTarget(out, out, "direct")
     parent = target.parent
     if make_parents and not parent.exists():
         try:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import io
 import os
 import stat
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -149,3 +151,29 @@ def test_dataset_and_train_refuse_unwritable_outputs_first(tmp_path, capsys) -> 
     assert main([*argv, str(blocker / "m.safetensors")]) == 2
     err = capsys.readouterr().err
     assert "not a directory" in err.lower() and "absent" not in err
+
+
+def _necrotherm(*argv: str, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "studies", *argv], check=False, **kwargs)
+
+
+def test_dev_stdout_redirected_to_a_file_holds_the_csv_alone(tmp_path) -> None:
+    """``--out /dev/stdout > f``: f gets the CSV, the summary goes to stderr."""
+    target = tmp_path / "redirected.csv"
+    with target.open("wb") as f:
+        done = _necrotherm(*SIM, "--out", "/dev/stdout", stdout=f, stderr=subprocess.PIPE)
+    assert done.returncode == 0, done.stderr
+    lines = target.read_text().splitlines()
+    assert lines[0] == "t_s,u_C,T_C,CEM_min,y_CEM_min" and len(lines) == 32
+    assert b"peak T" in done.stderr
+
+
+def test_dev_stdout_into_a_pipe_and_binary_outputs_to_dev_null(tmp_path) -> None:
+    """A pipe gets the CSV only; a dataset may go to /dev/null even when stdout is /dev/null."""
+    done = _necrotherm(*SIM, "--out", "/dev/stdout", capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.splitlines()[0] == "t_s,u_C,T_C,CEM_min,y_CEM_min"
+    assert "peak T" not in done.stdout
+    args = ("dataset", "--dim", "1", "--cells-x", "20", "--steps", "5", "--out", "/dev/null")
+    done = _necrotherm(*args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert done.returncode == 0, done.stderr
+    assert stat.S_ISCHR(os.lstat("/dev/null").st_mode)
