@@ -7,6 +7,9 @@ from pathlib import Path
 
 HELP = "open a study's recording (DIR or FILE.rrd) in the rerun viewer"
 
+# The first bytes of every file rerun's RecordingStream.save writes (rerun 0.41: "RRF2").
+_RRD_MAGIC = b"RRF"
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
@@ -36,6 +39,13 @@ def recording_file(path: str) -> Path:
         p = p / "recording.rrd"
     if not p.is_file():
         raise DataError(f"no recording at {p} (run `necrotherm study` or `necrotherm demo` first)")
+    try:
+        with p.open("rb") as f:
+            magic = f.read(len(_RRD_MAGIC))
+    except OSError as exc:
+        raise DataError(f"cannot read {p}: {exc.strerror or exc}") from None
+    if magic != _RRD_MAGIC:
+        raise DataError(f"{p} is not a rerun recording (an .rrd file starts with {_RRD_MAGIC!r})")
     return p
 
 

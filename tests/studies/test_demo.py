@@ -106,6 +106,15 @@ def test_view_missing_recording_is_one_line(tmp_path, capsys) -> None:
     assert main(["view", str(tmp_path)]) == 2  # a directory without recording.rrd
 
 
+def test_view_refuses_a_file_that_is_not_a_recording(tmp_path, capsys) -> None:
+    """A CSV given as the recording: one line, no viewer started."""
+    bogus = tmp_path / "sim.rrd"
+    bogus.write_text("t_s,u_C\n")
+    assert main(["view", str(bogus)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "is not a rerun recording" in err
+
+
 def test_has_display() -> None:
     assert not view.has_display({}, "linux")
     assert view.has_display({"DISPLAY": ":0"}, "linux")
