@@ -24,7 +24,7 @@ from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, sim
 from plant.dose import CemParameters, cumulative_cem43
 from plant.errors import DataError
 from plant.geometry import Domain
-from plant.io import write_output_bytes
+from plant.io import read_npz, write_output_bytes
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.tissue import BRAIN, TissueProperties
 
@@ -272,19 +272,23 @@ def save_dataset(path: str | Path, dataset: Dataset) -> Path:
 
 def load_dataset(path: str | Path) -> Dataset:
     """Read a dataset written by :func:`save_dataset`; verifies its content hash."""
+    z = read_npz(path, "dataset")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta_json"]))
-            ds = Dataset(
-                name=str(z["name"]),
-                u_C=z["u_C"],
-                T_C=z["T_C"],
-                cem_min=z["cem_min"],
-                dt_s=float(z["dt_s"]),
-                depth_m=float(z["depth_m"]),
-                meta=meta,
-            )
-    except (OSError, KeyError, ValueError, json.JSONDecodeError) as exc:
+        meta = json.loads(str(z["meta_json"]))
+        if not isinstance(meta, dict):
+            raise ValueError("meta_json is not a JSON object")
+        ds = Dataset(
+            name=str(z["name"]),
+            u_C=z["u_C"],
+            T_C=z["T_C"],
+            cem_min=z["cem_min"],
+            dt_s=float(z["dt_s"]),
+            depth_m=float(z["depth_m"]),
+            meta=meta,
+        )
+    except KeyError as exc:
+        raise DataError(f"dataset {path} lacks the array {exc}") from None
+    except (TypeError, ValueError) as exc:
         raise DataError(f"cannot read dataset {path}: {exc}") from None
     if meta.get("content_hash") != ds.content_hash:
         raise DataError(f"dataset {path} is corrupt: content hash does not match")

@@ -10,6 +10,8 @@ import re
 import secrets
 import stat
 import sys
+import zipfile
+import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ __all__ = [
     "check_output_directory",
     "output_file",
     "read_csv_columns",
+    "read_npz",
     "remove_stale_temporaries",
     "write_csv_columns",
     "write_output_bytes",
@@ -273,6 +276,38 @@ def write_output_bytes(path: str | os.PathLike[str] | OutputTarget, data: bytes)
 def write_output_text(path: str | os.PathLike[str] | OutputTarget, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` under the output-path policy."""
     return write_output_bytes(path, text.encode("utf-8"))
+
+
+def read_npz(path: str | os.PathLike[str], what: str) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` archive (no pickles), or one :class:`DataError` line.
+
+    Parameters
+    ----------
+    path
+        The archive.
+    what
+        What the file should be ("dataset", "run file"), for the message.
+
+    Raises
+    ------
+    DataError
+        When the file is missing, unreadable, not a zip archive, truncated or
+        corrupt, or holds pickled objects.
+    """
+    try:
+        loaded = np.load(path, allow_pickle=False)
+        if not isinstance(loaded, np.lib.npyio.NpzFile):
+            raise DataError(f"{what} {path} is a single .npy array, not an .npz archive")
+        with loaded as z:
+            return {key: z[key] for key in z.files}
+    except DataError:
+        raise
+    except OSError as exc:
+        raise DataError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError) as exc:
+        # numpy says "pickled data" for any bytes that are neither zip nor .npy
+        reason = "not an .npz archive" if "pickle" in str(exc) else str(exc)
+        raise DataError(f"{path} is not a readable .npz {what}: {reason}") from None
 
 
 def write_csv_columns(

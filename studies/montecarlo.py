@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError, DataError
-from plant.io import output_file, remove_stale_temporaries, write_output_text
+from plant.io import output_file, read_npz, remove_stale_temporaries, write_output_text
 from studies.config import StudyConfig
 from studies.metrics import aggregate, nees, per_step_consistency
 from studies.runs import STOP_REASONS, RunResult, execute_run, make_specs
@@ -78,18 +78,20 @@ def save_run(path: Path, result: RunResult) -> None:
 
 def load_run(path: Path) -> RunResult:
     """Read a run written by :func:`save_run`."""
+    z = read_npz(path, "run file")
     try:
-        with np.load(path, allow_pickle=False) as z:
-            meta = json.loads(str(z["meta_json"]))
-            series: dict[str, dict[str, np.ndarray]] = {label: {} for label in meta["labels"]}
-            for key in z.files:
-                if _SEP in key:
-                    label, name = key.split(_SEP, 1)
-                    series[label][name] = z[key]
-            t = z["t_s"]
-    except (OSError, KeyError, ValueError) as exc:
-        raise DataError(f"cannot read run file {path}: {exc}") from None
-    return RunResult(meta["condition"], int(meta["run"]), series, _named(meta["metrics"]), t)
+        meta = json.loads(str(z["meta_json"]))
+        series: dict[str, dict[str, np.ndarray]] = {label: {} for label in meta["labels"]}
+        for key, value in z.items():
+            if _SEP in key:
+                label, name = key.split(_SEP, 1)
+                series[label][name] = value
+        result = RunResult(
+            meta["condition"], int(meta["run"]), series, _named(meta["metrics"]), z["t_s"]
+        )
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DataError(f"cannot read run file {path}: {exc!r}") from None
+    return result
 
 
 def _named(metrics: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
