@@ -130,7 +130,9 @@ def _wait_for_a_run_file(proc: subprocess.Popen, out: Path) -> None:
         time.sleep(0.02)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize(
+    "sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)]
+)
 def test_a_real_signal_stops_the_study_cleanly(tmp_path, config, whole, sig) -> None:
     """A study of 2 x 5000 runs gets the signal after its first run file: it cannot finish first."""
     out = tmp_path / "out"
@@ -150,6 +152,7 @@ def test_a_real_signal_stops_the_study_cleanly(tmp_path, config, whole, sig) -> 
     _same_results(out, whole)
 
 
+@pytest.mark.slow  # starts a pool of two spawned workers: 30-40 s
 def test_ctrl_c_stops_a_process_pool_study(tmp_path, config, whole) -> None:
     """SIGINT to the whole process group (Ctrl-C): workers leave it to the parent."""
     out = tmp_path / "out"
