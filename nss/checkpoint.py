@@ -25,7 +25,7 @@ from nss.dynamics import NSSDynamics
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
-from plant.io import check_output, write_output_bytes
+from plant.output_paths import check_output, write_output_bytes
 
 if TYPE_CHECKING:  # pragma: no cover
     from nss.model import NSSNet
@@ -185,7 +185,7 @@ def _package_version() -> str:
 def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     """Write ``path`` (.safetensors) and its JSON metadata; returns ``path``.
 
-    Both follow the output-path policy of :func:`plant.io.check_output` (atomic
+    Both follow the output-path policy of :func:`plant.output_paths.check_output` (atomic
     for regular files), and both paths are checked before either is written.
     """
     from safetensors.numpy import save as st_save

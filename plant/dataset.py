@@ -24,7 +24,8 @@ from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, sim
 from plant.dose import CemParameters, cumulative_cem43
 from plant.errors import DataError
 from plant.geometry import Domain
-from plant.io import read_npz, write_output_bytes
+from plant.io import read_npz
+from plant.output_paths import write_output_bytes
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.tissue import BRAIN, TissueProperties
 

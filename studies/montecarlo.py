@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from plant.errors import ConfigError, DataError
-from plant.io import output_file, read_npz, remove_stale_temporaries, write_output_text
+from plant.io import read_npz
+from plant.output_paths import output_file, remove_stale_temporaries, write_output_text
 from studies.config import StudyConfig
 from studies.metrics import aggregate, nees, per_step_consistency
 from studies.runs import STOP_REASONS, RunResult, execute_run, make_specs

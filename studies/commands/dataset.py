@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
-    from plant.io import check_output
+    from plant.output_paths import check_output
     from studies.commands._common import plant_from_args
 
     plant = plant_from_args(args)

@@ -116,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from plant.io import check_output_directory
+    from plant.output_paths import check_output_directory
     from studies.commands.study import _check_estimators
     from studies.executors import make_executor
     from studies.montecarlo import run_study

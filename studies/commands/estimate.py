@@ -199,7 +199,8 @@ def run(args: argparse.Namespace) -> int:
 
     from estimators import EstimatorError, Gaussian, create
     from plant.errors import ConfigError, DataError
-    from plant.io import check_output, read_csv_columns, write_csv_columns
+    from plant.io import read_csv_columns, write_csv_columns
+    from plant.output_paths import check_output
     from plant.sensors import CemMeasurement
 
     config = _parse_config(args.config)

@@ -89,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from plant import CemSensor, parse_protocol, simulate_at_depth
-    from plant.io import check_output, write_csv_columns
+    from plant.io import write_csv_columns
+    from plant.output_paths import check_output
     from plant.protocols import validate_inputs
     from studies.commands._common import check_sensor_options, plant_from_args
 

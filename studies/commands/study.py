@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     """Run every study of the preset/file and print a summary per study."""
     import sys
 
-    from plant.io import check_output_directory, write_output_text
+    from plant.output_paths import check_output_directory, write_output_text
     from studies.config import load_study
     from studies.interrupts import Terminated, exit_code
 
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         index = _run_studies(args, studies, out, counts)
     except (KeyboardInterrupt, Terminated) as exc:
-        # The run being saved was discarded whole (plant.io.output_file); the rest are on disk.
+        # The run being saved was discarded whole (output_paths.output_file); the rest are saved.
         print(
             f"necrotherm study: interrupted after {counts.done} of {counts.total} runs; "
             "--resume continues",

@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from nss.training import EpochInfo, TrainingConfig, Trajectories, train
     from plant.dataset import load_dataset
     from plant.errors import ConfigError
-    from plant.io import check_output
+    from plant.output_paths import check_output
 
     out = Path(args.out)
     if out.suffix != ".safetensors":

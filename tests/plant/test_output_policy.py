@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from plant.errors import DataError
-from plant.io import check_output, output_file, write_output_bytes, write_output_text
+from plant.output_paths import check_output, output_file, write_output_bytes, write_output_text
 
 
 def _leftovers(directory: Path) -> list[str]:
@@ -133,9 +133,9 @@ def test_a_parent_that_is_a_file_is_one_error(tmp_path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
     for make_parents in (False, True):
-        with pytest.raises(DataError, match="(?i)cannot write .* not a directory"):
+        with pytest.raises(DataError, match=r"(?i)cannot write .* not a directory"):
             check_output(blocker / "out.csv", make_parents=make_parents)
-        with pytest.raises(DataError, match="(?i)not a directory"):
+        with pytest.raises(DataError, match=r"(?i)not a directory"):
             check_output(blocker / "sub" / "out.csv", make_parents=make_parents)
     assert blocker.read_text() == "x"
 

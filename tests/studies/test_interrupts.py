@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-import plant.io
+import plant.output_paths
 import studies.montecarlo as montecarlo
 from studies.cli import main
 from studies.interrupts import Terminated
@@ -70,7 +70,7 @@ def test_an_interrupt_mid_write_discards_that_run_and_resume_completes(
 
     def save_then_interrupt(path: Path, result) -> None:
         if len(saved) == 2:
-            with plant.io.output_file(path) as tmp:
+            with plant.output_paths.output_file(path) as tmp:
                 tmp.write_bytes(b"half a run file")
                 raise interrupt()
         real_save(path, result)
