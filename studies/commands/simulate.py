@@ -43,21 +43,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=relative_error,
         default=0.0,
         metavar="D",
-        help="relative diffusivity error of the plant, e.g. 0.2",
+        help="relative diffusivity error of the plant, > -1, e.g. 0.2",
     )
     parser.add_argument(
         "--r-error",
         type=dose_error,
         default=0.0,
         metavar="D",
-        help="relative error of R_high in the plant's CEM43, e.g. -0.2",
+        help="relative error of R_high in the plant's CEM43, in (-1, 1), e.g. -0.2",
     )
     parser.add_argument(
         "--random",
         type=nonnegative,
         default=0.0,
         metavar="R",
-        help="sensor random error half-width, e.g. 0.2 for +-20%%",
+        help="sensor random error half-width, e.g. 0.2 for +-20%% (below 1 + shift, so that "
+        "sensed doses stay positive)",
     )
     parser.add_argument(
         "--shift", type=finite_number, default=0.0, help="sensor constant relative shift"
@@ -73,9 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=fraction,
         default=0.0,
         metavar="P",
-        help="probability of a missing measurement",
+        help="probability of a missing measurement, in [0, 1)",
     )
-    parser.add_argument("--seed", type=seed, default=0, help="seed of the sensor noise")
+    parser.add_argument("--seed", type=seed, default=0, help="seed of the sensor noise (>= 0)")
     add_plant_arguments(parser)
     parser.add_argument(
         "--out", required=True, help="output CSV file ('-': standard output, summary on stderr)"
