@@ -191,6 +191,10 @@ def test_exact_distributions_are_proper() -> None:
     np.testing.assert_allclose(p.sum(axis=0), 1.0, atol=1e-12)  # each stratum picks one
     np.testing.assert_allclose(p.sum(axis=1), NW, atol=1e-12)
     assert np.sum((p > 0) & (p < 1)) >= 20  # many strata really are random
+    # unlike systematic, stratified counts can leave {floor(N w), floor(N w) + 1}:
+    # N w = 1.55 on [2.7, 4.25) is 1 + Bernoulli(0.3) + Bernoulli(0.25), so 3 is possible
+    pmf = _poisson_binomial(p[2])
+    np.testing.assert_allclose(pmf[:4], [0.0, 0.7 * 0.75, 0.3 * 0.75 + 0.7 * 0.25, 0.075])
     dist = _systematic_vectors()
     assert sum(dist.values()) == pytest.approx(1.0)
     assert all(sum(key) == N for key in dist) and len(dist) >= 8
