@@ -147,10 +147,10 @@ def test_input_goes_off_where_the_rule_first_held(run) -> None:
                 )[0]
         first = int(np.flatnonzero(held[1:])[0]) + 1  # index 0 is the prior: never a decision
         assert j_off == first, label
-        reason = 2.0 if necrosis[j_off] else 1.0
+        reason = "necrosis" if necrosis[j_off] else "temperature"
         assert m["stop_reason"] == reason, label
         reasons.add(reason)
-    assert reasons == ({1.0} if stop.cem_target_min > 1.0 else {2.0})
+    assert reasons == ({"temperature"} if stop.cem_target_min > 1.0 else {"necrosis"})
 
 
 def test_oracle_stop_is_the_last_safe_one(run) -> None:
@@ -168,7 +168,7 @@ def test_oracle_stop_is_the_last_safe_one(run) -> None:
     # the oracle's forecast one step before the stop found this trajectory safe
     assert T_now.max() < stop.T_limit_C
     if s["y_cem_min"][j_off] >= stop.cem_target_min:  # the dose target came first
-        assert result.metrics[ORACLE]["stop_reason"] == 2.0
+        assert result.metrics[ORACLE]["stop_reason"] == "necrosis"
     else:  # the forecast at the stop found one more step at the level unsafe
-        assert result.metrics[ORACLE]["stop_reason"] == 1.0
+        assert result.metrics[ORACLE]["stop_reason"] == "temperature"
         assert T_late.max() >= stop.T_limit_C
