@@ -238,10 +238,18 @@ class ParticleFilter(Estimator):
         p = r.shape[-1]
         if p == 1:
             var = R[..., 0, 0]
+            if not np.all(var > 0):
+                raise EstimatorError("pf: measurement noise R must be positive for every particle")
             loglik = -0.5 * (r[:, 0] ** 2 / var + np.log(2.0 * math.pi * var))
         else:
-            L, _ = _batched_chol(R)
-            L = np.broadcast_to(L, R.shape)
+            # The likelihood needs a triangular factor of each R (its log-determinant is
+            # the log of the diagonal); a singular R has no density to weight with.
+            try:
+                L = np.broadcast_to(np.linalg.cholesky(R), R.shape)
+            except np.linalg.LinAlgError:
+                raise EstimatorError(
+                    "pf: measurement noise R is not positive definite for some particle"
+                ) from None
             z = np.linalg.solve(L, r[..., None])[..., 0]
             logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
             loglik = -0.5 * (np.sum(z * z, axis=-1) + logdet + p * math.log(2.0 * math.pi))

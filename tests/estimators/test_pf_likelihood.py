@@ -97,3 +97,34 @@ def test_vector_update_weights_are_gaussian_log_densities() -> None:
     np.testing.assert_allclose(info.innovation_cov, S, rtol=1e-10)
     e = y - h_mean
     assert info.nis == pytest.approx(e @ np.linalg.solve(S, e), rel=1e-10)
+
+
+class _SingularSensors(_TwoSensors):
+    """Two readings of one quantity: R has rank one for every particle."""
+
+    def noise(self, x):
+        s = 0.1 + 0.2 * np.abs(np.asarray(x, dtype=float)[..., 1])
+        return s[..., None, None] ** 2 * np.ones((2, 2))
+
+
+class _NegativeNoise(RelativeCem):
+    def noise(self, x):
+        return -super().noise(x)
+
+
+@pytest.mark.parametrize(
+    ("measurement", "y", "message"),
+    [
+        (_SingularSensors(), [1.0, 1.0], "not positive definite for some particle"),
+        (_NegativeNoise(rel_std=0.3, floor_min=0.05), [1.0], "must be positive for every"),
+    ],
+)
+def test_a_measurement_noise_without_a_density_is_an_estimator_error(
+    measurement, y, message
+) -> None:
+    """A singular or negative R gives the PF's one-line error, not numpy's LinAlgError."""
+    from estimators import EstimatorError
+
+    pf = _pf(measurement, Gaussian(np.array([42.0, 1.0]), np.diag([0.25, 0.16])), seed=2)
+    with pytest.raises(EstimatorError, match=message):
+        pf.update(np.array(y))
