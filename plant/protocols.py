@@ -202,12 +202,22 @@ class RandomLevels(Protocol):
             raise ConfigError(f"random hold must be > 0 s, got {self.hold_s:g}")
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
-        """Surface temperature (C) during each step."""
+        """Surface temperature (C) during each step.
+
+        Level ``i`` is the generator's ``i``-th draw, for the ``i``-th hold period
+        that contains a step. With ``hold_s >= dt_s`` every period does, so level
+        ``i`` belongs to ``[i hold_s, (i + 1) hold_s)``; a shorter hold gives each
+        step its own level without drawing one per skipped period (a hold of
+        1e-12 s would otherwise ask for 1e12 levels).
+        """
         t = _step_times(steps, dt_s)
-        segment = np.floor(t / self.hold_s + 1e-9).astype(int)
+        # Float periods: t / hold_s may exceed any integer type (or be inf).
+        with np.errstate(over="ignore"):
+            period = np.floor(t / self.hold_s + 1e-9)
+        _, segment = np.unique(period, return_inverse=True)
         rng = np.random.default_rng(self.seed)
         levels = rng.uniform(DEVICE_MIN_C, DEVICE_MAX_C, size=segment.max() + 1)
-        return levels[segment]
+        return levels[segment.reshape(t.shape)]
 
 
 def _numbers(kind: str, body: str, low: int, high: int) -> list[float]:
