@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import codecs
 import contextlib
 import csv
 import io
@@ -208,52 +209,93 @@ def write_csv_columns(
     return write_output_text(path, buf.getvalue())
 
 
+def _decode_text(p: Path, data: bytes) -> str:
+    """UTF-8 text of a file's bytes (a UTF-8 byte-order mark is dropped), or one DataError.
+
+    A NUL byte marks a binary file; it and an invalid UTF-8 sequence are
+    reported by the byte offset of whichever comes first.
+    """
+    skip = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
+    nul = data.find(b"\0")
+    try:
+        text = data[skip:].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        bad = skip + exc.start
+        if not 0 <= nul < bad:
+            raise DataError(
+                f"cannot read {p}: not UTF-8 text (byte 0x{data[bad]:02x} at offset {bad})"
+            ) from None
+    if nul >= 0:
+        raise DataError(f"cannot read {p}: a binary file, not CSV text (NUL byte at offset {nul})")
+    return text
+
+
+def _shown(name: str) -> str:
+    """A header name as messages show it: as is, or quoted when it has unprintable characters."""
+    return name if name.isprintable() else repr(name)
+
+
 def read_csv_columns(
     path: str | os.PathLike[str], required: Sequence[str]
 ) -> dict[str, np.ndarray]:
-    """Read a CSV with a header into float columns; empty fields become NaN.
+    """Read a UTF-8 CSV with a header into float columns; empty fields become NaN.
 
     Parameters
     ----------
     path
-        CSV file.
+        CSV file (UTF-8, with or without a byte-order mark).
     required
         Column names that must be present.
 
     Returns
     -------
     dict
-        Every column of the file, as float arrays.
+        Every column of the file, as float arrays of one length.
 
     Raises
     ------
     DataError
-        When the file is unreadable, a required column is missing, or a value is
-        not a number.
+        When the file is unreadable, binary or not UTF-8 (the message gives the
+        byte offset of the first bad byte), not CSV, has a missing or repeated
+        column, a row of the wrong width, or a value that is not a number.
     """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
+        data = p.read_bytes()
+    except OSError as exc:
         raise DataError(f"cannot read {p}: {exc.strerror or exc}") from None
-    rows = list(csv.reader(io.StringIO(text)))
-    rows = [r for r in rows if any(field.strip() for field in r)]
+    text = _decode_text(p, data)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        for row in reader:
+            if any(field.strip() for field in row):
+                rows.append((reader.line_num, row))
+    except csv.Error as exc:
+        raise DataError(f"{p}:{reader.line_num}: not valid CSV: {exc}") from None
     if not rows:
         raise DataError(f"{p} is empty")
-    header = [h.strip() for h in rows[0]]
+    header = [h.strip() for h in rows[0][1]]
     missing = [c for c in required if c not in header]
     if missing:
-        raise DataError(f"{p} lacks column(s) {', '.join(missing)} (has {', '.join(header)})")
-    data: dict[str, list[float]] = {h: [] for h in header}
-    for line_no, row in enumerate(rows[1:], start=2):
+        has = ", ".join(map(_shown, header))
+        raise DataError(f"{p} lacks column(s) {', '.join(missing)} (has {has})")
+    repeated = sorted({h for h in header if header.count(h) > 1})
+    if repeated:
+        raise DataError(f"{p}: column {_shown(repeated[0])} appears more than once in the header")
+    columns: dict[str, list[float]] = {h: [] for h in header}
+    for line_no, row in rows[1:]:
         if len(row) != len(header):
             raise DataError(f"{p}:{line_no}: expected {len(header)} fields, got {len(row)}")
         for h, field in zip(header, row, strict=True):
             field = field.strip()
             try:
-                data[h].append(float(field) if field else float("nan"))
+                columns[h].append(float(field) if field else float("nan"))
             except ValueError:
-                raise DataError(f"{p}:{line_no}: column {h}: {field!r} is not a number") from None
+                shown = repr(field) if len(field) <= 40 else f"{field[:40]!r}..."
+                raise DataError(
+                    f"{p}:{line_no}: column {_shown(h)}: {shown} is not a number"
+                ) from None
     if len(rows) < 2:
         raise DataError(f"{p} has a header but no rows")
-    return {h: np.asarray(v, dtype=float) for h, v in data.items()}
+    return {h: np.asarray(v, dtype=float) for h, v in columns.items()}
