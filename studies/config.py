@@ -32,6 +32,7 @@ import dataclasses
 import hashlib
 import itertools
 import json
+import math
 import re
 import tomllib
 from collections.abc import Mapping
@@ -71,6 +72,7 @@ _PRESETS = Path(__file__).parent / "presets"
 _MAX_STEPS = 1_000_000
 _MAX_RUNS = 1_000_000
 _MAX_CELLS = 5_000
+_MAX_CONDITIONS = 100_000
 _RUN_KINDS = ("open_loop", "closed_loop")
 _STOP_RULES = ("paper", "predictive")
 
@@ -165,6 +167,10 @@ class EstimatorSpec:
     label: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"estimator name must be a registered name, got {self.name!r}")
+        if not isinstance(self.label, str):
+            raise ConfigError(f"estimator label must be a string, got {self.label!r}")
         if not self.label:
             object.__setattr__(self, "label", self.name)
 
@@ -208,6 +214,8 @@ class StopRule:
     level_C: float = 70.0
 
     def __post_init__(self) -> None:
+        if not isinstance(self.rules, tuple | list):
+            raise ConfigError(f'[stop] rules must be a list such as ["paper"], got {self.rules!r}')
         bad = [r for r in self.rules if r not in _STOP_RULES]
         if bad or not self.rules:
             raise ConfigError(f"stop rules must be from {', '.join(_STOP_RULES)}, got {bad}")
@@ -366,11 +374,44 @@ def controller_label(spec: EstimatorSpec, rule: str | None) -> str:
 
 
 # ----------------------------------------------------------------- TOML loading
+#: TOML integers are 64-bit; a larger one cannot come from a valid document.
+_TOML_INT_RANGE = (-(2**63), 2**63 - 1)
+
+
+def _key_name(key: object) -> str:
+    """A key as messages show it: as is, or quoted when it is not printable text."""
+    return key if isinstance(key, str) and key.isprintable() else repr(key)
+
+
+def _unknown(keys: object, allowed: set[str]) -> list[Any]:
+    """Keys outside ``allowed``, sorted (keys of any type: a dict need not come from TOML)."""
+    return sorted((k for k in keys if k not in allowed), key=repr)  # type: ignore[attr-defined]
+
+
+def _check_toml_ints(value: Any, where: str) -> None:
+    """Reject integers outside TOML's 64-bit range anywhere in ``value`` (they overflow floats)."""
+    if isinstance(value, bool):
+        return
+    if isinstance(value, int):
+        lo, hi = _TOML_INT_RANGE
+        if not lo <= value <= hi:
+            raise ConfigError(
+                f"{where or 'study'}: an integer of {value.bit_length()} bits is outside "
+                "TOML's 64-bit range"
+            )
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            _check_toml_ints(v, f"{where}.{_key_name(k)}" if where else _key_name(k))
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_toml_ints(v, f"{where}[{i}]")
+
+
 def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
     if not isinstance(data, Mapping):
         raise ConfigError(f"{where} must be a table")
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown = _unknown(data, names)
     if unknown:
         raise ConfigError(
             f"unknown key {unknown[0]!r} in {where}; allowed: {', '.join(sorted(names))}"
@@ -390,22 +431,33 @@ def _build(cls: type, data: Mapping[str, Any], where: str) -> Any:
 
 
 def _conditions(raw: Mapping[str, Any]) -> tuple[Condition, ...]:
+    listed = raw.get("conditions", [])
+    if not isinstance(listed, list | tuple):
+        raise ConfigError("conditions must be an array of tables ([[conditions]])")
     conds: list[Condition] = []
-    for i, c in enumerate(raw.get("conditions", [])):
+    for i, c in enumerate(listed):
         conds.append(_build(Condition, c, f"conditions[{i}]"))
     grid = raw.get("grid")
+    base = raw.get("grid_base", {})
+    if not isinstance(base, Mapping):
+        raise ConfigError("grid_base must be a table of condition fields")
+    if grid is None and base:
+        raise ConfigError("grid_base sets the fields of [grid] conditions, but there is no [grid]")
     if grid is not None:
         if not isinstance(grid, Mapping) or not grid:
             raise ConfigError("[grid] must map condition fields to lists of values")
         fields_ = {f.name for f in dataclasses.fields(Condition)} - {"name"}
-        unknown = sorted(set(grid) - fields_)
+        unknown = _unknown(grid, fields_)
         if unknown:
             raise ConfigError(
                 f"unknown key {unknown[0]!r} in [grid]; allowed: {', '.join(sorted(fields_))}"
             )
         keys = list(grid)
         lists = [v if isinstance(v, list) else [v] for v in grid.values()]
-        base = dict(raw.get("grid_base", {}))
+        for key, values in zip(keys, lists, strict=True):
+            if not values:
+                raise ConfigError(f"[grid] {key} is an empty list: the grid has no conditions")
+        check_count("[grid] combinations", math.prod(map(len, lists)), maximum=_MAX_CONDITIONS)
         for combo in itertools.product(*lists):
             conds.append(
                 _build(Condition, {**base, **dict(zip(keys, combo, strict=True))}, "[grid]")
@@ -416,7 +468,7 @@ def _conditions(raw: Mapping[str, Any]) -> tuple[Condition, ...]:
 def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
     if raw is None:
         return (EstimatorSpec(name="openloop"),)
-    if not isinstance(raw, list):
+    if not isinstance(raw, list | tuple):
         raise ConfigError("estimators must be an array of tables ([[estimators]])")
     specs = []
     for i, e in enumerate(raw):
@@ -425,7 +477,7 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
         where = f"estimators[{i}]"
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
-        unknown = sorted(set(e) - {"name", "settings", "label"})
+        unknown = _unknown(e, {"name", "settings", "label"})
         if unknown:
             raise ConfigError(
                 f"unknown key {unknown[0]!r} in {where}; allowed: label, name, settings"
@@ -437,9 +489,9 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
             raise ConfigError(f"{where}.settings must be a table")
         specs.append(
             EstimatorSpec(
-                name=str(e["name"]),
-                label=str(e.get("label", "")),
-                settings=tuple(sorted(settings.items())),
+                name=e["name"],
+                label=e.get("label", ""),
+                settings=tuple(sorted(settings.items(), key=lambda kv: repr(kv[0]))),
             )
         )
     return tuple(specs)
@@ -451,8 +503,25 @@ _TOP_KEYS = {*_SCALAR_KEYS, *_NESTED, "grid", "grid_base", "description"}
 
 
 def study_from_dict(raw: Mapping[str, Any], default_name: str = "study") -> StudyConfig:
-    """Build a :class:`StudyConfig` from parsed TOML; unknown keys are errors."""
-    unknown = sorted(set(raw) - _TOP_KEYS)
+    """Build a :class:`StudyConfig` from parsed TOML; unknown keys are errors.
+
+    Parameters
+    ----------
+    raw
+        The document, as :mod:`tomllib` returns it.
+    default_name
+        The study's name when ``raw`` has none.
+
+    Raises
+    ------
+    ConfigError
+        An unknown key, a value of the wrong type or outside its range, or an
+        integer outside TOML's 64-bit range.
+    """
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"a study must be a table, got {type(raw).__name__}")
+    _check_toml_ints(raw, "")
+    unknown = _unknown(raw, _TOP_KEYS)
     if unknown:
         raise ConfigError(
             f"unknown key {unknown[0]!r} in study; allowed: {', '.join(sorted(_TOP_KEYS))}"
@@ -492,23 +561,66 @@ def preset_path(name: str) -> Path:
 def load_study(name_or_path: str | Path) -> list[StudyConfig]:
     """Load a preset by name or a TOML file; a file may ``include`` other presets.
 
+    Parameters
+    ----------
+    name_or_path
+        A preset name (``fig6``) or a path ending in ``.toml``.
+
     Returns
     -------
     list of StudyConfig
         One study, or several for a file with ``include = ["fig6", ...]`` (the
         ``paper`` preset).
+
+    Raises
+    ------
+    ConfigError
+        An unknown preset, an unreadable, non-UTF-8 or invalid TOML file, an
+        include that is not a list of names or that includes itself, or an
+        invalid study (:func:`study_from_dict`).
     """
+    return _load_study(name_or_path, ())
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"cannot read study file {path}: {exc.strerror or exc}") from None
+    skip = 3 if data.startswith(b"\xef\xbb\xbf") else 0  # a UTF-8 byte-order mark
+    try:
+        text = data[skip:].decode("utf-8")
+    except UnicodeDecodeError as exc:
+        bad = skip + exc.start
+        raise ConfigError(
+            f"{path} is not UTF-8 text (byte 0x{data[bad]:02x} at offset {bad})"
+        ) from None
+    try:
+        return tomllib.loads(text)
+    except ValueError as exc:  # TOMLDecodeError, or an integer of more than 4300 digits
+        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+
+
+def _load_study(name_or_path: object, chain: tuple[Path, ...]) -> list[StudyConfig]:
+    if not isinstance(name_or_path, str | Path) or not str(name_or_path):
+        raise ConfigError(f"a study is a preset name or a .toml file, got {name_or_path!r}")
+    if "\0" in str(name_or_path):
+        raise ConfigError(f"a study name or path cannot contain NUL: {str(name_or_path)!r}")
     text_path = Path(name_or_path)
     path = text_path if text_path.suffix == ".toml" else preset_path(str(name_or_path))
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError(f"cannot read study file {path}: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path} is not valid TOML: {exc}") from None
+    key = path.resolve()
+    if key in chain:
+        cycle = " -> ".join(str(p) for p in (*chain[chain.index(key) :], key))
+        raise ConfigError(f"{path} includes itself ({cycle})")
+    raw = _read_toml(path)
     if "include" in raw:
-        extra = sorted(set(raw) - {"include", "description"})
+        extra = _unknown(raw, {"include", "description"})
         if extra:
             raise ConfigError(f"unknown key {extra[0]!r} beside include in {path}")
-        return [s for name in raw["include"] for s in load_study(name)]
+        names = raw["include"]
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise ConfigError(
+                f"include in {path} must be a list of preset names or .toml files, got {names!r}"
+            )
+        return [s for name in names for s in _load_study(name, (*chain, key))]
     return [study_from_dict(raw, default_name=path.stem)]

@@ -137,9 +137,12 @@ nasty_floats = st.one_of(
 )
 
 nasty_ints = st.one_of(
-    st.sampled_from([0, 1, -1, 2, 2**31, 2**63 - 1, 2**63, -(2**63), 2**64, 10**30, 10**400]),
-    st.integers(),
+    st.sampled_from([0, 1, -1, 2, 2**31, 2**53 + 1, 2**63 - 1, -(2**63)]),
     st.integers(min_value=-3, max_value=30),
+    st.integers(min_value=-3, max_value=30),
+    st.integers(),
+    # Beyond TOML's 64-bit integers, and beyond a float.
+    st.sampled_from([2**63, 2**64, 10**30, 10**400]),
 )
 
 
