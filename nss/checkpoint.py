@@ -24,8 +24,9 @@ from nss.architecture import NSSArchitecture
 from nss.dynamics import NSSDynamics
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
-from plant.errors import DataError
+from plant.errors import ConfigError, DataError
 from plant.io import check_output, write_output_bytes
+from plant.validation import check_count, check_finite, check_nonnegative, check_positive
 
 if TYPE_CHECKING:  # pragma: no cover
     from nss.model import NSSNet
@@ -227,6 +228,47 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     return path
 
 
+_ARCH_FLAGS = ("dose_input", "linear_bypass", "dose_structure")
+
+
+def _check_metadata_types(meta: dict[str, Any]) -> None:
+    """JSON types and ranges of the fields :func:`load` builds objects from.
+
+    The records' own constructors coerce (``int("32")``, ``float(True)``) and
+    overflow on integers beyond a float; a checkpoint's metadata must hold the
+    types :func:`save` writes. Raises :class:`~plant.errors.ConfigError`.
+    """
+    for section in ("architecture", "normalizer", "process_noise"):
+        if not isinstance(meta[section], dict):
+            raise ConfigError(f"{section} must be a JSON object, got {meta[section]!r}")
+    arch = meta["architecture"]
+    if "hidden" in arch:
+        hidden = arch["hidden"]
+        if not isinstance(hidden, list) or not hidden:
+            raise ConfigError(f"architecture hidden must be a list of widths, got {hidden!r}")
+        for i, width in enumerate(hidden):
+            check_count(f"architecture hidden[{i}]", width, minimum=1)
+    if "n_latent" in arch:
+        check_count("architecture n_latent", arch["n_latent"], minimum=0)
+    for name in _ARCH_FLAGS:
+        if name in arch and not isinstance(arch[name], bool):
+            raise ConfigError(f"architecture {name} must be true or false, got {arch[name]!r}")
+    if "activation" in arch and not isinstance(arch["activation"], str):
+        raise ConfigError(f"architecture activation must be a name, got {arch['activation']!r}")
+    if "dose_breakpoint_C" in arch:
+        check_finite("architecture dose_breakpoint_C", arch["dose_breakpoint_C"])
+    if "init_scale" in arch:
+        check_nonnegative("architecture init_scale", arch["init_scale"])
+    for name, value in meta["normalizer"].items():
+        check_finite(f"normalizer {name}", value)
+    for name, value in meta["process_noise"].items():
+        if name == "n_latent":
+            check_count("process_noise n_latent", value, minimum=0)
+        else:
+            check_finite(f"process_noise {name}", value)
+    check_positive("dt_s", meta["dt_s"])
+
+
 def load(path: str | Path) -> NSSCheckpoint:
     """Read and validate a checkpoint written by :func:`save`.
 
@@ -234,9 +276,9 @@ def load(path: str | Path) -> NSSCheckpoint:
     ------
     CheckpointError
         Missing file, malformed JSON, unknown format or version, a weights file
-        whose hash differs from the metadata (tampered), tensors whose names,
-        shapes or dtypes differ from the architecture, non-finite values, or
-        inconsistent state names.
+        whose hash differs from the metadata (tampered), metadata fields of the
+        wrong type or range, tensors whose names, shapes or dtypes differ from
+        the architecture, non-finite values, or inconsistent state names.
     """
     from safetensors.numpy import load as st_load
 
@@ -246,42 +288,42 @@ def load(path: str | Path) -> NSSCheckpoint:
         if not p.is_file():
             raise CheckpointError(f"checkpoint file {p} not found")
     try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"cannot read {meta_file.name}: {exc}") from None
+        meta = json.loads(meta_file.read_bytes().decode("utf-8"))
+        blob = path.read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"cannot read {exc.filename}: {exc.strerror or exc}") from None
+    except (ValueError, RecursionError) as exc:
+        # JSONDecodeError, UnicodeDecodeError, an integer of over 4300 digits, deep nesting.
+        raise CheckpointError(f"cannot read {meta_file.name}: not valid JSON: {exc}") from None
     if not isinstance(meta, dict):
         raise CheckpointError(f"{meta_file.name} is not a JSON object")
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
         raise CheckpointError(f"{meta_file.name} lacks {', '.join(missing)}")
-    if meta["format"] != FORMAT or meta["format_version"] != FORMAT_VERSION:
+    version = meta["format_version"]
+    if meta["format"] != FORMAT or type(version) is not int or version != FORMAT_VERSION:
         raise CheckpointError(
             f"{meta_file.name}: unsupported format {meta['format']!r} "
-            f"version {meta['format_version']!r} (expected {FORMAT!r} {FORMAT_VERSION})"
+            f"version {version!r} (expected {FORMAT!r} {FORMAT_VERSION})"
         )
-    blob = path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta["weights_sha256"]:
         raise CheckpointError(f"{path.name} does not match its metadata (weights hash differs)")
     try:
+        _check_metadata_types(meta)
         arch = NSSArchitecture.from_dict(meta["architecture"])
         norm = Normalizer.from_dict(meta["normalizer"])
         noise = ProcessNoise.from_dict(meta["process_noise"])
-        dt_s = float(meta["dt_s"])
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
+        # OverflowError: plant.validation converts an integer beyond a float.
         raise CheckpointError(f"{meta_file.name}: {exc}") from None
-    if not (math.isfinite(dt_s) and dt_s > 0):
-        raise CheckpointError(f"{meta_file.name}: dt_s must be > 0, got {dt_s}")
-    if list(meta["state_names"]) != list(arch.state_names) or meta["input_names"] != ["u_C"]:
-        raise CheckpointError(
-            f"{meta_file.name}: state names {meta['state_names']} do not match "
-            f"the architecture {list(arch.state_names)}"
-        )
+    dt_s = float(meta["dt_s"])
     if noise.n_latent != arch.n_latent:
         raise CheckpointError(f"{meta_file.name}: process noise is for another state size")
     try:
         tensors = st_load(blob)
     except Exception as exc:  # the Rust SafetensorError is not exported
         raise CheckpointError(f"cannot read {path.name}: {exc}") from None
+    # Shapes before names: a corrupt n_latent of 10**12 must not build 10**12 state names.
     expected = expected_tensors(arch)
     got = {k: tuple(v.shape) for k, v in tensors.items()}
     if got != expected:
@@ -291,5 +333,15 @@ def load(path: str | Path) -> NSSCheckpoint:
             raise CheckpointError(f"{path.name}: tensor {k} is {v.dtype}, expected float32")
         if not np.isfinite(v).all():
             raise CheckpointError(f"{path.name}: tensor {k} has non-finite values")
+    names = meta["state_names"]
+    if not isinstance(names, list) or names != list(arch.state_names):
+        raise CheckpointError(
+            f"{meta_file.name}: state names {names!r} do not match "
+            f"the architecture {list(arch.state_names)}"
+        )
+    if meta["input_names"] != ["u_C"]:
+        raise CheckpointError(
+            f"{meta_file.name}: input names {meta['input_names']!r} are not ['u_C']"
+        )
     ckpt_meta = {k: v for k, v in meta.items() if k not in ("weights_sha256",)}
     return NSSCheckpoint(arch, norm, noise, dt_s, tensors, ckpt_meta)
