@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from scipy.linalg import hankel, toeplitz
 
 from nss.model import NSSNet
+from plant.errors import DataError
 
 __all__ = ["fit_linear", "impulse_response", "init_from_linear", "simulate_linear"]
 
@@ -53,6 +54,11 @@ def fit_linear(
     K = u.shape[1]
     h = impulse_response(y, u, K)
     r = (len(h) - 1) // 2
+    if r < order:
+        raise DataError(
+            f"episodes of {K} steps are too short to realise a linear model of order {order} "
+            f"(the Hankel matrix has {r} rows); use longer episodes or fewer latent states"
+        )
     H0 = hankel(h[:r], h[r - 1 : 2 * r - 1])
     H1 = hankel(h[1 : r + 1], h[r : 2 * r])
     U, S, Vt = np.linalg.svd(H0)

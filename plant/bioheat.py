@@ -190,7 +190,15 @@ class BioheatOperator:
         I, D = self.free_nodes, self.dirichlet_nodes
         # SuperLU wants CSC; the row/column slicing is cheapest on CSR first.
         A_II = A[I][:, I].tocsc()
-        return _SubStep(lu=spla.splu(A_II), A_ID=A[I][:, D].tocsr(), B=B, h_s=h_s)
+        try:
+            lu = spla.splu(A_II)
+        except RuntimeError as exc:  # "Factor is exactly singular": the terms overflowed
+            t = self.tissue
+            raise ConfigError(
+                f"the FEM system has no solution for this tissue (k {t.k_W_per_m_C:g} W/m/C, "
+                f"perfusion {t.perfusion_kg_per_m3_s:g} kg/m3/s): {exc}"
+            ) from None
+        return _SubStep(lu=lu, A_ID=A[I][:, D].tocsr(), B=B, h_s=h_s)
 
     @property
     def n_nodes(self) -> int:

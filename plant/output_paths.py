@@ -213,9 +213,9 @@ def check_output_directory(path: str | os.PathLike[str]) -> Path:
         created, or is read-only.
     """
     out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise DataError(f"output directory {out} exists and is not a directory")
     try:
+        if out.exists() and not out.is_dir():
+            raise DataError(f"output directory {out} exists and is not a directory")
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"cannot create directory {out}: {exc.strerror or exc}") from None

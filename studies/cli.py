@@ -86,7 +86,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # are one line and exit 2; anything else is a bug and keeps its traceback.
         if not _is_project_error(exc):
             raise
-        print(f"necrotherm {args.command}: error: {exc}", file=sys.stderr)
+        # One line even when the message quotes a path or value with a line break in it.
+        message = str(exc).replace("\r", "\\r").replace("\n", "\\n")
+        print(f"necrotherm {args.command}: error: {message}", file=sys.stderr)
         return 2
     except (KeyboardInterrupt, Terminated) as exc:
         # Files being written were discarded by the output-path policy's cleanup.

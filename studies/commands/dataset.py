@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
+    from plant.errors import ConfigError
     from plant.output_paths import check_output
     from studies.commands._common import plant_from_args
 
@@ -58,6 +59,10 @@ def run(args: argparse.Namespace) -> int:
         parts.append(
             make_extended_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
         )
+    if not parts:  # argparse lets `--kind=--` through with no value
+        raise ConfigError(f"--kind must be paper, extended or both, got {args.kind!r}")
+    if not parts:  # argparse lets `--kind=--` through with no value
+        raise ConfigError(f"--kind must be paper, extended or both, got {args.kind!r}")
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
     save_dataset(out.path, ds)
     elapsed = time.perf_counter() - start

@@ -92,10 +92,13 @@ def _check_replaceable(out) -> None:
     """An existing --out may be replaced only if an earlier demo wrote it."""
     import json
 
-    from plant.errors import ConfigError
+    from plant.errors import ConfigError, DataError
 
-    if not out.exists():
-        return
+    try:
+        if not out.exists():
+            return
+    except OSError as exc:  # a name too long, a loop of links
+        raise DataError(f"cannot use {out}: {exc.strerror or exc}") from None
     marker = out / "study.json"
     try:
         name = json.loads(marker.read_text())["config"]["name"]

@@ -1,0 +1,64 @@
+"""Inputs the command-line fuzzer found: each is one line on stderr and exit code 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from studies.cli import main
+
+TINY = ["--dim", "1", "--cells-x", "20", "--steps", "5"]
+
+
+@pytest.fixture
+def short_dataset(tmp_path):
+    path = tmp_path / "d6.npz"
+    assert (
+        main(["dataset", "--dim", "1", "--cells-x", "20", "--steps", "6", "--out", str(path)]) == 0
+    )
+    return path
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["simulate", *TINY, "--perfusion", "1e308"], "the FEM system has no solution"),
+        (["simulate", *TINY, "--conductivity", "1e308"], "the FEM system has no solution"),
+        (["dataset", *TINY, "--kind=--"], "--kind must be paper, extended or both"),
+        (["dataset", *TINY, "--depth-mm", "nan"], "argument --depth-mm: value must be a finite"),
+        (["dataset", *TINY, "--kind", "extended", "--seed", "-1"], "argument --seed"),
+        (["view", "a\nb"], "no recording at a\\nb"),
+        (["train", "--data", "/dev/null"], "/dev/null is not a readable .npz dataset"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message) -> None:
+    """Overflowing tissue, an argparse corner, NaN options, line breaks, an empty file."""
+    out = ["--out", str(tmp_path / ("m.safetensors" if argv[0] == "train" else "o.csv"))]
+    assert main([*argv, *(out if argv[0] != "view" else [])]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_a_file_name_too_long_is_one_line(tmp_path, capsys) -> None:
+    """ENAMETOOLONG from the file system, for a file and for the demo's directory."""
+    name = "a" * 300
+    assert main(["simulate", *TINY, "--out", str(tmp_path / f"{name}.csv")]) == 2
+    assert "File name too long" in capsys.readouterr().err
+    assert main(["demo", "--runs", "1", "--steps", "2", "--out", str(tmp_path / name)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "File name too long" in err
+
+
+def test_demo_under_a_file_is_one_line(tmp_path, capsys) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["demo", "--runs", "1", "--steps", "2", "--out", str(blocker / "demo")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "not a directory" in err.lower()
+
+
+def test_episodes_too_short_for_the_latent_order(tmp_path, capsys, short_dataset) -> None:
+    argv = ["train", "--data", str(short_dataset), "--latent", "3", "--epochs", "1"]
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "m.safetensors")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "too short to realise a linear model of order 4" in err
+    assert len(err.splitlines()) == 1
