@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+from tests.fuzz.cli_harness import FINDINGS
 from tests.fuzz.strategies import CASES, FUZZ_SECONDS
 
 
 def pytest_terminal_summary(terminalreporter) -> None:
-    """List the per-test case counters after the run."""
+    """List the per-test case counters and the command-line findings after the run."""
+    if FINDINGS:
+        from tests.fuzz.test_cli_fuzz import KNOWN_FAILURES
+
+        terminalreporter.section("command-line contract broken (distinct failures)")
+        for signature, (finding, n) in sorted(FINDINGS.items()):
+            known = " [known, awaiting a fix]" if signature in KNOWN_FAILURES else ""
+            terminalreporter.write_line(f"{n:>6} x {signature}{known}")
+            terminalreporter.write_line(f"         argv: {list(finding.argv)!r}")
+            terminalreporter.write_line(f"         last: {finding.last_line}")
     if not CASES:
         return
     mode = f"{FUZZ_SECONDS:g} s budget" if FUZZ_SECONDS else "default suite"

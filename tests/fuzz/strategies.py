@@ -1,17 +1,15 @@
-"""Hypothesis strategies shared by the fuzz tests: nasty numbers, texts and budgets.
+"""Hypothesis strategies shared by the fuzz tests: nasty numbers, texts, protocols.
 
-The default suite runs each property a fixed, small number of times with the
-project's derandomised profile (``tests/conftest.py``), so CI never flakes. With
-``NECROTHERM_FUZZ_SECONDS`` set, :func:`run_budgeted` turns a property into a
-time-budgeted search (``make fuzz``).
+The default suite runs each property a fixed, small number of times,
+derandomised, so CI never flakes. With ``NECROTHERM_FUZZ_SECONDS`` set (``make
+fuzz``), the parser properties run 20 times as many cases and the command-line
+fuzzer (``test_cli_fuzz.py``) runs for that many seconds.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import time
-from collections.abc import Callable
 
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
@@ -19,12 +17,14 @@ from hypothesis import strategies as st
 __all__ = [
     "CASES",
     "FUZZ_SECONDS",
+    "PROTOCOL_KINDS",
     "nasty_floats",
     "nasty_ints",
     "nasty_number_texts",
     "nasty_texts",
+    "near_valid_protocols",
+    "plausible_protocols",
     "property_settings",
-    "run_budgeted",
 ]
 
 #: Total seconds of a long fuzzing run (``make fuzz``); 0 in the default suite.
@@ -61,46 +61,6 @@ def property_settings(examples: int) -> settings:
 def count_case(name: str) -> None:
     """Count one case tried by test ``name`` (see :data:`CASES`)."""
     CASES[name] = CASES.get(name, 0) + 1
-
-
-def run_budgeted(
-    name: str,
-    make_test: Callable[[settings], Callable[[], None]],
-    *,
-    examples: int,
-    seconds: float,
-) -> None:
-    """Run a Hypothesis test once (default suite) or in seeded rounds until ``seconds`` pass.
-
-    Parameters
-    ----------
-    name
-        Key of the case counter.
-    make_test
-        Builds the ``@given`` test under the settings it is handed.
-    examples
-        Cases per round; the default suite runs one derandomised round.
-    seconds
-        Time budget of a long run; 0 runs the single default round.
-    """
-    base = {
-        "deadline": None,
-        "database": None,
-        "suppress_health_check": _SUPPRESS,
-        "print_blob": True,
-    }
-    if not seconds:
-        make_test(settings(max_examples=examples, derandomize=True, **base))()
-        return
-    end = time.monotonic() + seconds
-    round_no = 0
-    while time.monotonic() < end:
-        test = make_test(settings(max_examples=examples, derandomize=False, **base))
-        # A fixed seed per round: a long run is reproducible round by round.
-        from hypothesis import seed as hyp_seed
-
-        hyp_seed(round_no)(test)()
-        round_no += 1
 
 
 # ------------------------------------------------------------------ strategies
@@ -186,3 +146,76 @@ nasty_texts = st.one_of(
     st.text(alphabet=st.characters(codec="utf-8"), max_size=40),
     st.sampled_from(["", " ", "\n", "\x00", "-", "--", "-h", "--help", "é", "💥", "a\nb", "."]),
 )
+
+
+# ------------------------------------------------------------------ protocols
+PROTOCOL_KINDS = ["step-off", "constant", "pulses", "ramp", "piecewise", "random"]
+#: Argument counts each kind takes; the fuzzers also try one fewer and one more.
+_ARITY = {
+    "step-off": (1, 2),
+    "constant": (1, 1),
+    "pulses": (3, 4),
+    "ramp": (3, 4),
+    "random": (1, 2),
+}
+
+
+def near_valid_protocols() -> st.SearchStrategy[str]:
+    """Known kinds with random numbers, random counts, odd separators and case."""
+
+    @st.composite
+    def spec(draw: st.DrawFn) -> str:
+        kind = draw(st.sampled_from(PROTOCOL_KINDS))
+        kind = draw(st.sampled_from([kind, kind.upper(), f" {kind} ", kind.title()]))
+        base = kind.strip().lower()
+        if base == "piecewise":
+            n = draw(st.integers(0, 5))
+            pairs = [
+                f"{draw(nasty_number_texts)}{draw(st.sampled_from(['=', '==', '', '=']))}"
+                f"{draw(nasty_number_texts)}"
+                for _ in range(n)
+            ]
+            body = ",".join(pairs)
+        else:
+            low, high = _ARITY[base]
+            n = draw(st.integers(max(0, low - 1), high + 1))
+            body = ",".join(draw(nasty_number_texts) for _ in range(n))
+        sep = draw(st.sampled_from([":", ":", ": ", "", "::"]))
+        return f"{kind}{sep}{body}"
+
+    return spec()
+
+
+def plausible_protocols() -> st.SearchStrategy[str]:
+    """Each kind with numbers drawn per argument: mostly in range, some at or past its edges."""
+    time_ = st.one_of(
+        st.floats(0, 1e4),
+        st.floats(1e-320, 1e-3),
+        st.floats(1e4, 1e308),
+        st.sampled_from([0.0, 5e-324, 1.0, 0.5, 1e-9]),
+    )
+    level = st.one_of(st.floats(37, 70), st.sampled_from([37.0, 70.0]), st.floats(0, 100))
+    seed = st.one_of(st.integers(0, 2**64), st.sampled_from([0, 2**63, 10**20]))
+    count = st.one_of(st.integers(1, 10), st.sampled_from([1e15, 2**63, 1e300]))
+    args = {
+        "step-off": [time_, level],
+        "constant": [level],
+        "pulses": [time_, time_, count, level],
+        "ramp": [level, level, time_, time_],
+        "random": [seed, time_],
+    }
+
+    @st.composite
+    def spec(draw: st.DrawFn) -> str:
+        kind = draw(st.sampled_from(PROTOCOL_KINDS))
+        if kind == "piecewise":
+            n = draw(st.integers(1, 6))
+            times = sorted(set(draw(st.lists(time_ | st.floats(-1e308, 0), min_size=n))))
+            body = ",".join(f"{t!r}={draw(level)!r}" for t in times)
+        else:
+            low, high = _ARITY[kind]
+            n = draw(st.integers(low, high))
+            body = ",".join(repr(draw(s)) for s in args[kind][:n])
+        return f"{kind}:{body}"
+
+    return spec()
