@@ -31,6 +31,8 @@ __all__ = [
 ]
 
 SIMULATE_COLUMNS = ("t_s", "u_C", "T_C", "CEM_min", "y_CEM_min")
+#: Bytes read at a time by :func:`read_csv_columns` (each chunk is checked as it arrives).
+_CHUNK_BYTES = 1 << 20
 
 
 #: The path that means standard output, for outputs that allow it (CSV files).
@@ -209,25 +211,45 @@ def write_csv_columns(
     return write_output_text(path, buf.getvalue())
 
 
-def _decode_text(p: Path, data: bytes) -> str:
-    """UTF-8 text of a file's bytes (a UTF-8 byte-order mark is dropped), or one DataError.
+def _read_text(p: Path) -> str:
+    """The UTF-8 text of a file (a byte-order mark dropped), or one DataError.
 
-    A NUL byte marks a binary file; it and an invalid UTF-8 sequence are
-    reported by the byte offset of whichever comes first.
+    The file is read in chunks and checked as it arrives, so a binary stream
+    (``/dev/zero``, ``/dev/urandom``) fails at its first bad byte instead of
+    being read to the end. A NUL byte marks a binary file; it and an invalid
+    UTF-8 sequence are reported by the byte offset of whichever comes first.
     """
-    skip = len(codecs.BOM_UTF8) if data.startswith(codecs.BOM_UTF8) else 0
-    nul = data.find(b"\0")
+    decoder = codecs.getincrementaldecoder("utf-8")()
+    parts: list[str] = []
+    offset = 0  # bytes read before this chunk
     try:
-        text = data[skip:].decode("utf-8")
-    except UnicodeDecodeError as exc:
-        bad = skip + exc.start
-        if not 0 <= nul < bad:
-            raise DataError(
-                f"cannot read {p}: not UTF-8 text (byte 0x{data[bad]:02x} at offset {bad})"
-            ) from None
-    if nul >= 0:
-        raise DataError(f"cannot read {p}: a binary file, not CSV text (NUL byte at offset {nul})")
-    return text
+        with open(p, "rb") as f:
+            while True:
+                chunk = f.read(_CHUNK_BYTES)
+                pending = decoder.getstate()[0]
+                final = not chunk
+                nul = chunk.find(b"\0")
+                try:
+                    parts.append(decoder.decode(chunk, final=final))
+                except UnicodeDecodeError as exc:
+                    bad = offset - len(pending) + exc.start
+                    if not 0 <= nul < bad - offset:
+                        byte = (pending + chunk)[exc.start]
+                        raise DataError(
+                            f"cannot read {p}: not UTF-8 text (byte 0x{byte:02x} at offset {bad})"
+                        ) from None
+                if nul >= 0:
+                    raise DataError(
+                        f"cannot read {p}: a binary file, not CSV text "
+                        f"(NUL byte at offset {offset + nul})"
+                    )
+                if final:
+                    break
+                offset += len(chunk)
+    except OSError as exc:
+        raise DataError(f"cannot read {p}: {exc.strerror or exc}") from None
+    text = "".join(parts)
+    return text[1:] if text.startswith("\ufeff") else text
 
 
 def _shown(name: str) -> str:
@@ -260,11 +282,7 @@ def read_csv_columns(
         column, a row of the wrong width, or a value that is not a number.
     """
     p = Path(path)
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise DataError(f"cannot read {p}: {exc.strerror or exc}") from None
-    text = _decode_text(p, data)
+    text = _read_text(p)
     reader = csv.reader(io.StringIO(text, newline=""))
     rows: list[tuple[int, list[str]]] = []
     try:

@@ -296,6 +296,8 @@ CSV_INPUTS = [
     "empty-dir",
     "missing.csv",
     "/dev/null",
+    "/dev/zero",
+    "/dev/urandom",
     "-",
     "",
 ]

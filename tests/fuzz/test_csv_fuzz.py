@@ -180,3 +180,32 @@ def test_header_name_with_a_newline_stays_one_line(tmp_path: Path) -> None:
     path.write_text('"a\nb",u_C\n1,2\n')
     with pytest.raises(DataError, match=r"has 'a\\nb', u_C\)$"):
         read_csv_columns(path, REQUIRED)
+
+
+@property_settings(150)
+@given(_mutated() | st.binary(max_size=60), st.integers(1, 7))
+def test_chunked_reading_reports_the_same_offset(data: bytes, chunk: int) -> None:
+    # The reader checks the file chunk by chunk; a chunk boundary inside a UTF-8
+    # sequence, a BOM or before a NUL must not change the verdict or the offset.
+    count_case("csv/chunked")
+    import plant.io
+
+    saved = plant.io._CHUNK_BYTES
+    plant.io._CHUNK_BYTES = chunk
+    try:
+        cols, msg = _read(data)
+    finally:
+        plant.io._CHUNK_BYTES = saved
+    whole_cols, whole_msg = _read(data)
+    assert msg == whole_msg
+    if cols is not None:
+        assert list(cols) == list(whole_cols)
+        for name, values in cols.items():
+            np.testing.assert_array_equal(values, whole_cols[name])
+
+
+@pytest.mark.parametrize("device", ["/dev/zero", "/dev/urandom"])
+def test_endless_binary_stream_fails_at_once(device: str) -> None:
+    # Was a read to the end of the stream (never, for these devices).
+    with pytest.raises(DataError, match=rf"cannot read {device}: .*at offset"):
+        read_csv_columns(device, REQUIRED)
