@@ -222,7 +222,13 @@ class StopRule:
         check_finite("[stop] T_limit_C", self.T_limit_C)
         for name in ("buffer_C", "margin_C", "z", "cem_target_min"):
             check_nonnegative(f"[stop] {name}", getattr(self, name))
-        check_positive("[stop] horizon_s", self.horizon_s)
+        horizon = check_positive("[stop] horizon_s", self.horizon_s)
+        if horizon > _MAX_STEPS:
+            # Each closed-loop run simulates its steps plus the horizon.
+            raise ConfigError(
+                f"[stop] horizon_s must be at most {_MAX_STEPS} s (as long as the longest run), "
+                f"got {horizon:g}"
+            )
         level = check_finite("[stop] level_C", self.level_C)
         if not DEVICE_MIN_C <= level <= DEVICE_MAX_C:
             raise ConfigError(

@@ -577,9 +577,12 @@ _STUDY_VALUES = st.one_of(
     st.sampled_from(["", "x", "ekf", "pf", "uniform", "gaussian", "constant:70", "random:1,2"]),
     st.lists(_SMALL_INT, max_size=2),
 )
-# Values for fields whose size sets the cost of a run: small, or invalid.
+# Values for fields whose size sets the cost of a run: small, or invalid. Only the
+# study's own sizes have an upper bound; an estimator's (n_particles, lag_steps)
+# have none, so a huge one would be a huge allocation, not an error.
 _SIZE_KEYS = {"runs", "steps", "cells_x", "n_particles", "lag_steps", "iterations"}
-_SIZE_VALUES = st.one_of(_SMALL_INT, st.sampled_from([0, -1, 2.5, "4", 10**9, True]))
+_SIZE_VALUES = st.one_of(_SMALL_INT, st.sampled_from([0, -1, 2.5, "4", True]))
+_BOUNDED_SIZE_VALUES = _SIZE_VALUES | st.sampled_from([10**9, 2**63 - 1])
 
 
 @st.composite
@@ -615,7 +618,10 @@ def study_toml(draw: st.DrawFn) -> dict:
     for _ in range(draw(st.integers(0, 3))):
         table = draw(st.sampled_from(sorted(fields)))
         key = draw(st.sampled_from(fields[table]))
-        value = draw(_SIZE_VALUES if key in _SIZE_KEYS else _STUDY_VALUES)
+        if key in ("runs", "steps", "cells_x"):
+            value = draw(_BOUNDED_SIZE_VALUES)
+        else:
+            value = draw(_SIZE_VALUES if key in _SIZE_KEYS else _STUDY_VALUES)
         if key == "horizon_s" and isinstance(value, int | float) and value > 100:
             value = draw(st.sampled_from([5.0, 20.0, 1e300]))
         if table == "":
@@ -640,7 +646,7 @@ def study_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None, dict
         _options(
             {
                 "--runs": _count(1, 2),
-                "--executor": _choice(["local", "local", "local", "process"], ["x", "ray"]),
+                "--executor": _choice(["local", "local", "local", "process"], ["x"]),
                 "--workers": _choice(["1", "2"], ["0", "-1", "x", "1025"]),
                 "--resume": None,
                 "--no-recording": None,

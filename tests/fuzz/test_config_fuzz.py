@@ -296,3 +296,12 @@ def test_nul_in_a_study_path() -> None:
     # Was ValueError: embedded null byte.
     with pytest.raises(ConfigError, match="cannot contain NUL"):
         load_study("a\0.toml")
+
+
+@pytest.mark.parametrize("horizon", [1e300, 1e9, 1_000_001.0])
+def test_stop_horizon_is_bounded(horizon: float) -> None:
+    # Was accepted; each closed-loop run then simulated steps + horizon_s / dt steps
+    # (1e300: OverflowError in plant.bioheat.step_response; 1e9: lists of 1e9 floats).
+    with pytest.raises(ConfigError, match=r"\[stop\] horizon_s must be at most 1000000 s"):
+        study_from_dict({"kind": "closed_loop", "stop": {"horizon_s": horizon}})
+    assert study_from_dict({"stop": {"horizon_s": 1e6}}).stop.horizon_s == 1e6
