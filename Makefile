@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench lint install clean
+.PHONY: demo test test-slow bench fuzz lint install clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,14 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m bench tests/bench -p no:cacheprovider
+
+# Property tests and the command-line fuzzer for FUZZ_SECONDS (default 600): the parser
+# properties run 20x their default cases, the CLI subcommands share the time budget.
+# Prints the cases tried per test and every distinct broken contract.
+FUZZ_SECONDS ?= 600
+fuzz: $(STAMP)
+	NECROTHERM_FUZZ_SECONDS=$(FUZZ_SECONDS) $(BIN)/python -m pytest -q tests/fuzz \
+		-p no:cacheprovider -m 'not bench'
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

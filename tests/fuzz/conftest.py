@@ -9,11 +9,11 @@ from tests.fuzz.strategies import CASES, FUZZ_SECONDS
 def pytest_terminal_summary(terminalreporter) -> None:
     """List the per-test case counters and the command-line findings after the run."""
     if FINDINGS:
-        from tests.fuzz.test_cli_fuzz import KNOWN_FAILURES
+        from tests.fuzz.test_cli_fuzz import is_known
 
         terminalreporter.section("command-line contract broken (distinct failures)")
         for signature, (finding, n) in sorted(FINDINGS.items()):
-            known = " [known, awaiting a fix]" if signature in KNOWN_FAILURES else ""
+            known = " [known, awaiting a fix]" if is_known(signature) else ""
             terminalreporter.write_line(f"{n:>6} x {signature}{known}")
             terminalreporter.write_line(f"         argv: {list(finding.argv)!r}")
             terminalreporter.write_line(f"         last: {finding.last_line}")

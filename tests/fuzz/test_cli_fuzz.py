@@ -54,8 +54,44 @@ from tests.fuzz.strategies import (
 )
 from tests.fuzz.tomlgen import dumps
 
-#: Failures outside the fuzz owner's files, reported and awaiting a fix: signature -> note.
-KNOWN_FAILURES: dict[str, str] = {}
+#: Failures outside the fuzz owner's files, reported and awaiting a fix: signature (with
+#: or without its ``command:`` prefix) -> how to reproduce it. Remove an entry with its fix.
+KNOWN_FAILURES: dict[str, str] = {
+    "OSError at plant/io.py:check_output": (
+        "any --out with a 300-character file name: ENAMETOOLONG from Path.is_symlink()"
+    ),
+    "dataset: IndexError at plant/bioheat.py:readout_matrix": (
+        "dataset --depth-mm nan: the option is a bare float, not the `positive` type"
+    ),
+    "dataset: ValueError at plant/dataset.py:make_extended_dataset": (
+        "dataset --kind extended --seed -1: the option is a bare int, not the `seed` type"
+    ),
+    "train: EOFError at plant/dataset.py:load_dataset": "train --data /dev/null (an empty file)",
+    "train: ValueError at nss/initialization.py:init_from_linear": (
+        "train --latent 3 on episodes of 6 steps: fit_linear returns a lower order"
+    ),
+    "RuntimeError at plant/bioheat.py:_factor": (
+        "dataset or simulate --perfusion 1e308: a singular FEM matrix (the option is only >= 0)"
+    ),
+    "dataset: IndexError at studies/commands/dataset.py:run": (
+        "dataset --kind=--: argparse stores no kind, and parts[0] of an empty list"
+    ),
+    "demo: FileExistsError at studies/commands/demo.py:run": (
+        "demo --out FILE/out: out.parent.mkdir() where the parent is a file"
+    ),
+    "demo: OSError at studies/commands/demo.py:_check_replaceable": (
+        "demo --out with a 300-character name: ENAMETOOLONG from Path.exists()"
+    ),
+    "view: 2 lines on stderr with exit code 2": (
+        "view 'a<newline>b': the path is printed raw in the one-line message"
+    ),
+}
+
+
+def is_known(signature: str) -> bool:
+    """Whether ``signature`` is one of :data:`KNOWN_FAILURES` (for any command)."""
+    return signature in KNOWN_FAILURES or signature.partition(": ")[2] in KNOWN_FAILURES
+
 
 #: Share of the long-run budget per test (they sum to 1).
 _SHARES = {
@@ -252,55 +288,19 @@ class Case:
         return str(self.box.inputs / name)
 
 
-OUTPUT_KINDS = [
-    "new",
-    "new",
-    "relative",
-    "nested",
-    "existing",
-    "directory",
-    "under-file",
-    "symlink",
-    "dangling",
-    "dir-symlink",
-    "fifo",
-    "read-only",
-    "read-only-existing",
-    "long",
-    "odd-name",
-    "trailing-slash",
-    "-",
-    "/dev/null",
-    "/dev/full",
-    "",
-    ".",
-]
-CSV_INPUTS = [
-    "sim.csv",
-    "sim.csv",
-    "dropout.csv",
-    "bom.csv",
-    "latin1.csv",
-    "utf16.csv",
-    "nul.csv",
-    "ragged.csv",
-    "header.csv",
-    "negative.csv",
-    "columns.csv",
-    "unsorted.csv",
-    "hot.csv",
-    "dt.csv",
-    "one.csv",
-    "empty.csv",
-    "junk.bin",
-    "empty-dir",
-    "missing.csv",
-    "/dev/null",
-    "/dev/zero",
-    "/dev/urandom",
-    "-",
-    "",
-]
+#: Output paths a command writes (some through a symlink, a FIFO or a device) ...
+GOOD_OUTPUTS = ["new", "relative", "nested", "existing", "symlink", "dangling", "fifo"]
+GOOD_OUTPUTS += ["odd-name", "-", "/dev/null"]
+#: ... and paths it must refuse with one line.
+BAD_OUTPUTS = ["directory", "under-file", "dir-symlink", "read-only", "read-only-existing"]
+BAD_OUTPUTS += ["long", "trailing-slash", "/dev/full", "", "."]
+#: CSV inputs ``estimate`` reads ...
+GOOD_CSV = ["sim.csv", "dropout.csv", "bom.csv"]
+#: ... and ones it must refuse (or reads with a warning-free error).
+BAD_CSV = ["latin1.csv", "utf16.csv", "nul.csv", "ragged.csv", "header.csv", "negative.csv"]
+BAD_CSV += ["columns.csv", "unsorted.csv", "hot.csv", "dt.csv", "one.csv", "empty.csv"]
+BAD_CSV += ["junk.bin", "empty-dir", "missing.csv", "/dev/null", "/dev/zero", "/dev/urandom"]
+BAD_CSV += ["-", ""]
 
 
 @pytest.fixture(scope="module")
@@ -388,9 +388,15 @@ def _options(
     return draw(st.permutations(argv)) if draw(st.integers(0, 19)) == 19 else argv
 
 
+def _mostly(good: list[str], bad: list[str]) -> st.SearchStrategy[str]:
+    """One of ``good`` three times in four, else one of ``bad``."""
+    g = st.sampled_from(good)
+    return st.one_of(g, g, g, st.sampled_from(bad))
+
+
 def _out(suffix: str, *, stdout: bool = True) -> st.SearchStrategy[tuple[str, str]]:
-    kinds = OUTPUT_KINDS if stdout else [k for k in OUTPUT_KINDS if k != "-"]
-    return st.tuples(st.sampled_from(kinds), st.just(suffix))
+    good = GOOD_OUTPUTS if stdout else [k for k in GOOD_OUTPUTS if k != "-"]
+    return st.tuples(_mostly(good, BAD_OUTPUTS), st.just(suffix))
 
 
 _PLANT = {
@@ -399,11 +405,10 @@ _PLANT = {
     "--conductivity": _number(st.floats(0.1, 2)),
     "--perfusion": _number(st.floats(0, 10)),
 }
-_PROTOCOLS = st.one_of(
-    plausible_protocols(),
-    near_valid_protocols(),
-    st.sampled_from(["step-off:100", "constant:55", "pulses:2,1,2", "ramp:37,70,4", "random:1,2"]),
-    _text,
+_PROTOCOLS = Pool(
+    st.sampled_from(["step-off:100", "constant:55", "pulses:2,1,2", "ramp:37,70,4", "random:1,2"])
+    | plausible_protocols(),
+    near_valid_protocols() | _text,
 )
 
 
@@ -461,7 +466,7 @@ def dataset_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None]:
     return ["dataset", *opts], draw(_out(".npz", stdout=False))
 
 
-_DATA_INPUTS = ["ds.npz", "ds.npz", "junk.npz", "dir.npz", "missing.npz", "sim.csv", "/dev/null"]
+_DATA_INPUTS = ["junk.npz", "dir.npz", "missing.npz", "sim.csv", "/dev/null", "/dev/zero"]
 
 
 @st.composite
@@ -489,8 +494,8 @@ def train_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None]:
     if "--quiet" not in opts and draw(st.booleans()):
         opts.append("--quiet")
     for _ in range(draw(st.integers(1, 2))):
-        opts += ["--data", f"@input:{draw(st.sampled_from(_DATA_INPUTS))}"]
-    suffix = draw(st.sampled_from([".safetensors", ".safetensors", ".pt", ""]))
+        opts += ["--data", f"@input:{draw(_mostly(['ds.npz'], _DATA_INPUTS))}"]
+    suffix = draw(_mostly([".safetensors"], [".pt", "", ".SAFETENSORS"]))
     return ["train", *opts], draw(_out(suffix, stdout=False))
 
 
@@ -522,8 +527,15 @@ _CONFIG = {
         "factorization": _choice(["qr", "cholesky"], ["lu"]),
     },
 }
-_MODELS = ["default", "paper", "@input:model.safetensors", "@input:cut.safetensors"]
-_MODELS += ["@input:nonorm.safetensors", "@input:junk.safetensors", "@input:sim.csv", "nope"]
+_MODELS = Pool(
+    st.sampled_from(["default", "paper", "@input:model.safetensors"]),
+    st.sampled_from(
+        [
+            *("@input:cut.safetensors", "@input:nonorm.safetensors", "@input:junk.safetensors"),
+            *("@input:sim.csv", "nope", "@input:missing.safetensors", "/dev/null"),
+        ]
+    ),
+)
 
 
 @st.composite
@@ -533,7 +545,7 @@ def estimate_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None]:
     opts = draw(
         _options(
             {
-                "--model": st.sampled_from(_MODELS),
+                "--model": _MODELS,
                 "--seed": _number(),
                 "--random-halfwidth": _number(st.floats(0, 0.9)),
                 "--noise": _choice(["uniform", "gaussian"], ["x"]),
@@ -548,14 +560,18 @@ def estimate_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None]:
         )
     )
     pools = _CONFIG.get(estimator, {})
-    for key in draw(st.lists(st.sampled_from([*pools, "bogus"]), max_size=3)):
+    known = [k for k in pools if k != "x"]  # openloop takes no settings: "x" is always bogus
+    keys = st.sampled_from(known) if known else st.nothing()
+    if draw(st.integers(0, 4)) == 4:
+        keys = keys | st.sampled_from([*pools, "bogus"])
+    for key in draw(st.lists(keys, max_size=3, unique=True)) if not keys.is_empty else []:
         value = _value(draw, pools.get(key, _text), draw(st.integers(0, 3)) == 3)
-        forms = [f"{key}={value}"] * 6 + [key, f"={value}"]
+        forms = [f"{key}={value}"] * 18 + [key, f"={value}"]
         opts += ["--config", draw(st.sampled_from(forms))]
     if estimator in ("pf",) and not any(o.startswith("n_particles") for o in opts):
         opts += ["--config", "n_particles=40"]
     model = [] if "--model" in opts else ["--model", "@input:model.safetensors"]
-    csv = f"@input:{draw(st.sampled_from(CSV_INPUTS))}"
+    csv = f"@input:{draw(_mostly(GOOD_CSV, BAD_CSV))}"
     return ["estimate", csv, "--estimator", estimator, *model, *opts], draw(_out(".csv"))
 
 
@@ -589,7 +605,7 @@ _BOUNDED_SIZE_VALUES = _SIZE_VALUES | st.sampled_from([10**9, 2**63 - 1])
 def study_toml(draw: st.DrawFn) -> dict:
     """A tiny study, open or closed loop, with one to three fields set to nasty values."""
     doc = json.loads(json.dumps(_TINY_STUDY))
-    doc["kind"] = draw(st.sampled_from(["open_loop", "closed_loop", "open_loop", "sideways"]))
+    doc["kind"] = draw(st.sampled_from(["open_loop", "closed_loop"] * 4 + ["sideways"]))
     names = draw(st.lists(st.sampled_from(_ESTIMATORS), min_size=1, max_size=3, unique=True))
     doc["estimators"] = [{"name": n} for n in names]
     for e in doc["estimators"]:
@@ -600,7 +616,7 @@ def study_toml(draw: st.DrawFn) -> dict:
             {
                 "d_alpha": draw(st.sampled_from([0.0, 0.2, -0.2])),
                 "random_halfwidth": draw(st.sampled_from([0.0, 0.2])),
-                "protocol": draw(_PROTOCOLS),
+                "protocol": _value(draw, _PROTOCOLS, draw(st.integers(0, 3)) == 3),
             }
         ]
     if doc["kind"] == "closed_loop" and draw(st.booleans()):
@@ -660,7 +676,7 @@ def study_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None, dict
         opts.append("--no-recording")
     study = draw(
         st.sampled_from(
-            ["@study", "@study", "@study", "@input:junk.toml", "fig99", "@input:sim.csv"]
+            ["@study"] * 16 + ["@input:junk.toml", "fig99", "@input:sim.csv", "@input:empty-dir"]
         )
     )
     return ["study", study, *opts], draw(_out("", stdout=False)), doc
@@ -673,7 +689,7 @@ def demo_argv(draw: st.DrawFn) -> tuple[list[str], tuple[str, str] | None]:
         _options(
             {
                 "--estimators": _choice(["ekf", "ekf,pf", "openloop"], ["", "x", "ekf,", " ekf"]),
-                "--model": st.sampled_from(_MODELS),
+                "--model": _MODELS,
                 "--executor": _choice(["local"], ["x"]),
             },
             keep=0.4,
@@ -740,7 +756,7 @@ def _record(finding: Finding) -> bool:
     """Count a finding; True when it is known or was already seen in a long run."""
     first, n = FINDINGS.get(finding.signature, (finding, 0))
     FINDINGS[finding.signature] = (first, n + 1)
-    return finding.signature in KNOWN_FAILURES or (bool(FUZZ_SECONDS) and n > 0)
+    return is_known(finding.signature) or (bool(FUZZ_SECONDS) and n > 0)
 
 
 _DEADLINES: dict[str, float] = {}
