@@ -27,6 +27,7 @@ from pathlib import Path
 
 __all__ = [
     "FINDINGS",
+    "WARNINGS",
     "CaseResult",
     "CaseTimeout",
     "FifoReader",
@@ -41,6 +42,10 @@ _PROJECT = ("plant", "nss", "estimators", "studies")
 
 #: Every broken contract seen this session: signature -> (first finding, count).
 FINDINGS: dict[str, tuple[Finding, int]] = {}
+
+#: Python warnings raised by cases (a real run prints each on stderr, beside the one
+#: error line): "command: exit code: warning" -> (first argv, count). Reported, not failed.
+WARNINGS: dict[str, tuple[tuple[str, ...], int]] = {}
 
 
 class CaseTimeout(BaseException):

@@ -1,8 +1,12 @@
-"""Prints how many cases each fuzz test tried (``make fuzz`` reads it)."""
+"""After the run: command-line findings, and the cases each fuzz test tried.
+
+The case counts are printed in a long run (``make fuzz``) or with ``-v``; the default
+suite keeps its output short.
+"""
 
 from __future__ import annotations
 
-from tests.fuzz.cli_harness import FINDINGS
+from tests.fuzz.cli_harness import FINDINGS, WARNINGS
 from tests.fuzz.strategies import CASES, FUZZ_SECONDS
 
 
@@ -17,7 +21,12 @@ def pytest_terminal_summary(terminalreporter) -> None:
             terminalreporter.write_line(f"{n:>6} x {signature}{known}")
             terminalreporter.write_line(f"         argv: {list(finding.argv)!r}")
             terminalreporter.write_line(f"         last: {finding.last_line}")
-    if not CASES:
+    if WARNINGS:
+        terminalreporter.section("warnings a command-line case raised (printed on stderr)")
+        for key, (argv, n) in sorted(WARNINGS.items()):
+            terminalreporter.write_line(f"{n:>6} x {key}")
+            terminalreporter.write_line(f"         argv: {list(argv)!r}")
+    if not CASES or not (FUZZ_SECONDS or terminalreporter.config.getoption("verbose") > 0):
         return
     mode = f"{FUZZ_SECONDS:g} s budget" if FUZZ_SECONDS else "default suite"
     terminalreporter.section(f"fuzz cases tried ({mode})")

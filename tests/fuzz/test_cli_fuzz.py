@@ -39,6 +39,7 @@ from hypothesis import strategies as st
 
 from tests.fuzz.cli_harness import (
     FINDINGS,
+    WARNINGS,
     FifoReader,
     Finding,
     judge,
@@ -787,6 +788,10 @@ def _fuzz(
             result = run_case(real, cwd=case.cwd, limit_s=_CASE_LIMIT_S)
         count_case(f"cli/{name}")
         finding = judge(result)
+        for w in dict.fromkeys(result.warnings):
+            key = f"{name}: exit {result.code}: {w[:120]}"
+            first, n = WARNINGS.get(key, (tuple(real), 0))
+            WARNINGS[key] = (first, n + 1)
         if _LOG:
             last = (strip_progress(result.stderr) or [""])[-1][:160]
             with open(_LOG, "a", encoding="utf-8") as log:
