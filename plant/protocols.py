@@ -161,7 +161,8 @@ class Ramp(Protocol):
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
         """Surface temperature (C) during each step."""
         t = _step_times(steps, dt_s)
-        frac = np.clip(t / self.duration_s, 0.0, 1.0)
+        with np.errstate(over="ignore"):  # a subnormal duration: t / duration is inf, clipped
+            frac = np.clip(t / self.duration_s, 0.0, 1.0)
         u = self.from_C + (self.to_C - self.from_C) * frac
         return np.where(t < self.duration_s + self.hold_s - 1e-9, u, DEVICE_MIN_C)
 
@@ -184,8 +185,22 @@ class Piecewise(Protocol):
             _check_level("piecewise value", v)
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
-        """Surface temperature (C) during each step."""
-        return np.interp(_step_times(steps, dt_s), self.times_s, self.values_C)
+        """Surface temperature (C) during each step.
+
+        ``np.interp``, except between knots closer than a subnormal number, where
+        its slope overflows: there the value is ``v0 + f (v1 - v0)`` with the
+        fraction ``f`` of the way from one knot to the next, which stays in [0, 1].
+        """
+        t = _step_times(steps, dt_s)
+        x, v = np.asarray(self.times_s), np.asarray(self.values_C)
+        with np.errstate(over="ignore", invalid="ignore"):
+            u = np.interp(t, x, v)
+            bad = ~np.isfinite(u)
+            if bad.any():
+                i = np.clip(np.searchsorted(x, t[bad], side="right") - 1, 0, len(x) - 2)
+                f = np.clip((t[bad] - x[i]) / (x[i + 1] - x[i]), 0.0, 1.0)
+                u[bad] = v[i] + f * (v[i + 1] - v[i])
+        return u
 
 
 @dataclass(frozen=True, slots=True)

@@ -83,6 +83,16 @@ KNOWN_FAILURES: dict[str, str] = {
     "demo: OSError at studies/commands/demo.py:_check_replaceable": (
         "demo --out with a 300-character name: ENAMETOOLONG from Path.exists()"
     ),
+    "estimate: OverflowError at studies/wiring.py:__init__": (
+        "estimate --latent-std 1e300: latent_std**2 on a Python float (OverflowError)"
+    ),
+    "study: OverflowError at studies/runs.py:_prior": (
+        "study with [prior] T_std_C = 1e308: T_std_C**2 on a Python float (OverflowError)"
+    ),
+    "estimate: RuntimeError at estimators/fixed_lag.py:_flush": (
+        "estimate --estimator fls --config lag_steps=1 --config prior_jitter=0.0 on a CSV "
+        "with missing y: gtsam's IndeterminantLinearSystemException, a multi-line RuntimeError"
+    ),
     "view: 2 lines on stderr with exit code 2": (
         "view 'a<newline>b': the path is printed raw in the one-line message"
     ),

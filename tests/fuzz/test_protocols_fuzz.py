@@ -85,3 +85,32 @@ def test_random_with_hold_of_a_step_or_more_is_unchanged() -> None:
     # Level i is still the generator's i-th draw for [i hold, (i + 1) hold).
     levels = np.random.default_rng(7).uniform(DEVICE_MIN_C, DEVICE_MAX_C, size=4)
     np.testing.assert_array_equal(parse("random:7,25").values(100), np.repeat(levels, 25))
+
+
+@pytest.mark.parametrize(
+    ("spec", "expected"),
+    [
+        ("piecewise:-2.225073858507e-311=37.0,1e-320=38.0", 38.0),
+        ("piecewise:-1e-320=37,0=70,5=40", 70.0),
+    ],
+)
+def test_piecewise_with_subnormal_knot_spacing(spec: str, expected: float) -> None:
+    # Was [inf]: np.interp's slope (1 C over 2e-311 s) overflowed.
+    u = parse(spec).values(3)
+    assert u[0] == pytest.approx(expected) and np.all(np.isfinite(u))
+
+
+def test_piecewise_between_ordinary_knots_is_np_interp() -> None:
+    u = parse("piecewise:0=37,10=57,20=57,33.3=41").values(40)
+    np.testing.assert_array_equal(
+        u, np.interp(np.arange(40.0), [0, 10, 20, 33.3], [37, 57, 57, 41])
+    )
+
+
+def test_ramp_with_a_subnormal_duration_warns_nothing() -> None:
+    # Was a RuntimeWarning (overflow in divide), printed on a CLI user's stderr.
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert parse("ramp:37,70,5e-324").values(3).tolist() == [37.0, 37.0, 37.0]
