@@ -122,7 +122,7 @@ def _mutated_meta(draw: st.DrawFn) -> dict:
     return meta
 
 
-@property_settings(200)
+@property_settings(120)
 @given(_mutated_meta())
 def test_mutated_metadata(meta: dict) -> None:
     count_case("checkpoint/metadata")

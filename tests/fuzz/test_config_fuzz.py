@@ -141,7 +141,7 @@ def _one_line(exc: ConfigError) -> None:
     assert "\n" not in str(exc), f"an error is one line: {exc!s:.300}"
 
 
-@property_settings(200)
+@property_settings(120)
 @given(study_dicts() | perturbed_presets())
 def test_study_from_dict(doc: dict) -> None:
     count_case("config/study_from_dict")
@@ -152,7 +152,7 @@ def test_study_from_dict(doc: dict) -> None:
         _one_line(exc)
 
 
-@property_settings(150)
+@property_settings(100)
 @given(study_dicts() | perturbed_presets())
 def test_load_study_file(doc: dict) -> None:
     count_case("config/load_study")

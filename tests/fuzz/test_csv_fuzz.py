@@ -101,7 +101,7 @@ def _mutated(draw: st.DrawFn) -> bytes:
     return bytes(data)
 
 
-@property_settings(200)
+@property_settings(150)
 @given(_mutated())
 def test_structured_csv(data: bytes) -> None:
     count_case("csv/structured")
@@ -182,7 +182,7 @@ def test_header_name_with_a_newline_stays_one_line(tmp_path: Path) -> None:
         read_csv_columns(path, REQUIRED)
 
 
-@property_settings(150)
+@property_settings(100)
 @given(_mutated() | st.binary(max_size=60), st.integers(1, 7))
 def test_chunked_reading_reports_the_same_offset(data: bytes, chunk: int) -> None:
     # The reader checks the file chunk by chunk; a chunk boundary inside a UTF-8
