@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import atexit
 import copy
 import hashlib
 import json
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -21,6 +23,7 @@ _SHIPPED = Path(__file__).parents[2] / "nss" / "pretrained" / "default.safetenso
 BLOB = _SHIPPED.read_bytes()
 META = json.loads(_SHIPPED.with_suffix(".json").read_text())
 _DIR = Path(tempfile.mkdtemp(prefix="necrotherm-ckpt-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 
 def _write(blob: bytes, meta: object, *, rehash: bool) -> Path:

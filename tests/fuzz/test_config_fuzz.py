@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import copy
+import shutil
 import tempfile
 import tomllib
 from pathlib import Path
@@ -17,6 +19,7 @@ from tests.fuzz.strategies import count_case, nasty_floats, nasty_ints, property
 from tests.fuzz.tomlgen import dumps
 
 _DIR = Path(tempfile.mkdtemp(prefix="necrotherm-toml-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 TOP = ["name", "kind", "runs", "seed", "steps", "model", "q_scale", "latent_std"]
 TOP += ["eval_until_s", "representative_runs", "description", "include", "grid_base"]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import codecs
+import shutil
 import tempfile
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from tests.fuzz.strategies import count_case, nasty_number_texts, property_setti
 
 REQUIRED = ("t_s", "u_C", "y_CEM_min")
 _DIR = Path(tempfile.mkdtemp(prefix="necrotherm-csv-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 
 def _first_bad_byte(data: bytes) -> int | None:
