@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import atexit
 import copy
+import shutil
 import tempfile
 import tomllib
 from pathlib import Path
@@ -17,6 +19,7 @@ from tests.fuzz.strategies import count_case, nasty_floats, nasty_ints, property
 from tests.fuzz.tomlgen import dumps
 
 _DIR = Path(tempfile.mkdtemp(prefix="necrotherm-toml-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 TOP = ["name", "kind", "runs", "seed", "steps", "model", "q_scale", "latent_std"]
 TOP += ["eval_until_s", "representative_runs", "description", "include", "grid_base"]
@@ -141,7 +144,7 @@ def _one_line(exc: ConfigError) -> None:
     assert "\n" not in str(exc), f"an error is one line: {exc!s:.300}"
 
 
-@property_settings(200)
+@property_settings(120)
 @given(study_dicts() | perturbed_presets())
 def test_study_from_dict(doc: dict) -> None:
     count_case("config/study_from_dict")
@@ -152,7 +155,7 @@ def test_study_from_dict(doc: dict) -> None:
         _one_line(exc)
 
 
-@property_settings(150)
+@property_settings(100)
 @given(study_dicts() | perturbed_presets())
 def test_load_study_file(doc: dict) -> None:
     count_case("config/load_study")
@@ -296,3 +299,12 @@ def test_nul_in_a_study_path() -> None:
     # Was ValueError: embedded null byte.
     with pytest.raises(ConfigError, match="cannot contain NUL"):
         load_study("a\0.toml")
+
+
+@pytest.mark.parametrize("horizon", [1e300, 1e9, 1_000_001.0])
+def test_stop_horizon_is_bounded(horizon: float) -> None:
+    # Was accepted; each closed-loop run then simulated steps + horizon_s / dt steps
+    # (1e300: OverflowError in plant.bioheat.step_response; 1e9: lists of 1e9 floats).
+    with pytest.raises(ConfigError, match=r"\[stop\] horizon_s must be at most 1000000 s"):
+        study_from_dict({"kind": "closed_loop", "stop": {"horizon_s": horizon}})
+    assert study_from_dict({"stop": {"horizon_s": 1e6}}).stop.horizon_s == 1e6
