@@ -203,7 +203,9 @@ class FixedLagSmoother(Estimator):
         try:
             self._smoother.update(self._graph, self._values, self._stamps)
         except RuntimeError as exc:
-            raise EstimatorError(f"fls: gtsam update failed: {exc}") from None
+            # gtsam's messages run over many lines; the first says what happened
+            first = (str(exc).strip().splitlines() or ["(no message)"])[0]
+            raise EstimatorError(f"fls: gtsam update failed: {first}") from None
         self._graph = gtsam.NonlinearFactorGraph()
         self._values = gtsam.Values()
         self._stamps = {}

@@ -17,6 +17,7 @@ from plant.errors import ConfigError
 
 __all__ = [
     "GAUSSIAN_SENSOR_SIGMAS",
+    "MAX_STD",
     "check_count",
     "check_finite",
     "check_fraction",
@@ -25,6 +26,7 @@ __all__ = [
     "check_relative_error",
     "check_seed",
     "check_sensor_factors",
+    "check_std",
 ]
 
 #: A Gaussian sensor error is accepted when 1 + shift stays this many standard
@@ -35,7 +37,12 @@ GAUSSIAN_SENSOR_SIGMAS = 5.0
 def _number(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(f"{name} must be a number, got {value!r}")
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:  # an integer beyond a float's range
+        raise ConfigError(
+            f"{name} must be a finite number, got an integer of {len(str(abs(int(value))))} digits"
+        ) from None
 
 
 def check_finite(name: str, value: object) -> float:
@@ -68,6 +75,19 @@ def check_nonnegative(name: str, value: object) -> float:
     v = check_finite(name, value)
     if not v >= 0:
         raise ConfigError(f"{name} must be >= 0, got {v:g}")
+    return v
+
+
+#: A standard deviation is squared into a variance: this bound keeps that finite
+#: (and far above any temperature or dose spread there is).
+MAX_STD = 1e100
+
+
+def check_std(name: str, value: object) -> float:
+    """A standard deviation: finite, >= 0, and small enough that its square is finite."""
+    v = check_nonnegative(name, value)
+    if v > MAX_STD:
+        raise ConfigError(f"{name} must be <= {MAX_STD:g} (a standard deviation), got {v:g}")
     return v
 
 

@@ -52,6 +52,7 @@ from plant.validation import (
     check_nonnegative,
     check_positive,
     check_seed,
+    check_std,
 )
 
 __all__ = [
@@ -257,8 +258,8 @@ class PriorSpec:
     cem_std_min: float = 0.01
 
     def __post_init__(self) -> None:
-        check_nonnegative("[prior] T_std_C", self.T_std_C)
-        check_nonnegative("[prior] cem_std_min", self.cem_std_min)
+        check_std("[prior] T_std_C", self.T_std_C)
+        check_std("[prior] cem_std_min", self.cem_std_min)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -335,7 +336,7 @@ class StudyConfig:
         check_count("steps", self.steps, minimum=2, maximum=_MAX_STEPS)
         check_count("representative_runs", self.representative_runs, minimum=0)
         check_positive("q_scale", self.q_scale)
-        check_nonnegative("latent_std", self.latent_std)
+        check_std("latent_std", self.latent_std)
         check_nonnegative("eval_until_s", self.eval_until_s)
         if not self.conditions or not self.estimators:
             raise ConfigError("a study needs at least one condition and one estimator")

@@ -21,6 +21,7 @@ __all__ = [
     "positive",
     "relative_error",
     "seed",
+    "std",
 ]
 
 
@@ -51,6 +52,7 @@ finite = _option_type(validation.check_finite, float, "a number")
 positive = _option_type(validation.check_positive, float, "a number > 0")
 nonnegative = _option_type(validation.check_nonnegative, float, "a number >= 0")
 fraction = _option_type(validation.check_fraction, float, "a probability in [0, 1)")
+std = _option_type(validation.check_std, float, "a standard deviation >= 0")
 relative_error = _option_type(validation.check_relative_error, float, "a relative error > -1")
 
 

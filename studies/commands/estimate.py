@@ -22,7 +22,7 @@ OUTPUT_COLUMNS = ("t_s", "T_mean_C", "T_std_C", "CEM_mean_min", "CEM_std_min")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import finite, nonnegative, positive, seed
+    from studies.commands._common import finite, nonnegative, positive, seed, std
 
     parser.add_argument("csv", help="input CSV with columns t_s,u_C,y_CEM_min")
     parser.add_argument(
@@ -60,14 +60,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--prior-T-std",
-        type=nonnegative,
+        type=std,
         default=0.5,
         metavar="C",
         help="prior std of T (default 0.5)",
     )
     parser.add_argument(
         "--prior-CEM-std",
-        type=nonnegative,
+        type=std,
         default=1e-3,
         metavar="MIN",
         help="prior std of CEM around 0 (default 1e-3)",
@@ -80,7 +80,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--latent-std",
-        type=nonnegative,
+        type=std,
         default=0.01,
         help="process-noise std of the model's latent states (default 0.01; 0 keeps the "
         "model's own, which leaves filters unable to absorb modelling errors)",

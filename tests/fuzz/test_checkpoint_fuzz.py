@@ -205,8 +205,8 @@ def _set(meta: dict, path: tuple, value: object) -> dict:
         (("state_names",), 0.0, "state names 0.0 do not match"),  # TypeError
         (("architecture", "n_latent"), 3.0, "n_latent must be an integer, got 3.0"),  # TypeError
         (("process_noise", "n_latent"), 1e400, "n_latent must be an integer, got inf"),  # Overflow
-        (("normalizer", "T_std_C"), 10**400, "int too large to convert to float"),  # Overflow
-        (("dt_s",), 10**400, "int too large to convert to float"),  # OverflowError
+        (("normalizer", "T_std_C"), 10**400, "must be a finite number, got an integer of 401"),
+        (("dt_s",), 10**400, "must be a finite number, got an integer of 401"),
         # Each was accepted, coerced to another type.
         (("dt_s",), "1", "dt_s must be a number, got '1'"),
         (("format_version",), True, "unsupported format"),

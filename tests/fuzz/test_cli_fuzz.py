@@ -55,48 +55,9 @@ from tests.fuzz.strategies import (
 )
 from tests.fuzz.tomlgen import dumps
 
-#: Failures outside the fuzz owner's files, reported and awaiting a fix: signature (with
+#: Failures reported and awaiting a fix: signature (with
 #: or without its ``command:`` prefix) -> how to reproduce it. Remove an entry with its fix.
-KNOWN_FAILURES: dict[str, str] = {
-    "OSError at plant/io.py:check_output": (
-        "any --out with a 300-character file name: ENAMETOOLONG from Path.is_symlink()"
-    ),
-    "dataset: IndexError at plant/bioheat.py:readout_matrix": (
-        "dataset --depth-mm nan: the option is a bare float, not the `positive` type"
-    ),
-    "dataset: ValueError at plant/dataset.py:make_extended_dataset": (
-        "dataset --kind extended --seed -1: the option is a bare int, not the `seed` type"
-    ),
-    "train: EOFError at plant/dataset.py:load_dataset": "train --data /dev/null (an empty file)",
-    "train: ValueError at nss/initialization.py:init_from_linear": (
-        "train --latent 3 on episodes of 6 steps: fit_linear returns a lower order"
-    ),
-    "RuntimeError at plant/bioheat.py:_factor": (
-        "dataset or simulate --perfusion 1e308: a singular FEM matrix (the option is only >= 0)"
-    ),
-    "dataset: IndexError at studies/commands/dataset.py:run": (
-        "dataset --kind=--: argparse stores no kind, and parts[0] of an empty list"
-    ),
-    "demo: FileExistsError at studies/commands/demo.py:run": (
-        "demo --out FILE/out: out.parent.mkdir() where the parent is a file"
-    ),
-    "demo: OSError at studies/commands/demo.py:_check_replaceable": (
-        "demo --out with a 300-character name: ENAMETOOLONG from Path.exists()"
-    ),
-    "estimate: OverflowError at studies/wiring.py:__init__": (
-        "estimate --latent-std 1e300: latent_std**2 on a Python float (OverflowError)"
-    ),
-    "study: OverflowError at studies/runs.py:_prior": (
-        "study with [prior] T_std_C = 1e308: T_std_C**2 on a Python float (OverflowError)"
-    ),
-    "estimate: RuntimeError at estimators/fixed_lag.py:_flush": (
-        "estimate --estimator fls --config lag_steps=1 --config prior_jitter=0.0 on a CSV "
-        "with missing y: gtsam's IndeterminantLinearSystemException, a multi-line RuntimeError"
-    ),
-    "view: 2 lines on stderr with exit code 2": (
-        "view 'a<newline>b': the path is printed raw in the one-line message"
-    ),
-}
+KNOWN_FAILURES: dict[str, str] = {}
 
 
 def is_known(signature: str) -> bool:

@@ -62,3 +62,27 @@ def test_episodes_too_short_for_the_latent_order(tmp_path, capsys, short_dataset
     err = capsys.readouterr().err.strip()
     assert "too short to realise a linear model of order 4" in err
     assert len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--latent-std", "1e300"], "argument --latent-std: value must be <= 1e+100"),
+        (["--prior-T-std", "1e200"], "argument --prior-T-std: value must be <= 1e+100"),
+    ],
+)
+def test_standard_deviations_whose_square_overflows(tmp_path, capsys, argv, message) -> None:
+    """A std is squared into a variance; one beyond 1e100 is refused by name."""
+    assert main(["estimate", str(tmp_path / "x.csv"), *argv, "--out", str(tmp_path / "e")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_huge_integers_are_not_finite_numbers() -> None:
+    """An integer beyond a float's range (Python or TOML) is a ConfigError, not OverflowError."""
+    from plant.errors import ConfigError
+    from studies.config import Condition, PriorSpec
+
+    with pytest.raises(ConfigError, match="d_alpha must be a finite number, got an integer"):
+        Condition(d_alpha=10**400)
+    with pytest.raises(ConfigError, match=r"T_std_C must be <= 1e\+100"):
+        PriorSpec(T_std_C=1e308)
