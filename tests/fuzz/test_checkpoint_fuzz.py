@@ -6,6 +6,7 @@ import atexit
 import copy
 import hashlib
 import json
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,7 +23,15 @@ from tests.fuzz.strategies import count_case, nasty_floats, nasty_ints, property
 _SHIPPED = Path(__file__).parents[2] / "nss" / "pretrained" / "default.safetensors"
 BLOB = _SHIPPED.read_bytes()
 META = json.loads(_SHIPPED.with_suffix(".json").read_text())
-_DIR = Path(tempfile.mkdtemp(prefix="necrotherm-ckpt-fuzz-"))
+# One scratch directory per process, made again if something cleans /tmp meanwhile.
+_DIR = Path(tempfile.gettempdir()) / f"necrotherm-ckpt-fuzz-{os.getpid()}"
+
+
+def _scratch() -> Path:
+    _DIR.mkdir(exist_ok=True)
+    return _DIR
+
+
 atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 
@@ -30,7 +39,7 @@ def _write(blob: bytes, meta: object, *, rehash: bool) -> Path:
     """Write a checkpoint pair; ``rehash`` makes the metadata match the (mutated) weights."""
     if rehash and isinstance(meta, dict):
         meta = {**meta, "weights_sha256": hashlib.sha256(blob).hexdigest()}
-    path = _DIR / "model.safetensors"
+    path = _scratch() / "model.safetensors"
     path.write_bytes(blob)
     text = meta if isinstance(meta, bytes) else json.dumps(meta).encode()
     path.with_suffix(".json").write_bytes(text)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import copy
+import os
 import shutil
 import tempfile
 import tomllib
@@ -18,7 +19,15 @@ from studies.config import StudyConfig, load_study, study_from_dict
 from tests.fuzz.strategies import count_case, nasty_floats, nasty_ints, property_settings
 from tests.fuzz.tomlgen import dumps
 
-_DIR = Path(tempfile.mkdtemp(prefix="necrotherm-toml-fuzz-"))
+# One scratch directory per process, made again if something cleans /tmp meanwhile.
+_DIR = Path(tempfile.gettempdir()) / f"necrotherm-toml-fuzz-{os.getpid()}"
+
+
+def _scratch() -> Path:
+    _DIR.mkdir(exist_ok=True)
+    return _DIR
+
+
 atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 TOP = ["name", "kind", "runs", "seed", "steps", "model", "q_scale", "latent_std"]
@@ -159,7 +168,7 @@ def test_study_from_dict(doc: dict) -> None:
 @given(study_dicts() | perturbed_presets())
 def test_load_study_file(doc: dict) -> None:
     count_case("config/load_study")
-    path = _DIR / "study.toml"
+    path = _scratch() / "study.toml"
     text = dumps(doc)
     assert tomllib.loads(text) is not None
     path.write_text(text, encoding="utf-8")
@@ -173,7 +182,7 @@ def test_load_study_file(doc: dict) -> None:
 @given(st.binary(max_size=200) | st.text(max_size=200).map(lambda s: s.encode("utf-8")))
 def test_load_study_bytes(data: bytes) -> None:
     count_case("config/load_study_bytes")
-    path = _DIR / "bytes.toml"
+    path = _scratch() / "bytes.toml"
     path.write_bytes(data)
     try:
         _check_studies(load_study(path))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import codecs
+import os
 import shutil
 import tempfile
 from pathlib import Path
@@ -18,7 +19,15 @@ from plant.io import read_csv_columns
 from tests.fuzz.strategies import count_case, nasty_number_texts, property_settings
 
 REQUIRED = ("t_s", "u_C", "y_CEM_min")
-_DIR = Path(tempfile.mkdtemp(prefix="necrotherm-csv-fuzz-"))
+# One scratch directory per process, made again if something cleans /tmp meanwhile.
+_DIR = Path(tempfile.gettempdir()) / f"necrotherm-csv-fuzz-{os.getpid()}"
+
+
+def _scratch() -> Path:
+    _DIR.mkdir(exist_ok=True)
+    return _DIR
+
+
 atexit.register(shutil.rmtree, _DIR, True)  # hypothesis examples share one directory
 
 
@@ -35,7 +44,7 @@ def _first_bad_byte(data: bytes) -> int | None:
 
 
 def _read(data: bytes, required=REQUIRED):
-    path = _DIR / "in.csv"
+    path = _scratch() / "in.csv"
     path.write_bytes(data)
     bad = _first_bad_byte(data)
     try:
