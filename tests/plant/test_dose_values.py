@@ -110,3 +110,9 @@ def test_with_errors_keeps_everything_but_R_high() -> None:
     scaled = base.with_errors(0.5)
     assert (scaled.R_low, scaled.breakpoint_C) == (0.3, 42.5)
     assert scaled.R_high == pytest.approx(0.9, rel=1e-15)
+
+
+def test_single_precision_temperatures_are_computed_in_double_precision() -> None:
+    # below 21.5 C, 43 - T is not exact in float32: the rate must use the float64 difference
+    T32 = np.array([10.1, 15.3, 20.7], dtype=np.float32)
+    np.testing.assert_array_equal(cem43_rate_per_min(T32), cem43_rate_per_min(T32.astype(float)))

@@ -192,6 +192,14 @@ def test_worst_is_the_minimum_for_lower_is_worse_metrics(key: str) -> None:
     assert agg[key]["worst"] == 1.0
 
 
+def test_aggregate_computes_single_precision_values_in_double_precision() -> None:
+    values = [np.float32(v) for v in (0.1, 0.2, 0.7, 1.3, 2.9)]
+    agg = aggregate([{"rmse_C": v} for v in values])["rmse_C"]
+    as64 = np.array(values, dtype=np.float64)
+    assert agg["mean"] == float(as64.mean())
+    assert agg["std"] == float(as64.std(ddof=1))
+
+
 def test_aggregate_of_no_runs_is_empty() -> None:
     assert aggregate([]) == {}
 
@@ -219,6 +227,17 @@ def test_per_step_consistency_passes_its_probability_to_the_band() -> None:
     assert out["mean"] == 1.0
     # the band of the 2-run mean of chi2(1) at 50 %: about [0.29, 1.35]
     assert out["inside"] == 1.0
+
+
+def test_per_step_consistency_counts_the_band_ends_as_inside() -> None:
+    lo, hi = chi2_band(2, 1)
+    out = per_step_consistency(np.array([[lo, hi, 0.5 * lo]]), dof=2)
+    assert out["inside"] == pytest.approx(2 / 3)
+
+
+def test_per_step_consistency_of_a_single_step() -> None:
+    out = per_step_consistency(np.array([[1.5], [2.5]]), dof=2)
+    assert out["mean"] == 2.0 and out["inside"] == 1.0
 
 
 def test_per_step_consistency_without_any_value() -> None:
