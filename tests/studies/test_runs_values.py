@@ -42,6 +42,7 @@ COND = {
     "d_R": 0.2,
     "random_halfwidth": 0.2,
     "shift": 0.05,
+    "noise": "gaussian",
     "dropout_prob": 0.1,
     "protocol": "step-off:30",
 }
@@ -53,7 +54,7 @@ OPEN = {
     "model": "paper",
     "q_scale": 2.0,
     "latent_std": 0.02,
-    "eval_until_s": 25.5,
+    "eval_until_s": 25.0,
     "plant": {"dim": 1, "cells_x": 60, "depth_m": DEPTH_M},
     "prior": {"T_std_C": 0.3, "cem_std_min": 0.02},
     "measurement": {"rel_std": 0.1, "floor_min": 0.01},
@@ -63,7 +64,7 @@ OPEN = {
         {"name": "pf", "label": "pf-small", "settings": {"n_particles": 40}},
     ],
 }
-STOP = {"horizon_s": 30.0, "cem_target_min": 0.0, "T_limit_C": 46.0, "buffer_C": 1.5}
+STOP = {"horizon_s": 12.0, "cem_target_min": 0.0, "T_limit_C": 46.0, "buffer_C": 1.5}
 CLOSED = {
     "name": "closed",
     "kind": "closed_loop",
@@ -74,9 +75,9 @@ CLOSED = {
     "q_scale": 2.0,
     "latent_std": 0.02,
     "plant": {"dim": 1, "cells_x": 60, "depth_m": DEPTH_M},
-    "stop": {**STOP, "margin_C": 0.2, "z": 1.5},
-    "conditions": [{"random_halfwidth": 0.2, "d_alpha": 0.1}],
-    "estimators": [{"name": "ekf"}],
+    "stop": {**STOP, "margin_C": 1.0, "z": 1.5},
+    "conditions": [{"random_halfwidth": 0.2, "d_alpha": 0.1, "d_R": 0.2}],
+    "estimators": [{"name": "ekf", "settings": {"iterations": 2}}],
 }
 
 
@@ -151,7 +152,9 @@ def open_study():
     return _study(OPEN)
 
 
-@pytest.fixture(scope="module")
+# Results are computed per test, not per module: mutmut credits the functions a
+# fixture calls to the first test that uses it, and runs only that test on a mutant.
+@pytest.fixture
 def open_result(open_study):
     return execute_run(RunSpec(open_study, 1, 1))
 
@@ -161,7 +164,7 @@ def closed_study():
     return _study(CLOSED)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def closed_result(closed_study):
     return execute_run(RunSpec(closed_study, 0, 0))
 
@@ -212,8 +215,6 @@ def test_sensor_factors_are_the_conditions_sensor_on_stream_zero(open_study) -> 
     f = _sensor_factors(spec, open_study.steps)
     np.testing.assert_array_equal(f, _factors(spec))
     assert f.shape == (41,) and np.isnan(f).any()
-    finite = f[np.isfinite(f)]
-    assert np.all((finite >= 0.85 - 1e-12) & (finite <= 1.25 + 1e-12))  # 1 + 0.05 +- 0.2
 
 
 def test_recorder_keeps_the_physical_block() -> None:
@@ -298,7 +299,7 @@ def test_open_loop_metrics_use_the_evaluation_window(open_study, open_result) ->
     for label, arrays in open_result.series.items():
         m = open_result.metrics[label]
         _assert_metrics(m, _metrics_by_hand(t, arrays, 25, open_study.stop.T_limit_C))
-        assert m["stop_time_s"] == 25.0  # the last sample at or before 25.5 s
+        assert m["stop_time_s"] == 25.0  # the last sample at or before 25 s
 
 
 def test_open_loop_limit_is_the_studys(open_study) -> None:
@@ -314,13 +315,17 @@ def _check_rollout(study, cond, arrays, stop_index) -> None:
     """u is the level until the stop and off after it; T, CEM and y follow from u."""
     K, level = study.steps, study.stop.level_C
     u = arrays["u_C"]
+    assert u.dtype == np.float64 and u.shape == (K + 1,)
     assert stop_index is not None and 1 <= stop_index < K
     np.testing.assert_array_equal(u[:stop_index], level)
     np.testing.assert_array_equal(u[stop_index:], 37.0)
     T = _truth_T(study, cond, u[:K])
     np.testing.assert_allclose(arrays["T_true_C"], T, rtol=1e-10)
     np.testing.assert_allclose(
-        arrays["cem_true_min"], cumulative_cem43(T, 1.0, CemParameters()), rtol=1e-8, atol=1e-15
+        arrays["cem_true_min"],
+        cumulative_cem43(T, 1.0, CemParameters().with_errors(cond.d_R)),
+        rtol=1e-8,
+        atol=1e-15,
     )
 
 
@@ -342,6 +347,7 @@ def test_closed_loop_labels_and_shared_sensor(closed_study, closed_result) -> No
         np.testing.assert_allclose(y[1:], arrays["cem_true_min"][1:] * f[1:], rtol=1e-12)
     np.testing.assert_array_equal(closed_result.t_s, np.arange(91) * 1.0)
     assert closed_result.condition == closed_study.conditions[0].name
+    assert closed_result.run == 0
 
 
 def test_closed_loop_oracle_stops_on_the_true_forecast(closed_study, closed_result) -> None:
@@ -360,7 +366,7 @@ def test_closed_loop_oracle_stops_on_the_true_forecast(closed_study, closed_resu
     np.testing.assert_array_equal(arrays["T_std_C"], np.zeros(91))
     np.testing.assert_array_equal(arrays["cem_std_min"], np.zeros(91))
     np.testing.assert_array_equal(arrays["cov"], np.tile(np.diag([1e-12, 1e-12]), (91, 1, 1)))
-    assert np.isnan(arrays["nis"]).all()
+    assert np.isnan(arrays["nis"]).all() and arrays["nis"].shape == (91,)
     _assert_metrics(m, _metrics_by_hand(closed_result.t_s, arrays, s, 46.0))
 
 
@@ -376,7 +382,7 @@ def test_closed_loop_controllers_stop_by_their_rule(closed_study, closed_result)
         s = int(m["stop_time_s"])
         _check_rollout(closed_study, cond, arrays, s)
         # replay the estimator on the run's inputs and measurements
-        est, dyn = _replica(spec, label, "ekf", {})
+        est, dyn = _replica(spec, label, "ekf", {"iterations": 2})
         est.reset(_prior_by_hand(closed_study, dyn.dim))
         assert arrays["T_mean_C"][0] == BRAIN.T_blood_C
         assert arrays["cov"][0, 0, 0] == pytest.approx(0.25)
@@ -421,3 +427,14 @@ def test_closed_loop_stop_reasons_tell_temperature_from_necrosis(closed_study, c
     # the open loop has neither reason
     open_reason = execute_run(RunSpec(_study(OPEN), 0, 0)).metrics["ekf"]["stop_reason"]
     assert open_reason not in temperature | necrosis
+
+
+def test_closed_loop_without_a_stop_keeps_the_level_to_the_end() -> None:
+    short = _study(CLOSED, steps=20)
+    res = execute_run(RunSpec(short, 0, 0))
+    open_reason = execute_run(RunSpec(_study(OPEN), 0, 0)).metrics["ekf"]["stop_reason"]
+    for label, arrays in res.series.items():
+        np.testing.assert_array_equal(arrays["u_C"], np.full(21, 70.0))
+        m = res.metrics[label]
+        assert math.isnan(m["stop_time_s"]), label
+        assert m["stop_reason"] == open_reason, label
