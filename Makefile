@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench lint install clean
+.PHONY: demo test test-slow bench lint mutation install clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -32,9 +32,20 @@ test-slow: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m bench tests/bench -p no:cacheprovider
 
+# Mutation testing (mutmut) of the modules listed under [tool.mutmut] in pyproject.toml,
+# then the kill rate per module; fails below MUTATION_MIN percent killed. About 20 min on
+# 2 cores. Each run starts from an empty mutants/: mutmut 3.10's incremental rerun after a
+# test file changed reported mutants as surviving that a fresh run kills.
+MUTATION_JOBS ?= 2
+MUTATION_MIN ?= 90
+mutation: $(STAMP)
+	rm -rf mutants
+	NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/mutmut run --max-children $(MUTATION_JOBS)
+	$(BIN)/python tests/mutation/report.py --min $(MUTATION_MIN)
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info mutants
