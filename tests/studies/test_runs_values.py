@@ -274,7 +274,9 @@ def test_open_loop_truth_is_the_plant_under_the_protocol(open_study, open_result
         np.testing.assert_allclose(arrays["T_true_C"], T, rtol=1e-10)
         np.testing.assert_allclose(arrays["cem_true_min"], cem, rtol=1e-8, atol=1e-15)
         np.testing.assert_allclose(arrays["y_cem_min"], y, rtol=1e-8, atol=1e-15)
-    assert T[0] == pytest.approx(BRAIN.T_blood_C) and T.max() > 40.0  # it heats
+    assert T.max() > 40.0  # it heats
+    for arrays in open_result.series.values():
+        assert arrays["T_true_C"][0] == BRAIN.T_blood_C  # the initial state, exactly
 
 
 def test_open_loop_estimators_see_the_runs_measurements(open_study, open_result) -> None:
@@ -321,6 +323,7 @@ def _check_rollout(study, cond, arrays, stop_index) -> None:
     np.testing.assert_array_equal(u[stop_index:], 37.0)
     T = _truth_T(study, cond, u[:K])
     np.testing.assert_allclose(arrays["T_true_C"], T, rtol=1e-10)
+    assert arrays["T_true_C"][0] == BRAIN.T_blood_C  # the initial state, exactly
     np.testing.assert_allclose(
         arrays["cem_true_min"],
         cumulative_cem43(T, 1.0, CemParameters().with_errors(cond.d_R)),
