@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench fuzz lint install clean
+.PHONY: demo test test-slow bench fuzz mutation lint install clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -40,9 +40,20 @@ fuzz: $(STAMP)
 	NECROTHERM_FUZZ_SECONDS=$(FUZZ_SECONDS) $(BIN)/python -m pytest -q tests/fuzz \
 		-p no:cacheprovider -m 'not bench'
 
+# Mutation testing (mutmut) of the modules listed under [tool.mutmut] in pyproject.toml,
+# then the kill rate per module; fails below MUTATION_MIN percent killed. About 20 min on
+# 2 cores. Each run starts from an empty mutants/: mutmut 3.10's incremental rerun after a
+# test file changed reported mutants as surviving that a fresh run kills.
+MUTATION_JOBS ?= 2
+MUTATION_MIN ?= 90
+mutation: $(STAMP)
+	rm -rf mutants
+	NUMBA_NUM_THREADS=1 OMP_NUM_THREADS=1 $(BIN)/mutmut run --max-children $(MUTATION_JOBS)
+	$(BIN)/python tests/mutation/report.py --min $(MUTATION_MIN)
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) build *.egg-info mutants
