@@ -33,7 +33,7 @@ bench: $(STAMP)
 	$(BIN)/python -m pytest -q -s -m bench tests/bench -p no:cacheprovider
 
 # Mutation testing (mutmut) of the modules listed under [tool.mutmut] in pyproject.toml,
-# then the kill rate per module; fails below MUTATION_MIN percent killed. About 20 min on
+# then the kill rate per module; fails below MUTATION_MIN percent killed. 20-30 min on
 # 2 cores. Each run starts from an empty mutants/: mutmut 3.10's incremental rerun after a
 # test file changed reported mutants as surviving that a fresh run kills.
 MUTATION_JOBS ?= 2
