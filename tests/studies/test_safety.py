@@ -9,6 +9,7 @@ from estimators import Gaussian
 from plant import BioheatOperator, Domain, ResponseStepper
 from studies.safety import forecast_peak, paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
+from tests.studies.lag_model import FirstOrderLag
 
 
 @pytest.mark.parametrize(
@@ -18,29 +19,7 @@ def test_paper_rule_truth_table(T_est: float, stop: bool) -> None:
     assert paper_rule(T_est, T_limit_C=46.0, buffer_C=1.5) is stop
 
 
-class _Linear:
-    """x[k+1] = a x + (1 - a) u on the first state; the second state constant."""
-
-    state_names = ("T_C", "CEM_min")
-    dt_s = 1.0
-    dim = 2
-
-    def __init__(self, a: float = 0.9, q: float = 0.0) -> None:
-        self.a, self.q = a, q
-
-    def f(self, x, u):
-        x = np.array(x, dtype=float)
-        x[..., 0] = self.a * x[..., 0] + (1 - self.a) * np.asarray(u)[..., 0]
-        return x
-
-    def jacobian(self, x, u):
-        F = np.broadcast_to(np.diag([self.a, 1.0]), (*np.shape(x)[:-1], 2, 2)).copy()
-        G = np.zeros((*np.shape(x)[:-1], 2, 1))
-        G[..., 0, 0] = 1 - self.a
-        return F, G
-
-    def process_noise(self, x, u):
-        return np.broadcast_to(np.diag([self.q, 0.0]), (*np.shape(x)[:-1], 2, 2)).copy()
+_Linear = FirstOrderLag
 
 
 def test_forecast_on_a_linear_model_is_exact() -> None:

@@ -15,31 +15,11 @@ import pytest
 
 from estimators import Gaussian
 from studies.safety import predictive_rule
+from tests.studies.lag_model import FirstOrderLag
 
 
-class _Linear:
-    """x[k+1] = a x + (1 - a) u on the first state; the second state constant."""
-
-    state_names = ("T_C", "CEM_min")
-    dt_s = 1.0
-    dim = 2
-
-    def __init__(self, a: float = 0.9, q: float = 0.01) -> None:
-        self.a, self.q = a, q
-
-    def f(self, x, u):
-        x = np.array(x, dtype=float)
-        x[..., 0] = self.a * x[..., 0] + (1 - self.a) * np.asarray(u)[..., 0]
-        return x
-
-    def jacobian(self, x, u):
-        F = np.broadcast_to(np.diag([self.a, 1.0]), (*np.shape(x)[:-1], 2, 2)).copy()
-        G = np.zeros((*np.shape(x)[:-1], 2, 1))
-        G[..., 0, 0] = 1 - self.a
-        return F, G
-
-    def process_noise(self, x, u):
-        return np.broadcast_to(np.diag([self.q, 0.0]), (*np.shape(x)[:-1], 2, 2)).copy()
+def _Linear() -> FirstOrderLag:
+    return FirstOrderLag(q=0.01)
 
 
 EST = Gaussian(np.array([40.0, 0.0]), np.diag([0.04, 1e-6]))
