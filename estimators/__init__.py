@@ -15,6 +15,7 @@ from estimators.ekf import EKFConfig, ExtendedKalmanFilter
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, Measurement
+from estimators.layout import LATENT, PARAMETERS, PHYSICAL, StateLayout
 from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.openloop import OpenLoop, OpenLoopConfig
 from estimators.particle import ParticleFilter, PFConfig
@@ -30,6 +31,9 @@ from estimators.registry import (
 
 __all__ = [
     "ENTRY_POINT_GROUP",
+    "LATENT",
+    "PARAMETERS",
+    "PHYSICAL",
     "BatchEKF",
     "Dynamics",
     "EKFConfig",
@@ -46,6 +50,7 @@ __all__ = [
     "PFConfig",
     "ParticleFilter",
     "Registration",
+    "StateLayout",
     "StepInfo",
     "Trajectory",
     "available",
