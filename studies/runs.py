@@ -80,6 +80,11 @@ class RunResult:
     metrics
         Per controller label: :func:`studies.metrics.run_metrics` plus
         ``stop_reason``, one of :data:`STOP_REASONS`.
+    t_s
+        Time of each sample (K+1,).
+    pairs
+        Per row label: the (estimator label, controller name) pair it stands for;
+        the estimator is ``""`` for a controller that needs none (the oracle).
     """
 
     condition: str
@@ -87,6 +92,7 @@ class RunResult:
     series: dict[str, dict[str, np.ndarray]]
     metrics: dict[str, dict[str, float | str]]
     t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    pairs: dict[str, tuple[str, str]] = field(default_factory=dict)
 
 
 def make_specs(study: StudyConfig) -> list[RunSpec]:
@@ -219,7 +225,8 @@ def _open_loop(spec: RunSpec) -> RunResult:
         arrays.update(u_C=u, T_true_C=T_true, cem_true_min=cem_true, y_cem_min=y)
         series[e.label] = arrays
         metrics[e.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason="none")
-    return RunResult(cond.name, spec.run_index, series, metrics, t)
+    pairs = {e.label: (e.label, "protocol") for e, _ in study.controllers()}
+    return RunResult(cond.name, spec.run_index, series, metrics, t, pairs)
 
 
 def _closed_loop_controller(
@@ -321,7 +328,8 @@ def _closed_loop(spec: RunSpec) -> RunResult:
         )
         series[label] = arrays
         metrics[label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason)
-    return RunResult(cond.name, spec.run_index, series, metrics, t)
+    pairs = {label: ("" if e is None else e.label, rule) for label, e, rule in runs}
+    return RunResult(cond.name, spec.run_index, series, metrics, t, pairs)
 
 
 def execute_run(spec: RunSpec) -> RunResult:
