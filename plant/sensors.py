@@ -12,15 +12,21 @@ structurally (plant imports nothing from estimators).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from plant.errors import ConfigError
 from plant.validation import check_fraction, check_positive, check_sensor_factors
 
-__all__ = ["CemMeasurement", "CemSensor"]
+if TYPE_CHECKING:
+    from plant.target import Truth
 
-_NOISE_KINDS = ("uniform", "gaussian")
+__all__ = ["NOISE_LAWS", "CemMeasurement", "CemSensor", "SampledSensor", "Sensor"]
+
+#: Laws of the sensor's random relative error.
+NOISE_LAWS = ("uniform", "gaussian")
+_NOISE_KINDS = NOISE_LAWS
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -70,12 +76,46 @@ class CemSensor:
         return y
 
 
+class Sensor(Protocol):
+    """What a simulation reads from the truth at step ``k`` (NaN where nothing arrives)."""
+
+    def observe(self, truth: Truth, k: int, rng: np.random.Generator) -> np.ndarray:
+        """The measurement ``(p,)`` of ``truth`` at step ``k``."""
+        ...
+
+
+class SampledSensor:
+    """A CEM sensor whose relative errors are drawn once for a whole run.
+
+    Drawing the factors ``1 + shift + e`` (NaN where dropped) up front gives every
+    controller of a run the same sensor errors (common random numbers), however
+    the controllers move their plants.
+
+    Parameters
+    ----------
+    law
+        The error law.
+    steps
+        Steps of the run (factors for samples 0..steps).
+    rng
+        Generator of the run's sensor stream.
+    """
+
+    def __init__(self, law: CemSensor, steps: int, rng: np.random.Generator) -> None:
+        self.law = law
+        self.factors = law.sample(np.ones(steps + 1), rng)
+
+    def observe(self, truth: Truth, k: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The sensed dose ``(1,)`` at step ``k``: the true dose times the drawn factor."""
+        return np.array([truth.CEM_min * self.factors[k]])
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CemMeasurement:
     """Estimator-side measurement model of the CEM sensor (a ``Measurement``).
 
-    ``h(x) = x[..., 1]`` (CEM is the second state; latent states after it are
-    not observed) with state-dependent noise
+    ``h(x) = x[..., dose_index]`` (the ``CEM_min`` state; the others are not
+    observed) with state-dependent noise
 
         R(x) = rel_std^2 (CEM^2 + floor_min^2).
 
@@ -93,15 +133,23 @@ class CemMeasurement:
         Assumed relative standard deviation of the sensor.
     floor_min
         Dose (min) below which the noise stops shrinking.
+    dose_index
+        Index of the ``CEM_min`` state (a model's layout tells it:
+        ``StateLayout.of(dynamics).index("CEM_min")``).
     """
 
     rel_std: float
     floor_min: float = 0.005
+    dose_index: int = 1
     output_names: tuple[str, ...] = ("CEM_min",)
 
     def __post_init__(self) -> None:
         check_positive("rel_std", self.rel_std)
         check_positive("floor_min", self.floor_min)
+        if isinstance(self.dose_index, bool) or not isinstance(self.dose_index, int):
+            raise ConfigError(f"dose_index must be an integer, got {self.dose_index!r}")
+        if self.dose_index < 0:
+            raise ConfigError(f"dose_index must be >= 0, got {self.dose_index}")
 
     @classmethod
     def for_sensor(
@@ -111,30 +159,32 @@ class CemMeasurement:
         *,
         min_rel_std: float = 0.02,
         floor_min: float = 0.005,
+        dose_index: int = 1,
     ) -> CemMeasurement:
         """The model matched to a sensor with the given random error.
 
         ``min_rel_std`` keeps R positive for a nominally noise-free sensor (model
-        error remains).
+        error remains); ``dose_index`` is that of the ``CEM_min`` state.
         """
         if noise not in _NOISE_KINDS:
             raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {noise!r}")
         rel = max(random_halfwidth / np.sqrt(3.0), min_rel_std)
-        return cls(rel_std=float(rel), floor_min=floor_min)
+        return cls(rel_std=float(rel), floor_min=floor_min, dose_index=dose_index)
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """Predicted measurement, shape (..., 1)."""
-        return np.asarray(x, dtype=float)[..., 1:2]
+        i = self.dose_index
+        return np.asarray(x, dtype=float)[..., i : i + 1]
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """dh/dx, shape (..., 1, n)."""
         x = np.asarray(x, dtype=float)
         if x.ndim == 1:  # one state (a filter's per-step call): skip the general indexing
             H = np.zeros((1, x.shape[0]))
-            H[0, 1] = 1.0
+            H[0, self.dose_index] = 1.0
             return H
         H = np.zeros((*x.shape[:-1], 1, x.shape[-1]))
-        H[..., 0, 1] = 1.0
+        H[..., 0, self.dose_index] = 1.0
         return H
 
     def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,11 +195,11 @@ class CemMeasurement:
         """
         x = np.asarray(x, dtype=float)
         if x.ndim == 1:  # one state (a filter's per-step call), in Python floats
-            c = float(x[1])
+            c = float(x[self.dose_index])
             y = np.empty(1)
             y[0] = c
             H = np.zeros((1, x.shape[0]))
-            H[0, 1] = 1.0
+            H[0, self.dose_index] = 1.0
             R = np.empty((1, 1))
             R[0, 0] = self.rel_std**2 * (c * c + self.floor_min**2)
             return y, H, R
@@ -159,8 +209,8 @@ class CemMeasurement:
         """Measurement noise covariance R(x), shape (..., 1, 1)."""
         x = np.asarray(x, dtype=float)
         if x.ndim == 1:  # one state, in Python floats (same arithmetic)
-            c = float(x[1])
+            c = float(x[self.dose_index])
             return np.array([[self.rel_std**2 * (c * c + self.floor_min**2)]])
-        cem = x[..., 1]
+        cem = x[..., self.dose_index]
         var = self.rel_std**2 * (cem**2 + self.floor_min**2)
         return var[..., None, None]

@@ -1,0 +1,80 @@
+"""Controllers by name: built-ins and plug-ins of the entry-point group ``necrotherm.controllers``.
+
+A plug-in is one file holding a factory ``factory(context, params) -> Controller``,
+its frozen parameter dataclass and a :class:`plant.registry.Registration`, plus an
+entry point::
+
+    [project.entry-points."necrotherm.controllers"]
+    hold = "my_package.hold:REGISTRATION"
+
+``traits={"needs_estimator": False}`` marks a controller that runs without an
+estimator (it is given the true plant instead, as the oracle is).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from control.interfaces import ControlContext, Controller
+from control.oracle import OracleParams, OracleStop
+from control.playback import PlaybackParams, ProtocolPlayback
+from control.stop import (
+    NecrosisStop,
+    PaperParams,
+    PaperStop,
+    PredictiveParams,
+    PredictiveStop,
+    StopParams,
+)
+from plant.registry import Registration, Registry
+
+__all__ = ["CONTROLLERS", "ENTRY_POINT_GROUP", "make_controller", "needs_estimator"]
+
+ENTRY_POINT_GROUP = "necrotherm.controllers"
+
+PROTOCOL = Registration(
+    "protocol", ProtocolPlayback, PlaybackParams, "plays the condition's protocol (open loop)"
+)
+PAPER = Registration(
+    "paper", PaperStop, PaperParams, "stop when the estimate reaches T_limit - buffer (eq. 6)"
+)
+PREDICTIVE = Registration(
+    "predictive",
+    PredictiveStop,
+    PredictiveParams,
+    "stop while the forecast peak after a stop (mean + z sd) stays below T_limit - margin",
+)
+NECROSIS = Registration(
+    "necrosis", NecrosisStop, StopParams, "stop when the measured dose reaches the target"
+)
+ORACLE = Registration(
+    "oracle",
+    OracleStop,
+    OracleParams,
+    "stop on the true plant's forecast peak (the bound; needs no estimator)",
+    {"needs_estimator": False},
+)
+
+#: Every controller by name.
+CONTROLLERS = Registry(
+    ENTRY_POINT_GROUP,
+    "controller",
+    {
+        name: f"control.registry:{name.upper()}"
+        for name in ("protocol", "paper", "predictive", "necrosis", "oracle")
+    },
+)
+
+
+def needs_estimator(name: str) -> bool:
+    """Whether the controller ``name`` acts on an estimator's belief."""
+    return bool(CONTROLLERS.get(name).traits.get("needs_estimator", True))
+
+
+def make_controller(
+    name: str, context: ControlContext, settings: Mapping[str, Any] | None = None
+) -> Controller:
+    """A fresh controller ``name`` for one run, with validated ``settings``."""
+    params = CONTROLLERS.params(name, settings)
+    return CONTROLLERS.get(name).factory(context, params)  # type: ignore[no-any-return]

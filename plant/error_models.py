@@ -1,0 +1,177 @@
+"""Error models: what a study condition does to the truth, behind one interface.
+
+An error model changes the plant, the sensor or both, never the estimators'
+assumed model. It has three hooks, each the identity unless the model needs it:
+
+- :meth:`ErrorModel.plant` returns a changed :class:`~plant.dataset.PlantConfig`
+  (tissue properties, dose constants);
+- :meth:`ErrorModel.sensor_law` returns a changed :class:`~plant.sensors.CemSensor`,
+  the law of the sensor's relative errors, drawn once per run;
+- :meth:`ErrorModel.sensor` wraps the built sensor (a ``Sensor`` with
+  ``observe(truth, k, rng)``), for errors that are not a factor on the dose.
+
+Each model is a frozen dataclass of its validated parameters, registered by name
+(:data:`ERROR_MODELS`, entry-point group ``necrotherm.errors``), so a study names
+it in TOML (``errors = [{ model = "shift", shift = 0.5 }]``) and a plug-in adds one
+in one file. The paper's errors are the built-ins below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from plant.dataset import PlantConfig
+from plant.dose import CemParameters
+from plant.errors import ConfigError
+from plant.registry import Registration, Registry
+from plant.sensors import NOISE_LAWS, CemSensor, Sensor
+from plant.validation import check_fraction, check_relative_error, check_sensor_factors
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "ERROR_MODELS",
+    "Diffusivity",
+    "DoseConstant",
+    "Dropout",
+    "ErrorModel",
+    "RandomSensorError",
+    "SensorShift",
+    "apply_errors",
+    "error_model",
+]
+
+ENTRY_POINT_GROUP = "necrotherm.errors"
+
+
+class ErrorModel:
+    """Base of the error models: every hook is the identity."""
+
+    def plant(self, config: PlantConfig) -> PlantConfig:
+        """The plant under this error."""
+        return config
+
+    def sensor_law(self, law: CemSensor) -> CemSensor:
+        """The law of the sensor's relative errors under this error."""
+        return law
+
+    def sensor(self, sensor: Sensor) -> Sensor:
+        """The sensor under this error (a wrapper, or ``sensor`` itself)."""
+        return sensor
+
+
+@dataclass(frozen=True, slots=True)
+class Diffusivity(ErrorModel):
+    """The plant's thermal diffusivity is ``(1 + d_alpha)`` times the nominal one."""
+
+    d_alpha: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_relative_error("d_alpha", self.d_alpha)
+
+    def plant(self, config: PlantConfig) -> PlantConfig:
+        return dataclasses.replace(config, tissue=config.tissue.with_errors(self.d_alpha))
+
+
+@dataclass(frozen=True, slots=True)
+class DoseConstant(ErrorModel):
+    """The plant's CEM43 constant above the breakpoint is ``(1 + d_R) R_high``."""
+
+    d_R: float = 0.0
+
+    def __post_init__(self) -> None:
+        CemParameters().with_errors(self.d_R)  # the dose constants' own range check
+
+    def plant(self, config: PlantConfig) -> PlantConfig:
+        return dataclasses.replace(config, cem=config.cem.with_errors(self.d_R))
+
+
+@dataclass(frozen=True, slots=True)
+class RandomSensorError(ErrorModel):
+    """Random relative sensor error: uniform in +-halfwidth, or Gaussian of equal variance."""
+
+    halfwidth: float = 0.0
+    noise: str = "uniform"
+
+    def __post_init__(self) -> None:
+        if self.noise not in NOISE_LAWS:
+            raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
+        check_sensor_factors(self.halfwidth, 0.0, self.noise)
+
+    def sensor_law(self, law: CemSensor) -> CemSensor:
+        return dataclasses.replace(law, random_halfwidth=self.halfwidth, noise=self.noise)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorShift(ErrorModel):
+    """Constant relative bias of the sensor."""
+
+    shift: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_sensor_factors(0.0, self.shift, "uniform")
+
+    def sensor_law(self, law: CemSensor) -> CemSensor:
+        return dataclasses.replace(law, shift=self.shift)
+
+
+@dataclass(frozen=True, slots=True)
+class Dropout(ErrorModel):
+    """Each measurement is missing (NaN) with probability ``prob``."""
+
+    prob: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_fraction("dropout prob", self.prob)
+
+    def sensor_law(self, law: CemSensor) -> CemSensor:
+        return dataclasses.replace(law, dropout_prob=self.prob)
+
+
+def _itself(params: ErrorModel) -> ErrorModel:
+    return params
+
+
+DIFFUSIVITY = Registration("diffusivity", _itself, Diffusivity, Diffusivity.__doc__ or "")
+DOSE_CONSTANT = Registration("dose_constant", _itself, DoseConstant, DoseConstant.__doc__ or "")
+RANDOM = Registration("random", _itself, RandomSensorError, RandomSensorError.__doc__ or "")
+SHIFT = Registration("shift", _itself, SensorShift, SensorShift.__doc__ or "")
+DROPOUT = Registration("dropout", _itself, Dropout, Dropout.__doc__ or "")
+
+#: Every error model by name: the built-ins, then plug-ins of :data:`ENTRY_POINT_GROUP`.
+ERROR_MODELS = Registry(
+    ENTRY_POINT_GROUP,
+    "error model",
+    {
+        name: f"plant.error_models:{attribute}"
+        for name, attribute in (
+            ("diffusivity", "DIFFUSIVITY"),
+            ("dose_constant", "DOSE_CONSTANT"),
+            ("random", "RANDOM"),
+            ("shift", "SHIFT"),
+            ("dropout", "DROPOUT"),
+        )
+    },
+)
+
+
+def error_model(name: str, settings: Mapping[str, Any] | None = None) -> ErrorModel:
+    """The error model ``name`` with validated ``settings``."""
+    registration = ERROR_MODELS.get(name)
+    return registration.factory(ERROR_MODELS.params(name, settings))  # type: ignore[no-any-return]
+
+
+def apply_errors(
+    errors: Iterable[ErrorModel], config: PlantConfig, law: CemSensor
+) -> tuple[PlantConfig, CemSensor]:
+    """The plant and the sensor law under ``errors``, applied in order.
+
+    The combined law is validated as a whole (a random error and a shift that
+    together could make a sensed dose negative are refused here).
+    """
+    for error in errors:
+        config = error.plant(config)
+        law = error.sensor_law(law)
+    return config, law
