@@ -124,8 +124,11 @@ class StateLayout:
         raise EstimatorConfigError(f"no state named {name!r}; states: {', '.join(self.names)}")
 
     def per_group(self, values: Mapping[str, float], default: float = 0.0) -> np.ndarray:
-        """A vector with ``values[group]`` at each state of that group, ``default`` elsewhere."""
-        unknown = set(values) - {g for g, _ in self.groups}
+        """A vector with ``values[group]`` at each state of that group, ``default`` elsewhere.
+
+        A standard group the model lacks (``parameters``, say) sets nothing.
+        """
+        unknown = set(values) - {g for g, _ in self.groups} - {PHYSICAL, LATENT, PARAMETERS}
         if unknown:
             raise EstimatorConfigError(
                 f"unknown state group {sorted(unknown)[0]!r}; groups: "

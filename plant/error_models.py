@@ -26,8 +26,10 @@ from typing import Any
 from plant.dataset import PlantConfig
 from plant.dose import CemParameters
 from plant.errors import ConfigError
+from plant.geometry import Domain
 from plant.registry import Registration, Registry
 from plant.sensors import NOISE_LAWS, CemSensor, Sensor
+from plant.tissue import BRAIN, TissueProperties
 from plant.validation import check_fraction, check_relative_error, check_sensor_factors
 
 __all__ = [
@@ -40,6 +42,7 @@ __all__ = [
     "RandomSensorError",
     "SensorShift",
     "apply_errors",
+    "build_plant",
     "error_model",
 ]
 
@@ -90,18 +93,18 @@ class DoseConstant(ErrorModel):
 
 @dataclass(frozen=True, slots=True)
 class RandomSensorError(ErrorModel):
-    """Random relative sensor error: uniform in +-halfwidth, or Gaussian of equal variance."""
+    """Random relative sensor error: uniform in +-random_halfwidth, or Gaussian as wide."""
 
-    halfwidth: float = 0.0
+    random_halfwidth: float = 0.0
     noise: str = "uniform"
 
     def __post_init__(self) -> None:
         if self.noise not in NOISE_LAWS:
             raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {self.noise!r}")
-        check_sensor_factors(self.halfwidth, 0.0, self.noise)
+        check_sensor_factors(self.random_halfwidth, 0.0, self.noise)
 
     def sensor_law(self, law: CemSensor) -> CemSensor:
-        return dataclasses.replace(law, random_halfwidth=self.halfwidth, noise=self.noise)
+        return dataclasses.replace(law, random_halfwidth=self.random_halfwidth, noise=self.noise)
 
 
 @dataclass(frozen=True, slots=True)
@@ -119,15 +122,15 @@ class SensorShift(ErrorModel):
 
 @dataclass(frozen=True, slots=True)
 class Dropout(ErrorModel):
-    """Each measurement is missing (NaN) with probability ``prob``."""
+    """Each measurement is missing (NaN) with probability ``dropout_prob``."""
 
-    prob: float = 0.0
+    dropout_prob: float = 0.0
 
     def __post_init__(self) -> None:
-        check_fraction("dropout prob", self.prob)
+        check_fraction("dropout_prob", self.dropout_prob)
 
     def sensor_law(self, law: CemSensor) -> CemSensor:
-        return dataclasses.replace(law, dropout_prob=self.prob)
+        return dataclasses.replace(law, dropout_prob=self.dropout_prob)
 
 
 def _itself(params: ErrorModel) -> ErrorModel:
@@ -161,6 +164,27 @@ def error_model(name: str, settings: Mapping[str, Any] | None = None) -> ErrorMo
     """The error model ``name`` with validated ``settings``."""
     registration = ERROR_MODELS.get(name)
     return registration.factory(ERROR_MODELS.params(name, settings))  # type: ignore[no-any-return]
+
+
+def build_plant(
+    *,
+    dim: int = 2,
+    cells_x: int = 200,
+    tissue: TissueProperties = BRAIN,
+    cem: CemParameters | None = None,
+    errors: Iterable[ErrorModel] = (),
+) -> PlantConfig:
+    """The truth plant: domain, tissue and dose constants, then ``errors`` applied in order.
+
+    The one plant builder of the project (studies, the CLI's ``simulate`` and
+    ``dataset``).
+    """
+    config = PlantConfig(
+        domain=Domain(dim=dim, cells_x=cells_x), tissue=tissue, cem=cem or CemParameters()
+    )
+    for error in errors:
+        config = error.plant(config)
+    return config
 
 
 def apply_errors(

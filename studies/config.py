@@ -20,8 +20,16 @@ A study file looks like::
     name = "pf"
     settings = { n_particles = 1000 }
 
-    [stop]                        # closed loop only
+    [stop]                        # closed loop: the stop rules and their defaults
     rules = ["paper", "predictive"]
+
+    [[controllers]]               # closed loop: or controllers listed by name
+    name = "predictive"
+    settings = { z = 3.0 }
+
+A condition applies the paper's errors by field (``d_alpha``, ``d_R``, ``shift``,
+``random_halfwidth``, ``noise``, ``dropout_prob``) and any registered error model
+by name: ``errors = [{ model = "shift", shift = 0.5 }]``.
 
 Every error is a :class:`plant.errors.ConfigError` with one line.
 """
@@ -40,12 +48,22 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from plant.dose import CemParameters
+from control.registry import CONTROLLERS, needs_estimator
+from plant.dataset import PlantConfig
+from plant.error_models import (
+    Diffusivity,
+    DoseConstant,
+    Dropout,
+    ErrorModel,
+    RandomSensorError,
+    SensorShift,
+    apply_errors,
+    error_model,
+)
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.protocols import parse as parse_protocol
 from plant.sensors import CemSensor
-from plant.tissue import BRAIN
 from plant.validation import (
     check_count,
     check_finite,
@@ -57,10 +75,12 @@ from plant.validation import (
 
 __all__ = [
     "Condition",
+    "ControllerSpec",
     "EstimatorSpec",
     "MeasurementModel",
     "PlantSpec",
     "PriorSpec",
+    "Row",
     "StopRule",
     "StudyConfig",
     "load_study",
@@ -80,6 +100,24 @@ _STOP_RULES = ("paper", "predictive")
 
 def _fmt_pct(v: float) -> str:
     return f"{v * 100:+g}pct"
+
+
+def _error_specs(raw: Any, where: str) -> tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]:
+    """``errors = [{ model = NAME, setting = value, ... }, ...]`` as (name, settings) pairs."""
+    if not isinstance(raw, list | tuple):
+        raise ConfigError(
+            f"{where}.errors must be an array of tables such as "
+            '[{ model = "shift", shift = 0.5 }]'
+        )
+    specs = []
+    for i, e in enumerate(raw):
+        if isinstance(e, tuple) and len(e) == 2 and isinstance(e[0], str):
+            e = {"model": e[0], **dict(e[1])}
+        if not isinstance(e, Mapping) or not isinstance(e.get("model"), str):
+            raise ConfigError(f"{where}.errors[{i}] must be a table with a model name")
+        settings = {k: v for k, v in e.items() if k != "model"}
+        specs.append((e["model"], tuple(sorted(settings.items(), key=lambda kv: repr(kv[0])))))
+    return tuple(specs)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -103,8 +141,12 @@ class Condition:
     dropout_prob
         Probability of a missing measurement.
     protocol
-        Ablation input (open loop) or the level used until the stop (closed loop:
-        ``constant:70``), in :func:`plant.protocols.parse` syntax.
+        Ablation input in :func:`plant.protocols.parse` syntax. Open loop: the
+        input played (empty: :data:`OPEN_LOOP_PROTOCOL`); closed loop: what the
+        stop controllers play until they stop (empty: ``[stop] level_C``).
+    errors
+        More error models by registry name (:data:`plant.error_models.ERROR_MODELS`),
+        each ``(name, ((setting, value), ...))``; applied after the fields above.
     """
 
     name: str = ""
@@ -114,21 +156,17 @@ class Condition:
     shift: float = 0.0
     noise: str = "uniform"
     dropout_prob: float = 0.0
-    protocol: str = "step-off:100"
+    protocol: str = ""
+    errors: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
 
     def __post_init__(self) -> None:
-        # The plant's and the sensor's own checks: one place per concept.
-        BRAIN.with_errors(self.d_alpha)
-        CemParameters().with_errors(self.d_R)
-        CemSensor(
-            random_halfwidth=self.random_halfwidth,
-            shift=self.shift,
-            noise=self.noise,
-            dropout_prob=self.dropout_prob,
-        )
+        object.__setattr__(self, "errors", _error_specs(self.errors, "condition"))
+        # The error models' own checks, and the combined sensor law's: one place per concept.
+        apply_errors(self.error_models(), PlantConfig(), CemSensor())
         if not isinstance(self.protocol, str):
             raise ConfigError(f"protocol must be a string, got {self.protocol!r}")
-        parse_protocol(self.protocol)
+        if self.protocol:
+            parse_protocol(self.protocol)
         if not isinstance(self.name, str):
             raise ConfigError(f"condition name must be a string, got {self.name!r}")
         if not self.name:
@@ -137,6 +175,23 @@ class Condition:
             raise ConfigError(
                 f"condition name {self.name!r} may use letters, digits and _.+-= only"
             )
+
+    def error_models(self) -> tuple[ErrorModel, ...]:
+        """The condition's errors as error models, in the order they apply."""
+        models: list[ErrorModel] = []
+        if self.d_alpha:
+            models.append(Diffusivity(self.d_alpha))
+        if self.d_R:
+            models.append(DoseConstant(self.d_R))
+        if self.random_halfwidth or self.noise != "uniform":
+            models.append(RandomSensorError(self.random_halfwidth, self.noise))
+        if self.shift:
+            models.append(SensorShift(self.shift))
+        if self.dropout_prob:
+            models.append(Dropout(self.dropout_prob))
+        for name, settings in self.errors:
+            models.append(error_model(name, dict(settings)))
+        return tuple(models)
 
     def default_name(self) -> str:
         """A readable identifier such as ``alpha+20pct_random20pct``."""
@@ -153,7 +208,14 @@ class Condition:
             parts.append(f"shift{_fmt_pct(self.shift)}")
         if self.dropout_prob:
             parts.append(f"dropout{self.dropout_prob * 100:g}pct")
+        for model, settings in self.errors:
+            values = "".join(f"_{k}={v:g}" if _is_number(v) else f"_{k}={v}" for k, v in settings)
+            parts.append(re.sub(r"[^A-Za-z0-9_.+=-]", "-", model + values))
         return "_".join(parts) or "nominal"
+
+
+def _is_number(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -239,6 +301,62 @@ class StopRule:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerSpec:
+    """A controller by registry name (:data:`control.CONTROLLERS`), with its settings.
+
+    Settings the controller has but does not give here come from the study's
+    ``[stop]`` table (``T_limit_C``, ``level_C``, ``cem_target_min``, ...). ``label``
+    tells two specs of one controller apart (default: the name).
+    """
+
+    name: str
+    settings: tuple[tuple[str, Any], ...] = ()
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError(f"controller name must be a registered name, got {self.name!r}")
+        CONTROLLERS.get(self.name)
+        if not isinstance(self.label, str):
+            raise ConfigError(f"controller label must be a string, got {self.label!r}")
+        if not self.label:
+            object.__setattr__(self, "label", self.name)
+        if not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.label):
+            raise ConfigError(
+                f"controller label {self.label!r} may use letters, digits and _.+-= only"
+            )
+
+    def settings_with(self, stop: StopRule) -> dict[str, Any]:
+        """Settings, with the ``[stop]`` table's values for the ones not given."""
+        fields_ = {f.name for f in dataclasses.fields(CONTROLLERS.get(self.name).params_type)}
+        defaults = {f.name: getattr(stop, f.name) for f in dataclasses.fields(stop)}
+        return {k: v for k, v in defaults.items() if k in fields_} | dict(self.settings)
+
+    @property
+    def needs_estimator(self) -> bool:
+        """Whether the controller acts on an estimator's belief (the oracle does not)."""
+        return needs_estimator(self.name)
+
+
+@dataclass(frozen=True, slots=True)
+class Row:
+    """One row of a study's results: an estimator paired with a controller.
+
+    ``estimator`` is None for a controller that needs none (the oracle).
+    """
+
+    label: str
+    estimator: EstimatorSpec | None
+    controller: ControllerSpec
+
+
+#: The input an open-loop condition plays unless it names another.
+OPEN_LOOP_PROTOCOL = "step-off:100"
+_ORACLE = ControllerSpec(name="oracle")
+_PLAYBACK = ControllerSpec(name="protocol")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class MeasurementModel:
     """The sensor model the estimators assume (the same in every condition)."""
 
@@ -252,14 +370,20 @@ class MeasurementModel:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorSpec:
-    """Initial belief: body temperature and zero dose, with these standard deviations."""
+    """Initial belief: body temperature and zero dose, with these standard deviations.
+
+    ``parameter_std`` is that of a model's parameter states (its ``parameters``
+    group), which start at their nominal value 0.
+    """
 
     T_std_C: float = 0.5
     cem_std_min: float = 0.01
+    parameter_std: float = 0.1
 
     def __post_init__(self) -> None:
         check_std("[prior] T_std_C", self.T_std_C)
         check_std("[prior] cem_std_min", self.cem_std_min)
+        check_std("[prior] parameter_std", self.parameter_std)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -305,6 +429,12 @@ class StudyConfig:
         Open loop: the window "before the stop" of the metrics (the paper: 100 s).
     representative_runs
         Runs per condition whose full series go into the recording.
+    stop
+        Closed loop: the stop rules (each a controller) and the defaults of
+        every controller's settings.
+    controllers
+        Closed loop: controllers by name; when empty, those of ``stop.rules``.
+        The oracle is always added as a reference.
     """
 
     name: str
@@ -320,6 +450,7 @@ class StudyConfig:
     eval_until_s: float = 100.0
     representative_runs: int = 3
     stop: StopRule = field(default_factory=StopRule)
+    controllers: tuple[ControllerSpec, ...] = ()
     measurement: MeasurementModel = field(default_factory=MeasurementModel)
     prior: PriorSpec = field(default_factory=PriorSpec)
     plant: PlantSpec = field(default_factory=PlantSpec)
@@ -340,9 +471,12 @@ class StudyConfig:
         check_nonnegative("eval_until_s", self.eval_until_s)
         if not self.conditions or not self.estimators:
             raise ConfigError("a study needs at least one condition and one estimator")
+        for c in self.controllers:
+            CONTROLLERS.params(c.name, c.settings_with(self.stop))
         for what, items in (
             ("condition", [c.name for c in self.conditions]),
             ("estimator label", [e.label for e in self.estimators]),
+            ("controller label", [c.label for c in self.controllers]),
         ):
             dup = {n for n in items if items.count(n) > 1}
             if dup:
@@ -359,25 +493,61 @@ class StudyConfig:
             {"name": e.name, "label": e.label, "settings": dict(e.settings)}
             for e in self.estimators
         ]
+        d["controllers"] = [
+            {"name": c.name, "label": c.label, "settings": dict(c.settings)}
+            for c in self.controllers
+        ]
+        for c in d["conditions"]:
+            c["errors"] = [{"model": m, **dict(s)} for m, s in c["errors"]]
         return d
 
     def fingerprint(self) -> str:
-        """Hash of everything that affects results (runs excluded: resume may extend)."""
+        """Hash of everything that affects results (runs excluded: resume may extend).
+
+        Fields added since a study was first written are left out while they
+        hold their defaults, so the directories of earlier versions still resume.
+        """
         d = self.to_dict()
         d.pop("runs")
         d.pop("representative_runs")
+        if not d["controllers"]:
+            d.pop("controllers")
+        if d["prior"]["parameter_std"] == PriorSpec.parameter_std:
+            d["prior"].pop("parameter_std")
+        for c in d["conditions"]:
+            if not c["errors"]:
+                c.pop("errors")
+            if not c["protocol"] and self.kind == "open_loop":
+                c["protocol"] = OPEN_LOOP_PROTOCOL
         return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()
 
-    def controllers(self) -> list[tuple[EstimatorSpec, str | None]]:
-        """(estimator, stop rule) pairs: one per estimator in open loop, x rules in closed loop."""
+    def controller_specs(self) -> tuple[ControllerSpec, ...]:
+        """The controllers each estimator is paired with (the oracle excluded)."""
         if self.kind == "open_loop":
-            return [(e, None) for e in self.estimators]
-        return [(e, r) for e in self.estimators for r in self.stop.rules]
+            return (_PLAYBACK,)
+        if self.controllers:
+            return tuple(c for c in self.controllers if c.needs_estimator)
+        return tuple(ControllerSpec(name=r) for r in self.stop.rules)
 
+    def rows(self) -> list[Row]:
+        """Every (estimator, controller) row of the results, labelled.
 
-def controller_label(spec: EstimatorSpec, rule: str | None) -> str:
-    """Row label of an estimator (and stop rule) in tables and recordings."""
-    return spec.label if rule is None else f"{spec.label}/{rule}"
+        Open loop: one row per estimator, labelled by it. Closed loop: the
+        controllers that need no estimator first (the oracle, labelled by the
+        controller), then each estimator with each controller (``ekf/paper``).
+        """
+        if self.kind == "open_loop":
+            return [Row(e.label, e, _PLAYBACK) for e in self.estimators]
+        alone = [c for c in self.controllers if not c.needs_estimator]
+        if not any(c.name == _ORACLE.name for c in alone):
+            alone.insert(0, _ORACLE)
+        rows = [Row(c.label, None, c) for c in alone]
+        rows += [
+            Row(f"{e.label}/{c.label}", e, c)
+            for e in self.estimators
+            for c in self.controller_specs()
+        ]
+        return rows
 
 
 # ----------------------------------------------------------------- TOML loading
@@ -504,7 +674,39 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
     return tuple(specs)
 
 
-_NESTED = {"conditions", "estimators", "stop", "measurement", "prior", "plant"}
+def _controllers(raw: Any) -> tuple[ControllerSpec, ...]:
+    if raw is None:
+        return ()
+    if not isinstance(raw, list | tuple):
+        raise ConfigError("controllers must be an array of tables ([[controllers]])")
+    specs = []
+    for i, c in enumerate(raw):
+        if isinstance(c, str):
+            c = {"name": c}
+        where = f"controllers[{i}]"
+        if not isinstance(c, Mapping):
+            raise ConfigError(f"{where} must be a table or a name")
+        unknown = _unknown(c, {"name", "settings", "label"})
+        if unknown:
+            raise ConfigError(
+                f"unknown key {unknown[0]!r} in {where}; allowed: label, name, settings"
+            )
+        if "name" not in c:
+            raise ConfigError(f"{where} needs a name")
+        settings = c.get("settings", {})
+        if not isinstance(settings, Mapping):
+            raise ConfigError(f"{where}.settings must be a table")
+        specs.append(
+            ControllerSpec(
+                name=c["name"],
+                label=c.get("label", ""),
+                settings=tuple(sorted(settings.items(), key=lambda kv: repr(kv[0]))),
+            )
+        )
+    return tuple(specs)
+
+
+_NESTED = {"conditions", "estimators", "controllers", "stop", "measurement", "prior", "plant"}
 _SCALAR_KEYS = tuple(f.name for f in dataclasses.fields(StudyConfig) if f.name not in _NESTED)
 _TOP_KEYS = {*_SCALAR_KEYS, *_NESTED, "grid", "grid_base", "description"}
 
@@ -543,6 +745,7 @@ def study_from_dict(raw: Mapping[str, Any], default_name: str = "study") -> Stud
             **scalars,
             conditions=_conditions(raw),
             estimators=_estimators(raw.get("estimators")),
+            controllers=_controllers(raw.get("controllers")),
             stop=_build(StopRule, raw.get("stop", {}), "[stop]"),
             measurement=_build(MeasurementModel, raw.get("measurement", {}), "[measurement]"),
             prior=_build(PriorSpec, raw.get("prior", {}), "[prior]"),

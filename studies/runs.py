@@ -1,9 +1,11 @@
 """One Monte Carlo run as a pure function: ``RunSpec -> RunResult``.
 
-Open loop: one plant rollout under the condition's protocol; every estimator is
-fed the same measurements. Closed loop: each controller (estimator x stop rule,
-plus an oracle that knows the true plant) drives its own plant rollout; all of
-them see the same sensor noise draws (common random numbers).
+Every row of a study is an (estimator, controller) pair run through one loop,
+:func:`control.simulate`, on its own plant rollout: open loop pairs each
+estimator with protocol playback (every estimator then sees the same plant and
+measurements), closed loop with each stop controller, plus the oracle, which
+needs no estimator. All rows of a run see the same sensor errors (common random
+numbers).
 
 Workers hold no state between runs except memoised pure computations (the
 loaded NSS model and the plant's step responses), so any executor gives the
@@ -12,31 +14,42 @@ same numbers.
 
 from __future__ import annotations
 
-import functools
 import zlib
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
-from estimators import Gaussian, create
-from plant import BRAIN, CemMeasurement, CemSensor, Domain, PlantConfig, ResponseStepper
-from plant.bioheat import step_response
-from plant.dose import CemParameters, cem43_increment, cumulative_cem43
+from control import ControlContext, SimulationRecord, make_controller, simulate
+from control.oracle import ORACLE
+from estimators import LATENT, PARAMETERS, Gaussian, StateLayout, create
+from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
+from plant.error_models import apply_errors, build_plant
 from plant.protocols import parse as parse_protocol
-from studies.config import Condition, StudyConfig, controller_label
+from plant.sensors import SampledSensor
+from plant.target import TargetPlant
+from studies.config import OPEN_LOOP_PROTOCOL, Condition, Row, StudyConfig
 from studies.metrics import RunSeries, run_metrics
-from studies.safety import paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 
-__all__ = ["ORACLE", "STOP_REASONS", "RunResult", "RunSpec", "execute_run", "make_specs"]
+__all__ = [
+    "ORACLE",
+    "PROFILE_DEPTHS_M",
+    "STOP_REASONS",
+    "RunResult",
+    "RunSpec",
+    "execute_run",
+    "make_specs",
+    "study_plant",
+    "study_truth",
+]
 
-#: Label of the closed-loop reference that stops on the true plant's forecast.
-ORACLE = "oracle"
 #: Why a closed-loop controller switched the device off (a name, never averaged):
 #: not at all, a temperature rule, or the measured dose reaching the target.
 STOP_REASONS = ("none", "temperature", "necrosis")
-_OFF_C = 37.0
+#: Depths of the temperature profile kept for the representative runs (0-20 mm).
+PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
+#: Prior variance of the latent states: a model's latent states start at rest, known well.
+_LATENT_PRIOR_VAR = 1e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,20 +84,23 @@ class RunResult:
     ----------
     condition, run
         Which run.
-    t_s, u_C, T_true_C, cem_true_min, y_cem_min
-        Shared truth (open loop) or the oracle's truth (closed loop), (K+1,).
     series
-        Per controller label: arrays ``u_C``, ``T_true_C``, ``cem_true_min``,
+        Per row label: arrays ``u_C``, ``T_true_C``, ``cem_true_min``,
         ``y_cem_min``, ``T_mean_C``, ``T_std_C``, ``cem_mean_min``, ``cem_std_min``,
-        ``cov`` (K+1, 2, 2), ``nis`` (K+1,).
+        ``cov`` (K+1, 2, 2) of (T, CEM), ``nis`` (K+1,), and ``x_mean``, ``x_std``
+        (K+1, n) of every state of the model (n = 0 for a row without an
+        estimator). The first row of a representative run also has
+        ``profile_C`` (K+1, len(PROFILE_DEPTHS_M)).
     metrics
-        Per controller label: :func:`studies.metrics.run_metrics` plus
+        Per row label: :func:`studies.metrics.run_metrics` plus
         ``stop_reason``, one of :data:`STOP_REASONS`.
     t_s
         Time of each sample (K+1,).
     pairs
         Per row label: the (estimator label, controller name) pair it stands for;
         the estimator is ``""`` for a controller that needs none (the oracle).
+    state_names
+        Names of the columns of ``x_mean`` and ``x_std``.
     """
 
     condition: str
@@ -93,6 +109,7 @@ class RunResult:
     metrics: dict[str, dict[str, float | str]]
     t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pairs: dict[str, tuple[str, str]] = field(default_factory=dict)
+    state_names: tuple[str, ...] = ()
 
 
 def make_specs(study: StudyConfig) -> list[RunSpec]:
@@ -100,87 +117,84 @@ def make_specs(study: StudyConfig) -> list[RunSpec]:
     return [RunSpec(study, c, r) for c in range(len(study.conditions)) for r in range(study.runs)]
 
 
-# ------------------------------------------------------------- memoised pieces
-@functools.lru_cache(maxsize=32)
-def _responses(plant: PlantConfig, steps: int, depth_m: float) -> tuple[np.ndarray, np.ndarray]:
-    free, unit = step_response(plant.operator(), steps, (depth_m,))
-    free.setflags(write=False)
-    unit.setflags(write=False)
-    return free, unit
-
-
-def _plant(study: StudyConfig, cond: Condition) -> PlantConfig:
+def study_truth(study: StudyConfig, cond: Condition) -> tuple[PlantConfig, CemSensor]:
+    """The truth of a condition: the study's domain and brain tissue, and the sensor's
+    error law, under the condition's error models."""
     p = study.plant
-    return PlantConfig(
-        domain=Domain(dim=p.dim, cells_x=p.cells_x),
-        tissue=BRAIN.with_errors(cond.d_alpha),
-        cem=CemParameters().with_errors(cond.d_R),
+    nominal = build_plant(dim=p.dim, cells_x=p.cells_x, tissue=BRAIN)
+    return apply_errors(cond.error_models(), nominal, CemSensor())
+
+
+def study_plant(study: StudyConfig, cond: Condition) -> PlantConfig:
+    """The truth plant of a condition (see :func:`study_truth`)."""
+    return study_truth(study, cond)[0]
+
+
+def _prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
+    """Body temperature and no dose; latent states at rest; parameters at their nominal 0."""
+    mean = np.zeros(layout.dim)
+    mean[layout.index("T_C")] = BRAIN.T_blood_C
+    var = layout.per_group(
+        {LATENT: _LATENT_PRIOR_VAR, PARAMETERS: study.prior.parameter_std**2},
+        default=_LATENT_PRIOR_VAR,
     )
-
-
-def _prior(study: StudyConfig, dim: int) -> Gaussian:
-    mean = np.zeros(dim)
-    mean[0] = BRAIN.T_blood_C
-    var = np.full(dim, 1e-6)  # latent states start at rest, known well
-    var[0] = study.prior.T_std_C**2
-    var[1] = study.prior.cem_std_min**2
+    var[layout.index("T_C")] = study.prior.T_std_C**2
+    var[layout.index("CEM_min")] = study.prior.cem_std_min**2
     return Gaussian(mean, np.diag(var))
 
 
-def _measurement(study: StudyConfig) -> CemMeasurement:
+def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
     m = study.measurement
-    return CemMeasurement(rel_std=m.rel_std, floor_min=m.floor_min)
-
-
-def _estimator(spec: RunSpec, label: str, name: str, settings: dict, dynamics: Any) -> Any:
-    # The stream depends on the label, so adding an estimator changes no other numbers.
-    rng = np.random.default_rng(spec.seed(1, zlib.crc32(label.encode())))
-    return create(name, dynamics, _measurement(spec.study), settings, rng)
-
-
-def _sensor_factors(spec: RunSpec, steps: int) -> np.ndarray:
-    """Multiplicative factors (1 + shift + e), NaN where dropped; shape (K+1,)."""
-    c = spec.condition
-    sensor = CemSensor(
-        random_halfwidth=c.random_halfwidth,
-        shift=c.shift,
-        noise=c.noise,
-        dropout_prob=c.dropout_prob,
+    return CemMeasurement(
+        rel_std=m.rel_std, floor_min=m.floor_min, dose_index=layout.index("CEM_min")
     )
-    return sensor.sample(np.ones(steps + 1), np.random.default_rng(spec.seed(0)))
 
 
-class _Recorder:
-    def __init__(self, steps: int, n_phys: int = 2) -> None:
-        self.mean = np.full((steps + 1, n_phys), np.nan)
-        self.cov = np.full((steps + 1, n_phys, n_phys), np.nan)
-        self.nis = np.full(steps + 1, np.nan)
+def _horizon_steps(study: StudyConfig, dt_s: float) -> int:
+    """The longest forecast any controller of the study makes after its last step."""
+    horizons = [study.stop.horizon_s]
+    for row in study.rows():
+        horizons.append(float(row.controller.settings_with(study.stop).get("horizon_s", 0.0)))
+    return round(max(horizons) / dt_s)
 
-    def record(self, k: int, est: Gaussian, nis: float = np.nan) -> None:
-        self.mean[k] = est.mean[:2]
-        self.cov[k] = est.cov[:2, :2]
-        self.nis[k] = nis
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "T_mean_C": self.mean[:, 0],
-            "T_std_C": np.sqrt(np.maximum(self.cov[:, 0, 0], 0)),
-            "cem_mean_min": self.mean[:, 1],
-            "cem_std_min": np.sqrt(np.maximum(self.cov[:, 1, 1], 0)),
-            "cov": self.cov,
-            "nis": self.nis,
+def _arrays(rec: SimulationRecord, layout: StateLayout | None) -> dict[str, np.ndarray]:
+    """A row's series from its simulation record."""
+    K1 = rec.t_s.size
+    if rec.mean is None or layout is None:
+        # No estimator: the "estimate" is the truth, known exactly.
+        arrays = {
+            "T_mean_C": rec.T_true_C.copy(),
+            "T_std_C": np.zeros(K1),
+            "cem_mean_min": rec.cem_true_min.copy(),
+            "cem_std_min": np.zeros(K1),
+            "cov": np.tile(np.diag([1e-12, 1e-12]), (K1, 1, 1)),
+            "x_mean": np.zeros((K1, 0)),
+            "x_std": np.zeros((K1, 0)),
         }
-
-
-def _estimate_series(est: Any, prior: Gaussian, u: np.ndarray, y: np.ndarray) -> dict:
-    """Run ``est`` over inputs ``u`` (K,) and measurements ``y`` (K+1,; y[0] unused)."""
-    est.reset(prior)
-    traj = est.run(u[:, None], y[1:, None])
-    rec = _Recorder(u.size)
-    rec.mean[:] = traj.means[:, :2]
-    rec.cov[:] = traj.covs[:, :2, :2]
-    rec.nis[:] = traj.nis
-    return rec.arrays()
+    else:
+        i_T, i_c = layout.index("T_C"), layout.index("CEM_min")
+        pair = np.ix_(range(K1), [i_T, i_c], [i_T, i_c])
+        std = np.sqrt(np.maximum(np.diagonal(rec.cov, axis1=1, axis2=2), 0))
+        arrays = {
+            "T_mean_C": rec.mean[:, i_T].copy(),
+            "T_std_C": std[:, i_T].copy(),
+            "cem_mean_min": rec.mean[:, i_c].copy(),
+            "cem_std_min": std[:, i_c].copy(),
+            "cov": rec.cov[pair],
+            "x_mean": rec.mean,
+            "x_std": std,
+        }
+    arrays.update(
+        nis=rec.nis,
+        u_C=rec.u_C,
+        T_true_C=rec.T_true_C,
+        cem_true_min=rec.cem_true_min,
+        y_cem_min=rec.y[:, 0],
+    )
+    if rec.profile_C is not None:
+        arrays["profile_C"] = rec.profile_C
+    return arrays
 
 
 def _metrics(
@@ -204,136 +218,69 @@ def _metrics(
     return m
 
 
-def _open_loop(spec: RunSpec) -> RunResult:
-    study, cond = spec.study, spec.condition
-    K = study.steps
-    plant = _plant(study, cond)
-    free, unit = _responses(plant, K, study.plant.depth_m)
-    u = parse_protocol(cond.protocol).values(K + 1, plant.scheme.dt_s)
-    truth = ResponseStepper.from_responses(free, unit, 1, plant.tissue.T_blood_C)
-    T_true = np.concatenate([[free[0, 0]], [truth.step(u[k])[0, 0] for k in range(K)]])
-    cem_true = cumulative_cem43(T_true, plant.scheme.dt_s, plant.cem)
-    y = cem_true * _sensor_factors(spec, K)
-    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
-    prior = _prior(study, dynamics.dim)
-    t = np.arange(K + 1) * plant.scheme.dt_s
-    stop_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
-    series, metrics = {}, {}
-    for e, _ in study.controllers():
-        est = _estimator(spec, e.label, e.name, e.settings_dict, dynamics)
-        arrays = _estimate_series(est, prior, u[:K], y)
-        arrays.update(u_C=u, T_true_C=T_true, cem_true_min=cem_true, y_cem_min=y)
-        series[e.label] = arrays
-        metrics[e.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason="none")
-    pairs = {e.label: (e.label, "protocol") for e, _ in study.controllers()}
-    return RunResult(cond.name, spec.run_index, series, metrics, t, pairs)
-
-
-def _closed_loop_controller(
-    spec: RunSpec,
-    label: str,
-    est: Any,
-    rule: str,
-    responses: tuple,
-    plant: PlantConfig,
-    factors: np.ndarray,
-    dynamics: Any,
-) -> tuple[dict[str, np.ndarray], int | None, str]:
-    """Drive one plant rollout; returns arrays, stop index and stop reason."""
+def _run_row(
+    spec: RunSpec, row: Row, plant: TargetPlant, law: CemSensor, plan_C: np.ndarray | None
+) -> SimulationRecord:
+    """Simulate one row on its own rollout of the plant."""
     study = spec.study
-    stop_cfg = study.stop
-    K, dt = study.steps, plant.scheme.dt_s
-    horizon = round(stop_cfg.horizon_s / dt)
-    free, unit = responses
-    truth = ResponseStepper.from_responses(free, unit, 1, plant.tissue.T_blood_C)
-    T = np.empty(K + 1)
-    cem = np.zeros(K + 1)
-    u = np.full(K + 1, _OFF_C)
-    y = np.full(K + 1, np.nan)
-    T[0] = free[0, 0]
-    y[0] = 0.0
-    rec = _Recorder(K) if est is not None else None
-    if est is not None:
-        est.reset(_prior(study, dynamics.dim))
-        rec.record(0, est.estimate)
-    stopped, stop_index, reason = False, None, "none"
-    for k in range(K):
-        u[k] = _OFF_C if stopped else stop_cfg.level_C
-        T[k + 1] = truth.step(u[k])[0, 0]
-        cem[k + 1] = cem[k] + cem43_increment(0.5 * (T[k] + T[k + 1]), dt, plant.cem)
-        y[k + 1] = cem[k + 1] * factors[k + 1]
-        if est is not None:
-            g = est.step(np.array([u[k]]), np.array([y[k + 1]]))
-            rec.record(k + 1, g, est.last_step.nis)
-        if stopped:
-            continue
-        if stop_cfg.cem_target_min > 0 and y[k + 1] >= stop_cfg.cem_target_min:
-            stopped, reason = True, "necrosis"
-        elif rule == "paper":
-            stopped = paper_rule(g.mean[0], stop_cfg.T_limit_C, stop_cfg.buffer_C)
-        elif rule == "predictive":
-            stopped, _ = predictive_rule(
-                dynamics,
-                g,
-                u_now_C=stop_cfg.level_C,
-                T_limit_C=stop_cfg.T_limit_C,
-                margin_C=stop_cfg.margin_C,
-                z=stop_cfg.z,
-                horizon_steps=horizon,
-            )
-        elif rule == ORACLE:
-            # One more step at the level, then off: would the true peak stay below the limit?
-            plan = np.array([stop_cfg.level_C] + [_OFF_C] * horizon)
-            # No margin: the oracle delivers the most dose that keeps the truth at the limit.
-            future = truth.forecast(plan[: truth.max_steps - truth.k])[0, :, 0]
-            stopped = future.max() >= stop_cfg.T_limit_C
-        if stopped:
-            if reason == "none":
-                reason = "temperature"
-            stop_index = k + 1
-    u[K] = _OFF_C if stopped else stop_cfg.level_C
-    arrays = (
-        rec.arrays()
-        if rec is not None
-        else {
-            "T_mean_C": T.copy(),
-            "T_std_C": np.zeros(K + 1),
-            "cem_mean_min": cem.copy(),
-            "cem_std_min": np.zeros(K + 1),
-            "cov": np.tile(np.diag([1e-12, 1e-12]), (K + 1, 1, 1)),
-            "nis": np.full(K + 1, np.nan),
-        }
-    )
-    arrays.update(u_C=u, T_true_C=T, cem_true_min=cem, y_cem_min=y)
-    return arrays, stop_index, reason
-
-
-def _closed_loop(spec: RunSpec) -> RunResult:
-    study, cond = spec.study, spec.condition
-    K = study.steps
-    plant = _plant(study, cond)
-    horizon = round(study.stop.horizon_s / plant.scheme.dt_s)
-    responses = _responses(plant, K + horizon + 1, study.plant.depth_m)
-    factors = _sensor_factors(spec, K)
     dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
-    t = np.arange(K + 1) * plant.scheme.dt_s
-    runs = [(ORACLE, None, ORACLE)] + [
-        (controller_label(e, r), e, r) for e, r in study.controllers()
-    ]
-    series, metrics = {}, {}
-    for label, e, rule in runs:
-        est = None if e is None else _estimator(spec, label, e.name, e.settings_dict, dynamics)
-        arrays, stop_index, reason = _closed_loop_controller(
-            spec, label, est, rule, responses, plant, factors, dynamics
-        )
-        series[label] = arrays
-        metrics[label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, reason)
-    pairs = {label: ("" if e is None else e.label, rule) for label, e, rule in runs}
-    return RunResult(cond.name, spec.run_index, series, metrics, t, pairs)
+    layout = StateLayout.of(dynamics)
+    context = ControlContext(
+        dt_s=plant.dt_s,
+        steps=study.steps,
+        dynamics=dynamics,
+        plan_C=plan_C,
+        plant=None if row.estimator is not None else plant,
+    )
+    controller = make_controller(
+        row.controller.name, context, row.controller.settings_with(study.stop)
+    )
+    estimator = None
+    if row.estimator is not None:
+        # The stream depends on the label, so adding a row changes no other numbers.
+        rng = np.random.default_rng(spec.seed(1, zlib.crc32(row.label.encode())))
+        e = row.estimator
+        estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
+    # Drawn once per run from stream 0: every row sees the same sensor errors.
+    sensor = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
+    return simulate(
+        plant,
+        sensor,
+        estimator,
+        controller,
+        study.steps,
+        np.random.default_rng(spec.seed(2)),
+        prior=_prior(study, layout) if estimator is not None else None,
+    )
 
 
 def execute_run(spec: RunSpec) -> RunResult:
     """Run one Monte Carlo run (pure: same spec, same result, on any executor)."""
-    if spec.study.kind == "open_loop":
-        return _open_loop(spec)
-    return _closed_loop(spec)
+    study, cond = spec.study, spec.condition
+    K = study.steps
+    plant_config, law = study_truth(study, cond)
+    dt = plant_config.scheme.dt_s
+    open_loop = study.kind == "open_loop"
+    protocol = cond.protocol or (OPEN_LOOP_PROTOCOL if open_loop else "")
+    plan = parse_protocol(protocol).values(K + 1, dt) if protocol else None
+    steps = K if open_loop else K + _horizon_steps(study, dt) + 1
+    t = np.arange(K + 1) * dt
+    eval_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
+    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
+    series, metrics, pairs = {}, {}, {}
+    for i, row in enumerate(study.rows()):
+        profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
+        plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile)
+        rec = _run_row(spec, row, plant, law, plan)
+        layout = StateLayout.of(dynamics) if row.estimator is not None else None
+        arrays = _arrays(rec, layout)
+        stop_index = eval_index if open_loop else rec.stop_index
+        series[row.label] = arrays
+        metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
+        pairs[row.label] = (
+            "" if row.estimator is None else row.estimator.label,
+            row.controller.label,
+        )
+    return RunResult(
+        cond.name, spec.run_index, series, metrics, t, pairs, tuple(dynamics.state_names)
+    )

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from estimators.interfaces import linearize_dynamics
+from estimators.layout import LATENT, StateLayout
 
 __all__ = ["InflatedNoise", "assumed_dynamics", "build_dynamics"]
 
@@ -20,7 +21,8 @@ __all__ = ["InflatedNoise", "assumed_dynamics", "build_dynamics"]
 class InflatedNoise:
     """A ``Dynamics`` with more process noise than the wrapped model's.
 
-    ``Q = scale * Q_model + diag(0, 0, latent_std^2, ...)``. The learned model's Q
+    ``Q = scale * Q_model + latent_std^2`` on the diagonal of the latent states
+    (the layout's ``latent`` group; physical and parameter states get none). The learned model's Q
     comes from its validation residuals on nominal data, and its latent states
     (the unseen temperature profile) get none; a filter facing modelling errors
     the model never saw must be allowed to move them, or it keeps a bias (about
@@ -32,9 +34,9 @@ class InflatedNoise:
         self.scale = float(scale)
         self.state_names = base.state_names
         self.dt_s = base.dt_s
-        extra = np.zeros(base.dim)
-        extra[2:] = latent_std**2
-        self._extra = np.diag(extra)
+        self.layout = StateLayout.of(base)
+        self.state_groups = dict(self.layout.groups)
+        self._extra = np.diag(self.layout.per_group({LATENT: latent_std**2}))
 
     @property
     def dim(self) -> int:

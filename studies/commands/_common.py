@@ -131,13 +131,11 @@ def plant_from_args(args: argparse.Namespace, d_alpha: float = 0.0, d_R: float =
     """Build a :class:`plant.PlantConfig` from the plant options."""
     import dataclasses
 
-    from plant import BRAIN, CemParameters, Domain, PlantConfig
+    from plant import BRAIN
+    from plant.error_models import Diffusivity, DoseConstant, build_plant
 
     tissue = dataclasses.replace(
         BRAIN, k_W_per_m_C=args.conductivity, perfusion_kg_per_m3_s=args.perfusion
-    ).with_errors(d_alpha)
-    return PlantConfig(
-        domain=Domain(dim=args.dim, cells_x=args.cells_x),
-        tissue=tissue,
-        cem=CemParameters().with_errors(d_R),
     )
+    errors = (Diffusivity(d_alpha), DoseConstant(d_R))
+    return build_plant(dim=args.dim, cells_x=args.cells_x, tissue=tissue, errors=errors)

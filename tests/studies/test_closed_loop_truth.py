@@ -24,7 +24,7 @@ from plant import BRAIN, CemMeasurement, CemParameters, Domain, PlantConfig, sim
 from plant.dose import cumulative_cem43
 from studies.config import Condition, EstimatorSpec, StopRule, StudyConfig
 from studies.runs import ORACLE, RunSpec, execute_run
-from studies.safety import paper_rule, predictive_rule
+from control.forecast import paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 
 OFF = 37.0

@@ -33,7 +33,7 @@ from studies.runs import (
     execute_run,
     make_specs,
 )
-from studies.safety import paper_rule, predictive_rule
+from control.forecast import paper_rule, predictive_rule
 from studies.wiring import build_dynamics
 
 DEPTH_M = 0.004

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from estimators import Gaussian
-from studies.safety import PeakForecast, _sigma_points, forecast_peak, predictive_rule
+from control.forecast import PeakForecast, _sigma_points, forecast_peak, predictive_rule
 from tests.studies.lag_model import FirstOrderLag
 
 _Lag = FirstOrderLag

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from estimators import Gaussian
-from studies.safety import predictive_rule
+from control.forecast import predictive_rule
 from tests.studies.lag_model import FirstOrderLag
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from estimators import Gaussian
 from plant import BioheatOperator, Domain, ResponseStepper
-from studies.safety import forecast_peak, paper_rule, predictive_rule
+from control.forecast import forecast_peak, paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 from tests.studies.lag_model import FirstOrderLag
 
