@@ -13,27 +13,27 @@ import zlib
 import numpy as np
 import pytest
 
-from estimators import Gaussian, create
+from control import ORACLE, ControlContext, ProtocolPlayback, SimulationRecord, simulate
+from control.forecast import paper_rule, predictive_rule
+from estimators import Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, Domain, PlantConfig
-from plant.bioheat import simulate
+from plant.bioheat import simulate as fem_simulate
 from plant.dose import CemParameters, cumulative_cem43
 from plant.protocols import parse as parse_protocol
+from plant.sensors import SampledSensor
+from plant.target import TargetPlant
 from studies.config import PriorSpec, study_from_dict
 from studies.metrics import RunSeries, run_metrics
 from studies.runs import (
-    ORACLE,
     RunSpec,
-    _estimate_series,
-    _estimator,
+    _arrays,
     _measurement,
-    _plant,
     _prior,
-    _Recorder,
-    _sensor_factors,
     execute_run,
     make_specs,
+    study_plant,
+    study_truth,
 )
-from control.forecast import paper_rule, predictive_rule
 from studies.wiring import build_dynamics
 
 DEPTH_M = 0.004
@@ -95,7 +95,9 @@ def _truth_plant(study, cond) -> PlantConfig:
 
 def _truth_T(study, cond, u_steps: np.ndarray) -> np.ndarray:
     """The plant's temperature at the readout depth under inputs ``u`` (K,), by the FEM."""
-    return simulate(u_steps, _truth_plant(study, cond).operator(), (study.plant.depth_m,))[0, :, 0]
+    return fem_simulate(u_steps, _truth_plant(study, cond).operator(), (study.plant.depth_m,))[
+        0, :, 0
+    ]
 
 
 def _factors(spec: RunSpec) -> np.ndarray:
@@ -181,84 +183,115 @@ def test_specs_are_condition_major_and_seeded_by_position(open_study) -> None:
 
 def test_plant_of_a_condition_carries_its_errors(open_study) -> None:
     cond = open_study.conditions[1]
-    p = _plant(open_study, cond)
+    p = study_plant(open_study, cond)
     assert p.domain == Domain(dim=1, cells_x=60)
     assert p.tissue == BRAIN.with_errors(0.1)
     assert p.cem == CemParameters().with_errors(0.2)
     assert p.cem.R_high == pytest.approx(0.6)
+    _, law = study_truth(open_study, cond)
+    assert law == CemSensor(random_halfwidth=0.2, shift=0.05, noise="gaussian", dropout_prob=0.1)
+
+
+_LAYOUT = StateLayout.from_groups({"physical": ("T_C", "CEM_min"), "latent": ("z_1", "z_2")})
 
 
 def test_prior_is_body_temperature_and_no_dose() -> None:
     study = _study(OPEN, prior={"T_std_C": 0.3, "cem_std_min": 0.02})
-    g = _prior(study, 4)
+    g = _prior(study, _LAYOUT)
     np.testing.assert_array_equal(g.mean, [BRAIN.T_blood_C, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(g.cov, np.diag([0.09, 0.0004, 1e-6, 1e-6]), rtol=1e-15)
     assert study.prior == PriorSpec(T_std_C=0.3, cem_std_min=0.02)
 
 
+def test_prior_is_found_by_name_and_parameters_get_their_own_spread() -> None:
+    study = _study(OPEN, prior={"T_std_C": 0.3, "cem_std_min": 0.02, "parameter_std": 0.25})
+    layout = StateLayout.from_groups(
+        {"latent": ("z_1",), "physical": ("CEM_min", "T_C"), "parameters": ("d_alpha", "d_R")}
+    )
+    g = _prior(study, layout)
+    np.testing.assert_array_equal(g.mean, [0.0, 0.0, BRAIN.T_blood_C, 0.0, 0.0])
+    np.testing.assert_allclose(g.cov, np.diag([1e-6, 0.0004, 0.09, 0.0625, 0.0625]), rtol=1e-15)
+
+
 def test_measurement_model_comes_from_the_study(open_study) -> None:
-    assert _measurement(open_study) == CemMeasurement(rel_std=0.1, floor_min=0.01)
-
-
-def test_estimator_stream_and_settings_come_from_its_label(open_study) -> None:
-    spec = RunSpec(open_study, 1, 0)
-    dyn = build_dynamics("paper")
-    est = _estimator(spec, "pf-small", "pf", {"n_particles": 40}, dyn)
-    assert est.config.n_particles == 40 and est.dynamics is dyn
-    assert est.measurement == CemMeasurement(rel_std=0.1, floor_min=0.01)
-    expected = np.random.default_rng(spec.seed(1, zlib.crc32(b"pf-small")))
-    assert est.rng.bit_generator.state == expected.bit_generator.state
+    assert _measurement(open_study, _LAYOUT) == CemMeasurement(rel_std=0.1, floor_min=0.01)
+    moved = StateLayout.from_groups({"physical": ("T_C", "z", "CEM_min")})
+    assert _measurement(open_study, moved).dose_index == 2
 
 
 def test_sensor_factors_are_the_conditions_sensor_on_stream_zero(open_study) -> None:
     spec = RunSpec(open_study, 1, 1)
-    f = _sensor_factors(spec, open_study.steps)
+    _, law = study_truth(open_study, spec.condition)
+    f = SampledSensor(law, open_study.steps, np.random.default_rng(spec.seed(0))).factors
     np.testing.assert_array_equal(f, _factors(spec))
     assert f.shape == (41,) and np.isnan(f).any()
 
 
-def test_recorder_keeps_the_physical_block() -> None:
-    rec = _Recorder(3)
-    g = Gaussian([40.0, 2.0, 5.0], [[0.25, 0.01, 0.3], [0.01, 0.04, 0.0], [0.3, 0.0, 9.0]])
-    rec.record(1, g, 0.7)
-    rec.record(2, g)
-    a = rec.arrays()
-    assert set(a) == {"T_mean_C", "T_std_C", "cem_mean_min", "cem_std_min", "cov", "nis"}
-    np.testing.assert_array_equal(a["T_mean_C"][1:3], [40.0, 40.0])
-    np.testing.assert_array_equal(a["cem_mean_min"][1:3], [2.0, 2.0])
-    np.testing.assert_allclose(a["T_std_C"][1:3], [0.5, 0.5], rtol=1e-15)
-    np.testing.assert_allclose(a["cem_std_min"][1:3], [0.2, 0.2], rtol=1e-15)
+def _record(mean, cov) -> SimulationRecord:
+    K1 = 4
+    return SimulationRecord(
+        t_s=np.arange(K1, dtype=float),
+        u_C=np.full(K1, 50.0),
+        T_true_C=np.linspace(37.0, 40.0, K1),
+        cem_true_min=np.linspace(0.0, 0.3, K1),
+        y=np.array([[0.0], [0.1], [np.nan], [0.3]]),
+        mean=mean,
+        cov=cov,
+        nis=np.array([np.nan, 0.7, np.nan, 1.5]),
+        state_names=("z", "CEM_min", "T_C") if mean is not None else (),
+        stop_index=None,
+        stop_reason="none",
+    )
+
+
+def test_arrays_read_T_and_CEM_by_name_and_keep_every_state() -> None:
+    layout = StateLayout.from_groups({"latent": ("z",), "physical": ("CEM_min", "T_C")})
+    cov1 = np.array([[9.0, 0.0, 0.3], [0.0, 0.04, 0.01], [0.3, 0.01, 0.25]])
+    mean = np.tile([5.0, 2.0, 40.0], (4, 1))
+    a = _arrays(_record(mean, np.tile(cov1, (4, 1, 1))), layout)
+    np.testing.assert_array_equal(a["T_mean_C"], [40.0] * 4)
+    np.testing.assert_array_equal(a["cem_mean_min"], [2.0] * 4)
+    np.testing.assert_allclose(a["T_std_C"], [0.5] * 4, rtol=1e-15)
+    np.testing.assert_allclose(a["cem_std_min"], [0.2] * 4, rtol=1e-15)
     np.testing.assert_array_equal(a["cov"][1], [[0.25, 0.01], [0.01, 0.04]])
+    np.testing.assert_array_equal(a["x_mean"], mean)
+    np.testing.assert_allclose(a["x_std"][2], [3.0, 0.2, 0.5], rtol=1e-15)
+    np.testing.assert_array_equal(a["y_cem_min"], [0.0, 0.1, np.nan, 0.3])
     assert a["nis"][1] == 0.7 and math.isnan(a["nis"][2])
-    # rows never recorded stay NaN
-    for key in ("T_mean_C", "T_std_C", "cem_mean_min", "cem_std_min", "nis"):
-        assert np.isnan(a[key][[0, 3]]).all(), key
-    assert np.isnan(a["cov"][[0, 3]]).all()
-    assert a["cov"].shape == (4, 2, 2)
+    assert "profile_C" not in a
 
 
-def test_estimate_series_runs_from_the_prior_and_skips_y0(open_study) -> None:
+def test_arrays_without_an_estimator_are_the_truth_known_exactly() -> None:
+    a = _arrays(_record(None, None), None)
+    np.testing.assert_array_equal(a["T_mean_C"], np.linspace(37.0, 40.0, 4))
+    np.testing.assert_array_equal(a["cem_std_min"], np.zeros(4))
+    assert a["x_mean"].shape == (4, 0) and a["cov"].shape == (4, 2, 2)
+
+
+def test_simulation_runs_the_estimator_from_the_prior_and_skips_y0(open_study) -> None:
     spec = RunSpec(open_study, 0, 0)
     est, dyn = _replica(spec, "x", "ekf", {})
     twin, _ = _replica(spec, "x", "ekf", {})
     prior = _prior_by_hand(open_study, dyn.dim)
-    u = np.linspace(37.0, 70.0, 8)
-    y = np.concatenate([[np.nan], np.linspace(0.0, 0.5, 8)])
+    K = open_study.steps
+    plan = np.linspace(37.0, 70.0, K + 1)
+    plant = TargetPlant(study_plant(open_study, spec.condition), K, DEPTH_M)
+    law = CemSensor(random_halfwidth=0.2)
+    sensor = SampledSensor(law, K, np.random.default_rng(3))
     est.reset(Gaussian(prior.mean + 1.0, 2.0 * prior.cov))
-    est.step(70.0, 1.0)  # state left over from before: the series starts from the prior
-    arrays = _estimate_series(est, prior, u, y)
+    est.step(70.0, 1.0)  # state left over from before: the simulation starts from the prior
+    playback = ProtocolPlayback(ControlContext(dt_s=1.0, steps=K, dynamics=dyn, plan_C=plan))
+    rec = simulate(plant, sensor, est, playback, K, np.random.default_rng(0), prior=prior)
+    np.testing.assert_array_equal(rec.u_C, plan)
     twin.reset(prior)
-    traj = twin.run(u[:, None], y[1:, None])
-    np.testing.assert_array_equal(arrays["T_mean_C"], traj.means[:, 0])
-    np.testing.assert_array_equal(arrays["cem_mean_min"], traj.means[:, 1])
-    np.testing.assert_array_equal(arrays["cov"], traj.covs[:, :2, :2])
-    np.testing.assert_array_equal(arrays["nis"], traj.nis)
-    np.testing.assert_allclose(arrays["T_std_C"], np.sqrt(traj.covs[:, 0, 0]), rtol=1e-15)
-    np.testing.assert_allclose(arrays["cem_std_min"], np.sqrt(traj.covs[:, 1, 1]), rtol=1e-15)
-    assert arrays["T_mean_C"][0] == BRAIN.T_blood_C
+    traj = twin.run(plan[:K, None], rec.y[1:])
+    np.testing.assert_array_equal(rec.mean, traj.means)
+    np.testing.assert_array_equal(rec.cov, traj.covs)
+    np.testing.assert_array_equal(rec.nis, traj.nis)
+    assert rec.mean[0, 0] == BRAIN.T_blood_C and rec.stop_index is None
+    np.testing.assert_array_equal(rec.y[:, 0], rec.cem_true_min * sensor.factors)
 
 
-# ------------------------------------------------------------------- open loop
 def test_open_loop_truth_is_the_plant_under_the_protocol(open_study, open_result) -> None:
     cond = open_study.conditions[1]
     K = open_study.steps
