@@ -1,16 +1,133 @@
-"""What a finished study writes besides its tables: figures and the rerun recording."""
+"""What a study writes besides its run files: study.json, runs.csv, summary.json,
+report.md, and (through :func:`finish_study`) the figures and the rerun recording.
+
+Every file is written atomically through :mod:`plant.output_paths`.
+
+``runs.csv`` has one row per run and row label: ``condition``, ``run``, ``estimator``
+(the row label, e.g. ``ekf`` or ``ekf/paper`` or ``oracle``), then the row's pair as
+``estimator_label`` (``""`` for the oracle) and ``controller`` (``protocol`` in open
+loop, the stop rule or ``oracle`` in closed loop), then one column per metric.
+"""
 
 from __future__ import annotations
 
+import csv
+import io
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-__all__ = ["finish_study"]
+from plant.errors import ConfigError
+from plant.output_paths import write_output_text
+from studies.config import StudyConfig
+from studies.runs import RunResult
+from studies.storage import pairs_of
+from studies.version import package_version
+
+__all__ = [
+    "csv_field",
+    "finish_study",
+    "json_safe",
+    "runs_csv",
+    "write_outputs",
+    "write_study_json",
+]
+
+
+def write_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
+    """Write ``study.json``; refuse a directory holding a study unless resuming the same one."""
+    path = out_dir / "study.json"
+    record = {
+        "config": study.to_dict(),
+        "fingerprint": study.fingerprint(),
+        "package_version": package_version(),
+    }
+    if path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            old = {}
+        if not resume:
+            raise ConfigError(
+                f"{out_dir} already holds a study; pass --resume to continue it or choose "
+                "another --out"
+            )
+        if old.get("fingerprint") != study.fingerprint():
+            raise ConfigError(f"cannot resume: {out_dir} holds a different study configuration")
+    write_output_text(path, json.dumps(record, indent=2, default=str))
+
+
+def runs_csv(runs: Sequence[RunResult]) -> str:
+    """The text of runs.csv: rows sorted by condition and run, labels in run order."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    keys: list[str] = []
+    for r in runs:
+        for m in r.metrics.values():
+            keys = list(m)
+            break
+        if keys:
+            break
+    writer.writerow(["condition", "run", "estimator", "estimator_label", "controller", *keys])
+    for r in sorted(runs, key=lambda r: (r.condition, r.run)):
+        pairs = pairs_of(r)
+        for label, m in r.metrics.items():
+            writer.writerow(
+                [
+                    r.condition,
+                    r.run,
+                    label,
+                    *pairs[label],
+                    *(csv_field(m[k]) for k in keys),
+                ]
+            )
+    return buf.getvalue()
+
+
+def csv_field(value: float | str) -> str:
+    """A metric in runs.csv: a name as it is, a number to 6 digits, NaN as empty."""
+    if isinstance(value, str):
+        return value
+    return "" if math.isnan(value) else f"{value:.6g}"
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with non-finite floats as None (JSON ``null``), in nested dicts and lists."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def write_outputs(results: Any) -> None:
+    """Write summary.json, runs.csv and report.md of a :class:`studies.aggregate.StudyResults`."""
+    from studies.report import render_report
+
+    out = results.out_dir
+    write_output_text(
+        out / "summary.json",
+        json.dumps(
+            json_safe(
+                {
+                    "study": results.study.name,
+                    "kind": results.study.kind,
+                    "records": results.summary,
+                }
+            ),
+            indent=2,
+        ),
+    )
+    write_output_text(out / "runs.csv", runs_csv(results.runs))
+    write_output_text(out / "report.md", render_report(results))
 
 
 def finish_study(results: Any, *, recording: bool = True) -> None:
     """Write ``figures/*.png`` and ``recording.rrd``, then re-render report.md with figures."""
-    from studies.montecarlo import write_outputs
-
     if recording:
         from studies.figures import write_figures
         from studies.recording import write_recording

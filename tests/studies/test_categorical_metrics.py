@@ -12,8 +12,9 @@ import pytest
 from studies.config import Condition, EstimatorSpec, StopRule, StudyConfig
 from studies.executors import make_executor
 from studies.metrics import aggregate
-from studies.montecarlo import _named, run_study
+from studies.montecarlo import run_study
 from studies.runs import STOP_REASONS
+from studies.storage import named_stop_reasons
 
 
 def _closed(steps: int, cem_target_min: float) -> StudyConfig:
@@ -74,7 +75,7 @@ def test_aggregate_counts_names_and_averages_numbers() -> None:
 def test_run_files_with_numeric_codes_read_as_names() -> None:
     """Run files written before the names (0 none, 1 temperature, 2 necrosis) still load."""
     old = {"a": {"stop_reason": 0.0}, "b": {"stop_reason": 1.0}, "c": {"stop_reason": 2}}
-    assert {k: v["stop_reason"] for k, v in _named(old).items()} == {
+    assert {k: v["stop_reason"] for k, v in named_stop_reasons(old).items()} == {
         "a": "none",
         "b": "temperature",
         "c": "necrosis",

@@ -13,7 +13,8 @@ import numpy as np
 
 from studies.config import study_from_dict
 from studies.executors import make_executor
-from studies.montecarlo import _runs_csv, run_study
+from studies.montecarlo import run_study
+from studies.outputs import runs_csv
 from studies.runs import RunResult
 
 SMALL = {
@@ -57,7 +58,7 @@ def test_study_runs_csv_rows_are_condition_major(tmp_path) -> None:
 
 
 def test_runs_csv_sorts_shuffled_results() -> None:
-    """Guards _runs_csv's sort key when results arrive in any order (e.g. from a pool)."""
+    """Guards runs_csv's sort key when results arrive in any order (e.g. from a pool)."""
     rng = np.random.default_rng(8)
     runs = [
         RunResult(cond, run, {}, {"openloop": {"rmse_C": 1.0}, "ekf": {"rmse_C": 0.5}})
@@ -67,6 +68,6 @@ def test_runs_csv_sorts_shuffled_results() -> None:
     # runs 0..11 exercise a numeric, not lexicographic, sort of the run index
     runs += [RunResult("a_alpha", r, {}, {"openloop": {"rmse_C": 1.0}}) for r in range(2, 12)]
     order = rng.permutation(len(runs))
-    rows = _first_columns(_runs_csv([runs[i] for i in order]))
+    rows = _first_columns(runs_csv([runs[i] for i in order]))
     expected = EXPECTED[:4] + [["a_alpha", str(r), "openloop"] for r in range(2, 12)] + EXPECTED[4:]
     assert rows == expected

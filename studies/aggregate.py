@@ -1,0 +1,102 @@
+"""A finished study in memory and its summary over runs (with :mod:`studies.metrics`).
+
+:func:`summarise` gives one record per condition x row label: the aggregated metrics
+of :func:`studies.metrics.aggregate` and the run-averaged NEES/NIS per step against
+their chi-square bands. :func:`load_results` reads a study directory's run files
+(:mod:`studies.storage`) into a :class:`StudyResults`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from studies.config import StudyConfig
+from studies.metrics import aggregate, nees, per_step_consistency
+from studies.runs import RunResult, make_specs
+from studies.storage import finished_specs, load_run, pairs_of, run_path
+
+__all__ = ["StudyResults", "consistency", "load_results", "summarise"]
+
+
+@dataclass(frozen=True)
+class StudyResults:
+    """A finished study: its config, every run, and the aggregated summary."""
+
+    study: StudyConfig
+    out_dir: Path
+    runs: list[RunResult]
+    summary: list[dict[str, Any]]
+
+    def labels(self) -> list[str]:
+        """Controller labels in the order of the first run."""
+        return list(self.runs[0].series) if self.runs else []
+
+    def pairs(self) -> dict[str, tuple[str, str]]:
+        """Per row label: its (estimator label, controller name), in the order of the runs.
+
+        The estimator is ``""`` for a row without one (the closed-loop oracle).
+        """
+        out: dict[str, tuple[str, str]] = {}
+        for r in self.runs:
+            for label, pair in pairs_of(r).items():
+                out.setdefault(label, pair)
+        return out
+
+    def runs_of(self, condition: str) -> list[RunResult]:
+        """Runs of one condition, by run index."""
+        return sorted((r for r in self.runs if r.condition == condition), key=lambda r: r.run)
+
+
+def consistency(runs: list[RunResult], label: str) -> dict[str, dict[str, float]]:
+    """Run-averaged NEES (T and CEM, 2 dof) and NIS (1 dof) of one row against their bands."""
+    K = runs[0].series[label]["T_mean_C"].size
+    nees_runs = np.full((len(runs), K - 1), np.nan)
+    nis_runs = np.full((len(runs), K - 1), np.nan)
+    for i, r in enumerate(runs):
+        s = r.series[label]
+        err = np.stack([s["T_mean_C"] - s["T_true_C"], s["cem_mean_min"] - s["cem_true_min"]], -1)
+        try:
+            nees_runs[i] = nees(err[1:], s["cov"][1:])
+        except np.linalg.LinAlgError:
+            pass
+        nis_runs[i] = s["nis"][1:]
+    return {
+        "nees": per_step_consistency(nees_runs, dof=2),
+        "nis": per_step_consistency(nis_runs, dof=1),
+    }
+
+
+def summarise(study: StudyConfig, runs: Sequence[RunResult]) -> list[dict[str, Any]]:
+    """Per condition x controller: aggregated metrics and consistency."""
+    records = []
+    for cond in study.conditions:
+        cruns = sorted((r for r in runs if r.condition == cond.name), key=lambda r: r.run)
+        if not cruns:
+            continue
+        for label in cruns[0].series:
+            metrics = aggregate([r.metrics[label] for r in cruns])
+            records.append(
+                {
+                    "condition": cond.name,
+                    "estimator": label,
+                    "kind": study.kind,
+                    "n_runs": len(cruns),
+                    "metrics": metrics,
+                    "consistency": consistency(cruns, label),
+                }
+            )
+    return records
+
+
+def load_results(study: StudyConfig, out_dir: Path) -> StudyResults:
+    """Read every finished run of a study directory and summarise it."""
+    runs = [
+        load_run(run_path(out_dir, s.condition.name, s.run_index))
+        for s in finished_specs(out_dir, make_specs(study))
+    ]
+    return StudyResults(study, out_dir, runs, summarise(study, runs))
