@@ -32,6 +32,7 @@ import numpy as np
 __all__ = [
     "DPI",
     "FIGSIZE_IN",
+    "Z95",
     "estimator_color",
     "figure_names",
     "rgb255",
@@ -57,8 +58,10 @@ _BASE_COLORS = {
 # For estimators without a fixed colour (plug-ins), chosen by a stable hash of the name.
 _EXTRA_COLORS = ("#e377c2", "#17becf", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39")
 _TRUTH = "#000000"
+#: Half-width of a central 95 % normal interval in standard deviations: the estimate bands
+#: of the figures and of the recording (``scipy.stats.norm.ppf(0.975)``).
+Z95 = 1.959963984540054
 _LIMIT = "#d62728"
-_Z95 = 1.959963984540054
 
 
 def estimator_color(label: str) -> str:
@@ -291,7 +294,7 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
             axT.plot(t, mean, color=color, ls=_linestyle(label), lw=1.6, label=label)
             if label != "oracle":
                 axT.fill_between(
-                    t, mean - _Z95 * std, mean + _Z95 * std, color=color, alpha=0.12, lw=0
+                    t, mean - Z95 * std, mean + Z95 * std, color=color, alpha=0.12, lw=0
                 )
             axC.plot(t, s["cem_mean_min"], color=color, ls=_linestyle(label), lw=1.2)
             stop_t = run.metrics.get(label, {}).get("stop_time_s", math.nan)

@@ -37,7 +37,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from studies.figures import estimator_color, rgb255
+from studies.figures import Z95, estimator_color, rgb255
+from studies.study_toml import study_toml
+from studies.version import package_version
 
 __all__ = [
     "APPLICATION_ID",
@@ -55,7 +57,6 @@ RECORDING_NAME = "recording.rrd"
 #: Depths of the logged temperature profile (mm from the ablation surface).
 DEPTHS_MM = np.linspace(0.0, 20.0, 41)
 _PERCENTILES = (5, 50, 95)
-_Z95 = 1.959963984540054
 _ABLATED_MIN = 70.0
 _OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees")
 _CLOSED_METRICS = (
@@ -101,46 +102,6 @@ def representative_runs(results: Any, condition: str) -> list[int]:
 
 
 # ------------------------------------------------------------------ metadata
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)  # TOML spells inf and nan like Python
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return _toml_value(str(v))
-
-
-def study_toml(study: Any) -> str:
-    """The study configuration as TOML text that :func:`studies.config.load_study` reads."""
-    d = study.to_dict()
-    lines, tables = [], []
-    for key, value in d.items():
-        if isinstance(value, dict):
-            tables.append(f"\n[{key}]")
-            tables += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
-        elif isinstance(value, list | tuple) and value and isinstance(value[0], dict):
-            for item in value:
-                tables.append(f"\n[[{key}]]")
-                tables += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
-        else:
-            lines.append(f"{key} = {_toml_value(value)}")
-    return "\n".join(lines + tables) + "\n"
-
-
-def _package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("necrotherm")
-    except Exception:
-        return "unknown"
-
-
 def _git_describe() -> str:
     try:
         out = subprocess.run(
@@ -313,8 +274,8 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         mean, std = s["T_mean_C"], s["T_std_C"]
         for key, name, val, width in (
             ("T_mean_C", f"{label} T", mean, 2.0),
-            ("T_lo_C", f"{label} T 2.5 %", mean - _Z95 * std, 0.75),
-            ("T_hi_C", f"{label} T 97.5 %", mean + _Z95 * std, 0.75),
+            ("T_lo_C", f"{label} T 2.5 %", mean - Z95 * std, 0.75),
+            ("T_hi_C", f"{label} T 97.5 %", mean + Z95 * std, 0.75),
             ("CEM_mean_min", f"{label} CEM", s["cem_mean_min"], 1.5),
             ("nis", f"{label} NIS", s["nis"], 1.0),
         ):
@@ -479,7 +440,7 @@ def write_recording(results: Any, path: str | Path | None = None) -> Path:
                 toml=study_toml(study),
                 fingerprint=study.fingerprint(),
                 seed=int(study.seed),
-                package_version=_package_version(),
+                package_version=package_version(),
                 git_describe=_git_describe(),
             ),
         )

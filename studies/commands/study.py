@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     studies = load_study(args.study)
     if args.runs is not None:
         studies = [s.with_runs(args.runs) for s in studies]
-    _check_estimators(studies)
+    check_estimators(studies)
     out = check_output_directory(args.out)
     counts = _RunCounts(sum(s.runs * len(s.conditions) for s in studies))
     try:
@@ -119,7 +119,8 @@ def _run_studies(args, studies, out, counts: _RunCounts) -> list[str]:
     return index
 
 
-def _check_estimators(studies) -> None:
+def check_estimators(studies) -> None:
+    """Refuse, before anything runs, an unknown estimator or bad settings in any study."""
     from estimators import available, get, make_config
     from plant.errors import ConfigError
 
@@ -132,3 +133,7 @@ def _check_estimators(studies) -> None:
                     f"available: {', '.join(sorted(names))}"
                 )
             make_config(get(e.name).config_type, e.settings_dict, name=e.name)
+
+
+#: The former private name, until ``studies/commands/demo.py`` imports :func:`check_estimators`.
+_check_estimators = check_estimators

@@ -23,9 +23,9 @@ from studies.recording import (  # noqa: E402
     APPLICATION_ID,
     default_blueprint,
     entity_path,
-    study_toml,
     write_recording,
 )
+from studies.study_toml import study_toml  # noqa: E402
 
 RERUN = Path(sys.executable).with_name("rerun")
 
