@@ -15,7 +15,9 @@ re-run. ``write_figures`` writes into ``results.out_dir / "figures"``:
 - ``{condition}_errors.png``: the T error envelope across runs (5-95 %, median)
   and the run-averaged NEES per step with its chi-square band.
 
-Colours come from :func:`estimator_color`, which the rerun recording reuses.
+Each row is drawn by its (estimator, controller) pair (:meth:`StudyResults.pairs`):
+colours come from :func:`pair_color` (and :func:`estimator_color` for a bare label,
+which the rerun recording uses), the predictive stop rule is dashed.
 """
 
 from __future__ import annotations
@@ -29,12 +31,15 @@ from typing import Any
 
 import numpy as np
 
+from studies.runs import ORACLE
+
 __all__ = [
     "DPI",
     "FIGSIZE_IN",
     "Z95",
     "estimator_color",
     "figure_names",
+    "pair_color",
     "rgb255",
     "write_figures",
 ]
@@ -53,7 +58,7 @@ _BASE_COLORS = {
     "ukf": "#ff7f0e",
     "pf": "#2ca02c",
     "fls": "#9467bd",
-    "oracle": "#8c564b",
+    ORACLE: "#8c564b",
 }
 # For estimators without a fixed colour (plug-ins), chosen by a stable hash of the name.
 _EXTRA_COLORS = ("#e377c2", "#17becf", "#bcbd22", "#393b79", "#637939", "#8c6d31", "#843c39")
@@ -64,21 +69,33 @@ Z95 = 1.959963984540054
 _LIMIT = "#d62728"
 
 
-def estimator_color(label: str) -> str:
-    """Colour (``#rrggbb``) of a controller label such as ``ekf`` or ``ekf/predictive``.
+def pair_color(estimator: str, controller: str) -> str:
+    """Colour (``#rrggbb``) of a row given as its (estimator label, controller name) pair.
 
-    The estimator part picks the hue (fixed for the shipped estimators, a stable
-    hash for others); the ``predictive`` stop rule is drawn in a darker shade of it.
-    The same label always gets the same colour, in figures and in the recording.
+    The estimator picks the hue (fixed for the shipped estimators, a stable hash for
+    others; a row without an estimator, the oracle, takes its controller's); the
+    ``predictive`` stop rule is drawn in a darker shade of it. The same pair always
+    gets the same colour, in figures and in the recording.
     """
-    name, _, rule = label.partition("/")
+    name = estimator or controller
     base = _BASE_COLORS.get(name)
     if base is None:
         base = _EXTRA_COLORS[zlib.crc32(name.encode()) % len(_EXTRA_COLORS)]
-    if rule == "predictive":
+    if controller == "predictive":
         r, g, b = rgb255(base)
         return f"#{int(r * 0.6):02x}{int(g * 0.6):02x}{int(b * 0.6):02x}"
     return base
+
+
+def estimator_color(label: str) -> str:
+    """Colour of a row label such as ``ekf`` or ``ekf/predictive`` (see :func:`pair_color`).
+
+    For callers that hold only the label: its pair is derived as for a run file
+    that does not store it (:func:`studies.storage.pairs_from_labels`).
+    """
+    from studies.storage import pairs_from_labels
+
+    return pair_color(*pairs_from_labels([label])[label])
 
 
 def rgb255(color: str) -> tuple[int, int, int]:
@@ -87,8 +104,8 @@ def rgb255(color: str) -> tuple[int, int, int]:
     return int(c[0:2], 16), int(c[2:4], 16), int(c[4:6], 16)
 
 
-def _linestyle(label: str) -> str:
-    return "--" if label.endswith("/predictive") else "-"
+def _linestyle(pair: tuple[str, str]) -> str:
+    return "--" if pair[1] == "predictive" else "-"
 
 
 def figure_names(study: Any) -> list[str]:
@@ -136,6 +153,7 @@ def _record(results: Any, cond: str, label: str) -> dict[str, Any] | None:
 def _grouped_box(ax: Any, results: Any, labels: list[str], key: str, ylabel: str) -> None:
     """Box plot per condition (groups along x) and label (colours)."""
     conds = [c.name for c in results.study.conditions if results.runs_of(c.name)]
+    pairs = results.pairs()
     n = len(labels)
     width = 0.8 / max(n, 1)
     for i, label in enumerate(labels):
@@ -147,7 +165,7 @@ def _grouped_box(ax: Any, results: Any, labels: list[str], key: str, ylabel: str
                 data.append(v)
         if not data:
             continue
-        color = estimator_color(label)
+        color = pair_color(*pairs[label])
         ax.boxplot(
             data,
             positions=pos,
@@ -169,6 +187,7 @@ def _grouped_box(ax: Any, results: Any, labels: list[str], key: str, ylabel: str
 
 def _grouped_bars(ax: Any, results: Any, labels: list[str], value: Any, ylabel: str) -> list[str]:
     conds = [c.name for c in results.study.conditions if results.runs_of(c.name)]
+    pairs = results.pairs()
     width = 0.8 / max(len(labels), 1)
     for i, label in enumerate(labels):
         xs, ys = [], []
@@ -178,7 +197,7 @@ def _grouped_bars(ax: Any, results: Any, labels: list[str], value: Any, ylabel: 
             if v is not None and math.isfinite(v):
                 xs.append(j - 0.4 + (i + 0.5) * width)
                 ys.append(v)
-        ax.bar(xs, ys, width=width * 0.9, color=estimator_color(label), label=label)
+        ax.bar(xs, ys, width=width * 0.9, color=pair_color(*pairs[label]), label=label)
     ax.set_xticks(range(len(conds)), conds, rotation=20 if len(conds) > 3 else 0, fontsize=8)
     ax.set_xlim(-0.6, len(conds) - 0.4)
     ax.set_ylabel(ylabel)
@@ -264,12 +283,18 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
     run = runs[0]
     study = results.study
     labels = list(run.series)
+    pairs = results.pairs()
     closed = study.kind == "closed_loop"
     depth = f"{study.plant.depth_m * 1000:g} mm"
     groups: list[tuple[str, list[str]]]
     if closed:
+        # Each rule's controllers, then the oracle (the reference in every panel).
+        oracle = [lb for lb in labels if pairs[lb] == ("", ORACLE)]
         groups = [
-            (f"stop rule: {rule}", [lb for lb in labels if lb.endswith(f"/{rule}")] + ["oracle"])
+            (
+                f"stop rule: {rule}",
+                [lb for lb in labels if pairs[lb][0] and pairs[lb][1] == rule] + oracle,
+            )
             for rule in study.stop.rules
         ]
     else:
@@ -281,7 +306,8 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
         for i, label in enumerate(group):
             s = run.series[label]
             t = _time(run, s["T_mean_C"].size)
-            color = estimator_color(label)
+            pair = pairs[label]
+            color = pair_color(*pair)
             if i == 0 and not closed:
                 axT.plot(t, s["T_true_C"], color=_TRUTH, lw=2.2, label="true T (FEM)")
                 axC.plot(t, s["cem_true_min"], color=_TRUTH, lw=2.2, label="true CEM")
@@ -291,12 +317,12 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
             if i == 0:
                 axC.plot(t, s["y_cem_min"], ".", color="#7f7f7f", ms=2, label="sensed CEM")
             mean, std = s["T_mean_C"], s["T_std_C"]
-            axT.plot(t, mean, color=color, ls=_linestyle(label), lw=1.6, label=label)
-            if label != "oracle":
+            axT.plot(t, mean, color=color, ls=_linestyle(pair), lw=1.6, label=label)
+            if pair[0]:  # a row without an estimator (the oracle) has no band
                 axT.fill_between(
                     t, mean - Z95 * std, mean + Z95 * std, color=color, alpha=0.12, lw=0
                 )
-            axC.plot(t, s["cem_mean_min"], color=color, ls=_linestyle(label), lw=1.2)
+            axC.plot(t, s["cem_mean_min"], color=color, ls=_linestyle(pair), lw=1.2)
             stop_t = run.metrics.get(label, {}).get("stop_time_s", math.nan)
             if closed and math.isfinite(stop_t):
                 axT.axvline(stop_t, color=color, ls=":", lw=1.0)
@@ -331,6 +357,7 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
     if not runs:
         return None
     labels = list(runs[0].series)
+    pairs = results.pairs()
     fig, axes = _new_figure("errors", 1, 2)
     axE, axN = axes[0, 0], axes[0, 1]
     t = None
@@ -339,10 +366,11 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
         t = _time(runs[0], err.shape[1])
         with np.errstate(all="ignore"):
             p05, p50, p95 = np.nanpercentile(err, (5, 50, 95), axis=0)
-        color = estimator_color(label)
+        pair = pairs[label]
+        color = pair_color(*pair)
         axE.fill_between(t, p05, p95, color=color, alpha=0.15, lw=0)
-        axE.plot(t, p50, color=color, ls=_linestyle(label), lw=1.5, label=label)
-        if label == "oracle":
+        axE.plot(t, p50, color=color, ls=_linestyle(pair), lw=1.5, label=label)
+        if not pair[0]:  # no estimator (the oracle): no NEES
             continue
         vals = np.full((len(runs), err.shape[1]), np.nan)
         for i, r in enumerate(runs):
@@ -354,7 +382,7 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
                 pass
         with np.errstate(all="ignore"):
             avg = np.nanmean(vals, axis=0)
-        axN.plot(t, avg, color=color, ls=_linestyle(label), lw=1.2, label=label)
+        axN.plot(t, avg, color=color, ls=_linestyle(pair), lw=1.2, label=label)
     lo, hi = chi2_band(2, len(runs))
     if t is not None:
         axN.fill_between(

@@ -3,6 +3,10 @@
 The figures are those of :mod:`studies.figures` (``overview.png``, then per condition
 ``{condition}_estimates.png`` and ``{condition}_errors.png``), linked relative to the
 study directory so the report renders wherever the directory is moved.
+
+A summary record names its row by label (``estimator``); which estimator and
+controller the row stands for is read from the results' pairs
+(:meth:`studies.aggregate.StudyResults.pairs`), never parsed from the label.
 """
 
 from __future__ import annotations
@@ -11,9 +15,13 @@ import math
 from pathlib import Path
 from typing import Any
 
+from studies.runs import ORACLE
+
 __all__ = ["render_report"]
 
+#: The estimator label of the open-loop baseline the verdicts compare with.
 _OPEN_LOOP = "openloop"
+Pairs = dict[str, tuple[str, str]]
 
 
 def _f(v: float | None, digits: int = 2) -> str:
@@ -64,10 +72,22 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _open_loop_verdict(records: list[dict[str, Any]]) -> str:
+def _estimator(rec: dict[str, Any], pairs: Pairs) -> str:
+    """The estimator label of a record's row (``""`` for a row without one)."""
+    return pairs[rec["estimator"]][0]
+
+
+def _controller(rec: dict[str, Any], pairs: Pairs) -> str:
+    """The controller name of a record's row."""
+    return pairs[rec["estimator"]][1]
+
+
+def _open_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     key = "max_err_before_stop_C"
-    filters = [r for r in records if r["estimator"] != _OPEN_LOOP and math.isfinite(_m(r, key))]
-    base = next((r for r in records if r["estimator"] == _OPEN_LOOP), None)
+    filters = [
+        r for r in records if _estimator(r, pairs) != _OPEN_LOOP and math.isfinite(_m(r, key))
+    ]
+    base = next((r for r in records if _estimator(r, pairs) == _OPEN_LOOP), None)
     if not filters:
         if base:
             return (
@@ -87,7 +107,7 @@ def _open_loop_verdict(records: list[dict[str, Any]]) -> str:
     return text
 
 
-def _closed_loop_best(records: list[dict[str, Any]], rule: str) -> str:
+def _closed_loop_best(records: list[dict[str, Any]], rule: str, pairs: Pairs) -> str:
     """Best estimator under one stop rule, against the open-loop baseline under it."""
 
     def key(r: dict[str, Any]) -> tuple[float, float, float]:
@@ -97,8 +117,8 @@ def _closed_loop_best(records: list[dict[str, Any]], rule: str) -> str:
         peak = _m(r, "peak_T_after_stop_C", "worst") if over > 0 else 0.0
         return (over, peak, -_m(r, "cem_delivered_min"))
 
-    rows = [r for r in records if r["estimator"].endswith(f"/{rule}")]
-    base = next((r for r in rows if r["estimator"].split("/")[0] == _OPEN_LOOP), None)
+    rows = [r for r in records if _estimator(r, pairs) and _controller(r, pairs) == rule]
+    base = next((r for r in rows if _estimator(r, pairs) == _OPEN_LOOP), None)
     cands = [r for r in rows if r is not base]
     if not cands:
         return ""
@@ -121,7 +141,7 @@ def _closed_loop_best(records: list[dict[str, Any]], rule: str) -> str:
     return text
 
 
-def _closed_loop_verdict(records: list[dict[str, Any]]) -> str:
+def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     safe = [r for r in records if _m(r, "exceeded_limit", "max") == 0]
     unsafe = [r for r in records if _m(r, "exceeded_limit", "max") > 0]
     parts = []
@@ -142,9 +162,10 @@ def _closed_loop_verdict(records: list[dict[str, Any]]) -> str:
             + "."
         )
     text = " ".join(parts)
-    rules = sorted({r["estimator"].split("/", 1)[1] for r in records if "/" in r["estimator"]})
+    # The stop rules the estimators ran under (the oracle has no estimator).
+    rules = sorted({_controller(r, pairs) for r in records if _estimator(r, pairs)})
     for rule in rules:
-        best = _closed_loop_best(records, rule)
+        best = _closed_loop_best(records, rule, pairs)
         if best:
             text += "\n\n" + best
     return text
@@ -161,6 +182,7 @@ def _figures(figures_dir: Path, names: list[str]) -> list[str]:
 def render_report(results: Any) -> str:
     """Markdown report of a :class:`studies.montecarlo.StudyResults`."""
     study = results.study
+    pairs = results.pairs()
     figures_dir = results.out_dir / "figures"
     lines = [f"# Study `{study.name}`", ""]
     lines.append(
@@ -175,7 +197,7 @@ def render_report(results: Any) -> str:
         lines.append(
             f"Stop rules: paper (T_est >= {s.T_limit_C:g} - {s.buffer_C:g} C), predictive "
             f"(forecast peak + {s.z:g} sd >= {s.T_limit_C:g} - {s.margin_C:g} C); necrosis "
-            f"feedback stops at measured CEM {s.cem_target_min:g} min. `oracle` stops on the "
+            f"feedback stops at measured CEM {s.cem_target_min:g} min. `{ORACLE}` stops on the "
             "true plant's forecast."
         )
     lines.append("")
@@ -188,7 +210,9 @@ def render_report(results: Any) -> str:
         lines += _open_loop_table(recs) if study.kind == "open_loop" else _closed_loop_table(recs)
         lines.append("")
         verdict = (
-            _open_loop_verdict(recs) if study.kind == "open_loop" else _closed_loop_verdict(recs)
+            _open_loop_verdict(recs, pairs)
+            if study.kind == "open_loop"
+            else _closed_loop_verdict(recs, pairs)
         )
         if verdict:
             lines += [verdict, ""]
