@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from control.oracle import ORACLE
 from control.registry import CONTROLLERS, needs_estimator
 from plant.dataset import PlantConfig
 from plant.error_models import (
@@ -352,7 +353,7 @@ class Row:
 
 #: The input an open-loop condition plays unless it names another.
 OPEN_LOOP_PROTOCOL = "step-off:100"
-_ORACLE = ControllerSpec(name="oracle")
+_ORACLE = ControllerSpec(name=ORACLE)
 _PLAYBACK = ControllerSpec(name="protocol")
 
 

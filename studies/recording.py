@@ -26,7 +26,6 @@ one ``send_columns`` call; every run's metrics go into the summary bar charts.
 
 from __future__ import annotations
 
-import dataclasses
 import subprocess
 import uuid
 from collections.abc import Sequence
@@ -38,6 +37,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from studies.figures import Z95, estimator_color, rgb255
+from studies.runs import PROFILE_DEPTHS_M
 from studies.study_toml import study_toml
 from studies.version import package_version
 
@@ -55,7 +55,7 @@ __all__ = [
 APPLICATION_ID = "necrotherm"
 RECORDING_NAME = "recording.rrd"
 #: Depths of the logged temperature profile (mm from the ablation surface).
-DEPTHS_MM = np.linspace(0.0, 20.0, 41)
+DEPTHS_MM = np.asarray(PROFILE_DEPTHS_M) * 1e3
 _PERCENTILES = (5, 50, 95)
 _ABLATED_MIN = 70.0
 _OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees")
@@ -249,7 +249,7 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
     closed = study.kind == "closed_loop"
     c, r = run.condition, run.run
     labels = list(run.series)
-    ref = run.series.get("oracle", run.series[labels[0]]) if closed else run.series[labels[0]]
+    ref = run.series[labels[0]]  # the row the truth is shown from: the oracle in closed loop
     n = ref["T_true_C"].size
     t = _t_axis(run, n)
 
@@ -329,30 +329,20 @@ def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray)
 
 
 def _depth_profiles(results: Any) -> dict[tuple[str, int], np.ndarray]:
-    """Temperature along the mid-line, (K+1, len(DEPTHS_MM)), per representative run."""
-    from plant import Domain, simulate
-    from studies.runs import _plant
+    """Temperature along the mid-line, (K+1, len(DEPTHS_MM)), per representative run.
 
-    study = results.study
+    The runs keep it (the plant reads it while it runs); a run file of an
+    earlier version has none, and its run then shows no profile.
+    """
     out: dict[tuple[str, int], np.ndarray] = {}
-    depths = DEPTHS_MM * 1e-3
-    for cond in study.conditions:
+    for cond in results.study.conditions:
         reps = representative_runs(results, cond.name)
-        runs = [r for r in results.runs_of(cond.name) if r.run in reps]
-        if not runs:
-            continue
-        base = _plant(study, cond)
-        plant = dataclasses.replace(
-            base, domain=Domain(dim=1, cells_x=study.plant.cells_x, depth_m=base.domain.depth_m)
-        )
-        op = plant.operator()
-        us = []
-        for run in runs:
-            s = run.series.get("oracle", next(iter(run.series.values())))
-            us.append(np.asarray(s["u_C"], dtype=np.float64)[:-1])
-        fields = simulate(np.stack(us), op, depths)
-        for run, f in zip(runs, fields, strict=True):
-            out[(cond.name, run.run)] = f
+        for run in results.runs_of(cond.name):
+            if run.run not in reps:
+                continue
+            profile = next((s["profile_C"] for s in run.series.values() if "profile_C" in s), None)
+            if profile is not None:
+                out[(cond.name, run.run)] = np.asarray(profile, dtype=np.float64)
     return out
 
 

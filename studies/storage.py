@@ -95,6 +95,7 @@ def save_run(path: Path, result: RunResult) -> None:
         "metrics": result.metrics,
         "labels": list(result.series),
         "pairs": {label: list(pair) for label, pair in pairs_of(result).items()},
+        "state_names": list(result.state_names),
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(json.dumps(meta)), **arrays)
@@ -125,6 +126,7 @@ def load_run(path: Path) -> RunResult:
             named_stop_reasons(meta["metrics"]),
             z["t_s"],
             pairs,
+            tuple(str(n) for n in meta.get("state_names", ())),
         )
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise DataError(f"cannot read run file {path}: {exc!r}") from None

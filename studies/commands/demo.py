@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from plant.output_paths import check_output_directory
-    from studies.commands.study import _check_estimators
+    from studies.commands.study import check_estimators
     from studies.executors import make_executor
     from studies.montecarlo import run_study
     from studies.outputs import finish_study
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
 
     wanted = [s.strip() for s in args.estimators.split(",")] if args.estimators else None
     study = demo_study(args.runs, args.steps, args.particles, wanted, args.model)
-    _check_estimators([study])
+    check_estimators([study])
     out = Path(args.out)
     _check_replaceable(out)
     check_output_directory(out.parent)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from control.forecast import forecast_peak, paper_rule, predictive_rule
 from estimators import Gaussian
 from plant import BioheatOperator, Domain, ResponseStepper
-from control.forecast import forecast_peak, paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 from tests.studies.lag_model import FirstOrderLag
 

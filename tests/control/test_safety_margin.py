@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from estimators import Gaussian
 from control.forecast import predictive_rule
+from estimators import Gaussian
 from tests.studies.lag_model import FirstOrderLag
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimators import Gaussian
 from control.forecast import PeakForecast, _sigma_points, forecast_peak, predictive_rule
+from estimators import Gaussian
 from tests.studies.lag_model import FirstOrderLag
 
 _Lag = FirstOrderLag

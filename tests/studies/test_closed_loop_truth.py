@@ -19,12 +19,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from control.forecast import paper_rule, predictive_rule
 from estimators import Gaussian, create
 from plant import BRAIN, CemMeasurement, CemParameters, Domain, PlantConfig, simulate_at_depth
 from plant.dose import cumulative_cem43
 from studies.config import Condition, EstimatorSpec, StopRule, StudyConfig
 from studies.runs import ORACLE, RunSpec, execute_run
-from control.forecast import paper_rule, predictive_rule
 from studies.wiring import assumed_dynamics
 
 OFF = 37.0
