@@ -15,10 +15,12 @@ import numpy as np
 from estimators import Gaussian, StateLayout
 from plant.protocols import DEVICE_MIN_C
 
-__all__ = ["NO_STOP", "OFF_C", "ControlContext", "Controller"]
+__all__ = ["NO_STOP", "OFF_C", "T_LIMIT_C", "ControlContext", "Controller"]
 
 #: Surface temperature of a device switched off (body temperature, C).
 OFF_C = DEVICE_MIN_C
+#: The paper's safety limit at the target (Table II, C).
+T_LIMIT_C = 46.0
 #: ``Controller.stop_reason`` of a controller that has not switched the device off.
 NO_STOP = "none"
 

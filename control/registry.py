@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from control import oracle
 from control.interfaces import ControlContext, Controller
 from control.oracle import OracleParams, OracleStop
 from control.playback import PlaybackParams, ProtocolPlayback
@@ -49,7 +50,7 @@ NECROSIS = Registration(
     "necrosis", NecrosisStop, StopParams, "stop when the measured dose reaches the target"
 )
 ORACLE = Registration(
-    "oracle",
+    oracle.ORACLE,
     OracleStop,
     OracleParams,
     "stop on the true plant's forecast peak (the bound; needs no estimator)",
@@ -62,7 +63,7 @@ CONTROLLERS = Registry(
     "controller",
     {
         name: f"control.registry:{name.upper()}"
-        for name in ("protocol", "paper", "predictive", "necrosis", "oracle")
+        for name in ("protocol", "paper", "predictive", "necrosis", oracle.ORACLE)
     },
 )
 

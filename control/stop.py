@@ -19,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.forecast import paper_rule, predictive_rule
-from control.interfaces import NO_STOP, OFF_C, ControlContext
+from control.interfaces import NO_STOP, OFF_C, T_LIMIT_C, ControlContext
 from estimators import Gaussian
+from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.validation import check_finite, check_nonnegative, check_positive
@@ -58,9 +59,9 @@ class StopParams:
         Surface temperature while ablating, when the condition gives no protocol.
     """
 
-    T_limit_C: float = 46.0
-    cem_target_min: float = 70.0
-    level_C: float = 70.0
+    T_limit_C: float = T_LIMIT_C
+    cem_target_min: float = ABLATION_THRESHOLD_MIN
+    level_C: float = DEVICE_MAX_C
 
     def __post_init__(self) -> None:
         check_finite("T_limit_C", self.T_limit_C)

@@ -48,9 +48,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from control.interfaces import T_LIMIT_C
 from control.oracle import ORACLE
 from control.registry import CONTROLLERS, needs_estimator
 from plant.dataset import PlantConfig
+from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.error_models import (
     Diffusivity,
     DoseConstant,
@@ -269,13 +271,13 @@ class StopRule:
     """
 
     rules: tuple[str, ...] = ("paper", "predictive")
-    T_limit_C: float = 46.0
+    T_limit_C: float = T_LIMIT_C
     buffer_C: float = 1.5
     margin_C: float = 0.0
     z: float = 2.0
     horizon_s: float = 60.0
-    cem_target_min: float = 70.0
-    level_C: float = 70.0
+    cem_target_min: float = ABLATION_THRESHOLD_MIN
+    level_C: float = DEVICE_MAX_C
 
     def __post_init__(self) -> None:
         if not isinstance(self.rules, tuple | list):

@@ -14,6 +14,8 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from control.interfaces import T_LIMIT_C
+
 __all__ = [
     "LOWER_IS_WORSE",
     "RunSeries",
@@ -59,7 +61,7 @@ class RunSeries:
     cov: np.ndarray
     nis: np.ndarray
     stop_index: int | None
-    T_limit_C: float = 46.0
+    T_limit_C: float = T_LIMIT_C
 
 
 def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:

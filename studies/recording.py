@@ -36,6 +36,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from plant.dose import ABLATION_THRESHOLD_MIN
 from studies.figures import Z95, estimator_color, rgb255
 from studies.runs import PROFILE_DEPTHS_M
 from studies.study_toml import study_toml
@@ -57,7 +58,6 @@ RECORDING_NAME = "recording.rrd"
 #: Depths of the logged temperature profile (mm from the ablation surface).
 DEPTHS_MM = np.asarray(PROFILE_DEPTHS_M) * 1e3
 _PERCENTILES = (5, 50, 95)
-_ABLATED_MIN = 70.0
 _OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees")
 _CLOSED_METRICS = (
     "stop_time_s",
@@ -293,7 +293,7 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
             reason = m.get("stop_reason", "stop")
             events.append((k, "WARN", f"{label}: stop ({reason}) at t = {stop_t:g} s"))
         if closed or label == labels[0]:
-            hit = np.flatnonzero(s["cem_true_min"] >= _ABLATED_MIN)
+            hit = np.flatnonzero(s["cem_true_min"] >= ABLATION_THRESHOLD_MIN)
             if hit.size:
                 who = label if closed else "plant"
                 events.append((int(hit[0]), "INFO", f"{who}: ablated at t = {t[hit[0]]:g} s"))

@@ -16,6 +16,8 @@ import time
 
 import numpy as np
 
+from plant.protocols import DEVICE_MAX_C
+
 __all__ = ["warm_up"]
 
 
@@ -38,23 +40,23 @@ def warm_up() -> float:
         # later steps see read-only arrays (the estimates handed out), a type of their
         # own to numba; a missing measurement and predict/update apart take other kernels
         for y in (0.1, 0.1, float("nan"), 0.1):
-            est.step(70.0, y)
-        est.predict(70.0)
+            est.step(DEVICE_MAX_C, y)
+        est.predict(DEVICE_MAX_C)
         est.update(0.1)
     # read-only arrays (an estimate's mean is one) are a type of their own to numba
     x_ro = x0.copy()
     x_ro.flags.writeable = False
-    dyn.f(x_ro, 70.0)
-    dyn.f_and_jacobian(x_ro, 70.0)
-    dyn.linearize(x_ro, 70.0)
+    dyn.f(x_ro, DEVICE_MAX_C)
+    dyn.f_and_jacobian(x_ro, DEVICE_MAX_C)
+    dyn.linearize(x_ro, DEVICE_MAX_C)
     X = np.tile(x0, (PARALLEL_MIN_STATES, 1))
     X_ro = X.copy()
     X_ro.flags.writeable = False
     for threads in (1, 2):
         dyn.threads = threads
         for states in (X, X_ro):
-            dyn.f_and_jacobian(states, 70.0)
-            dyn.f(states, 70.0)
+            dyn.f_and_jacobian(states, DEVICE_MAX_C)
+            dyn.f(states, DEVICE_MAX_C)
     from estimators import BatchEKF
     from estimators.compiled import PARALLEL_MIN_BATCH
 
@@ -62,7 +64,7 @@ def warm_up() -> float:
     for size in (3, PARALLEL_MIN_BATCH):  # serial and parallel Kalman kernels
         batch.reset(prior, batch=size)
         for _ in range(2):  # the second step sees the first one's kernel outputs
-            batch.step(np.full(size, 70.0), np.full(size, 0.1))
+            batch.step(np.full(size, DEVICE_MAX_C), np.full(size, 0.1))
     return time.perf_counter() - t0
 
 
