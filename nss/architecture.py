@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from nss.layout import PHYSICAL_STATES, StateSlices, slices, state_groups
 from plant.errors import ConfigError
 
 __all__ = ["ACTIVATIONS", "NSSArchitecture"]
@@ -17,8 +18,9 @@ ACTIVATIONS = ("tanh",)
 class NSSArchitecture:
     """Structure of the neural state-space map ``x[k+1] = f(x[k], u[k])``.
 
-    The public state is ``[T_C, CEM_min, z_1 .. z_m]`` with ``m = n_latent``
-    latent states (dimensionless, zero at rest). One MLP maps the normalised
+    The public state is ``[T_C, CEM_min, z1 .. zm]`` with ``m = n_latent``
+    latent states (dimensionless, zero at rest), declared by group in
+    :attr:`state_groups` (see :mod:`nss.layout`). One MLP maps the normalised
     features ``[t, (c), z, v]`` (temperature, optionally the log dose, latent
     states, input) to ``1 + m + 1`` outputs: the temperature increment, the
     latent increments and the log dose rate.
@@ -79,7 +81,7 @@ class NSSArchitecture:
     @property
     def n_state(self) -> int:
         """Dimension of the public state ``[T_C, CEM_min, z...]``."""
-        return 2 + self.n_latent
+        return len(PHYSICAL_STATES) + self.n_latent
 
     @property
     def n_features(self) -> int:
@@ -92,9 +94,20 @@ class NSSArchitecture:
         return 1 + self.n_latent + 1
 
     @property
+    def state_groups(self) -> dict[str, tuple[str, ...]]:
+        """The states by group, in state order: ``physical`` (``T_C``, ``CEM_min``),
+        ``latent`` (``z1 .. zm``) and ``parameters`` (none). A fresh dict."""
+        return state_groups(self.n_latent)
+
+    @property
     def state_names(self) -> tuple[str, ...]:
-        """Names of the public state, units in the names."""
-        return ("T_C", "CEM_min", *(f"z{i + 1}" for i in range(self.n_latent)))
+        """Names of the public state, units in the names (the groups' names in order)."""
+        return tuple(name for names in self.state_groups.values() for name in names)
+
+    @property
+    def slices(self) -> StateSlices:
+        """Where each group lies in the state (see :class:`nss.layout.StateSlices`)."""
+        return slices(self.n_latent)
 
     def layer_shapes(self) -> list[tuple[int, int]]:
         """``(out, in)`` shape of each linear layer's weight, input to output."""

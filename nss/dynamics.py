@@ -58,7 +58,8 @@ class NSSDynamics:
 
     Satisfies the estimators' ``Dynamics`` protocol structurally: ``state_names``
     (``("T_C", "CEM_min", "z1", ...)``: the physical states first, then the
-    dimensionless latent states, zero at rest), ``dt_s``, ``dim``, ``f``,
+    dimensionless latent states, zero at rest), ``state_groups`` (the same names by
+    group, which ``StateLayout.of`` reads), ``dt_s``, ``dim``, ``f``,
     ``jacobian`` (analytic) and ``process_noise``. The equations are those of
     :class:`nss.model.NSSNet`; every method is vectorised over leading axes.
 
@@ -103,7 +104,11 @@ class NSSDynamics:
         self.norm = norm
         self.noise = noise
         self.dt_s = float(dt_s)
+        #: The states by group, in state order (``StateLayout.of`` reads it).
+        self.state_groups: dict[str, tuple[str, ...]] = arch.state_groups
         self.state_names: tuple[str, ...] = arch.state_names
+        self._slices = arch.slices
+        self._cem = self._slices.CEM  # the dose's index, read per call
         self._W: list[FloatArray] = []
         self._b: list[FloatArray] = []
         for (W, b), shape in zip(layers, shapes, strict=True):
@@ -133,24 +138,27 @@ class NSSDynamics:
     # -- load-time folding -----------------------------------------------------
     def _fold(self) -> None:
         """Fused, pre-transposed, contiguous float64 weights (see the module notes)."""
-        arch, nm = self.arch, self.norm
+        arch, nm, s = self.arch, self.norm, self._slices
         n, m, nf, no = arch.n_state, arch.n_latent, arch.n_features, arch.n_outputs
         self._hidden = tuple(arch.hidden)
         wl = self._hidden[-1]
-        # Features a = y @ M with y = [1, T, CEM or log(CEM + eps), z, u].
+        # Rows of y = [1, x..., u] (the dose as CEM or log(CEM + eps)): state i at 1 + i.
+        yT, yC, yz, yu = 1 + s.T, 1 + s.CEM, slice(1 + s.latent.start, 1 + s.latent.stop), n + 1
+        # Features a = y @ M, columns [t, (c), z, v] (the MLP's input order).
         M = np.zeros((n + 2, nf))
-        M[0, 0], M[1, 0] = -nm.T_mean_C / nm.T_std_C, 1.0 / nm.T_std_C
+        M[0, 0], M[yT, 0] = -nm.T_mean_C / nm.T_std_C, 1.0 / nm.T_std_C
         if arch.dose_input:
-            M[0, 1], M[2, 1] = -nm.logc_mean / nm.logc_std, 1.0 / nm.logc_std
+            M[0, 1], M[yC, 1] = -nm.logc_mean / nm.logc_std, 1.0 / nm.logc_std
         j = 1 + int(arch.dose_input)
-        M[3 : 3 + m, j : j + m] = np.eye(m)
-        M[0, nf - 1], M[n + 1, nf - 1] = -nm.u_mean_C / nm.u_std_C, 1.0 / nm.u_std_C
-        # Outputs in state order [dT, log rate, dz...], scaled to physical units.
-        perm = np.array([0, no - 1, *range(1, 1 + m)])
+        M[yz, j : j + m] = np.eye(m)
+        M[0, nf - 1], M[yu, nf - 1] = -nm.u_mean_C / nm.u_std_C, 1.0 / nm.u_std_C
+        # MLP outputs [dT, dz..., log rate] into state order, scaled to physical units.
+        perm = np.empty(n, dtype=np.int64)
+        perm[s.T], perm[s.CEM], perm[s.latent] = 0, no - 1, np.arange(1, 1 + m)
         scale = np.array([nm.dT_scale_C, *([nm.z_scale] * m), nm.lograte_std])[perm]
         shift = np.zeros(n)
         if self._log_R is None:
-            shift[1] = nm.lograte_mean
+            shift[s.CEM] = nm.lograte_mean
         #: ``(n + 2, h1)``: the first layer on ``y``.
         A1 = M @ self._W[0].T
         A1[0] += self._b[0]
@@ -168,43 +176,40 @@ class NSSDynamics:
         out[:wl] = Wl.T[:, perm] * scale
         out[wl] = bl[perm] * scale + shift + byp[0]
         out[wl + 1 :] = byp[1:]
-        out[wl + 1, 0] += 1.0
+        # Residual identity on T and z (the dose's own increment is added in the kernels).
+        out[wl + yT, s.T] += 1.0
         for i in range(m):
-            out[wl + 3 + i, 2 + i] += 1.0
+            out[wl + yz.start + i, s.latent.start + i] += 1.0
         self._Wlast = np.ascontiguousarray(out)
-        # Reverse-mode Jacobian from the n outputs.
-        self._Wout = np.ascontiguousarray(out[:wl].T)  # (n, h_last)
-        self._Wback = [np.ascontiguousarray(W) for W in self._W[-2:0:-1]]  # (out, in)
-        self._A1Jh = np.ascontiguousarray(A1[1:].T)  # (h1, n + 1)
-        self._Jdir = np.ascontiguousarray(out[wl + 1 :].T)  # (n, n + 1) direct part
-        #: The same matrices packed for the compiled one-state kernels.
-        mats = [self._A1, *self._Wa, self._Wlast, self._Wout, *self._Wback, self._A1Jh, self._Jdir]
-        # ... and, for the batched kernels, weights and biases apart (contiguous operands)
-        mats += [W[:-1] for W in self._Wa] + [W[-1:] for W in self._Wa]
-        mats += [out[:wl], out[wl:]]
-        # Process noise: constant diagonal, dose entry set per call (as ProcessNoise.matrix).
+        # Process noise: ProcessNoise.matrix with the dose entry left for each call.
         q = self.noise
-        self._Q0 = np.zeros((n, n))
-        self._Q0[0, 0] = q.T_std_C**2
-        for i in range(q.n_latent):
-            self._Q0[2 + i, 2 + i] = q.latent_std**2
+        self._Q0 = q.matrix(np.zeros(()))
+        self._Q0[s.CEM, s.CEM] = 0.0
         self._q_rel = q.cem_rel_std
         self._q_abs2 = q.cem_abs_std_min**2
-        mats.append(self._Q0)
-        flat, layout = kernels.pack(mats)
-        R = (0.0, 0.0) if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1]))
-        params = np.zeros(kernels.N_PARAMS)
-        params[:] = (
-            nm.cem_eps_min,
-            arch.dose_breakpoint_C,
-            R[0],
-            R[1],
-            float(self._log_R is not None),
-            float(arch.dose_input),
-            self._dt_min,
-            len(self._hidden),
-            self._q_rel,
-            self._q_abs2,
+        #: The matrices packed, by name, for the compiled kernels.
+        flat, layout = kernels.pack(
+            kernels.FoldedWeights(
+                A1=self._A1,
+                Wa=self._Wa,
+                Wlast=self._Wlast,
+                Wout=np.ascontiguousarray(out[:wl].T),  # (n, h_last)
+                Wh=self._W[1:-1],  # (out, in)
+                A1Jh=np.ascontiguousarray(A1[1:].T),  # (h1, n + 1)
+                Jdir=np.ascontiguousarray(out[wl + 1 :].T),  # (n, n + 1) direct part
+                Q0=self._Q0,
+            )
+        )
+        R = None if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1]))
+        params = kernels.pack_params(
+            cem_eps_min=nm.cem_eps_min,
+            dose_breakpoint_C=arch.dose_breakpoint_C,
+            log_R=R,
+            dose_input=arch.dose_input,
+            dt_min=self._dt_min,
+            n_hidden=len(self._hidden),
+            q_rel=self._q_rel,
+            q_abs2=self._q_abs2,
         )
         self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
         self._shape1 = (n,)
@@ -243,7 +248,7 @@ class NSSDynamics:
     def rest_state(self, T_C: float = 37.0) -> FloatArray:
         """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent states."""
         x = np.zeros(self.dim)
-        x[0] = T_C
+        x[self._slices.T] = T_C
         return x
 
     def f(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
@@ -290,7 +295,8 @@ class NSSDynamics:
         X, U, lead = self._flat(x, u)
         xn, J = self._batch(X, U, jac=True)
         assert J is not None
-        Q = self._noise_batch(xn[:, 1] - X[:, 1])
+        c = self._cem
+        Q = self._noise_batch(xn[:, c] - X[:, c])
         F = J[:, :, :n]
         return xn.reshape(*lead, n), F.reshape(*lead, n, n), Q.reshape(*lead, n, n)
 
@@ -303,10 +309,11 @@ class NSSDynamics:
             if last is not None and last[1] == one[1] and last[0] == xv.tobytes():
                 d = last[2]
             else:
-                d = float(self._f_one(xv, one[1])[1]) - float(xv[1])
+                c = self._cem
+                d = float(self._f_one(xv, one[1])[c]) - float(xv[c])
             Q = self._Q0.copy()
             r = self._q_rel * d
-            Q[1, 1] = r * r + self._q_abs2
+            Q[self._cem, self._cem] = r * r + self._q_abs2
             return Q
         X, U, lead = self._flat(x, u)
         last = getattr(self._local, "last_batch", None)
@@ -319,8 +326,8 @@ class NSSDynamics:
             xn = last[2]  # a particle filter asks for Q right after f at the same states
         else:
             xn = self._batch(X, U, jac=False)[0]
-        n = self.dim
-        return self._noise_batch(xn[:, 1] - X[:, 1]).reshape(*lead, n, n)
+        n, c = self.dim, self._cem
+        return self._noise_batch(xn[:, c] - X[:, c]).reshape(*lead, n, n)
 
     def _noise_batch(self, dcem_min: FloatArray) -> FloatArray:
         """``Q (N, n, n)`` from the dose increments ``(N,)``: ``self.noise.matrix``, compiled."""
@@ -375,13 +382,15 @@ class NSSDynamics:
         """One state: ``x_next (n,)`` (compiled); remembers the dose step."""
         xn = kernels.f_one(x, u, *self._kernel_args)
         # An EKF asks for Q(x, u) right after f at the same state: remember the dose step.
-        self._local.one_last = (x.tobytes(), u, float(xn[1]) - float(x[1]))
+        c = self._cem
+        self._local.one_last = (x.tobytes(), u, float(xn[c]) - float(x[c]))
         return xn
 
     def _one_packed(self, x: FloatArray, u: float) -> FloatArray:
         """:func:`nss.kernels.fj_one` at one state (rows: f, F, G^T, Q); remembers the dose step."""
         out = kernels.fj_one(x, u, *self._kernel_args)
-        self._local.one_last = (x.tobytes(), u, float(out[0, 1]) - float(x[1]))
+        c = self._cem
+        self._local.one_last = (x.tobytes(), u, float(out[0, c]) - float(x[c]))
         return out
 
     def _batch(

@@ -14,15 +14,19 @@ described in :mod:`nss.dynamics`):
 One state and the same state inside a batch agree to rounding (about 1e-13
 relative, tested), not bit for bit: the sums run in different orders.
 
-The folded weights of one model are packed into one flat float64 array with a
-layout table (``(offset, rows, cols)`` per matrix), so a call passes a handful of
-arguments (numba's dispatch cost grows with their number).
+The folded weights of one model (:class:`FoldedWeights`, by name) are packed by
+:func:`pack` into one flat float64 array with a layout table, ``layout[kind, k] =
+(offset, rows, cols)`` of the ``k``-th matrix of a named kind (``_A1``, ``_WA``, ...),
+so a call passes a handful of arguments (numba's dispatch cost grows with their
+number) and no other module knows where a matrix lies. The scalars travel the same
+way, packed by name by :func:`pack_params`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -30,39 +34,123 @@ from numpy.typing import NDArray
 
 __all__ = [
     "CHUNK",
+    "FoldedWeights",
     "batch_parallel",
     "batch_serial",
     "f_one",
     "fj_one",
     "pack",
+    "pack_params",
     "process_noise_batch",
 ]
 
 FloatArray = NDArray[np.float64]
 
-# Scalar slots of the ``params`` vector.
+# Scalar slots of the ``params`` vector (filled by pack_params).
 _EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN, _Q_REL, _Q_ABS2 = range(10)
 N_PARAMS = 10
+
+# Kinds of matrix in the layout table (``layout[kind, k]``); the kinds with one
+# matrix per hidden-to-hidden layer (``_WA``, ``_WA_W``, ``_WA_B``, ``_WH``) hold
+# ``L - 1`` of them, ``k`` the layer ``k -> k + 1``; the others one, ``k = 0``.
+_A1, _WA, _WLAST, _WOUT, _WH, _A1JH, _JDIR, _WA_W, _WA_B, _WLAST_H, _WLAST_Y, _Q0 = range(12)
+_N_KINDS = 12
+
+
+class FoldedWeights(NamedTuple):
+    """The folded matrices of one model (see :mod:`nss.dynamics`), float64.
+
+    With ``n`` states, ``L`` hidden layers of widths ``h1 .. hL`` and the MLP input
+    ``y = [1, T, log(CEM + eps) or CEM, z..., u]`` (``n + 2``):
+    """
+
+    #: ``(n + 2, h1)``: the first layer (normalisation folded in) on ``y``.
+    A1: FloatArray
+    #: ``L - 1`` hidden-to-hidden layers ``(in + 1, out)``, the bias as the last row.
+    Wa: Sequence[FloatArray]
+    #: ``(hL + n + 2, n)``: the output layer on ``[h_L, y]`` -> state order (dose row
+    #: unfinished: the log rate).
+    Wlast: FloatArray
+    #: ``(n, hL)``: the output layer's weights on ``h_L``, for the reverse pass.
+    Wout: FloatArray
+    #: ``L - 1`` hidden-to-hidden weights ``(out, in)``, for the reverse pass.
+    Wh: Sequence[FloatArray]
+    #: ``(h1, n + 1)``: the first layer on ``[x, u]``, for the reverse pass.
+    A1Jh: FloatArray
+    #: ``(n, n + 1)``: the direct (bypass and identity) part of ``d out / d [x, u]``.
+    Jdir: FloatArray
+    #: ``(n, n)``: the process noise without its dose entry.
+    Q0: FloatArray
+
+
+def pack(weights: FoldedWeights) -> tuple[FloatArray, NDArray[np.int64]]:
+    """``(flat, layout)``: the matrices in one array and the table of where each lies.
+
+    ``layout[kind, k] = (offset, rows, cols)``. The batched kernels also get the
+    hidden layers' weights and biases apart, and the output layer's rows on ``h_L``
+    and on ``y`` apart (contiguous operands of their products).
+    """
+    wt = weights
+    wl = wt.Wout.shape[1]
+    if len(wt.Wa) != len(wt.Wh):
+        raise ValueError(f"{len(wt.Wa)} hidden layers with bias but {len(wt.Wh)} without")
+    # Packing order (offsets in ``flat``); the table, not this order, is what kernels read.
+    entries: list[tuple[int, int, FloatArray]] = [(_A1, 0, wt.A1)]
+    entries += [(_WA, k, W) for k, W in enumerate(wt.Wa)]
+    entries += [(_WLAST, 0, wt.Wlast), (_WOUT, 0, wt.Wout)]
+    entries += [(_WH, k, wt.Wh[k]) for k in range(len(wt.Wh) - 1, -1, -1)]
+    entries += [(_A1JH, 0, wt.A1Jh), (_JDIR, 0, wt.Jdir)]
+    entries += [(_WA_W, k, W[:-1]) for k, W in enumerate(wt.Wa)]
+    entries += [(_WA_B, k, W[-1:]) for k, W in enumerate(wt.Wa)]
+    entries += [(_WLAST_H, 0, wt.Wlast[:wl]), (_WLAST_Y, 0, wt.Wlast[wl:]), (_Q0, 0, wt.Q0)]
+    layout = np.zeros((_N_KINDS, max(1, len(wt.Wa)), 3), dtype=np.int64)
+    off = 0
+    for kind, k, M in entries:
+        if M.ndim != 2:
+            raise ValueError(f"matrix {kind}/{k} is not 2-D: {M.shape}")
+        layout[kind, k] = (off, M.shape[0], M.shape[1])
+        off += M.size
+    flat = np.empty(off)
+    for kind, k, M in entries:
+        o, r, c = layout[kind, k]
+        flat[o : o + r * c] = np.ascontiguousarray(M, dtype=np.float64).ravel()
+    return flat, layout
+
+
+def pack_params(
+    *,
+    cem_eps_min: float,
+    dose_breakpoint_C: float,
+    log_R: tuple[float, float] | None,
+    dose_input: bool,
+    dt_min: float,
+    n_hidden: int,
+    q_rel: float,
+    q_abs2: float,
+) -> FloatArray:
+    """The scalars of one model, by name, in the ``params`` vector the kernels read.
+
+    ``log_R``: ``log R`` below and above the breakpoint (structured dose), or None.
+    ``q_rel``, ``q_abs2``: the dose noise's relative std and absolute variance.
+    """
+    params = np.zeros(N_PARAMS)
+    params[_EPS] = cem_eps_min
+    params[_BP] = dose_breakpoint_C
+    params[_R0], params[_R1] = (0.0, 0.0) if log_R is None else log_R
+    params[_HAS_R] = float(log_R is not None)
+    params[_DOSE_IN] = float(dose_input)
+    params[_DT_MIN] = dt_min
+    params[_N_HIDDEN] = n_hidden
+    params[_Q_REL] = q_rel
+    params[_Q_ABS2] = q_abs2
+    return params
+
 
 #: Reassociation and FMA contraction let the loops vectorise; no finite-math flags
 #: (a non-finite dose must propagate, not be assumed away).
 _FAST = {"reassoc", "contract"}
 #: numpy's error model: no ZeroDivisionError checks, which keep loops from vectorising.
 _JIT = {"cache": True, "fastmath": _FAST, "error_model": "numpy"}
-
-
-def pack(mats: Sequence[FloatArray]) -> tuple[FloatArray, NDArray[np.int64]]:
-    """Pack 2-D float64 matrices into ``(flat, layout)`` with rows ``(offset, rows, cols)``."""
-    layout = np.zeros((len(mats), 3), dtype=np.int64)
-    off = 0
-    for i, M in enumerate(mats):
-        layout[i] = (off, M.shape[0], M.shape[1])
-        off += M.size
-    flat = np.empty(off)
-    for i, M in enumerate(mats):
-        o, r, c = layout[i]
-        flat[o : o + r * c] = np.ascontiguousarray(M, dtype=np.float64).ravel()
-    return flat, layout
 
 
 # tanh for |x| < 0.625: x + x^3 P(x^2) / Q(x^2) (Cephes' tanh.c coefficients).
@@ -115,8 +203,9 @@ def _tanh(x: float) -> float:
 
 
 @numba.njit(inline="always", **_JIT)
-def _mat(w: FloatArray, layout: NDArray[np.int64], i: int) -> FloatArray:
-    o, r, c = layout[i, 0], layout[i, 1], layout[i, 2]
+def _mat(w: FloatArray, layout: NDArray[np.int64], kind: int, k: int = 0) -> FloatArray:
+    """The ``k``-th matrix of ``kind`` (see :func:`pack`), a view of ``w``."""
+    o, r, c = layout[kind, k, 0], layout[kind, k, 1], layout[kind, k, 2]
     return w[o : o + r * c].reshape((r, c))
 
 
@@ -144,14 +233,10 @@ def _forward(
     hbuf: FloatArray,
     xn: FloatArray,
 ) -> tuple[float, float]:
-    """Forward pass into ``xn``; hidden activations into ``hbuf``; returns ``(inc, a)``.
-
-    Matrix order in ``layout``: ``A1``, ``Wa[0..L-2]``, ``Wlast``, ``Wout``,
-    ``Wback[0..L-2]``, ``A1Jh``, ``Jdir``.
-    """
+    """Forward pass into ``xn``; hidden activations into ``hbuf``; returns ``(inc, a)``."""
     n = x.shape[0]
     L = int(params[_N_HIDDEN])
-    A1 = _mat(w, layout, 0)
+    A1 = _mat(w, layout, _A1)
     h1 = A1.shape[1]
     # y = [1, T, log(CEM + eps) or 0, z..., u]
     y = np.empty(n + 2)
@@ -171,12 +256,12 @@ def _forward(
         h[j] = _tanh(h[j])
     off = h1
     for k in range(L - 1):
-        W = _mat(w, layout, 1 + k)
+        W = _mat(w, layout, _WA, k)
         m = W.shape[1]
         _tanh_layer(h, W, hbuf[off : off + m])
         h = hbuf[off : off + m]
         off += m
-    Wl = _mat(w, layout, L)
+    Wl = _mat(w, layout, _WLAST)
     wl = h.shape[0]
     for j in range(n):
         xn[j] = Wl[wl, j]
@@ -240,9 +325,10 @@ def fj_one(
     # Offsets of each hidden layer's activations in hbuf.
     offs = np.empty(L + 1, dtype=np.int64)
     offs[0] = 0
-    for k in range(L):
-        offs[k + 1] = offs[k] + layout[k, 2]  # widths of A1 and Wa[k - 1]
-    Wout = _mat(w, layout, L + 1)
+    offs[1] = layout[_A1, 0, 2]
+    for k in range(1, L):
+        offs[k + 1] = offs[k] + layout[_WA, k - 1, 2]
+    Wout = _mat(w, layout, _WOUT)
     wl = Wout.shape[1]
     D = np.empty((n, wl))
     hl = hbuf[offs[L - 1] : offs[L]]
@@ -250,7 +336,7 @@ def fj_one(
         for j in range(wl):
             D[r, j] = Wout[r, j] * (1.0 - hl[j] * hl[j])
     for k in range(L - 2, -1, -1):
-        Wb = _mat(w, layout, L + 2 + (L - 2 - k))  # (out, in) of layer k -> k + 1
+        Wb = _mat(w, layout, _WH, k)  # (out, in) of layer k -> k + 1
         m = Wb.shape[1]
         E = np.dot(D, Wb)
         hk = hbuf[offs[k] : offs[k + 1]]
@@ -258,8 +344,8 @@ def fj_one(
             for i in range(m):
                 E[r, i] *= 1.0 - hk[i] * hk[i]
         D = E
-    A1Jh = _mat(w, layout, 2 * L + 1)  # (h1, n + 1)
-    Jdir = _mat(w, layout, 2 * L + 2)  # (n, n + 1)
+    A1Jh = _mat(w, layout, _A1JH)  # (h1, n + 1)
+    Jdir = _mat(w, layout, _JDIR)  # (n, n + 1)
     # J[r, c] = d f_r / d [x, u]_c, written as F (rows 1..n) and G^T (row n + 1)
     J = np.dot(D, A1Jh)
     for r in range(n):
@@ -280,7 +366,7 @@ def fj_one(
         out[n + 1, r] = J[r, n]
     # Q: the constant matrix with the dose entry set from the step's dose increment
     # (the formula of NSSDynamics.process_noise; equal to it to rounding).
-    Q0 = _mat(w, layout, 4 * L + 3)
+    Q0 = _mat(w, layout, _Q0)
     for r in range(n):
         for c in range(n):
             out[n + 2 + r, c] = Q0[r, c]
@@ -325,22 +411,22 @@ def _chunk(
             Y[b, 1 + i] = X[i0 + b, i]
         Y[b, 2] = math.log(X[i0 + b, 1] + params[_EPS]) if params[_DOSE_IN] != 0.0 else 0.0
         Y[b, n + 1] = U[i0 + b]
-    H = np.dot(Y, _mat(w, layout, 0))
+    H = np.dot(Y, _mat(w, layout, _A1))
     r0, c0 = H.shape
     for b in range(r0):
         for j in range(c0):
             H[b, j] = _tanh(H[b, j])
     acts = [H]
     for k in range(L - 1):
-        H2 = np.dot(H, _mat(w, layout, 2 * L + 3 + k))
-        bias = _mat(w, layout, 3 * L + 2 + k)
+        H2 = np.dot(H, _mat(w, layout, _WA_W, k))
+        bias = _mat(w, layout, _WA_B, k)
         r2, c2 = H2.shape
         for b in range(r2):
             for j in range(c2):
                 H2[b, j] = _tanh(H2[b, j] + bias[0, j])
         acts.append(H2)
         H = H2
-    O = np.dot(H, _mat(w, layout, 4 * L + 1)) + np.dot(Y, _mat(w, layout, 4 * L + 2))
+    O = np.dot(H, _mat(w, layout, _WLAST_H)) + np.dot(Y, _mat(w, layout, _WLAST_Y))
     has_R = params[_HAS_R] != 0.0
     inc = np.empty(m)
     a_half = np.zeros(m)
@@ -358,7 +444,7 @@ def _chunk(
         XN[g, 1] = X[g, 1] + inc[b]
     if not jac:
         return
-    Wout = _mat(w, layout, L + 1)
+    Wout = _mat(w, layout, _WOUT)
     wl = Wout.shape[1]
     D = np.empty((m * n, wl))
     hl = acts[L - 1]
@@ -368,7 +454,7 @@ def _chunk(
             for r in range(n):
                 D[b * n + r, j] = Wout[r, j] * sj
     for k in range(L - 2, -1, -1):
-        E = np.dot(D, _mat(w, layout, L + 2 + (L - 2 - k)))
+        E = np.dot(D, _mat(w, layout, _WH, k))
         hk = acts[k]
         mk = E.shape[1]
         for b in range(m):
@@ -377,8 +463,8 @@ def _chunk(
                 for r in range(n):
                     E[b * n + r, i] *= si
         D = E
-    Jc = np.dot(D, _mat(w, layout, 2 * L + 1))
-    Jdir = _mat(w, layout, 2 * L + 2)
+    Jc = np.dot(D, _mat(w, layout, _A1JH))
+    Jdir = _mat(w, layout, _JDIR)
     for b in range(m):
         g = i0 + b
         for r in range(n):

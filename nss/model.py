@@ -14,7 +14,7 @@ __all__ = ["NSSNet"]
 class NSSNet(nn.Module):
     """Residual neural state-space map in physical units.
 
-    With ``x = [T_C, CEM_min, z_1..z_m]`` and input ``u_C``::
+    With ``x = [T_C, CEM_min, z1..zm]`` (``arch.state_groups``) and input ``u_C``::
 
         a = [t, (c), z, v]                       normalised features (Normalizer)
         o = MLP(a) + L a                         hidden widths arch.hidden, tanh;
@@ -53,6 +53,11 @@ class NSSNet(nn.Module):
         self.arch = arch
         self.norm = norm
         self.dt_s = float(dt_s)
+        s = arch.slices
+        # Where the states lie, as (B, 1) columns and the latent block.
+        self._T = slice(s.T, s.T + 1)
+        self._CEM = slice(s.CEM, s.CEM + 1)
+        self._latent = s.latent
         layers: list[nn.Module] = []
         for i, (n_out, n_in) in enumerate(arch.layer_shapes()):
             lin = nn.Linear(n_in, n_out)
@@ -84,12 +89,11 @@ class NSSNet(nn.Module):
     def features(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """Normalised MLP input ``(B, n_features)`` from ``x (B, n)``, ``u (B,)``."""
         nm = self.norm
-        cols = [((x[:, 0] - nm.T_mean_C) / nm.T_std_C).unsqueeze(1)]
+        cols = [(x[:, self._T] - nm.T_mean_C) / nm.T_std_C]
         if self.arch.dose_input:
-            c = (torch.log(x[:, 1] + nm.cem_eps_min) - nm.logc_mean) / nm.logc_std
-            cols.append(c.unsqueeze(1))
+            cols.append((torch.log(x[:, self._CEM] + nm.cem_eps_min) - nm.logc_mean) / nm.logc_std)
         if self.arch.n_latent:
-            cols.append(x[:, 2:])
+            cols.append(x[:, self._latent])
         cols.append(((u - nm.u_mean_C) / nm.u_std_C).unsqueeze(1))
         return torch.cat(cols, dim=1)
 
@@ -101,18 +105,19 @@ class NSSNet(nn.Module):
         nm = self.norm
         a = self.features(x, u)
         o = self.mlp(a) if self.bypass is None else self.mlp(a) + self.bypass(a)
-        T_next = x[:, :1] + nm.dT_scale_C * o[:, :1]
+        T = x[:, self._T]
+        T_next = T + nm.dT_scale_C * o[:, :1]
         lograte = nm.lograte_std * o[:, -1:]
         if self.log_R is not None:
-            Tm = 0.5 * (x[:, :1] + T_next)
+            Tm = 0.5 * (T + T_next)
             log_R = torch.where(Tm >= self.arch.dose_breakpoint_C, self.log_R[1], self.log_R[0])
             lograte = lograte + (self.arch.dose_breakpoint_C - Tm) * log_R
         else:
             lograte = lograte + nm.lograte_mean
-        c_next = x[:, 1:2] + (self.dt_s / 60.0) * torch.exp(lograte)
-        parts = [T_next, c_next]
+        c_next = x[:, self._CEM] + (self.dt_s / 60.0) * torch.exp(lograte)
+        parts = [T_next, c_next]  # in state order: physical, then latent
         if self.arch.n_latent:
-            parts.append(x[:, 2:] + nm.z_scale * o[:, 1:-1])
+            parts.append(x[:, self._latent] + nm.z_scale * o[:, 1:-1])
         unit = (lograte[:, 0] - nm.lograte_mean) / nm.lograte_std
         return torch.cat(parts, dim=1), unit
 
@@ -142,5 +147,5 @@ class NSSNet(nn.Module):
     def rest_state(self, batch: int, T_C: float = 37.0) -> torch.Tensor:
         """``(batch, n)`` initial state at rest: ``T_C``, zero dose, zero latents."""
         x0 = torch.zeros(batch, self.n_state, dtype=self.mlp[0].weight.dtype)
-        x0[:, 0] = T_C
+        x0[:, self._T] = T_C
         return x0

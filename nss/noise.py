@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from nss.layout import slices
 from plant.errors import ConfigError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -57,12 +58,12 @@ class ProcessNoise:
     def matrix(self, dcem_min: NDArray[np.float64]) -> NDArray[np.float64]:
         """``Q (..., n, n)`` given the predicted dose increments ``dcem_min (...)``."""
         d = np.asarray(dcem_min, dtype=np.float64)
-        n = 2 + self.n_latent
-        Q = np.zeros((*d.shape, n, n))
-        Q[..., 0, 0] = self.T_std_C**2
-        Q[..., 1, 1] = (self.cem_rel_std * d) ** 2 + self.cem_abs_std_min**2
-        for i in range(self.n_latent):
-            Q[..., 2 + i, 2 + i] = self.latent_std**2
+        s = slices(self.n_latent)
+        Q = np.zeros((*d.shape, s.dim, s.dim))
+        Q[..., s.T, s.T] = self.T_std_C**2
+        Q[..., s.CEM, s.CEM] = (self.cem_rel_std * d) ** 2 + self.cem_abs_std_min**2
+        z = np.arange(s.dim)[s.latent]
+        Q[..., z, z] = self.latent_std**2
         return Q
 
     def to_dict(self) -> dict[str, float | int]:
@@ -95,15 +96,16 @@ def estimate_process_noise(net: NSSNet, data: Trajectories) -> ProcessNoise:
     T = torch.as_tensor(data.T_C, dtype=dtype)
     c = torch.as_tensor(data.cem_min, dtype=dtype)
     E, K = u.shape
+    s = net.arch.slices
     rT, rc = [], []
     with torch.no_grad():
         x = net.rest_state(E)
         for k in range(K):
-            x[:, 0] = T[:, k]
-            x[:, 1] = c[:, k]
+            x[:, s.T] = T[:, k]
+            x[:, s.CEM] = c[:, k]
             x_next = net(x, u[:, k])
-            rT.append((T[:, k + 1] - x_next[:, 0]).double().numpy())
-            d_pred = (x_next[:, 1] - c[:, k]).double().numpy()
+            rT.append((T[:, k + 1] - x_next[:, s.T]).double().numpy())
+            d_pred = (x_next[:, s.CEM] - c[:, k]).double().numpy()
             d_true = (c[:, k + 1] - c[:, k]).double().numpy()
             ok = (d_pred > 0) & (d_true > 0)
             rc.append(np.log(d_true[ok] / d_pred[ok]))
