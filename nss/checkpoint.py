@@ -2,7 +2,9 @@
 
 ``model.safetensors`` holds the tensors; ``model.json`` beside it holds the format
 version, package version, architecture, normaliser, process noise, state and input
-names with units, ``dt_s``, training configuration, dataset hash, validation
+names with units, the states by group (``state_groups``, ``[[group, [names]], ...]``
+in state order; derived from the architecture for a checkpoint written before it
+was recorded), ``dt_s``, training configuration, dataset hash, validation
 metrics, the command that reproduces the model, and the SHA-256 of the weights
 file. :func:`load` validates all of it and raises :class:`CheckpointError` (one
 line) on any mismatch.
@@ -62,6 +64,10 @@ _REQUIRED = (
     "validation",
     "weights_sha256",
 )
+#: Written by :func:`save`, checked by :func:`load` when present (older checkpoints lack it).
+_GROUPS = "state_groups"
+#: Keys :func:`save` writes itself (not taken from ``NSSCheckpoint.meta``).
+_WRITTEN = (*_REQUIRED, _GROUPS)
 
 
 class CheckpointError(DataError):
@@ -100,6 +106,11 @@ class NSSCheckpoint:
     dt_s: float
     tensors: dict[str, NDArray[np.float32]]
     meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def state_groups(self) -> dict[str, tuple[str, ...]]:
+        """The states by group, in state order (those of the architecture; checked on load)."""
+        return self.arch.state_groups
 
     def dynamics(self) -> NSSDynamics:
         """The float64 numpy :class:`NSSDynamics` of these weights."""
@@ -174,6 +185,39 @@ def _clean(obj: Any) -> Any:
     return obj
 
 
+def _groups_record(groups: dict[str, tuple[str, ...]]) -> list[list[Any]]:
+    """``state_groups`` as JSON: ``[[group, [names]], ...]`` (a list keeps the state order)."""
+    return [[g, list(names)] for g, names in groups.items()]
+
+
+def _check_groups(meta: dict[str, Any], arch: NSSArchitecture, where: str) -> None:
+    """A recorded ``state_groups`` entry must be the architecture's groups, in order."""
+    rec = meta[_GROUPS]
+    ok = isinstance(rec, list) and all(
+        isinstance(p, list)
+        and len(p) == 2
+        and isinstance(p[0], str)
+        and isinstance(p[1], list)
+        and all(isinstance(n, str) for n in p[1])
+        for p in rec
+    )
+    if not ok:
+        raise CheckpointError(
+            f"{where}: state_groups must be a list of [group, [state names]] pairs, got {rec!r}"
+        )
+    names = [n for _, members in rec for n in members]
+    if names != list(arch.state_names):
+        raise CheckpointError(
+            f"{where}: state_groups name the states {names!r}, "
+            f"not the architecture's {list(arch.state_names)}"
+        )
+    if rec != _groups_record(arch.state_groups):
+        raise CheckpointError(
+            f"{where}: state_groups {rec!r} do not match "
+            f"the architecture's {_groups_record(arch.state_groups)}"
+        )
+
+
 def _package_version() -> str:
     try:
         from importlib.metadata import version
@@ -204,7 +248,7 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     blob = st_save(tensors, metadata={"format": f"{FORMAT} {FORMAT_VERSION}"})
     names = ckpt.arch.state_names
     meta = {
-        **{k: v for k, v in ckpt.meta.items() if k not in _REQUIRED},
+        **{k: v for k, v in ckpt.meta.items() if k not in _WRITTEN},
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "package_version": ckpt.meta.get("package_version", _package_version()),
@@ -213,6 +257,7 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
         "process_noise": ckpt.noise.to_dict(),
         "state_names": list(names),
         "state_units": _units(names),
+        _GROUPS: _groups_record(ckpt.arch.state_groups),
         "input_names": ["u_C"],
         "input_units": ["C"],
         "dt_s": ckpt.dt_s,
@@ -278,7 +323,9 @@ def load(path: str | Path) -> NSSCheckpoint:
         Missing file, malformed JSON, unknown format or version, a weights file
         whose hash differs from the metadata (tampered), metadata fields of the
         wrong type or range, tensors whose names, shapes or dtypes differ from
-        the architecture, non-finite values, or inconsistent state names.
+        the architecture, non-finite values, or inconsistent state names or
+        state groups. A checkpoint without ``state_groups`` (written before they
+        were recorded) gets the architecture's.
     """
     from safetensors.numpy import load as st_load
 
@@ -339,9 +386,12 @@ def load(path: str | Path) -> NSSCheckpoint:
             f"{meta_file.name}: state names {names!r} do not match "
             f"the architecture {list(arch.state_names)}"
         )
+    if _GROUPS in meta:
+        _check_groups(meta, arch, meta_file.name)
     if meta["input_names"] != ["u_C"]:
         raise CheckpointError(
             f"{meta_file.name}: input names {meta['input_names']!r} are not ['u_C']"
         )
     ckpt_meta = {k: v for k, v in meta.items() if k not in ("weights_sha256",)}
+    ckpt_meta[_GROUPS] = _groups_record(arch.state_groups)
     return NSSCheckpoint(arch, norm, noise, dt_s, tensors, ckpt_meta)
