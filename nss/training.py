@@ -210,10 +210,10 @@ def _loss(
     c_true: torch.Tensor,
     r_true: torch.Tensor,
 ) -> torch.Tensor:
-    nm = net.norm
+    nm, st = net.norm, net.arch.slices
     eps = cfg.cem_loss_eps_min
-    l_T = (((states[:, :, 0] - T_true) / nm.T_std_C) ** 2).mean()
-    l_c = ((torch.log(states[:, :, 1] + eps) - torch.log(c_true + eps)) ** 2).mean()
+    l_T = (((states[:, :, st.T] - T_true) / nm.T_std_C) ** 2).mean()
+    l_c = ((torch.log(states[:, :, st.CEM] + eps) - torch.log(c_true + eps)) ** 2).mean()
     l_r = ((lograte - r_true) ** 2).mean()
     return cfg.weight_T * l_T + cfg.weight_logcem * l_c + cfg.weight_rate * l_r
 
@@ -245,9 +245,10 @@ def evaluate(
     E, K = u.shape
     states, _ = net.rollout(net.rest_state(E), u)
     s = states.double().numpy()
-    T_err = np.abs(s[:, :, 0] - data.T_C)
-    c_err = np.abs(s[:, :, 1] - data.cem_min)
-    logc_err = np.abs(np.log1p(s[:, :, 1]) - np.log1p(data.cem_min))
+    iT, iC = net.arch.slices.T, net.arch.slices.CEM
+    T_err = np.abs(s[:, :, iT] - data.T_C)
+    c_err = np.abs(s[:, :, iC] - data.cem_min)
+    logc_err = np.abs(np.log1p(s[:, :, iC]) - np.log1p(data.cem_min))
     # Perturbed starts from a quarter of the way in: T +- dT, CEM x/ factor.
     k0 = K // 4
     x0 = states[:, k0]
@@ -255,10 +256,10 @@ def evaluate(
     grow, final = 0.0, 0.0
     for sT, sc in ((d_T, fac), (-d_T, 1.0 / fac), (d_T, 1.0 / fac), (-d_T, fac)):
         xp = x0.clone()
-        xp[:, 0] += sT
-        xp[:, 1] *= sc
+        xp[:, iT] += sT
+        xp[:, iC] *= sc
         sp, _ = net.rollout(xp, u[:, k0:])
-        dev = (sp[:, :, 0] - states[:, k0:, 0]).abs().double().numpy() / d_T
+        dev = (sp[:, :, iT] - states[:, k0:, iT]).abs().double().numpy() / d_T
         if not np.isfinite(dev).all():
             grow = final = math.inf
             break
@@ -328,6 +329,7 @@ def train(
     r_all = torch.as_tensor(_unit_lograte(tr, nm), dtype=f32)
     E, K = u_all.shape
     T0 = float(np.median(tr.T_C[:, 0]))
+    st = arch.slices
 
     history: list[dict[str, float]] = []
     best: dict[str, Any] = {"score": math.inf, "state": None, "metrics": None}
@@ -370,8 +372,8 @@ def train(
         for b0 in range(0, E, cfg.batch_episodes):
             ib = perm[b0 : b0 + cfg.batch_episodes]
             x = net.rest_state(len(ib), T0)
-            x[:, 0] = T_all[ib, 0]
-            x[:, 1] = c_all[ib, 0]
+            x[:, st.T] = T_all[ib, 0]
+            x[:, st.CEM] = c_all[ib, 0]
             for k0, k1 in chunk_bounds(K, cfg.chunk_steps):
                 states, lograte = net.rollout(x.detach(), u_all[ib, k0:k1])
                 loss = _loss(
@@ -400,8 +402,8 @@ def train(
     rounds = list(cfg.restarts) if cfg.restarts else [cfg.epochs]
     n_total = sum(rounds)
     x0 = net.rest_state(E, T0)
-    x0[:, 0] = T_all[:, 0]
-    x0[:, 1] = c_all[:, 0]
+    x0[:, st.T] = T_all[:, 0]
+    x0[:, st.CEM] = c_all[:, 0]
     epoch = 0
     stop = out_of_time()
     for n_round in rounds:
