@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nss import kernels
 from nss.architecture import NSSArchitecture
+from nss.layout import slices
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
@@ -51,6 +52,10 @@ _PARALLEL_LOCK = threading.Lock()
 
 #: Batches at least this large are remembered for the next process_noise call.
 _MEMO_MIN = 256
+
+#: The dose's index: the physical states lead every NSS state, whatever its latent
+#: size (a global, cheaper than an attribute on the one-state paths).
+_CEM = slices(0).CEM
 
 
 class NSSDynamics:
@@ -108,7 +113,7 @@ class NSSDynamics:
         self.state_groups: dict[str, tuple[str, ...]] = arch.state_groups
         self.state_names: tuple[str, ...] = arch.state_names
         self._slices = arch.slices
-        self._cem = self._slices.CEM  # the dose's index, read per call
+        assert self._slices.CEM == _CEM  # (the one-state paths read _CEM)
         self._W: list[FloatArray] = []
         self._b: list[FloatArray] = []
         for (W, b), shape in zip(layers, shapes, strict=True):
@@ -295,8 +300,7 @@ class NSSDynamics:
         X, U, lead = self._flat(x, u)
         xn, J = self._batch(X, U, jac=True)
         assert J is not None
-        c = self._cem
-        Q = self._noise_batch(xn[:, c] - X[:, c])
+        Q = self._noise_batch(xn[:, _CEM] - X[:, _CEM])
         F = J[:, :, :n]
         return xn.reshape(*lead, n), F.reshape(*lead, n, n), Q.reshape(*lead, n, n)
 
@@ -309,11 +313,10 @@ class NSSDynamics:
             if last is not None and last[1] == one[1] and last[0] == xv.tobytes():
                 d = last[2]
             else:
-                c = self._cem
-                d = float(self._f_one(xv, one[1])[c]) - float(xv[c])
+                d = float(self._f_one(xv, one[1])[_CEM]) - float(xv[_CEM])
             Q = self._Q0.copy()
             r = self._q_rel * d
-            Q[self._cem, self._cem] = r * r + self._q_abs2
+            Q[_CEM, _CEM] = r * r + self._q_abs2
             return Q
         X, U, lead = self._flat(x, u)
         last = getattr(self._local, "last_batch", None)
@@ -326,8 +329,8 @@ class NSSDynamics:
             xn = last[2]  # a particle filter asks for Q right after f at the same states
         else:
             xn = self._batch(X, U, jac=False)[0]
-        n, c = self.dim, self._cem
-        return self._noise_batch(xn[:, c] - X[:, c]).reshape(*lead, n, n)
+        n = self.dim
+        return self._noise_batch(xn[:, _CEM] - X[:, _CEM]).reshape(*lead, n, n)
 
     def _noise_batch(self, dcem_min: FloatArray) -> FloatArray:
         """``Q (N, n, n)`` from the dose increments ``(N,)``: ``self.noise.matrix``, compiled."""
@@ -382,15 +385,13 @@ class NSSDynamics:
         """One state: ``x_next (n,)`` (compiled); remembers the dose step."""
         xn = kernels.f_one(x, u, *self._kernel_args)
         # An EKF asks for Q(x, u) right after f at the same state: remember the dose step.
-        c = self._cem
-        self._local.one_last = (x.tobytes(), u, float(xn[c]) - float(x[c]))
+        self._local.one_last = (x.tobytes(), u, float(xn[_CEM]) - float(x[_CEM]))
         return xn
 
     def _one_packed(self, x: FloatArray, u: float) -> FloatArray:
         """:func:`nss.kernels.fj_one` at one state (rows: f, F, G^T, Q); remembers the dose step."""
         out = kernels.fj_one(x, u, *self._kernel_args)
-        c = self._cem
-        self._local.one_last = (x.tobytes(), u, float(out[0, c]) - float(x[c]))
+        self._local.one_last = (x.tobytes(), u, float(out[0, _CEM]) - float(x[_CEM]))
         return out
 
     def _batch(
