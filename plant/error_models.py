@@ -44,6 +44,7 @@ __all__ = [
     "apply_errors",
     "build_plant",
     "error_model",
+    "wrap_sensor",
 ]
 
 ENTRY_POINT_GROUP = "necrotherm.errors"
@@ -185,6 +186,13 @@ def build_plant(
     for error in errors:
         config = error.plant(config)
     return config
+
+
+def wrap_sensor(errors: Iterable[ErrorModel], sensor: Sensor) -> Sensor:
+    """The built sensor under ``errors``' wrappers, applied in order."""
+    for error in errors:
+        sensor = error.sensor(sensor)
+    return sensor
 
 
 def apply_errors(

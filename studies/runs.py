@@ -23,7 +23,7 @@ from control import ControlContext, SimulationRecord, make_controller, simulate
 from control.oracle import ORACLE
 from estimators import LATENT, PARAMETERS, Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
-from plant.error_models import apply_errors, build_plant
+from plant.error_models import apply_errors, build_plant, wrap_sensor
 from plant.protocols import parse as parse_protocol
 from plant.sensors import SampledSensor
 from plant.target import TargetPlant
@@ -242,7 +242,8 @@ def _run_row(
         e = row.estimator
         estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
     # Drawn once per run from stream 0: every row sees the same sensor errors.
-    sensor = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
+    sampled = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
+    sensor = wrap_sensor(spec.condition.error_models(), sampled)
     return simulate(
         plant,
         sensor,
