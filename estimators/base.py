@@ -44,13 +44,17 @@ import numpy as np
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import ArrayLike, Dynamics, FloatArray, Measurement
+from estimators.numeric import NAN
 
-__all__ = ["Estimator", "StepInfo"]
+__all__ = ["Estimator", "StepInfo", "step_info"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, kw_only=True)
 class StepInfo:
     """Diagnostics of the last :meth:`Estimator.step` (or predict/update).
+
+    Built by keyword (``StepInfo(updated=True, nis=...)``); fields left out take
+    their defaults.
 
     Attributes
     ----------
@@ -73,24 +77,29 @@ class StepInfo:
     updated: bool = False
     innovation: FloatArray | None = None
     innovation_cov: FloatArray | None = None
-    nis: float = float("nan")
-    ess: float = float("nan")
+    nis: float = NAN
+    ess: float = NAN
     resampled: bool = False
     repairs: int = 0
 
 
-def _step_info(
-    updated: bool,
-    innovation: FloatArray | None,
-    innovation_cov: FloatArray | None,
-    nis: float,
-    ess: float,
-    resampled: bool,
-    repairs: int,
+def step_info(
+    *,
+    updated: bool = False,
+    innovation: FloatArray | None = None,
+    innovation_cov: FloatArray | None = None,
+    nis: float = NAN,
+    ess: float = NAN,
+    resampled: bool = False,
+    repairs: int = 0,
 ) -> StepInfo:
-    """``StepInfo(...)`` with every field given, about twice as fast (per-step path).
+    """``StepInfo(**fields)``, with the slots set directly: the per-step constructor.
 
-    Sets the slots directly instead of through the frozen dataclass's ``__init__``.
+    The frozen dataclass's ``__init__`` goes through ``object.__setattr__`` once per
+    field; setting the slots directly saves about 2.5 us per filter step (CPU time
+    of a 300-step EKF run on the shipped NSS, with one or the other, interleaved).
+    Keyword-only, each slot set by its name: the same fields and defaults as
+    :class:`StepInfo` (``tests/estimators/test_fast_paths.py`` checks both).
     """
     info = _new(StepInfo)
     _set_updated(info, updated)
@@ -104,15 +113,14 @@ def _step_info(
 
 
 _new = object.__new__
-(
-    _set_updated,
-    _set_innovation,
-    _set_innovation_cov,
-    _set_nis,
-    _set_ess,
-    _set_resampled,
-    _set_repairs,
-) = (StepInfo.__dict__[f.name].__set__ for f in dataclasses.fields(StepInfo))
+_slot_setters = {name: StepInfo.__dict__[name].__set__ for name in StepInfo.__slots__}
+_set_updated = _slot_setters["updated"]
+_set_innovation = _slot_setters["innovation"]
+_set_innovation_cov = _slot_setters["innovation_cov"]
+_set_nis = _slot_setters["nis"]
+_set_ess = _slot_setters["ess"]
+_set_resampled = _slot_setters["resampled"]
+_set_repairs = _slot_setters["repairs"]
 
 _EMPTY = StepInfo()
 """Diagnostics with nothing to report (shared: StepInfo is frozen)."""
@@ -236,14 +244,14 @@ class Estimator(ABC):
             before = _EMPTY
         if before is _EMPTY and info.updated == self.uses_measurements:
             return info  # nothing to merge from the predict
-        return _step_info(
-            self.uses_measurements,
-            info.innovation,
-            info.innovation_cov,
-            info.nis,
-            info.ess if info.ess == info.ess else before.ess,  # NaN: keep predict's ESS
-            info.resampled or before.resampled,
-            info.repairs + before.repairs,
+        return step_info(
+            updated=self.uses_measurements,
+            innovation=info.innovation,
+            innovation_cov=info.innovation_cov,
+            nis=info.nis,
+            ess=info.ess if info.ess == info.ess else before.ess,  # NaN: keep predict's ESS
+            resampled=info.resampled or before.resampled,
+            repairs=info.repairs + before.repairs,
         )
 
     # ----------------------------------------------------------------- public

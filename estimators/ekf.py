@@ -25,7 +25,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo, _step_info
+from estimators.base import Estimator, StepInfo, step_info
 from estimators.compiled import condition_scalar, predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
@@ -40,7 +40,6 @@ from estimators.kalman import condition_on, kernel_operands, predict_repaired, p
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
-_NAN = float("nan")
 _SHAPE_11 = (1, 1)
 
 
@@ -170,7 +169,13 @@ class ExtendedKalmanFilter(Estimator):
         if self._constrained:
             self._constrain()
         # innovation statistics refer to the prior linearisation (the standard NIS)
-        return _step_info(True, first.innovation, first.S, float(first.nis), _NAN, False, repairs)
+        return step_info(
+            updated=True,
+            innovation=first.innovation,
+            innovation_cov=first.S,
+            nis=float(first.nis),
+            repairs=repairs,
+        )
 
     def _scalar_update(self, H: FloatArray, R: FloatArray) -> bool:
         """Whether the update is the compiled one: one scalar measurement, no iterations."""
@@ -191,7 +196,13 @@ class ExtendedKalmanFilter(Estimator):
         self._x = x
         if self._constrained:
             self._constrain()
-        return _step_info(True, np.array([e0]), np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+        return step_info(
+            updated=True,
+            innovation=np.array([e0]),
+            innovation_cov=np.array([[s]]),
+            nis=e0 * e0 / s,
+            repairs=repairs,
+        )
 
     def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
         """Predict and update, in one compiled call for the standard scalar-measurement EKF.

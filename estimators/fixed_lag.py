@@ -38,15 +38,13 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
-from estimators.base import Estimator, StepInfo, _step_info
+from estimators.base import Estimator, StepInfo, step_info
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
 from estimators.kalman import _eye, nis, predict_repaired, symmetrize
 
 __all__ = ["FLSConfig", "FixedLagSmoother", "SmoothedWindow", "make"]
-
-_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -269,7 +267,7 @@ class FixedLagSmoother(Estimator):
             v = e0 * (e0 / float(S[0, 0]))  # nis(e, S) for a scalar measurement
         else:
             v = float(nis(e, S))  # raises for an S that is not positive definite
-        return _step_info(True, e, S, v, _NAN, False, 0)
+        return step_info(updated=True, innovation=e, innovation_cov=S, nis=v)
 
     def _estimate(self) -> Gaussian:
         self._flush()

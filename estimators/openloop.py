@@ -14,7 +14,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo, _step_info
+from estimators.base import Estimator, StepInfo, step_info
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
     Dynamics,
@@ -24,10 +24,9 @@ from estimators.interfaces import (
     linearize_measurement,
 )
 from estimators.kalman import nis, predict_repaired, symmetrize
+from estimators.numeric import NAN
 
 __all__ = ["OpenLoop", "OpenLoopConfig", "make"]
-
-_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -63,13 +62,13 @@ class OpenLoop(Estimator):
         e = y - y_pred
         if S.shape == (1, 1):
             s, e0 = float(S[0, 0]), float(e[0])
-            v = e0 * (e0 / s) if s > 0.0 else _NAN  # nis(e, S) for a scalar measurement
+            v = e0 * (e0 / s) if s > 0.0 else NAN  # nis(e, S) for a scalar measurement
         else:
             try:
                 v = float(nis(e, S))
             except ValueError:
-                v = _NAN
-        return _step_info(False, e, S, v, _NAN, False, 0)
+                v = NAN
+        return step_info(updated=False, innovation=e, innovation_cov=S, nis=v)
 
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)

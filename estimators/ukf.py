@@ -30,15 +30,13 @@ from filterpy.kalman import UnscentedKalmanFilter as _FilterpyUKF
 from filterpy.kalman import unscented_transform as _ut
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from estimators.base import Estimator, StepInfo, _step_info
+from estimators.base import Estimator, StepInfo, step_info
 from estimators.errors import EstimatorConfigError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement
 from estimators.kalman import chol_solve, nis, psd_repair, symmetrize
 
 __all__ = ["UKFConfig", "UnscentedKalmanFilter", "make"]
-
-_NAN = float("nan")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -203,7 +201,7 @@ class UnscentedKalmanFilter(Estimator):
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         R = np.asarray(measurement.noise(self._kf.x), dtype=np.float64)
         e, S, v, repairs = self._kf.update_batched(y, R, measurement)
-        return _step_info(True, e, S, v, _NAN, False, repairs)
+        return step_info(updated=True, innovation=e, innovation_cov=S, nis=v, repairs=repairs)
 
     def _estimate(self) -> Gaussian:
         # the adapter never writes into x or P after this (each step makes new ones)

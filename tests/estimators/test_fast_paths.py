@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+
 import numpy as np
 import pytest
 import scipy.linalg
 from filterpy.kalman import MerweScaledSigmaPoints
 
 from estimators import Gaussian, StepInfo
-from estimators.base import _step_info
+from estimators.base import step_info
 from estimators.kalman import _T, chol_solve, joseph_update, symmetrize
 from estimators.particle import _batched_chol, _noise
 from estimators.ukf import UKFConfig, UnscentedKalmanFilter, _sqrt_psd
@@ -35,11 +38,31 @@ def test_owned_gaussian_is_read_only_and_copies_views():
 
 def test_step_info_fast_constructor_equals_dataclass():
     e, S = np.ones(1), np.ones((1, 1))
-    args = (True, e, S, 2.0, 0.5, True, 3)
-    fast, slow = _step_info(*args), StepInfo(*args)
+    kw = dict(updated=True, innovation=e, innovation_cov=S, nis=2.0, ess=0.5, resampled=True)
+    fast, slow = step_info(**kw, repairs=3), StepInfo(**kw, repairs=3)
     assert fast == slow and type(fast) is StepInfo
+    for name, value in {**kw, "repairs": 3}.items():
+        assert getattr(fast, name) is value  # each slot set by its own name
     with pytest.raises(AttributeError):
         fast.nis = 1.0  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        step_info(True)  # type: ignore[misc]  # keyword only
+    with pytest.raises(TypeError):
+        StepInfo(True)  # type: ignore[misc]  # keyword only
+
+
+def test_step_info_fast_constructor_has_the_dataclass_fields_and_defaults():
+    params = inspect.signature(step_info).parameters
+    fields = dataclasses.fields(StepInfo)
+    assert list(params) == [f.name for f in fields]
+    for f in fields:
+        assert params[f.name].kind is inspect.Parameter.KEYWORD_ONLY
+        d = params[f.name].default
+        assert d is f.default or (d != d and f.default != f.default), f.name
+    empty = step_info()
+    for f in fields:  # every slot set, to the dataclass default
+        v = getattr(empty, f.name)
+        assert v is f.default or (v != v and f.default != f.default), f.name
 
 
 @pytest.mark.parametrize("batch", [(), (6,)])
