@@ -28,6 +28,7 @@ __all__ = [
     "condition_scalar_batch",
     "condition_scalar_batch_parallel",
     "diagonal_noise",
+    "joseph_batch",
     "parallel_safe",
     "predict_condition_scalar",
     "predict_cov",
@@ -101,6 +102,60 @@ def _predict_cov_into(
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
+def _joseph_into(
+    P: FloatArray,
+    K: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+    out: FloatArray,
+    A: FloatArray,
+    AP: FloatArray,
+    KR: FloatArray,
+) -> None:
+    """``out = sym((I - K H) P (I - K H)^T + K R K^T)``: the Joseph update, the only one.
+
+    ``P (n, n)``, ``K (n, p)``, ``H (p, n)``, ``R (p, p)``; ``A``, ``AP (n, n)`` and
+    ``KR (n, p)`` are scratch. The explicit ``(I - K H) P (I - K H)^T`` keeps the
+    Joseph form's PSD guarantee under round-off (the expanded ``P - K H P - ...``
+    does not).
+    """
+    n, p = K.shape
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(p):
+                s += K[i, k] * H[k, j]
+            A[i, j] = (1.0 if i == j else 0.0) - s
+    for i in range(n):
+        for j in range(p):
+            s = 0.0
+            for k in range(p):
+                s += K[i, k] * R[k, j]
+            KR[i, j] = s
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(p):
+                s += KR[i, k] * K[j, k]
+            out[i, j] = s
+    _add_sandwich_sym(A, P, out, AP)
+
+
+@numba.njit(cache=True, inline="always")
+def _scalar_scratch(n: int) -> tuple[FloatArray, ...]:
+    """Scratch of :func:`_condition_scalar_into`: ``K (n, 1)``, ``H (1, n)``, ``R (1, 1)``,
+    ``KR (n, 1)``, ``A``, ``AP (n, n)``."""
+    return (
+        np.empty((n, 1)),
+        np.empty((1, n)),
+        np.empty((1, 1)),
+        np.empty((n, 1)),
+        np.empty((n, n)),
+        np.empty((n, n)),
+    )
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _condition_scalar_into(
     x: FloatArray,
     P: FloatArray,
@@ -109,37 +164,32 @@ def _condition_scalar_into(
     r: float,
     x_new: FloatArray,
     P_new: FloatArray,
-    hp: FloatArray,
-    K: FloatArray,
-    A: FloatArray,
-    AP: FloatArray,
+    scratch: tuple[FloatArray, ...],
 ) -> tuple[float, bool]:
-    """The scalar update into ``x_new``, ``P_new``; ``hp``, ``K`` (n,), ``A``, ``AP``
-    (n, n) are scratch. Returns ``(S, pd)``."""
+    """The scalar update into ``x_new``, ``P_new`` (``scratch``: from :func:`_scalar_scratch`).
+
+    Returns ``(S, pd)``."""
+    K, H, R, KR, A, AP = scratch
     n = x.shape[0]
-    hp[:] = 0.0  # h P
+    for j in range(n):
+        H[0, j] = h[j]
+    R[0, 0] = r
+    for j in range(n):  # K <- (h P)^T
+        K[j, 0] = 0.0
     for k in range(n):
         a = h[k]
         for j in range(n):
-            hp[j] += a * P[k, j]
+            K[j, 0] += a * P[k, j]
     s = r
     for j in range(n):
-        s += hp[j] * h[j]
+        s += K[j, 0] * h[j]
     if not s > 0.0:
         return s, False
     for i in range(n):
-        K[i] = hp[i] / s
+        K[i, 0] = K[i, 0] / s
     for i in range(n):
-        x_new[i] = x[i] + K[i] * e
-    # The explicit (I - K h) P (I - K h)^T keeps the Joseph form's PSD guarantee
-    # under round-off (the expanded P - K hP - ... does not).
-    for i in range(n):
-        for j in range(n):
-            A[i, j] = (1.0 if i == j else 0.0) - K[i] * h[j]
-    for i in range(n):
-        for j in range(n):
-            P_new[i, j] = r * K[i] * K[j]
-    _add_sandwich_sym(A, P, P_new, AP)
+        x_new[i] = x[i] + K[i, 0] * e
+    _joseph_into(P, K, H, R, P_new, A, AP, KR)
     return s, _is_pd(P_new, AP)
 
 
@@ -204,9 +254,7 @@ def condition_scalar(
     n = x.shape[0]
     x_new = np.empty(n)
     P_new = np.empty(P.shape)
-    s, pd = _condition_scalar_into(
-        x, P, e, h, r, x_new, P_new, np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
-    )
+    s, pd = _condition_scalar_into(x, P, e, h, r, x_new, P_new, _scalar_scratch(n))
     return x_new, P_new, s, pd
 
 
@@ -221,13 +269,27 @@ def condition_scalar_batch(
     P_new = np.empty(P.shape)
     S = np.empty(B)
     pd = np.empty(B, dtype=np.bool_)
-    n = x.shape[1]
-    hp, K, A, AP = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
+    scratch = _scalar_scratch(x.shape[1])
     for b in range(B):
         S[b], pd[b] = _condition_scalar_into(
-            x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], hp, K, A, AP
+            x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], scratch
         )
     return x_new, P_new, S, pd
+
+
+@numba.njit(cache=True, error_model="numpy")
+def joseph_batch(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) -> FloatArray:
+    """The Joseph update ``sym((I - K H) P (I - K H)^T + K R K^T)`` of ``B`` beliefs.
+
+    ``P (B, n, n)``, ``K (B, n, p)``, ``H (B, p, n)``, ``R (B, p, p)``; returns
+    ``(B, n, n)``. The same kernel as every update here (one belief: ``B = 1``).
+    """
+    B, n, p = K.shape
+    out = np.empty(P.shape)
+    A, AP, KR = np.empty((n, n)), np.empty((n, n)), np.empty((n, p))
+    for b in range(B):
+        _joseph_into(P[b], K[b], H[b], R[b], out[b], A, AP, KR)
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -263,14 +325,12 @@ def predict_condition_scalar(
     """
     n = x_pred.shape[0]
     P_pred = np.empty(P.shape)
-    A = np.empty((n, n))
-    if not _predict_cov_into(F, P, Q, P_pred, A):
+    scratch = _scalar_scratch(n)
+    if not _predict_cov_into(F, P, Q, P_pred, scratch[4]):
         return x_pred, P_pred, np.nan, 2
     x_new = np.empty(n)
     P_new = np.empty(P.shape)
-    s, pd = _condition_scalar_into(
-        x_pred, P_pred, e, h, r, x_new, P_new, np.empty(n), np.empty(n), A, np.empty((n, n))
-    )
+    s, pd = _condition_scalar_into(x_pred, P_pred, e, h, r, x_new, P_new, scratch)
     if not s > 0.0:
         return x_new, P_new, s, 3
     return x_new, P_new, s, 0 if pd else 1
@@ -302,10 +362,10 @@ def condition_scalar_batch_parallel(
     S = np.empty(B)
     pd = np.empty(B, dtype=np.bool_)
     for t in numba.prange((B + _TASK - 1) // _TASK):
-        hp, K, A, AP = np.empty(n), np.empty(n), np.empty((n, n)), np.empty((n, n))
+        scratch = _scalar_scratch(n)
         for b in range(t * _TASK, min(B, (t + 1) * _TASK)):
             S[b], pd[b] = _condition_scalar_into(
-                x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], hp, K, A, AP
+                x[b], P[b], e[b], h[b], r[b], x_new[b], P_new[b], scratch
             )
     return x_new, P_new, S, pd
 

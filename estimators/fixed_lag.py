@@ -42,7 +42,7 @@ from estimators.base import Estimator, StepInfo, step_info
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, FloatArray, Measurement, f_and_jacobian
-from estimators.kalman import _eye, nis, predict_repaired, symmetrize
+from estimators.kalman import identity, nis, predict_repaired, symmetrize
 
 __all__ = ["FLSConfig", "FixedLagSmoother", "SmoothedWindow", "make"]
 
@@ -135,7 +135,7 @@ def _process_error(
     if H is None:
         return x1 - fx
     H[0] = -F
-    H[1] = _eye(x0.shape[0])
+    H[1] = identity(x0.shape[0])
     return x1 - fx
 
 

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from estimators.compiled import predict_cov
+from estimators.compiled import joseph_batch, predict_cov
 from estimators.errors import EstimatorError
 from estimators.interfaces import FloatArray
 
@@ -27,6 +27,7 @@ __all__ = [
     "Conditioned",
     "chol_solve",
     "condition_on",
+    "identity",
     "joseph_update",
     "kernel_operands",
     "nis",
@@ -186,11 +187,6 @@ def condition_on(
     H : ndarray, shape (..., p, n)
     R : ndarray, shape (..., p, p)
     """
-    if H.shape[-2] == 1:
-        if P.ndim == 2:
-            return _condition_scalar(x, P, y, y_pred, H, R)
-        if P.ndim == 3 and H.ndim == 3 and R.ndim == 3:
-            return _condition_scalar_batch(x, P, y, y_pred, H, R)
     HP = H @ P
     S = symmetrize(HP @ _T(H) + R)
     Kt = chol_solve(S, HP)  # (..., p, n) = K^T
@@ -206,69 +202,26 @@ def joseph_update(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) ->
     """Joseph-form posterior covariance ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised.
 
     A sum of PSD terms, so it stays PSD for any gain ``K (..., n, p)`` (the short
-    form ``(I - K H) P`` does not under round-off or a suboptimal gain).
+    form ``(I - K H) P`` does not under round-off or a suboptimal gain). Leading
+    axes broadcast. Computed by :func:`estimators.compiled.joseph_batch`, the
+    kernel of every Kalman update in this package.
     """
-    A = np.eye(P.shape[-1]) - K @ H
-    return symmetrize(A @ P @ _T(A) + K @ R @ _T(K))
+    n, p = P.shape[-1], K.shape[-1]
+    batch = np.broadcast_shapes(P.shape[:-2], K.shape[:-2], H.shape[:-2], R.shape[:-2])
 
+    def stack(M: FloatArray, shape: tuple[int, int]) -> FloatArray:
+        M = np.broadcast_to(M, (*batch, *shape)).reshape(-1, *shape)
+        return np.ascontiguousarray(M, dtype=np.float64)
 
-def _condition_scalar(
-    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
-) -> Conditioned:
-    """:func:`condition_on` for one belief and a scalar measurement (same formulas).
-
-    ``S`` is a scalar, so its Cholesky factor is ``sqrt(S)`` and the solve is a
-    division. Products use ``ndarray.dot`` (the same BLAS call as ``@``, cheaper to
-    call) and outer products are written as ``(n, 1) . (1, n)`` products.
-    """
-    n = P.shape[0]
-    h = H[0]
-    hp = h.dot(P)  # (n,) = H P
-    r = float(R[0, 0])
-    s = float(hp.dot(h)) + r  # S = H P H^T + R
-    if not s > 0.0:
-        raise EstimatorError("innovation covariance is not positive definite")
-    k = hp / s  # K = P H^T / S
-    e = y - y_pred
-    e0 = float(e[0])
-    kc = k.reshape(n, 1)
-    A = _eye(n) - kc.dot(h.reshape(1, n))  # I - K H
-    P_new = A.dot(P).dot(A.T)
-    P_new += (r * kc).dot(k.reshape(1, n))  # Joseph form: + K R K^T
-    P_new = symmetrize(P_new)
-    x_new = k * e0
-    x_new += x
-    return Conditioned(x_new, P_new, e, np.array([[s]]), e0 * e0 / s)
-
-
-def _condition_scalar_batch(
-    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
-) -> Conditioned:
-    """:func:`condition_on` for a batch ``(B, ...)`` of beliefs, each with a scalar measurement.
-
-    The same formulas and values as the general path: products over an inner
-    dimension of one (``K e``, ``K H``, ``K R K^T``, ``e^T S^-1 e``) are single
-    multiplications, written element-wise instead of as batched matrix products,
-    and the 1x1 ``S`` is symmetric as computed.
-    """
-    HP = H @ P  # (B, 1, n)
-    S = HP @ _T(H) + R  # (B, 1, 1)
-    if not np.all(S > 0.0):
-        raise EstimatorError("innovation covariance is not positive definite")
-    Kt = HP / S  # (B, 1, n) = K^T
-    K = _T(Kt)  # (B, n, 1)
-    e = y - y_pred  # (B, 1)
-    x_new = x + Kt[:, 0, :] * e
-    A = _eye(P.shape[-1]) - K * H  # I - K H
-    P_new = symmetrize(A @ P @ _T(A) + (K * R) * Kt)  # Joseph form
-    nis_val = (e * (e / S[:, 0, :]))[:, 0]
-    return Conditioned(x_new, P_new, e, S, nis_val)
+    out = joseph_batch(stack(P, (n, n)), stack(K, (n, p)), stack(H, (p, n)), stack(R, (p, p)))
+    return out.reshape(*batch, n, n)
 
 
 _EYES: dict[int, FloatArray] = {}
 
 
-def _eye(n: int) -> FloatArray:
+def identity(n: int) -> FloatArray:
+    """The ``(n, n)`` identity, cached and read-only (for per-step Jacobians)."""
     eye = _EYES.get(n)
     if eye is None:
         eye = _EYES[n] = np.eye(n)

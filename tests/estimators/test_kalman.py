@@ -89,3 +89,18 @@ def test_joseph_update_equals_short_form_at_the_optimal_gain_and_stays_psd(rng):
     np.testing.assert_allclose(joseph_update(P, K, H, R), (np.eye(n) - K @ H) @ P, atol=1e-12)
     bad_gain = 5.0 * K  # far from optimal: the short form loses PSD, Joseph does not
     assert np.linalg.eigvalsh(joseph_update(P, bad_gain, H, R)).min() >= 0.0
+
+
+def test_joseph_update_is_the_textbook_formula_over_broadcast_batches(rng):
+    from estimators.kalman import joseph_update
+
+    n, p, B = 4, 2, 5
+    P, H, R = _spd(rng, n, (B,)), rng.normal(size=(p, n)), _spd(rng, p)
+    K = rng.normal(size=(B, n, p))
+    A = np.eye(n) - K @ H
+    ref = A @ P @ np.swapaxes(A, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+    out = joseph_update(P, K, H, R)  # H and R shared by the batch
+    assert out.shape == (B, n, n)
+    np.testing.assert_allclose(out, 0.5 * (ref + np.swapaxes(ref, -1, -2)), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(out, np.swapaxes(out, -1, -2))
+    np.testing.assert_array_equal(joseph_update(P[0], K[0], H, R), out[0])
