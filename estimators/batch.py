@@ -1,8 +1,9 @@
 """Extended Kalman filter over many independent runs at once (for Monte Carlo).
 
 :class:`BatchEKF` holds ``B`` beliefs (means ``(B, n)``, covariances ``(B, n, n)``)
-and advances all of them with one batched call of each model function per step, using
-the same formulas as :class:`~estimators.ekf.ExtendedKalmanFilter`.
+and advances all of them with one batched call of each model function per step, then
+the EKF's own predict and update (:func:`estimators.kalman.predict_repaired` and
+:func:`estimators.kalman.update_repaired`, which take one belief or a batch).
 Run ``b`` of a ``BatchEKF`` equals an ``ExtendedKalmanFilter`` (default config) fed the
 same inputs and measurements, to round-off (with a scalar measurement both run the
 same compiled per-belief kernels of :mod:`estimators.compiled`).
@@ -13,17 +14,8 @@ Gaussians); it has the same verbs over a batch axis.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
-from estimators.compiled import (
-    PARALLEL_MIN_BATCH,
-    condition_scalar_batch,
-    condition_scalar_batch_parallel,
-    parallel_safe,
-    predict_cov_batch,
-    predict_cov_batch_parallel,
-)
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
@@ -34,14 +26,9 @@ from estimators.interfaces import (
     linearize_dynamics,
     linearize_measurement,
 )
-from estimators.kalman import condition_on, predict_moments, psd_repair
+from estimators.kalman import predict_repaired, update_repaired
 
 __all__ = ["BatchEKF"]
-
-
-def _parallel(batch: int) -> bool:
-    """Whether a batch of this size runs on numba's threads (results are the same either way)."""
-    return batch >= PARALLEL_MIN_BATCH and numba.get_num_threads() > 1 and parallel_safe()
 
 
 class BatchEKF:
@@ -134,28 +121,8 @@ class BatchEKF:
         if not np.all(np.isfinite(ua)):
             raise EstimatorError("BatchEKF.predict: u contains NaN or inf")
         fx, F, Q = linearize_dynamics(self.dynamics, x, ua)
-        B, n = x.shape
-        if F.shape == Q.shape == (B, n, n) and Q.dtype == np.float64:
-            # one compiled pass: F P F^T + Q and a Cholesky check per run
-            kernel = predict_cov_batch_parallel if _parallel(B) else predict_cov_batch
-            P_new, pd = kernel(F, P, Q)
-            r = self._repair_where(P_new, pd)
-            x_new = np.array(fx, dtype=np.float64)
-        else:
-            x_new, P_new = predict_moments(fx, P, F, Q)
-            P_new, r = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
-        self._P = P_new
-        self._x = x_new
+        self._x, self._P, r = predict_repaired(fx, P, F, Q)  # the EKF's predict
         self.repairs += r
-
-    @staticmethod
-    def _repair_where(P: FloatArray, pd: np.ndarray) -> int:
-        """Run :func:`psd_repair` (in place) on the matrices that are not positive definite."""
-        if pd.all():
-            return 0
-        bad = np.flatnonzero(~pd)
-        P[bad], r = psd_repair(P[bad], symmetric=True)
-        return r
 
     def update(self, y: ArrayLike) -> None:
         """Condition every run on its row of ``y (B, p)`` (or ``(B,)`` for p = 1).
@@ -177,19 +144,8 @@ class BatchEKF:
         all_seen = bool(seen.all())
         xs, Ps, ys = (x, P, ya) if all_seen else (x[seen], P[seen], ya[seen])
         y_pred, H, R = linearize_measurement(self.measurement, xs)
-        Bs, n = xs.shape
-        if self._p == 1 and H.shape == (Bs, 1, n) and R.shape == (Bs, 1, 1):
-            e = (ys - y_pred)[:, 0]
-            kernel = condition_scalar_batch_parallel if _parallel(Bs) else condition_scalar_batch
-            x_post, P_post, S, pd = kernel(xs, Ps, e, H[:, 0, :], R[:, 0, 0])
-            if not np.all(S > 0.0):
-                raise EstimatorError("innovation covariance is not positive definite")
-            r = self._repair_where(P_post, pd)
-            nis = e * (e / S)
-        else:
-            res = condition_on(xs, Ps, ys, y_pred, H, R)
-            P_post, r = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
-            x_post, nis = res.x, np.asarray(res.nis, dtype=np.float64)
+        res, r = update_repaired(xs, Ps, ys, y_pred, H, R)  # the EKF's update
+        x_post, P_post, nis = res.x, res.P, np.asarray(res.nis, dtype=np.float64)
         self.repairs += r
         if all_seen:
             self._x, self._P = x_post, P_post

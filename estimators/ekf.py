@@ -26,7 +26,7 @@ from typing import ClassVar
 import numpy as np
 
 from estimators.base import Estimator, StepInfo, step_info
-from estimators.compiled import condition_scalar, predict_condition_scalar
+from estimators.compiled import predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
@@ -36,7 +36,15 @@ from estimators.interfaces import (
     linearize_dynamics,
     linearize_measurement,
 )
-from estimators.kalman import condition_on, kernel_operands, predict_repaired, psd_repair
+from estimators.kalman import (
+    Conditioned,
+    condition_on,
+    kernel_operands,
+    predict_repaired,
+    psd_repair,
+    repaired,
+    update_repaired,
+)
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
@@ -156,15 +164,19 @@ class ExtendedKalmanFilter(Estimator):
         R: FloatArray,
     ) -> StepInfo:
         """The update from the measurement linearised at the current mean."""
-        if self._scalar_update(H, R):
-            return self._update_scalar(float(y[0]) - float(y_pred[0]), H, R)
         x0, P0 = self._x, self._P
-        res = first = condition_on(x0, P0, y, y_pred, H, R)
-        for _ in range(self._iterations - 1):
-            xi = res.x
-            h_i, H, R = linearize_measurement(measurement, xi)
-            res = condition_on(x0, P0, y, h_i + H @ (x0 - xi), H, R)
-        self._P, repairs = psd_repair(res.P, symmetric=True)
+        if self._iterations == 1:
+            res, repairs = self._shared_update(x0, P0, y, y_pred, H, R)
+            first = res
+        else:
+            res = first = condition_on(x0, P0, y, y_pred, H, R)
+            for _ in range(self._iterations - 1):
+                xi = res.x
+                h_i, H, R = linearize_measurement(measurement, xi)
+                res = condition_on(x0, P0, y, h_i + H @ (x0 - xi), H, R)
+            P_new, repairs = psd_repair(res.P, symmetric=True)
+            res = res._replace(P=P_new)
+        self._P = res.P
         self._x = res.x  # a new array from the kernel (the constraints write into it)
         if self._constrained:
             self._constrain()
@@ -177,14 +189,24 @@ class ExtendedKalmanFilter(Estimator):
             repairs=repairs,
         )
 
+    def _shared_update(
+        self,
+        x: FloatArray,
+        P: FloatArray,
+        y: FloatArray,
+        y_pred: FloatArray,
+        H: FloatArray,
+        R: FloatArray,
+    ) -> tuple[Conditioned, int]:
+        """:func:`~estimators.kalman.update_repaired` (the update BatchEKF runs too)."""
+        try:
+            return update_repaired(x, P, y, y_pred, H, R)
+        except EstimatorError as exc:
+            raise EstimatorError(f"{self.name}: {exc}") from None
+
     def _scalar_update(self, H: FloatArray, R: FloatArray) -> bool:
         """Whether the update is the compiled one: one scalar measurement, no iterations."""
         return self._iterations == 1 and H.shape == self._H_shape and R.shape == _SHAPE_11
-
-    def _update_scalar(self, e0: float, H: FloatArray, R: FloatArray) -> StepInfo:
-        """The standard update for one scalar measurement (innovation ``e0``), compiled."""
-        x, P, s, pd = condition_scalar(self._x, self._P, e0, H[0], float(R[0, 0]))
-        return self._accept_scalar(x, P, pd, e0, s)
 
     def _accept_scalar(
         self, x: FloatArray, P: FloatArray, pd: bool, e0: float, s: float
@@ -192,7 +214,7 @@ class ExtendedKalmanFilter(Estimator):
         """Take a compiled scalar update's posterior (``pd``: ``P`` positive definite)."""
         if not s > 0.0:
             raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
-        self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
+        self._P, repairs = repaired(P, pd)
         self._x = x
         if self._constrained:
             self._constrain()

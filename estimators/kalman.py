@@ -16,12 +16,25 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
+from numpy.typing import NDArray
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from estimators.compiled import joseph_batch, predict_cov
+from estimators.compiled import (
+    PARALLEL_MIN_BATCH,
+    condition_scalar,
+    condition_scalar_batch,
+    condition_scalar_batch_parallel,
+    joseph_batch,
+    parallel_safe,
+    predict_cov,
+    predict_cov_batch,
+    predict_cov_batch_parallel,
+)
 from estimators.errors import EstimatorError
 from estimators.interfaces import FloatArray
+from estimators.numeric import F64, TINY
 
 __all__ = [
     "Conditioned",
@@ -31,10 +44,13 @@ __all__ = [
     "joseph_update",
     "kernel_operands",
     "nis",
+    "parallel_batch",
     "predict_moments",
     "predict_repaired",
     "psd_repair",
+    "repaired",
     "symmetrize",
+    "update_repaired",
 ]
 
 
@@ -110,41 +126,66 @@ def predict_moments(
     return np.array(f_x, dtype=np.float64), symmetrize(P_new)
 
 
-_F64 = np.dtype(np.float64)
-
-
 def kernel_operands(F: FloatArray, P: FloatArray, Q: FloatArray) -> bool:
-    """Whether ``F`` and ``Q`` suit the compiled one-belief kernels with a filter's ``P``.
+    """Whether ``F`` and ``Q`` suit the compiled predict kernels with a filter's ``P``.
 
-    ``P`` is the filter's own float64 ``(n, n)`` covariance; ``F`` and ``Q`` from the
-    model must be float64 of its shape (the kernels do not check bounds).
+    ``P`` is the filter's own float64 covariance, ``(n, n)`` or a batch ``(B, n, n)``;
+    ``F`` and ``Q`` from the model must be float64 of its shape (the kernels do not
+    check bounds).
     """
-    return P.ndim == 2 and F.dtype == _F64 and Q.dtype == _F64 and F.shape == P.shape == Q.shape
+    return (
+        (P.ndim == 2 or P.ndim == 3)
+        and F.dtype == F64
+        and Q.dtype == F64
+        and F.shape == P.shape == Q.shape
+    )
+
+
+def parallel_batch(batch: int) -> bool:
+    """Whether a batch of this many beliefs runs on numba's threads (same results either way)."""
+    return batch >= PARALLEL_MIN_BATCH and numba.get_num_threads() > 1 and parallel_safe()
+
+
+def repaired(P: FloatArray, pd: bool | NDArray[np.bool_]) -> tuple[FloatArray, int]:
+    """``P`` (symmetric) after :func:`psd_repair` where a kernel found it not positive definite.
+
+    ``pd`` is the kernel's flag: a bool for one belief, shape (B,) for a batch
+    ``P (B, n, n)`` (repaired in place, only the matrices that need it).
+    """
+    if P.ndim == 2:
+        return (P, 0) if pd else psd_repair(P, symmetric=True)
+    if pd.all():  # type: ignore[union-attr]
+        return P, 0
+    bad = np.flatnonzero(~pd)
+    P[bad], count = psd_repair(P[bad], symmetric=True)
+    return P, count
 
 
 def predict_repaired(
     f_x: FloatArray, P: FloatArray, F: FloatArray, Q: FloatArray
 ) -> tuple[FloatArray, FloatArray, int]:
-    """:func:`predict_moments` followed by :func:`psd_repair`, for one belief.
+    """:func:`predict_moments` followed by :func:`psd_repair`: the EKF's predict.
 
-    The per-step predict of the Gaussian filters: with float64 ``(n, n)`` matrices
-    it runs as one compiled call (:func:`estimators.compiled.predict_cov`) and the
-    eigen-solve of the repair only when the result is not positive definite.
+    One belief (``P (n, n)``) or a batch (``P (B, n, n)``; :class:`estimators.BatchEKF`).
+    With float64 matrices of ``P``'s shape it runs as one compiled call
+    (:func:`estimators.compiled.predict_cov`, or its batch form) and the
+    eigen-solve of the repair only where the result is not positive definite.
 
     Returns
     -------
-    x_new : ndarray, shape (n,)
+    x_new : ndarray, shape (n,) or (B, n)
         A new float64 array (the caller may write to it).
-    P_new : ndarray, shape (n, n)
+    P_new : ndarray, shape (n, n) or (B, n, n)
     repairs : int
     """
     if kernel_operands(F, P, Q):
-        P_new, pd = predict_cov(F, P, Q)
-        x_new = np.array(f_x, dtype=np.float64)
-        if pd:
-            return x_new, P_new, 0
-        P_new, repairs = psd_repair(P_new, symmetric=True)
-        return x_new, P_new, repairs
+        if P.ndim == 2:
+            P_new, pd = predict_cov(F, P, Q)
+        elif parallel_batch(P.shape[0]):
+            P_new, pd = predict_cov_batch_parallel(F, P, Q)
+        else:
+            P_new, pd = predict_cov_batch(F, P, Q)
+        return (np.array(f_x, dtype=np.float64), *repaired(P_new, pd))
     x_new, P_new = predict_moments(f_x, P, F, Q)
     P_new, repairs = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
     return x_new, P_new, repairs
@@ -217,6 +258,52 @@ def joseph_update(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) ->
     return out.reshape(*batch, n, n)
 
 
+def update_repaired(
+    x: FloatArray,
+    P: FloatArray,
+    y: FloatArray,
+    y_pred: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+) -> tuple[Conditioned, int]:
+    """:func:`condition_on` followed by :func:`psd_repair`: the EKF's update.
+
+    One belief or a batch (:class:`estimators.BatchEKF`), as :func:`condition_on`.
+    A scalar measurement runs as one compiled call per belief
+    (:func:`estimators.compiled.condition_scalar`, or its batch form), with the
+    repair only where the result is not positive definite.
+
+    Returns
+    -------
+    Conditioned, repairs
+
+    Raises
+    ------
+    EstimatorError
+        If the innovation covariance is not positive definite.
+    """
+    n = P.shape[-1]
+    if P.ndim == 2 and H.shape == (1, n) and R.shape == (1, 1):
+        e0 = float(y[0]) - float(y_pred[0])
+        x_new, P_new, s, pd = condition_scalar(x, P, e0, H[0], float(R[0, 0]))
+        if not s > 0.0:
+            raise EstimatorError("innovation covariance is not positive definite")
+        P_new, count = repaired(P_new, pd)
+        return Conditioned(x_new, P_new, np.array([e0]), np.array([[s]]), e0 * e0 / s), count
+    B = P.shape[0]
+    if P.ndim == 3 and H.shape == (B, 1, n) and R.shape == (B, 1, 1):
+        e = (y - y_pred)[:, 0]
+        kernel = condition_scalar_batch_parallel if parallel_batch(B) else condition_scalar_batch
+        x_new, P_new, S, pd = kernel(x, P, e, H[:, 0, :], R[:, 0, 0])
+        if not np.all(S > 0.0):
+            raise EstimatorError("innovation covariance is not positive definite")
+        P_new, count = repaired(P_new, pd)
+        return Conditioned(x_new, P_new, e[:, None], S[:, None, None], e * e / S), count
+    res = condition_on(x, P, y, y_pred, H, R)
+    P_new, count = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
+    return res._replace(P=P_new), count
+
+
 _EYES: dict[int, FloatArray] = {}
 
 
@@ -261,11 +348,11 @@ def psd_repair(
         if _dpotrf(P, lower=1, clean=0, overwrite_a=0)[1] == 0:
             return P, 0
         lam = np.linalg.eigvalsh(P)
-        if lam[0] >= -rtol * max(float(np.sum(lam)), 1e-300):
+        if lam[0] >= -rtol * max(float(np.sum(lam)), TINY):
             return P, 0
         return symmetrize(_clip_eigen(P)), 1
     tr = np.trace(P, axis1=-2, axis2=-1)
-    tol = rtol * np.maximum(np.abs(tr), 1e-300)
+    tol = rtol * np.maximum(np.abs(tr), TINY)
     if n == 1:
         bad = P[..., 0, 0] < -tol
     elif n == 2:

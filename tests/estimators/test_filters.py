@@ -406,7 +406,7 @@ def test_batch_ekf_gives_the_same_numbers_with_and_without_threads(dose_toy, rng
     threading layer is not thread-safe (then, as here when forced, they stay serial)."""
     import numba
 
-    import estimators.batch as batch_module
+    import estimators.kalman as kalman_module  # BatchEKF runs the EKF's kernels from here
     from estimators.compiled import PARALLEL_MIN_BATCH
 
     dyn, meas = dose_toy
@@ -423,15 +423,15 @@ def test_batch_ekf_gives_the_same_numbers_with_and_without_threads(dose_toy, rng
         return b.means, b.covs
 
     calls = []
-    kernel = batch_module.predict_cov_batch_parallel
+    kernel = kalman_module.predict_cov_batch_parallel
     monkeypatch.setattr(
-        batch_module, "predict_cov_batch_parallel", lambda *a: calls.append(1) or kernel(*a)
+        kalman_module, "predict_cov_batch_parallel", lambda *a: calls.append(1) or kernel(*a)
     )
     threaded = run()
-    if numba.get_num_threads() > 1 and batch_module.parallel_safe():
+    if numba.get_num_threads() > 1 and kalman_module.parallel_safe():
         assert len(calls) == K  # the parallel kernel did run
     n_threaded = len(calls)
-    monkeypatch.setattr(batch_module, "parallel_safe", lambda: False)
+    monkeypatch.setattr(kalman_module, "parallel_safe", lambda: False)
     serial = run()
     assert len(calls) == n_threaded  # ... and not once it was ruled out
     for a, b in zip(threaded, serial, strict=True):
