@@ -7,9 +7,9 @@ EKF), Cholesky-solved gain, Joseph-form covariance. ``R(x)`` is evaluated at the
 linearisation point, which matters for relative (state-dependent) sensor noise.
 
 Optional mean constraints (off by default) implement what the physics implies
-without the estimator knowing the physics: ``nonnegative_states`` clips those
-components of the mean at zero, ``nondecreasing_states`` keeps them at or above the
-previous step's estimate. The projection moves the mean only (estimate projection);
+without the estimator knowing the physics: ``nonnegative_states`` (state names)
+clips those components of the mean at zero, ``nondecreasing_states`` keeps them at
+or above the previous step's estimate. The projection moves the mean only (estimate projection);
 the covariance is left as computed.
 
 References
@@ -20,6 +20,7 @@ Simon (2010), "Kalman filtering with state constraints: a survey".
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -45,20 +46,65 @@ from estimators.kalman import (
     repaired,
     update_repaired,
 )
+from estimators.layout import StateLayout
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
 _SHAPE_11 = (1, 1)
 
 
-def _indices(value: tuple[int, ...], name: str) -> tuple[int, ...]:
+StateRef = str | int
+"""A state named as in the dynamics' ``state_names`` (an integer index is deprecated)."""
+
+
+def _state_refs(value: object, field: str) -> tuple[StateRef, ...]:
+    """``value`` as a tuple of state names (and deprecated non-negative indices)."""
+    if isinstance(value, str):
+        value = (value,)  # one name, not its letters
     try:
-        out = tuple(int(i) for i in value)
-    except (TypeError, ValueError):
-        raise EstimatorConfigError(f"{name} must be a tuple of state indices") from None
-    if any(i < 0 for i in out):
-        raise EstimatorConfigError(f"{name} must hold non-negative state indices, got {out}")
-    return out
+        items = tuple(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise EstimatorConfigError(f"{field} must be a tuple of state names") from None
+    out: list[StateRef] = []
+    for item in items:
+        if isinstance(item, str) and item.strip():
+            out.append(item.strip())
+        elif isinstance(item, int | np.integer) and not isinstance(item, bool):
+            if item < 0:
+                raise EstimatorConfigError(f"{field} must hold state names, got {item}")
+            out.append(int(item))
+        else:
+            raise EstimatorConfigError(f"{field} must hold state names, got {item!r}")
+    return tuple(out)
+
+
+def _state_indices(refs: tuple[StateRef, ...], field: str, layout: StateLayout) -> np.ndarray:
+    """The indices of ``refs`` in ``layout``; integers (also as text) are deprecated."""
+    out = []
+    for ref in refs:
+        if isinstance(ref, str):
+            try:
+                out.append(layout.index(ref))
+                continue
+            except EstimatorConfigError as exc:
+                try:  # a deprecated index as text ("1" from a command line)
+                    i = int(ref)
+                except ValueError:
+                    raise EstimatorConfigError(f"ekf: {field}: {exc}") from None
+        else:
+            i = ref
+        if not 0 <= i < layout.dim:
+            raise EstimatorConfigError(
+                f"ekf: {field}: state index {i} out of range for {layout.dim} states "
+                f"({', '.join(layout.names)}); name the states instead"
+            )
+        warnings.warn(
+            f"ekf: {field} by index ({i}) is deprecated; name the state ({layout.names[i]!r})",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        out.append(i)
+    return np.array(out, dtype=np.intp)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -69,22 +115,25 @@ class EKFConfig:
     ----------
     iterations : int
         Gauss-Newton iterations of the update (1: the standard EKF).
-    nonnegative_states : tuple of int
-        State indices whose mean is clipped at zero (e.g. an accumulated dose).
-    nondecreasing_states : tuple of int
-        State indices whose mean may not fall below the previous step's estimate.
+    nonnegative_states : tuple of str
+        Names of the states whose mean is clipped at zero (e.g. ``("CEM_min",)``, an
+        accumulated dose), resolved against the dynamics' ``state_names`` when the
+        filter is built. Integer state indices are still read, deprecated.
+    nondecreasing_states : tuple of str
+        Names of the states whose mean may not fall below the previous step's
+        estimate (integer indices deprecated, as above).
     """
 
     iterations: int = 1
-    nonnegative_states: tuple[int, ...] = ()
-    nondecreasing_states: tuple[int, ...] = ()
+    nonnegative_states: tuple[StateRef, ...] = ()
+    nondecreasing_states: tuple[StateRef, ...] = ()
 
     def __post_init__(self) -> None:
         if int(self.iterations) < 1:
             raise EstimatorConfigError(f"iterations must be >= 1, got {self.iterations}")
         object.__setattr__(self, "iterations", int(self.iterations))
         for name in ("nonnegative_states", "nondecreasing_states"):
-            object.__setattr__(self, name, _indices(getattr(self, name), name))
+            object.__setattr__(self, name, _state_refs(getattr(self, name), name))
 
 
 class ExtendedKalmanFilter(Estimator):
@@ -119,11 +168,9 @@ class ExtendedKalmanFilter(Estimator):
     ) -> None:
         super().__init__(dynamics, measurement, config, rng)
         cfg: EKFConfig = self.config
-        for i in (*cfg.nonnegative_states, *cfg.nondecreasing_states):
-            if i >= self._n:
-                raise EstimatorConfigError(f"ekf: constrained state index {i} >= dim {self._n}")
-        self._nonneg = np.array(cfg.nonnegative_states, dtype=np.intp)
-        self._nondec = np.array(cfg.nondecreasing_states, dtype=np.intp)
+        layout = StateLayout.of(dynamics)
+        self._nonneg = _state_indices(cfg.nonnegative_states, "nonnegative_states", layout)
+        self._nondec = _state_indices(cfg.nondecreasing_states, "nondecreasing_states", layout)
         self._constrained = bool(self._nonneg.size or self._nondec.size)
         self._iterations = cfg.iterations
         self._H_shape = (1, self._n)

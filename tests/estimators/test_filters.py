@@ -16,6 +16,7 @@ from estimators import (
     PFConfig,
     create,
 )
+from estimators.errors import EstimatorConfigError
 from estimators.fixed_lag import FixedLagSmoother, FLSConfig
 from estimators.ukf import UnscentedKalmanFilter as UKFAdapter
 from tests.estimators.conftest import simulate_toy
@@ -42,7 +43,7 @@ def test_ekf_constraints_clip_the_mean(dose_toy):
     dyn, meas = dose_toy
     plain = ExtendedKalmanFilter(dyn, meas)
     con = ExtendedKalmanFilter(
-        dyn, meas, EKFConfig(nonnegative_states=(1,), nondecreasing_states=(1,))
+        dyn, meas, EKFConfig(nonnegative_states=("CEM_min",), nondecreasing_states=("CEM_min",))
     )
     for est in (plain, con):
         est.reset(PRIOR)
@@ -55,8 +56,34 @@ def test_ekf_constraints_clip_the_mean(dose_toy):
         prev = g.mean[1]
     assert g_plain.mean[1] < con.estimate.mean[1]
     assert plain.step(40.0, -1.0).mean[1] < 0.0  # constraints are off by default
-    with pytest.raises(ValueError, match="index"):
+    with pytest.raises(ValueError, match="index 2 out of range"):
         ExtendedKalmanFilter(dyn, meas, EKFConfig(nonnegative_states=(2,)))
+
+
+def test_ekf_constraints_name_states_and_still_read_deprecated_indices(dose_toy):
+    dyn, meas = dose_toy
+    y = [-0.5, -0.5, 0.2, 0.0]
+
+    def run(**config):
+        est = ExtendedKalmanFilter(dyn, meas, EKFConfig(**config))
+        est.reset(PRIOR)
+        return np.array([est.step(40.0, v).mean for v in y])
+
+    by_name = run(nonnegative_states=("CEM_min",), nondecreasing_states=("CEM_min",))
+    with pytest.warns(DeprecationWarning, match=r"by index \(1\) is deprecated.*'CEM_min'"):
+        by_index = run(nonnegative_states=(1,), nondecreasing_states=(1,))
+    with pytest.warns(DeprecationWarning):
+        by_text = run(nonnegative_states=("1",))  # an index from a command line
+    np.testing.assert_array_equal(by_name, by_index)
+    assert (by_text[:, 1] >= 0.0).all()
+    with pytest.raises(EstimatorConfigError) as info:
+        ExtendedKalmanFilter(dyn, meas, EKFConfig(nondecreasing_states=("CEM",)))
+    assert str(info.value) == (
+        "ekf: nondecreasing_states: no state named 'CEM'; states: T_C, CEM_min"
+    )
+    assert EKFConfig(nonnegative_states="CEM_min").nonnegative_states == ("CEM_min",)
+    with pytest.raises(EstimatorConfigError, match="state names"):
+        EKFConfig(nonnegative_states=(True,))
 
 
 class _ExpMeasurement:

@@ -48,10 +48,19 @@ def test_name_and_config_rebuild_an_identical_estimator(problem, name):
 def test_config_from_strings_is_typed():
     cfg = make_config(
         EKFConfig,
-        {"iterations": "3", "nonnegative_states": "1", "nondecreasing_states": "0,1"},
+        {
+            "iterations": "3",
+            "nonnegative_states": "CEM_min",
+            "nondecreasing_states": "T_C, CEM_min",
+        },
         name="ekf",
     )
-    assert cfg == EKFConfig(iterations=3, nonnegative_states=(1,), nondecreasing_states=(0, 1))
+    assert cfg == EKFConfig(
+        iterations=3, nonnegative_states=("CEM_min",), nondecreasing_states=("T_C", "CEM_min")
+    )
+    # deprecated integer indices, from text as from TOML, are kept for the filter to resolve
+    assert make_config(EKFConfig, {"nonnegative_states": "1"}).nonnegative_states == ("1",)
+    assert make_config(EKFConfig, {"nonnegative_states": [1]}).nonnegative_states == (1,)
     assert make_config(EKFConfig, {"nonnegative_states": ""}).nonnegative_states == ()
     pf = make_config(
         PFConfig, {"n_particles": "500", "resampler": "stratified", "roughening": "0.1"}
@@ -70,7 +79,9 @@ def test_config_from_strings_is_typed():
         ({"iteratons": "2"}, "unknown config key 'iteratons'"),
         ({"iterations": "two"}, "must be an integer"),
         ({"iterations": "0"}, "iterations must be >= 1"),
-        ({"nonnegative_states": "a"}, "must be an integer"),
+        ({"nonnegative_states": "c"}, "nonnegative_states: no state named 'c'; states: a, b$"),
+        ({"nondecreasing_states": "-1"}, "state index -1 out of range"),
+        ({"nonnegative_states": [-1]}, "must hold state names"),
         ("iterations=2", "config must be"),
     ],
 )
