@@ -38,6 +38,7 @@ from estimators.interfaces import (
     linearize_measurement,
 )
 from estimators.kalman import (
+    INDEFINITE_S,
     Conditioned,
     condition_on,
     kernel_operands,
@@ -260,7 +261,7 @@ class ExtendedKalmanFilter(Estimator):
     ) -> StepInfo:
         """Take a compiled scalar update's posterior (``pd``: ``P`` positive definite)."""
         if not s > 0.0:
-            raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
+            raise EstimatorError(f"{self.name}: {INDEFINITE_S}")
         self._P, repairs = repaired(P, pd)
         self._x = x
         if self._constrained:

@@ -15,6 +15,7 @@ from scipy.special import ndtri
 
 from estimators.errors import EstimatorError
 from estimators.interfaces import ArrayLike, FloatArray
+from estimators.numeric import F64, TINY
 
 try:  # the owner of an array a compiled kernel returned (numba internals: guarded)
     from numba.core.runtime.nrt import MemInfo as _NumbaMemInfo
@@ -27,7 +28,6 @@ except ImportError:  # pragma: no cover - then such arrays are copied, as any fo
 __all__ = ["Gaussian", "Trajectory"]
 
 _SYM_RTOL = 1e-8
-_F64 = np.dtype(np.float64)
 
 
 def _frozen(a: ArrayLike, name: str) -> FloatArray:
@@ -80,7 +80,7 @@ class Gaussian:
         if not np.all(np.isfinite(cov)):
             raise EstimatorError("cov contains NaN or inf")
         scale = float(np.max(np.abs(cov))) if cov.size else 0.0
-        if np.max(np.abs(cov - cov.T), initial=0.0) > _SYM_RTOL * max(scale, 1e-300):
+        if np.max(np.abs(cov - cov.T), initial=0.0) > _SYM_RTOL * max(scale, TINY):
             raise EstimatorError("cov is not symmetric")
         if np.any(np.diag(cov) < 0.0):
             raise EstimatorError("cov has a negative variance")
@@ -107,10 +107,10 @@ class Gaussian:
         compiled kernel owns its buffer through numba's ``MemInfo`` and is not copied.
         """
         b = mean.base
-        if (b is not None and type(b) is not _NumbaMemInfo) or mean.dtype != _F64:
+        if (b is not None and type(b) is not _NumbaMemInfo) or mean.dtype != F64:
             mean = np.array(mean, dtype=np.float64)
         b = cov.base
-        if (b is not None and type(b) is not _NumbaMemInfo) or cov.dtype != _F64:
+        if (b is not None and type(b) is not _NumbaMemInfo) or cov.dtype != F64:
             cov = np.array(cov, dtype=np.float64)
         mean.setflags(write=False)
         cov.setflags(write=False)

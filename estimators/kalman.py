@@ -34,9 +34,10 @@ from estimators.compiled import (
 )
 from estimators.errors import EstimatorError
 from estimators.interfaces import FloatArray
-from estimators.numeric import F64, TINY
+from estimators.numeric import F64, PSD_RTOL, TINY
 
 __all__ = [
+    "INDEFINITE_S",
     "Conditioned",
     "chol_solve",
     "condition_on",
@@ -52,6 +53,10 @@ __all__ = [
     "symmetrize",
     "update_repaired",
 ]
+
+
+#: The error of an update whose innovation covariance ``S`` is not positive definite.
+INDEFINITE_S = "innovation covariance is not positive definite"
 
 
 def _T(A: FloatArray) -> FloatArray:
@@ -89,16 +94,16 @@ def chol_solve(S: FloatArray, B: FloatArray) -> FloatArray:
         if S.ndim == 2:
             s0 = float(S[0, 0])
             if not s0 > 0.0:
-                raise EstimatorError("innovation covariance is not positive definite")
+                raise EstimatorError(INDEFINITE_S)
             return B / s0
         s = S[..., :1, :1]
         if not np.all(s > 0.0):
-            raise EstimatorError("innovation covariance is not positive definite")
+            raise EstimatorError(INDEFINITE_S)
         return B / s
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        raise EstimatorError("innovation covariance is not positive definite") from None
+        raise EstimatorError(INDEFINITE_S) from None
     Z = np.linalg.solve(L, B)  # forward substitution, L Z = B
     return np.linalg.solve(_T(L), Z)  # back substitution, L^T X = Z
 
@@ -287,7 +292,7 @@ def update_repaired(
         e0 = float(y[0]) - float(y_pred[0])
         x_new, P_new, s, pd = condition_scalar(x, P, e0, H[0], float(R[0, 0]))
         if not s > 0.0:
-            raise EstimatorError("innovation covariance is not positive definite")
+            raise EstimatorError(INDEFINITE_S)
         P_new, count = repaired(P_new, pd)
         return Conditioned(x_new, P_new, np.array([e0]), np.array([[s]]), e0 * e0 / s), count
     B = P.shape[0]
@@ -296,7 +301,7 @@ def update_repaired(
         kernel = condition_scalar_batch_parallel if parallel_batch(B) else condition_scalar_batch
         x_new, P_new, S, pd = kernel(x, P, e, H[:, 0, :], R[:, 0, 0])
         if not np.all(S > 0.0):
-            raise EstimatorError("innovation covariance is not positive definite")
+            raise EstimatorError(INDEFINITE_S)
         P_new, count = repaired(P_new, pd)
         return Conditioned(x_new, P_new, e[:, None], S[:, None, None], e * e / S), count
     res = condition_on(x, P, y, y_pred, H, R)
@@ -317,7 +322,7 @@ def identity(n: int) -> FloatArray:
 
 
 def psd_repair(
-    P: FloatArray, *, rtol: float = 1e-12, symmetric: bool = False
+    P: FloatArray, *, rtol: float = PSD_RTOL, symmetric: bool = False
 ) -> tuple[FloatArray, int]:
     """Make ``P`` symmetric PSD, counting the matrices that needed more than symmetrising.
 

@@ -34,6 +34,7 @@ from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement
 from estimators.kalman import nis, psd_repair
+from estimators.numeric import NAN
 from estimators.resampling import get_resampler
 
 __all__ = ["PFConfig", "ParticleFilter", "make"]
@@ -267,7 +268,7 @@ class ParticleFilter(Estimator):
         try:
             nis_val = float(nis(e, S))
         except EstimatorError:
-            nis_val = float("nan")
+            nis_val = NAN
         return StepInfo(innovation=e, innovation_cov=S, nis=nis_val, ess=self._ess())
 
     def _estimate(self) -> Gaussian:

@@ -48,6 +48,7 @@ from estimators.base import Estimator
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.linear import LinearDynamics, LinearMeasurement
+from estimators.numeric import PSD_RTOL, TINY
 
 __all__ = [
     "Check",
@@ -315,7 +316,7 @@ def check_estimator(
             t = stats.t.ppf(1.0 - 1e-3 / (2 * ref.size), replicas - 1)
             bad = np.abs(avg - ref) > t * se + 1e-12
             if bad.any():
-                i = np.unravel_index(np.argmax(np.abs(avg - ref) / (se + 1e-300)), ref.shape)
+                i = np.unravel_index(np.argmax(np.abs(avg - ref) / (se + TINY)), ref.shape)
                 raise AssertionError(
                     f"Monte Carlo {what} at {tuple(int(j) for j in i)}: {avg[i]:.6g} vs exact "
                     f"{ref[i]:.6g}, beyond {t:.2f} standard errors ({se[i]:.3g})"
@@ -397,7 +398,7 @@ def check_estimator(
             raise AssertionError("a covariance is not exactly symmetric")
         lam = np.linalg.eigvalsh(covs)
         tr = np.trace(covs, axis1=1, axis2=2)
-        if np.any(lam[:, 0] < -1e-12 * tr):
+        if np.any(lam[:, 0] < -PSD_RTOL * tr):  # what psd_repair tolerates
             raise AssertionError(f"a covariance is not PSD (eigenvalue {lam[:, 0].min():.3g})")
 
     def inputs_not_mutated() -> None:
