@@ -1,15 +1,20 @@
-"""Pure Kalman kernels shared by the Gaussian filters.
+"""Kalman kernels shared by the Gaussian filters.
 
-Every function is pure and works on a single belief (``x (n,)``, ``P (n, n)``) or on
-a batch of independent beliefs (``x (B, n)``, ``P (B, n, n)``); all matrix products
-act on the last two axes. Symbols follow the usual notation, mapped to words here:
+Every function works on a single belief (``x (n,)``, ``P (n, n)``) or on a batch of
+independent beliefs (``x (B, n)``, ``P (B, n, n)``); all matrix products act on the
+last two axes. All are pure but :func:`repaired`, which repairs a kernel's fresh
+output in place. :func:`predict_repaired` and :func:`update_repaired` are the EKF's
+predict and update, for :class:`estimators.ExtendedKalmanFilter` (one belief) and
+:class:`estimators.BatchEKF` (a batch) alike. Symbols follow the usual notation,
+mapped to words here:
 
 ``x`` state mean, ``P`` state covariance, ``F`` state Jacobian of the dynamics,
 ``Q`` process-noise covariance, ``H`` measurement Jacobian, ``R`` measurement-noise
 covariance, ``S = H P H^T + R`` innovation covariance, ``K`` Kalman gain.
 
 No matrix is ever inverted: gains come from Cholesky solves, and the posterior
-covariance uses the Joseph form, which stays symmetric PSD for any gain.
+covariance uses the Joseph form, which stays symmetric PSD for any gain (one
+implementation, :func:`estimators.compiled.joseph_batch`'s kernel).
 """
 
 from __future__ import annotations
