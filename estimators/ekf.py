@@ -7,9 +7,9 @@ EKF), Cholesky-solved gain, Joseph-form covariance. ``R(x)`` is evaluated at the
 linearisation point, which matters for relative (state-dependent) sensor noise.
 
 Optional mean constraints (off by default) implement what the physics implies
-without the estimator knowing the physics: ``nonnegative_states`` clips those
-components of the mean at zero, ``nondecreasing_states`` keeps them at or above the
-previous step's estimate. The projection moves the mean only (estimate projection);
+without the estimator knowing the physics: ``nonnegative_states`` (state names)
+clips those components of the mean at zero, ``nondecreasing_states`` keeps them at
+or above the previous step's estimate. The projection moves the mean only (estimate projection);
 the covariance is left as computed.
 
 References
@@ -20,13 +20,14 @@ Simon (2010), "Kalman filtering with state constraints: a survey".
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from estimators.base import Estimator, StepInfo, _step_info
-from estimators.compiled import condition_scalar, predict_condition_scalar
+from estimators.base import Estimator, StepInfo, step_info
+from estimators.compiled import predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
@@ -36,22 +37,75 @@ from estimators.interfaces import (
     linearize_dynamics,
     linearize_measurement,
 )
-from estimators.kalman import condition_on, kernel_operands, predict_repaired, psd_repair
+from estimators.kalman import (
+    INDEFINITE_S,
+    Conditioned,
+    condition_on,
+    kernel_operands,
+    predict_repaired,
+    psd_repair,
+    repaired,
+    update_repaired,
+)
+from estimators.layout import StateLayout
 
 __all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
 
-_NAN = float("nan")
 _SHAPE_11 = (1, 1)
 
 
-def _indices(value: tuple[int, ...], name: str) -> tuple[int, ...]:
+StateRef = str | int
+"""A state named as in the dynamics' ``state_names`` (an integer index is deprecated)."""
+
+
+def _state_refs(value: object, field: str) -> tuple[StateRef, ...]:
+    """``value`` as a tuple of state names (and deprecated non-negative indices)."""
+    if isinstance(value, str):
+        value = (value,)  # one name, not its letters
     try:
-        out = tuple(int(i) for i in value)
-    except (TypeError, ValueError):
-        raise EstimatorConfigError(f"{name} must be a tuple of state indices") from None
-    if any(i < 0 for i in out):
-        raise EstimatorConfigError(f"{name} must hold non-negative state indices, got {out}")
-    return out
+        items = tuple(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise EstimatorConfigError(f"{field} must be a tuple of state names") from None
+    out: list[StateRef] = []
+    for item in items:
+        if isinstance(item, str) and item.strip():
+            out.append(item.strip())
+        elif isinstance(item, int | np.integer) and not isinstance(item, bool):
+            if item < 0:
+                raise EstimatorConfigError(f"{field} must hold state names, got {item}")
+            out.append(int(item))
+        else:
+            raise EstimatorConfigError(f"{field} must hold state names, got {item!r}")
+    return tuple(out)
+
+
+def _state_indices(refs: tuple[StateRef, ...], field: str, layout: StateLayout) -> np.ndarray:
+    """The indices of ``refs`` in ``layout``; integers (also as text) are deprecated."""
+    out = []
+    for ref in refs:
+        if isinstance(ref, str):
+            try:
+                out.append(layout.index(ref))
+                continue
+            except EstimatorConfigError as exc:
+                try:  # a deprecated index as text ("1" from a command line)
+                    i = int(ref)
+                except ValueError:
+                    raise EstimatorConfigError(f"ekf: {field}: {exc}") from None
+        else:
+            i = ref
+        if not 0 <= i < layout.dim:
+            raise EstimatorConfigError(
+                f"ekf: {field}: state index {i} out of range for {layout.dim} states "
+                f"({', '.join(layout.names)}); name the states instead"
+            )
+        warnings.warn(
+            f"ekf: {field} by index ({i}) is deprecated; name the state ({layout.names[i]!r})",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        out.append(i)
+    return np.array(out, dtype=np.intp)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -62,22 +116,25 @@ class EKFConfig:
     ----------
     iterations : int
         Gauss-Newton iterations of the update (1: the standard EKF).
-    nonnegative_states : tuple of int
-        State indices whose mean is clipped at zero (e.g. an accumulated dose).
-    nondecreasing_states : tuple of int
-        State indices whose mean may not fall below the previous step's estimate.
+    nonnegative_states : tuple of str
+        Names of the states whose mean is clipped at zero (e.g. ``("CEM_min",)``, an
+        accumulated dose), resolved against the dynamics' ``state_names`` when the
+        filter is built. Integer state indices are still read, deprecated.
+    nondecreasing_states : tuple of str
+        Names of the states whose mean may not fall below the previous step's
+        estimate (integer indices deprecated, as above).
     """
 
     iterations: int = 1
-    nonnegative_states: tuple[int, ...] = ()
-    nondecreasing_states: tuple[int, ...] = ()
+    nonnegative_states: tuple[StateRef, ...] = ()
+    nondecreasing_states: tuple[StateRef, ...] = ()
 
     def __post_init__(self) -> None:
         if int(self.iterations) < 1:
             raise EstimatorConfigError(f"iterations must be >= 1, got {self.iterations}")
         object.__setattr__(self, "iterations", int(self.iterations))
         for name in ("nonnegative_states", "nondecreasing_states"):
-            object.__setattr__(self, name, _indices(getattr(self, name), name))
+            object.__setattr__(self, name, _state_refs(getattr(self, name), name))
 
 
 class ExtendedKalmanFilter(Estimator):
@@ -112,11 +169,9 @@ class ExtendedKalmanFilter(Estimator):
     ) -> None:
         super().__init__(dynamics, measurement, config, rng)
         cfg: EKFConfig = self.config
-        for i in (*cfg.nonnegative_states, *cfg.nondecreasing_states):
-            if i >= self._n:
-                raise EstimatorConfigError(f"ekf: constrained state index {i} >= dim {self._n}")
-        self._nonneg = np.array(cfg.nonnegative_states, dtype=np.intp)
-        self._nondec = np.array(cfg.nondecreasing_states, dtype=np.intp)
+        layout = StateLayout.of(dynamics)
+        self._nonneg = _state_indices(cfg.nonnegative_states, "nonnegative_states", layout)
+        self._nondec = _state_indices(cfg.nondecreasing_states, "nondecreasing_states", layout)
         self._constrained = bool(self._nonneg.size or self._nondec.size)
         self._iterations = cfg.iterations
         self._H_shape = (1, self._n)
@@ -157,41 +212,67 @@ class ExtendedKalmanFilter(Estimator):
         R: FloatArray,
     ) -> StepInfo:
         """The update from the measurement linearised at the current mean."""
-        if self._scalar_update(H, R):
-            return self._update_scalar(float(y[0]) - float(y_pred[0]), H, R)
         x0, P0 = self._x, self._P
-        res = first = condition_on(x0, P0, y, y_pred, H, R)
-        for _ in range(self._iterations - 1):
-            xi = res.x
-            h_i, H, R = linearize_measurement(measurement, xi)
-            res = condition_on(x0, P0, y, h_i + H @ (x0 - xi), H, R)
-        self._P, repairs = psd_repair(res.P, symmetric=True)
+        if self._iterations == 1:
+            res, repairs = self._shared_update(x0, P0, y, y_pred, H, R)
+            first = res
+        else:
+            res = first = condition_on(x0, P0, y, y_pred, H, R)
+            for _ in range(self._iterations - 1):
+                xi = res.x
+                h_i, H, R = linearize_measurement(measurement, xi)
+                res = condition_on(x0, P0, y, h_i + H @ (x0 - xi), H, R)
+            P_new, repairs = psd_repair(res.P, symmetric=True)
+            res = res._replace(P=P_new)
+        self._P = res.P
         self._x = res.x  # a new array from the kernel (the constraints write into it)
         if self._constrained:
             self._constrain()
         # innovation statistics refer to the prior linearisation (the standard NIS)
-        return _step_info(True, first.innovation, first.S, float(first.nis), _NAN, False, repairs)
+        return step_info(
+            updated=True,
+            innovation=first.innovation,
+            innovation_cov=first.S,
+            nis=float(first.nis),
+            repairs=repairs,
+        )
+
+    def _shared_update(
+        self,
+        x: FloatArray,
+        P: FloatArray,
+        y: FloatArray,
+        y_pred: FloatArray,
+        H: FloatArray,
+        R: FloatArray,
+    ) -> tuple[Conditioned, int]:
+        """:func:`~estimators.kalman.update_repaired` (the update BatchEKF runs too)."""
+        try:
+            return update_repaired(x, P, y, y_pred, H, R)
+        except EstimatorError as exc:
+            raise EstimatorError(f"{self.name}: {exc}") from None
 
     def _scalar_update(self, H: FloatArray, R: FloatArray) -> bool:
         """Whether the update is the compiled one: one scalar measurement, no iterations."""
         return self._iterations == 1 and H.shape == self._H_shape and R.shape == _SHAPE_11
-
-    def _update_scalar(self, e0: float, H: FloatArray, R: FloatArray) -> StepInfo:
-        """The standard update for one scalar measurement (innovation ``e0``), compiled."""
-        x, P, s, pd = condition_scalar(self._x, self._P, e0, H[0], float(R[0, 0]))
-        return self._accept_scalar(x, P, pd, e0, s)
 
     def _accept_scalar(
         self, x: FloatArray, P: FloatArray, pd: bool, e0: float, s: float
     ) -> StepInfo:
         """Take a compiled scalar update's posterior (``pd``: ``P`` positive definite)."""
         if not s > 0.0:
-            raise EstimatorError(f"{self.name}: innovation covariance is not positive definite")
-        self._P, repairs = (P, 0) if pd else psd_repair(P, symmetric=True)
+            raise EstimatorError(f"{self.name}: {INDEFINITE_S}")
+        self._P, repairs = repaired(P, pd)
         self._x = x
         if self._constrained:
             self._constrain()
-        return _step_info(True, np.array([e0]), np.array([[s]]), e0 * e0 / s, _NAN, False, repairs)
+        return step_info(
+            updated=True,
+            innovation=np.array([e0]),
+            innovation_cov=np.array([[s]]),
+            nis=e0 * e0 / s,
+            repairs=repairs,
+        )
 
     def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
         """Predict and update, in one compiled call for the standard scalar-measurement EKF.

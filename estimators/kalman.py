@@ -1,40 +1,67 @@
-"""Pure Kalman kernels shared by the Gaussian filters.
+"""Kalman kernels shared by the Gaussian filters.
 
-Every function is pure and works on a single belief (``x (n,)``, ``P (n, n)``) or on
-a batch of independent beliefs (``x (B, n)``, ``P (B, n, n)``); all matrix products
-act on the last two axes. Symbols follow the usual notation, mapped to words here:
+Every function works on a single belief (``x (n,)``, ``P (n, n)``) or on a batch of
+independent beliefs (``x (B, n)``, ``P (B, n, n)``); all matrix products act on the
+last two axes. All are pure but :func:`repaired`, which repairs a kernel's fresh
+output in place. :func:`predict_repaired` and :func:`update_repaired` are the EKF's
+predict and update, for :class:`estimators.ExtendedKalmanFilter` (one belief) and
+:class:`estimators.BatchEKF` (a batch) alike. Symbols follow the usual notation,
+mapped to words here:
 
 ``x`` state mean, ``P`` state covariance, ``F`` state Jacobian of the dynamics,
 ``Q`` process-noise covariance, ``H`` measurement Jacobian, ``R`` measurement-noise
 covariance, ``S = H P H^T + R`` innovation covariance, ``K`` Kalman gain.
 
 No matrix is ever inverted: gains come from Cholesky solves, and the posterior
-covariance uses the Joseph form, which stays symmetric PSD for any gain.
+covariance uses the Joseph form, which stays symmetric PSD for any gain (one
+implementation, :func:`estimators.compiled.joseph_batch`'s kernel).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
+from numpy.typing import NDArray
 from scipy.linalg.lapack import dpotrf as _dpotrf
 
-from estimators.compiled import predict_cov
+from estimators.compiled import (
+    PARALLEL_MIN_BATCH,
+    condition_scalar,
+    condition_scalar_batch,
+    condition_scalar_batch_parallel,
+    joseph_batch,
+    parallel_safe,
+    predict_cov,
+    predict_cov_batch,
+    predict_cov_batch_parallel,
+)
 from estimators.errors import EstimatorError
 from estimators.interfaces import FloatArray
+from estimators.numeric import F64, PSD_RTOL, TINY
 
 __all__ = [
+    "INDEFINITE_S",
     "Conditioned",
     "chol_solve",
     "condition_on",
+    "identity",
     "joseph_update",
     "kernel_operands",
     "nis",
+    "parallel_batch",
     "predict_moments",
     "predict_repaired",
     "psd_repair",
+    "repaired",
     "symmetrize",
+    "update_repaired",
 ]
+
+
+#: The error of an update whose innovation covariance ``S`` is not positive definite.
+INDEFINITE_S = "innovation covariance is not positive definite"
 
 
 def _T(A: FloatArray) -> FloatArray:
@@ -72,16 +99,16 @@ def chol_solve(S: FloatArray, B: FloatArray) -> FloatArray:
         if S.ndim == 2:
             s0 = float(S[0, 0])
             if not s0 > 0.0:
-                raise EstimatorError("innovation covariance is not positive definite")
+                raise EstimatorError(INDEFINITE_S)
             return B / s0
         s = S[..., :1, :1]
         if not np.all(s > 0.0):
-            raise EstimatorError("innovation covariance is not positive definite")
+            raise EstimatorError(INDEFINITE_S)
         return B / s
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        raise EstimatorError("innovation covariance is not positive definite") from None
+        raise EstimatorError(INDEFINITE_S) from None
     Z = np.linalg.solve(L, B)  # forward substitution, L Z = B
     return np.linalg.solve(_T(L), Z)  # back substitution, L^T X = Z
 
@@ -109,41 +136,66 @@ def predict_moments(
     return np.array(f_x, dtype=np.float64), symmetrize(P_new)
 
 
-_F64 = np.dtype(np.float64)
-
-
 def kernel_operands(F: FloatArray, P: FloatArray, Q: FloatArray) -> bool:
-    """Whether ``F`` and ``Q`` suit the compiled one-belief kernels with a filter's ``P``.
+    """Whether ``F`` and ``Q`` suit the compiled predict kernels with a filter's ``P``.
 
-    ``P`` is the filter's own float64 ``(n, n)`` covariance; ``F`` and ``Q`` from the
-    model must be float64 of its shape (the kernels do not check bounds).
+    ``P`` is the filter's own float64 covariance, ``(n, n)`` or a batch ``(B, n, n)``;
+    ``F`` and ``Q`` from the model must be float64 of its shape (the kernels do not
+    check bounds).
     """
-    return P.ndim == 2 and F.dtype == _F64 and Q.dtype == _F64 and F.shape == P.shape == Q.shape
+    return (
+        (P.ndim == 2 or P.ndim == 3)
+        and F.dtype == F64
+        and Q.dtype == F64
+        and F.shape == P.shape == Q.shape
+    )
+
+
+def parallel_batch(batch: int) -> bool:
+    """Whether a batch of this many beliefs runs on numba's threads (same results either way)."""
+    return batch >= PARALLEL_MIN_BATCH and numba.get_num_threads() > 1 and parallel_safe()
+
+
+def repaired(P: FloatArray, pd: bool | NDArray[np.bool_]) -> tuple[FloatArray, int]:
+    """``P`` (symmetric) after :func:`psd_repair` where a kernel found it not positive definite.
+
+    ``pd`` is the kernel's flag: a bool for one belief, shape (B,) for a batch
+    ``P (B, n, n)`` (repaired in place, only the matrices that need it).
+    """
+    if P.ndim == 2:
+        return (P, 0) if pd else psd_repair(P, symmetric=True)
+    if pd.all():  # type: ignore[union-attr]
+        return P, 0
+    bad = np.flatnonzero(~pd)
+    P[bad], count = psd_repair(P[bad], symmetric=True)
+    return P, count
 
 
 def predict_repaired(
     f_x: FloatArray, P: FloatArray, F: FloatArray, Q: FloatArray
 ) -> tuple[FloatArray, FloatArray, int]:
-    """:func:`predict_moments` followed by :func:`psd_repair`, for one belief.
+    """:func:`predict_moments` followed by :func:`psd_repair`: the EKF's predict.
 
-    The per-step predict of the Gaussian filters: with float64 ``(n, n)`` matrices
-    it runs as one compiled call (:func:`estimators.compiled.predict_cov`) and the
-    eigen-solve of the repair only when the result is not positive definite.
+    One belief (``P (n, n)``) or a batch (``P (B, n, n)``; :class:`estimators.BatchEKF`).
+    With float64 matrices of ``P``'s shape it runs as one compiled call
+    (:func:`estimators.compiled.predict_cov`, or its batch form) and the
+    eigen-solve of the repair only where the result is not positive definite.
 
     Returns
     -------
-    x_new : ndarray, shape (n,)
+    x_new : ndarray, shape (n,) or (B, n)
         A new float64 array (the caller may write to it).
-    P_new : ndarray, shape (n, n)
+    P_new : ndarray, shape (n, n) or (B, n, n)
     repairs : int
     """
     if kernel_operands(F, P, Q):
-        P_new, pd = predict_cov(F, P, Q)
-        x_new = np.array(f_x, dtype=np.float64)
-        if pd:
-            return x_new, P_new, 0
-        P_new, repairs = psd_repair(P_new, symmetric=True)
-        return x_new, P_new, repairs
+        if P.ndim == 2:
+            P_new, pd = predict_cov(F, P, Q)
+        elif parallel_batch(P.shape[0]):
+            P_new, pd = predict_cov_batch_parallel(F, P, Q)
+        else:
+            P_new, pd = predict_cov_batch(F, P, Q)
+        return (np.array(f_x, dtype=np.float64), *repaired(P_new, pd))
     x_new, P_new = predict_moments(f_x, P, F, Q)
     P_new, repairs = psd_repair(P_new, symmetric=True)  # predict_moments symmetrised
     return x_new, P_new, repairs
@@ -186,11 +238,6 @@ def condition_on(
     H : ndarray, shape (..., p, n)
     R : ndarray, shape (..., p, p)
     """
-    if H.shape[-2] == 1:
-        if P.ndim == 2:
-            return _condition_scalar(x, P, y, y_pred, H, R)
-        if P.ndim == 3 and H.ndim == 3 and R.ndim == 3:
-            return _condition_scalar_batch(x, P, y, y_pred, H, R)
     HP = H @ P
     S = symmetrize(HP @ _T(H) + R)
     Kt = chol_solve(S, HP)  # (..., p, n) = K^T
@@ -206,69 +253,72 @@ def joseph_update(P: FloatArray, K: FloatArray, H: FloatArray, R: FloatArray) ->
     """Joseph-form posterior covariance ``(I - K H) P (I - K H)^T + K R K^T``, symmetrised.
 
     A sum of PSD terms, so it stays PSD for any gain ``K (..., n, p)`` (the short
-    form ``(I - K H) P`` does not under round-off or a suboptimal gain).
+    form ``(I - K H) P`` does not under round-off or a suboptimal gain). Leading
+    axes broadcast. Computed by :func:`estimators.compiled.joseph_batch`, the
+    kernel of every Kalman update in this package.
     """
-    A = np.eye(P.shape[-1]) - K @ H
-    return symmetrize(A @ P @ _T(A) + K @ R @ _T(K))
+    n, p = P.shape[-1], K.shape[-1]
+    batch = np.broadcast_shapes(P.shape[:-2], K.shape[:-2], H.shape[:-2], R.shape[:-2])
+
+    def stack(M: FloatArray, shape: tuple[int, int]) -> FloatArray:
+        M = np.broadcast_to(M, (*batch, *shape)).reshape(-1, *shape)
+        return np.ascontiguousarray(M, dtype=np.float64)
+
+    out = joseph_batch(stack(P, (n, n)), stack(K, (n, p)), stack(H, (p, n)), stack(R, (p, p)))
+    return out.reshape(*batch, n, n)
 
 
-def _condition_scalar(
-    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
-) -> Conditioned:
-    """:func:`condition_on` for one belief and a scalar measurement (same formulas).
+def update_repaired(
+    x: FloatArray,
+    P: FloatArray,
+    y: FloatArray,
+    y_pred: FloatArray,
+    H: FloatArray,
+    R: FloatArray,
+) -> tuple[Conditioned, int]:
+    """:func:`condition_on` followed by :func:`psd_repair`: the EKF's update.
 
-    ``S`` is a scalar, so its Cholesky factor is ``sqrt(S)`` and the solve is a
-    division. Products use ``ndarray.dot`` (the same BLAS call as ``@``, cheaper to
-    call) and outer products are written as ``(n, 1) . (1, n)`` products.
+    One belief or a batch (:class:`estimators.BatchEKF`), as :func:`condition_on`.
+    A scalar measurement runs as one compiled call per belief
+    (:func:`estimators.compiled.condition_scalar`, or its batch form), with the
+    repair only where the result is not positive definite.
+
+    Returns
+    -------
+    Conditioned, repairs
+
+    Raises
+    ------
+    EstimatorError
+        If the innovation covariance is not positive definite.
     """
-    n = P.shape[0]
-    h = H[0]
-    hp = h.dot(P)  # (n,) = H P
-    r = float(R[0, 0])
-    s = float(hp.dot(h)) + r  # S = H P H^T + R
-    if not s > 0.0:
-        raise EstimatorError("innovation covariance is not positive definite")
-    k = hp / s  # K = P H^T / S
-    e = y - y_pred
-    e0 = float(e[0])
-    kc = k.reshape(n, 1)
-    A = _eye(n) - kc.dot(h.reshape(1, n))  # I - K H
-    P_new = A.dot(P).dot(A.T)
-    P_new += (r * kc).dot(k.reshape(1, n))  # Joseph form: + K R K^T
-    P_new = symmetrize(P_new)
-    x_new = k * e0
-    x_new += x
-    return Conditioned(x_new, P_new, e, np.array([[s]]), e0 * e0 / s)
-
-
-def _condition_scalar_batch(
-    x: FloatArray, P: FloatArray, y: FloatArray, y_pred: FloatArray, H: FloatArray, R: FloatArray
-) -> Conditioned:
-    """:func:`condition_on` for a batch ``(B, ...)`` of beliefs, each with a scalar measurement.
-
-    The same formulas and values as the general path: products over an inner
-    dimension of one (``K e``, ``K H``, ``K R K^T``, ``e^T S^-1 e``) are single
-    multiplications, written element-wise instead of as batched matrix products,
-    and the 1x1 ``S`` is symmetric as computed.
-    """
-    HP = H @ P  # (B, 1, n)
-    S = HP @ _T(H) + R  # (B, 1, 1)
-    if not np.all(S > 0.0):
-        raise EstimatorError("innovation covariance is not positive definite")
-    Kt = HP / S  # (B, 1, n) = K^T
-    K = _T(Kt)  # (B, n, 1)
-    e = y - y_pred  # (B, 1)
-    x_new = x + Kt[:, 0, :] * e
-    A = _eye(P.shape[-1]) - K * H  # I - K H
-    P_new = symmetrize(A @ P @ _T(A) + (K * R) * Kt)  # Joseph form
-    nis_val = (e * (e / S[:, 0, :]))[:, 0]
-    return Conditioned(x_new, P_new, e, S, nis_val)
+    n = P.shape[-1]
+    if P.ndim == 2 and H.shape == (1, n) and R.shape == (1, 1):
+        e0 = float(y[0]) - float(y_pred[0])
+        x_new, P_new, s, pd = condition_scalar(x, P, e0, H[0], float(R[0, 0]))
+        if not s > 0.0:
+            raise EstimatorError(INDEFINITE_S)
+        P_new, count = repaired(P_new, pd)
+        return Conditioned(x_new, P_new, np.array([e0]), np.array([[s]]), e0 * e0 / s), count
+    B = P.shape[0]
+    if P.ndim == 3 and H.shape == (B, 1, n) and R.shape == (B, 1, 1):
+        e = (y - y_pred)[:, 0]
+        kernel = condition_scalar_batch_parallel if parallel_batch(B) else condition_scalar_batch
+        x_new, P_new, S, pd = kernel(x, P, e, H[:, 0, :], R[:, 0, 0])
+        if not np.all(S > 0.0):
+            raise EstimatorError(INDEFINITE_S)
+        P_new, count = repaired(P_new, pd)
+        return Conditioned(x_new, P_new, e[:, None], S[:, None, None], e * e / S), count
+    res = condition_on(x, P, y, y_pred, H, R)
+    P_new, count = psd_repair(res.P, symmetric=True)  # condition_on symmetrised
+    return res._replace(P=P_new), count
 
 
 _EYES: dict[int, FloatArray] = {}
 
 
-def _eye(n: int) -> FloatArray:
+def identity(n: int) -> FloatArray:
+    """The ``(n, n)`` identity, cached and read-only (for per-step Jacobians)."""
     eye = _EYES.get(n)
     if eye is None:
         eye = _EYES[n] = np.eye(n)
@@ -277,7 +327,7 @@ def _eye(n: int) -> FloatArray:
 
 
 def psd_repair(
-    P: FloatArray, *, rtol: float = 1e-12, symmetric: bool = False
+    P: FloatArray, *, rtol: float = PSD_RTOL, symmetric: bool = False
 ) -> tuple[FloatArray, int]:
     """Make ``P`` symmetric PSD, counting the matrices that needed more than symmetrising.
 
@@ -308,11 +358,11 @@ def psd_repair(
         if _dpotrf(P, lower=1, clean=0, overwrite_a=0)[1] == 0:
             return P, 0
         lam = np.linalg.eigvalsh(P)
-        if lam[0] >= -rtol * max(float(np.sum(lam)), 1e-300):
+        if lam[0] >= -rtol * max(float(np.sum(lam)), TINY):
             return P, 0
         return symmetrize(_clip_eigen(P)), 1
     tr = np.trace(P, axis1=-2, axis2=-1)
-    tol = rtol * np.maximum(np.abs(tr), 1e-300)
+    tol = rtol * np.maximum(np.abs(tr), TINY)
     if n == 1:
         bad = P[..., 0, 0] < -tol
     elif n == 2:
