@@ -210,7 +210,7 @@ class FixedLagSmoother(Estimator):
         key = X(self._k)
         mean = np.array(self._smoother.calculateEstimateVector(key), dtype=np.float64)
         cov = symmetrize(np.asarray(self._smoother.marginalCovariance(key), dtype=np.float64))
-        self._est = Gaussian._owned(mean, cov)
+        self._est = Gaussian.handed_over(mean, cov)
         self._dirty = False
 
     def _predict(self, u: FloatArray) -> StepInfo | None:
@@ -239,7 +239,7 @@ class FixedLagSmoother(Estimator):
         self._pred = (x_pred, P_pred)
         self._dirty = True
         # until the smoother runs, the estimate is the linearised prediction
-        self._est = Gaussian._owned(x_pred, P_pred)  # neither is written to again
+        self._est = Gaussian.handed_over(x_pred, P_pred)  # neither is written to again
         return StepInfo(repairs=repairs) if repairs else None
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:

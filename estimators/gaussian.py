@@ -97,7 +97,7 @@ class Gaussian:
         return g
 
     @classmethod
-    def _owned(cls, mean: FloatArray, cov: FloatArray) -> Gaussian:
+    def handed_over(cls, mean: FloatArray, cov: FloatArray) -> Gaussian:
         """Build without validation or copies from float64 arrays handed over for good.
 
         For estimator internals on the per-step path: the caller must not write to

@@ -72,7 +72,7 @@ class OpenLoop(Estimator):
 
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)
-        return Gaussian._owned(self._x, self._P)
+        return Gaussian.handed_over(self._x, self._P)
 
 
 def make(

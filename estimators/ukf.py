@@ -205,7 +205,7 @@ class UnscentedKalmanFilter(Estimator):
 
     def _estimate(self) -> Gaussian:
         # the adapter never writes into x or P after this (each step makes new ones)
-        return Gaussian._owned(self._kf.x, self._kf.P)
+        return Gaussian.handed_over(self._kf.x, self._kf.P)
 
 
 def make(

@@ -129,11 +129,11 @@ def test_owned_gaussian_keeps_kernel_buffers_and_copies_views() -> None:
 
     P, _ = predict_cov(np.eye(3), np.eye(3), np.eye(3))
     x = np.zeros(3)
-    g = Gaussian._owned(x, P)
+    g = Gaussian.handed_over(x, P)
     assert g.cov is P and g.mean is x  # handed over, not copied
     base = np.eye(4)
     view = base[:3, :3]
-    h = Gaussian._owned(np.zeros(3), view)
+    h = Gaussian.handed_over(np.zeros(3), view)
     assert h.cov is not view and h.cov.base is None
     base[0, 0] = 5.0  # the owner of the view changes: the Gaussian does not
     assert h.cov[0, 0] == 1.0

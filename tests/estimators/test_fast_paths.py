@@ -25,14 +25,14 @@ def _spd(rng, n, batch=()):
 
 def test_owned_gaussian_is_read_only_and_copies_views():
     mean, cov = np.array([1.0, 2.0]), np.eye(2)
-    g = Gaussian._owned(mean, cov)
+    g = Gaussian.handed_over(mean, cov)
     assert g.mean is mean and g.cov is cov
     assert not mean.flags.writeable and not cov.flags.writeable
     base = np.zeros((2, 2))
-    view = Gaussian._owned(base[0], base)
+    view = Gaussian.handed_over(base[0], base)
     assert view.mean.base is None
     base_w = np.zeros((3, 2))
-    Gaussian._owned(base_w[1], np.eye(2))
+    Gaussian.handed_over(base_w[1], np.eye(2))
     assert base_w.flags.writeable  # the view was copied, its base left alone
 
 

@@ -475,7 +475,7 @@ _CONFIG = {
     "openloop": {"x": _text},
     "ekf": {
         "iterations": _count(1, 3),
-        "nonnegative_states": _choice(["1", "0,1", ""], ["9", "-1", "a"]),
+        "nonnegative_states": _choice(["CEM_min", "T_C,CEM_min", ""], ["9", "-1", "CEM"]),
     },
     "ukf": {
         "alpha": _number(st.floats(0.01, 1)),
