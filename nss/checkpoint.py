@@ -29,6 +29,7 @@ from nss.normalization import Normalizer
 from plant.errors import ConfigError, DataError
 from plant.output_paths import check_output, write_output_bytes
 from plant.validation import check_count, check_finite, check_nonnegative, check_positive
+from plant.version import package_version
 
 if TYPE_CHECKING:  # pragma: no cover
     from nss.model import NSSNet
@@ -218,15 +219,6 @@ def _check_groups(meta: dict[str, Any], arch: NSSArchitecture, where: str) -> No
         )
 
 
-def _package_version() -> str:
-    try:
-        from importlib.metadata import version
-
-        return version("necrotherm")
-    except Exception:  # pragma: no cover - not installed
-        return "unknown"
-
-
 def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     """Write ``path`` (.safetensors) and its JSON metadata; returns ``path``.
 
@@ -251,7 +243,7 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
         **{k: v for k, v in ckpt.meta.items() if k not in _WRITTEN},
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "package_version": ckpt.meta.get("package_version", _package_version()),
+        "package_version": ckpt.meta.get("package_version", package_version()),
         "architecture": ckpt.arch.to_dict(),
         "normalizer": ckpt.norm.to_dict(),
         "process_noise": ckpt.noise.to_dict(),

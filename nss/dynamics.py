@@ -33,6 +33,7 @@ from nss.layout import slices
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
 from plant.errors import DataError
+from plant.tissue import BRAIN
 
 __all__ = ["BLOCK", "PARALLEL_MIN_STATES", "NSSDynamics"]
 
@@ -250,7 +251,7 @@ class NSSDynamics:
         """State dimension ``n = 2 + n_latent``."""
         return self.arch.n_state
 
-    def rest_state(self, T_C: float = 37.0) -> FloatArray:
+    def rest_state(self, T_C: float = BRAIN.T_blood_C) -> FloatArray:
         """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent states."""
         x = np.zeros(self.dim)
         x[self._slices.T] = T_C

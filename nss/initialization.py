@@ -16,6 +16,7 @@ from scipy.linalg import hankel, toeplitz
 
 from nss.model import NSSNet
 from plant.errors import DataError
+from plant.tissue import BRAIN
 
 __all__ = ["fit_linear", "impulse_response", "init_from_linear", "simulate_linear"]
 
@@ -91,7 +92,7 @@ def init_from_linear(
     T_C: NDArray[np.float64],
     cem_min: NDArray[np.float64],
     u_C: NDArray[np.float64],
-    T_rest_C: float = 37.0,
+    T_rest_C: float = BRAIN.T_blood_C,
 ) -> dict[str, float]:
     """Set ``net``'s bypass and output bias from a fitted linear model.
 

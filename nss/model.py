@@ -7,6 +7,7 @@ from torch import nn
 
 from nss.architecture import NSSArchitecture
 from nss.normalization import Normalizer
+from plant.tissue import BRAIN
 
 __all__ = ["NSSNet"]
 
@@ -144,7 +145,7 @@ class NSSNet(nn.Module):
             rs.append(r)
         return torch.stack(xs, dim=1), torch.stack(rs, dim=1)
 
-    def rest_state(self, batch: int, T_C: float = 37.0) -> torch.Tensor:
+    def rest_state(self, batch: int, T_C: float = BRAIN.T_blood_C) -> torch.Tensor:
         """``(batch, n)`` initial state at rest: ``T_C``, zero dose, zero latents."""
         x0 = torch.zeros(batch, self.n_state, dtype=self.mlp[0].weight.dtype)
         x0[:, self._T] = T_C

@@ -21,10 +21,10 @@ from typing import Any
 
 from plant.errors import ConfigError
 from plant.output_paths import write_output_text
+from plant.version import package_version
 from studies.config import StudyConfig
 from studies.runs import RunResult
 from studies.storage import pairs_of
-from studies.version import package_version
 
 __all__ = [
     "csv_field",

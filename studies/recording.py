@@ -37,10 +37,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant.dose import ABLATION_THRESHOLD_MIN
+from plant.version import package_version
 from studies.figures import Z95, estimator_color, rgb255
 from studies.runs import PROFILE_DEPTHS_M
 from studies.study_toml import study_toml
-from studies.version import package_version
 
 __all__ = [
     "APPLICATION_ID",

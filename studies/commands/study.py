@@ -134,6 +134,3 @@ def check_estimators(studies) -> None:
                 )
             make_config(get(e.name).config_type, e.settings_dict, name=e.name)
 
-
-#: The former private name, until ``studies/commands/demo.py`` imports :func:`check_estimators`.
-_check_estimators = check_estimators

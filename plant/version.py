@@ -1,4 +1,4 @@
-"""The installed package's version, as study.json and the recording record it."""
+"""The installed package's version, as checkpoints, study.json and recordings record it."""
 
 from __future__ import annotations
 
