@@ -44,7 +44,7 @@ PREDICTIVE = Registration(
     "predictive",
     PredictiveStop,
     PredictiveParams,
-    "stop while the forecast peak after a stop (mean + z sd) stays below T_limit - margin",
+    "stop when the forecast peak after a stop (mean + z sd) reaches T_limit - margin",
 )
 NECROSIS = Registration(
     "necrosis", NecrosisStop, StopParams, "stop when the measured dose reaches the target"

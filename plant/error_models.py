@@ -138,11 +138,20 @@ def _itself(params: ErrorModel) -> ErrorModel:
     return params
 
 
-DIFFUSIVITY = Registration("diffusivity", _itself, Diffusivity, Diffusivity.__doc__ or "")
-DOSE_CONSTANT = Registration("dose_constant", _itself, DoseConstant, DoseConstant.__doc__ or "")
-RANDOM = Registration("random", _itself, RandomSensorError, RandomSensorError.__doc__ or "")
-SHIFT = Registration("shift", _itself, SensorShift, SensorShift.__doc__ or "")
-DROPOUT = Registration("dropout", _itself, Dropout, Dropout.__doc__ or "")
+DIFFUSIVITY = Registration(
+    "diffusivity", _itself, Diffusivity, "thermal diffusivity x (1 + d_alpha)"
+)
+DOSE_CONSTANT = Registration("dose_constant", _itself, DoseConstant, "CEM43's R_high x (1 + d_R)")
+RANDOM = Registration(
+    "random",
+    _itself,
+    RandomSensorError,
+    "sensed dose x (1 + e), e uniform in +-random_halfwidth (or Gaussian: noise)",
+)
+SHIFT = Registration("shift", _itself, SensorShift, "sensed dose x (1 + shift)")
+DROPOUT = Registration(
+    "dropout", _itself, Dropout, "each measurement missing with probability dropout_prob"
+)
 
 #: Every error model by name: the built-ins, then plug-ins of :data:`ENTRY_POINT_GROUP`.
 ERROR_MODELS = Registry(

@@ -29,6 +29,8 @@ COMMANDS: dict[str, str] = {
     "demo": "studies.commands.demo",
     "view": "studies.commands.view",
     "estimators": "studies.commands.list_estimators",
+    "controllers": "studies.commands.list_controllers",
+    "errors": "studies.commands.list_errors",
 }
 
 
@@ -65,7 +67,7 @@ def _is_project_error(exc: BaseException) -> bool:
     return isinstance(exc, NecrothermError) or package in _PACKAGES
 
 
-_PACKAGES = frozenset({"plant", "nss", "estimators", "studies"})
+_PACKAGES = frozenset({"plant", "nss", "estimators", "control", "studies"})
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -15,8 +15,12 @@ def run(args: argparse.Namespace) -> int:
     """Print ``name  summary`` per estimator, built-ins first."""
     from estimators import available
 
-    names = available()
+    print_summaries(available())
+    return 0
+
+
+def print_summaries(names: dict[str, str]) -> None:
+    """``name  summary`` per line, names padded to one width."""
     width = max(len(n) for n in names)
     for name, summary in names.items():
         print(f"{name:<{width}}  {summary}")
-    return 0

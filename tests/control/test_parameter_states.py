@@ -30,8 +30,8 @@ class WithParameters:
         self.base = base
         self.dt_s = base.dt_s
         self._p = len(PARAMETER_NAMES)
-        groups = dict(StateLayout.of(base).groups)
-        self.state_groups = {PARAMETERS: PARAMETER_NAMES, **groups}
+        rest = {g: names for g, names in StateLayout.of(base).groups if g != PARAMETERS}
+        self.state_groups = {PARAMETERS: PARAMETER_NAMES, **rest}
         self.state_names = PARAMETER_NAMES + tuple(base.state_names)
 
     @property

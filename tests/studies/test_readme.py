@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from studies.config import study_from_dict
+
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 _BLOCK = re.compile(r"^```([^\n]*)\n(.*?)^```\s*$", re.S | re.M)
@@ -78,6 +80,21 @@ def test_readme_shell_snippets_run(tmp_path) -> None:
     assert (tmp_path / "results" / "my-study" / "report.md").is_file()
     header = (tmp_path / "est.csv").read_text().splitlines()[0]
     assert header == "t_s,T_mean_C,T_std_C,CEM_mean_min,CEM_std_min"
+
+
+def test_readme_study_with_controllers_and_errors_loads() -> None:
+    (text,) = blocks("toml study")
+    study = study_from_dict(tomllib.loads(text))
+    assert [r.label for r in study.rows()] == [
+        "oracle",
+        "ekf/paper",
+        "ekf/predictive-z3",
+        "pf/paper",
+        "pf/predictive-z3",
+    ]
+    sparse = study.conditions[1]
+    assert [type(e).__name__ for e in sparse.error_models()] == ["SensorShift", "Dropout"]
+    assert study.rows()[2].controller.settings_with(study.stop)["z"] == 3.0
 
 
 def test_readme_plugin_snippets_are_valid() -> None:
