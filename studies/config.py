@@ -98,7 +98,6 @@ _MAX_RUNS = 1_000_000
 _MAX_CELLS = 5_000
 _MAX_CONDITIONS = 100_000
 _RUN_KINDS = ("open_loop", "closed_loop")
-_STOP_RULES = ("paper", "predictive")
 
 
 def _fmt_pct(v: float) -> str:
@@ -282,9 +281,16 @@ class StopRule:
     def __post_init__(self) -> None:
         if not isinstance(self.rules, tuple | list):
             raise ConfigError(f'[stop] rules must be a list such as ["paper"], got {self.rules!r}')
-        bad = [r for r in self.rules if r not in _STOP_RULES]
+        rules = [
+            name
+            for name, reg_summary in CONTROLLERS.available().items()
+            if name != "protocol"
+            and not reg_summary.startswith("(broken)")
+            and needs_estimator(name)
+        ]
+        bad = [r for r in self.rules if r not in rules]
         if bad or not self.rules:
-            raise ConfigError(f"stop rules must be from {', '.join(_STOP_RULES)}, got {bad}")
+            raise ConfigError(f"stop rules must be from {', '.join(rules)}, got {bad}")
         check_finite("[stop] T_limit_C", self.T_limit_C)
         for name in ("buffer_C", "margin_C", "z", "cem_target_min"):
             check_nonnegative(f"[stop] {name}", getattr(self, name))
