@@ -521,7 +521,7 @@ class StudyConfig:
         d.pop("representative_runs")
         if not d["controllers"]:
             d.pop("controllers")
-        if d["prior"]["parameter_std"] == PriorSpec.parameter_std:
+        if d["prior"]["parameter_std"] == PriorSpec().parameter_std:
             d["prior"].pop("parameter_std")
         for c in d["conditions"]:
             if not c["errors"]:

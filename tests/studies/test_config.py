@@ -98,3 +98,56 @@ def test_bad_files(tmp_path) -> None:
         load_study("fig99")
     with pytest.raises(ConfigError, match="cannot read"):
         load_study(tmp_path / "missing.toml")
+
+
+#: The presets' fingerprints as the version before controllers and error models wrote
+#: them: study directories written then must still resume.
+_PRESET_FINGERPRINTS = {
+    "fig5": "50dda9a2328a3035715d2799fc0dae1525acc4b3ef69866c47405cff8cb1e0fb",
+    "fig6": "d191c8d2578cfd6f2e97e748f2e8f45cb8afc11ad0bed6e421e1d66446cd800c",
+    "fig7": "32b59ff973eed1b612c78c0b15b132bcce87a1777df41ef8db2ba8cc1ffd0d74",
+    "fig8": "a89a1d791d4d2734f7b571762c9522ef6ac335f0535ef2bb8dc97f7b15796d0e",
+    "fig9": "ae8a6fb8f6828d74fcd5f388ed1e8632aeb2841ae32b46851d722e9a6a1f2345",
+    "sweep": "1d8c3e524be00811ea350d79a5edf074e2cbbfff2183f706cde318b5f66295cd",
+}
+
+
+@pytest.mark.parametrize("name", sorted(_PRESET_FINGERPRINTS))
+def test_preset_fingerprints_are_unchanged(name: str) -> None:
+    (study,) = load_study(name)
+    assert study.fingerprint() == _PRESET_FINGERPRINTS[name]
+
+
+def test_new_fields_change_the_fingerprint_once_used() -> None:
+    base = {"name": "s", "kind": "closed_loop", "estimators": ["ekf"]}
+    plain = study_from_dict(base).fingerprint()
+    assert study_from_dict({**base, "controllers": ["paper"]}).fingerprint() != plain
+    assert study_from_dict({**base, "prior": {"parameter_std": 0.3}}).fingerprint() != plain
+    errors = [{"model": "shift", "shift": 0.1}]
+    assert study_from_dict({**base, "conditions": [{"errors": errors}]}).fingerprint() != plain
+    # An empty protocol means the kind's default: in open loop that is step-off:100.
+    a = study_from_dict({"name": "s", "conditions": [{"protocol": ""}]})
+    b = study_from_dict({"name": "s", "conditions": [{"protocol": "step-off:100"}]})
+    assert a.fingerprint() == b.fingerprint()
+
+
+def test_condition_fields_and_errors_become_error_models_in_order() -> None:
+    c = Condition(
+        d_alpha=0.1,
+        d_R=-0.1,
+        random_halfwidth=0.2,
+        shift=0.05,
+        dropout_prob=0.1,
+        errors=[{"model": "shift", "shift": 0.2}],
+    )
+    names = [type(e).__name__ for e in c.error_models()]
+    assert names == [
+        "Diffusivity",
+        "DoseConstant",
+        "RandomSensorError",
+        "SensorShift",
+        "Dropout",
+        "SensorShift",
+    ]
+    assert c.errors == (("shift", (("shift", 0.2),)),)
+    assert Condition().error_models() == ()
