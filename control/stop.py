@@ -23,7 +23,7 @@ from control.interfaces import NO_STOP, OFF_C, T_LIMIT_C, ControlContext
 from estimators import Gaussian
 from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.errors import ConfigError
-from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
+from plant.protocols import DEVICE_MAX_C, check_device_level
 from plant.validation import check_finite, check_nonnegative, check_positive
 
 __all__ = [
@@ -66,12 +66,7 @@ class StopParams:
     def __post_init__(self) -> None:
         check_finite("T_limit_C", self.T_limit_C)
         check_nonnegative("cem_target_min", self.cem_target_min)
-        level = check_finite("level_C", self.level_C)
-        if not DEVICE_MIN_C <= level <= DEVICE_MAX_C:
-            raise ConfigError(
-                f"level_C must lie in the device range [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C, "
-                f"got {level:g}"
-            )
+        check_device_level("level_C", self.level_C)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

@@ -35,6 +35,7 @@ __all__ = [
     "Ramp",
     "RandomLevels",
     "StepOff",
+    "check_device_level",
     "parse",
     "validate_inputs",
 ]
@@ -43,12 +44,14 @@ DEVICE_MIN_C = 37.0
 DEVICE_MAX_C = 70.0
 
 
-def _check_level(name: str, value: float) -> None:
+def check_device_level(name: str, value: float) -> float:
+    """A surface temperature: finite and inside the device range [37, 70] C."""
     check_finite(name, value)
     if not DEVICE_MIN_C <= value <= DEVICE_MAX_C:
         raise ConfigError(
             f"{name} {value:g} C is outside the device range [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C"
         )
+    return float(value)
 
 
 def _check_time(name: str, value: float) -> None:
@@ -93,7 +96,7 @@ class StepOff(Protocol):
 
     def __post_init__(self) -> None:
         _check_time("t_off", self.t_off_s)
-        _check_level("level", self.level_C)
+        check_device_level("level", self.level_C)
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
         """Surface temperature (C) during each step."""
@@ -108,7 +111,7 @@ class Constant(Protocol):
     level_C: float
 
     def __post_init__(self) -> None:
-        _check_level("level", self.level_C)
+        check_device_level("level", self.level_C)
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
         """Surface temperature (C) during each step."""
@@ -131,7 +134,7 @@ class Pulses(Protocol):
         _check_time("pulse off time", self.off_s)
         if self.count < 1:
             raise ConfigError(f"pulse count must be >= 1, got {self.count}")
-        _check_level("level", self.level_C)
+        check_device_level("level", self.level_C)
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
         """Surface temperature (C) during each step."""
@@ -151,8 +154,8 @@ class Ramp(Protocol):
     hold_s: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_level("ramp start", self.from_C)
-        _check_level("ramp end", self.to_C)
+        check_device_level("ramp start", self.from_C)
+        check_device_level("ramp end", self.to_C)
         check_finite("ramp duration", self.duration_s)
         if not self.duration_s > 0:
             raise ConfigError(f"ramp duration must be > 0 s, got {self.duration_s:g}")
@@ -182,7 +185,7 @@ class Piecewise(Protocol):
         for t in self.times_s:
             check_finite("piecewise time", t)
         for v in self.values_C:
-            _check_level("piecewise value", v)
+            check_device_level("piecewise value", v)
 
     def values(self, steps: int, dt_s: float = 1.0) -> np.ndarray:
         """Surface temperature (C) during each step.

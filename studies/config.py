@@ -64,7 +64,7 @@ from plant.error_models import (
     error_model,
 )
 from plant.errors import ConfigError
-from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
+from plant.protocols import DEVICE_MAX_C, check_device_level
 from plant.protocols import parse as parse_protocol
 from plant.sensors import CemSensor
 from plant.validation import (
@@ -301,12 +301,7 @@ class StopRule:
                 f"[stop] horizon_s must be at most {_MAX_STEPS} s (as long as the longest run), "
                 f"got {horizon:g}"
             )
-        level = check_finite("[stop] level_C", self.level_C)
-        if not DEVICE_MIN_C <= level <= DEVICE_MAX_C:
-            raise ConfigError(
-                f"[stop] level_C must lie in the device range [{DEVICE_MIN_C:g}, "
-                f"{DEVICE_MAX_C:g}] C, got {level:g}"
-            )
+        check_device_level("[stop] level_C", self.level_C)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -651,16 +646,15 @@ def _conditions(raw: Mapping[str, Any]) -> tuple[Condition, ...]:
     return tuple(conds) if conds else (Condition(),)
 
 
-def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
-    if raw is None:
-        return (EstimatorSpec(name="openloop"),)
+def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
+    """``[[estimators]]`` or ``[[controllers]]``: tables of name, label, settings (or names)."""
     if not isinstance(raw, list | tuple):
-        raise ConfigError("estimators must be an array of tables ([[estimators]])")
+        raise ConfigError(f"{what} must be an array of tables ([[{what}]])")
     specs = []
     for i, e in enumerate(raw):
         if isinstance(e, str):
             e = {"name": e}
-        where = f"estimators[{i}]"
+        where = f"{what}[{i}]"
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
         unknown = _unknown(e, {"name", "settings", "label"})
@@ -674,7 +668,7 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
         if not isinstance(settings, Mapping):
             raise ConfigError(f"{where}.settings must be a table")
         specs.append(
-            EstimatorSpec(
+            spec_type(
                 name=e["name"],
                 label=e.get("label", ""),
                 settings=tuple(sorted(settings.items(), key=lambda kv: repr(kv[0]))),
@@ -683,36 +677,16 @@ def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
     return tuple(specs)
 
 
+def _estimators(raw: Any) -> tuple[EstimatorSpec, ...]:
+    if raw is None:
+        return (EstimatorSpec(name="openloop"),)
+    return _named_specs(raw, "estimators", EstimatorSpec)
+
+
 def _controllers(raw: Any) -> tuple[ControllerSpec, ...]:
     if raw is None:
         return ()
-    if not isinstance(raw, list | tuple):
-        raise ConfigError("controllers must be an array of tables ([[controllers]])")
-    specs = []
-    for i, c in enumerate(raw):
-        if isinstance(c, str):
-            c = {"name": c}
-        where = f"controllers[{i}]"
-        if not isinstance(c, Mapping):
-            raise ConfigError(f"{where} must be a table or a name")
-        unknown = _unknown(c, {"name", "settings", "label"})
-        if unknown:
-            raise ConfigError(
-                f"unknown key {unknown[0]!r} in {where}; allowed: label, name, settings"
-            )
-        if "name" not in c:
-            raise ConfigError(f"{where} needs a name")
-        settings = c.get("settings", {})
-        if not isinstance(settings, Mapping):
-            raise ConfigError(f"{where}.settings must be a table")
-        specs.append(
-            ControllerSpec(
-                name=c["name"],
-                label=c.get("label", ""),
-                settings=tuple(sorted(settings.items(), key=lambda kv: repr(kv[0]))),
-            )
-        )
-    return tuple(specs)
+    return _named_specs(raw, "controllers", ControllerSpec)
 
 
 _NESTED = {"conditions", "estimators", "controllers", "stop", "measurement", "prior", "plant"}

@@ -133,4 +133,3 @@ def check_estimators(studies) -> None:
                     f"available: {', '.join(sorted(names))}"
                 )
             make_config(get(e.name).config_type, e.settings_dict, name=e.name)
-

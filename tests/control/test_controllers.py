@@ -114,7 +114,7 @@ def test_registry_lists_names_and_checks_settings() -> None:
         CONTROLLERS.get("papr")
     with pytest.raises(ConfigError, match="unknown setting 'bufer'"):
         make_controller("paper", _context(), {"bufer": 1.0})
-    with pytest.raises(ConfigError, match="level_C must lie in the device range"):
+    with pytest.raises(ConfigError, match="level_C 80 C is outside the device range"):
         make_controller("paper", _context(), {"level_C": 80.0})
     with pytest.raises(ConfigError, match="horizon_s"):
         make_controller("predictive", _context(), {"horizon_s": 0.0})

@@ -68,7 +68,7 @@ def test_fingerprint_ignores_runs_only() -> None:
         ({"conditions": [{"protocol": "step-off:inf"}]}, "t_off must be a finite number"),
         ({"conditions": [{"protocol": "random:-2"}]}, "seed must be an integer >= 0"),
         ({"conditions": [{"protocol": 5}]}, "protocol must be a string"),
-        ({"stop": {"level_C": 90.0}}, "level_C must lie in the device range"),
+        ({"stop": {"level_C": 90.0}}, "level_C 90 C is outside the device range"),
         ({"stop": {"horizon_s": float("inf")}}, "horizon_s must be a finite number"),
         ({"prior": {"T_std_C": float("nan")}}, "T_std_C must be a finite number"),
         ({"measurement": {"rel_std": 0.0}}, "rel_std must be > 0"),
