@@ -25,6 +25,7 @@ from plant.target import TargetPlant
 from studies.config import PriorSpec, study_from_dict
 from studies.metrics import RunSeries, run_metrics
 from studies.runs import (
+    PROFILE_DEPTHS_M,
     RunSpec,
     _arrays,
     _measurement,
@@ -474,3 +475,19 @@ def test_closed_loop_without_a_stop_keeps_the_level_to_the_end() -> None:
         m = res.metrics[label]
         assert math.isnan(m["stop_time_s"]), label
         assert m["stop_reason"] == open_reason, label
+
+
+def test_the_first_row_of_a_representative_run_reads_the_depth_profile(closed_study) -> None:
+    result = execute_run(RunSpec(closed_study, 0, 0))
+    first, *rest = result.series.values()
+    profile = first["profile_C"]
+    assert profile.shape == (first["T_true_C"].size, len(PROFILE_DEPTHS_M))
+    # The profile's 4 mm column is the target itself (the same plant, another readout).
+    i = int(np.argmin(np.abs(np.asarray(PROFILE_DEPTHS_M) - DEPTH_M)))
+    assert PROFILE_DEPTHS_M[i] == pytest.approx(DEPTH_M)
+    np.testing.assert_allclose(profile[:, i], first["T_true_C"], rtol=0, atol=1e-9)
+    # Deeper tissue heats later and less; the surface follows the input.
+    np.testing.assert_allclose(profile[1:, 0], first["u_C"][:-1], atol=1e-6)
+    assert all("profile_C" not in s for s in rest)
+    later = execute_run(RunSpec(closed_study.with_runs(5), 0, 4))
+    assert all("profile_C" not in s for s in later.series.values())
