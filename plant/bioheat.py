@@ -387,9 +387,13 @@ class ResponseStepper:
         """Advance every run one step with its own input; returns (B, D) temperatures."""
         if self.k >= self.max_steps:
             raise ConfigError(f"response stepper horizon of {self.max_steps} steps exhausted")
-        u = np.broadcast_to(np.asarray(u_C, dtype=float), (self.n_runs,))
-        self._du[:, self.k] = u - self._last_u
-        self._last_u = u.copy()
+        if isinstance(u_C, float):  # one input for every run: no array to build
+            self._du[:, self.k] = u_C - self._last_u
+            self._last_u[:] = u_C
+        else:
+            u = np.broadcast_to(np.asarray(u_C, dtype=float), (self.n_runs,))
+            self._du[:, self.k] = u - self._last_u
+            self._last_u = u.copy()
         self.k += 1
         return self.readout()
 

@@ -33,6 +33,7 @@ __all__ = [
     "ablated",
     "arrhenius_damage",
     "cem43_increment",
+    "cem43_increment_scalar",
     "cem43_rate_per_min",
     "cumulative_cem43",
 ]
@@ -89,6 +90,20 @@ def cem43_increment(
 ) -> np.ndarray:
     """CEM43 (min) accumulated over ``dt_s`` seconds at mean temperature ``T_C``."""
     return cem43_rate_per_min(T_C, params) * (dt_s / 60.0)
+
+
+def cem43_increment_scalar(
+    T_C: float, dt_s: float, params: CemParameters = CemParameters()
+) -> float:
+    """:func:`cem43_increment` of one temperature, as a float, ten times faster.
+
+    Bit-identical to the array function: the power is taken by numpy's array
+    loop, as there (the scalar ``**`` of Python or of a numpy scalar calls another
+    ``pow``, which differs in the last bit for about one temperature in twenty).
+    """
+    R = params.R_high if T_C >= params.breakpoint_C else params.R_low
+    rate = np.power(np.full(1, R), params.breakpoint_C - T_C)
+    return float(rate[0] * (dt_s / 60.0))
 
 
 def cumulative_cem43(

@@ -16,7 +16,7 @@ import numpy as np
 
 from plant.bioheat import ResponseStepper, step_response
 from plant.dataset import PlantConfig
-from plant.dose import cem43_increment
+from plant.dose import cem43_increment_scalar
 
 __all__ = ["TargetPlant", "Truth", "plant_responses"]
 
@@ -108,9 +108,10 @@ class TargetPlant:
 
     def step(self, u_C: float) -> Truth:
         """Advance one step with surface temperature ``u_C``; returns the new truth."""
+        u_C = float(u_C)
         T_C = float(self._target.step(u_C)[0, 0])
         mean_C = 0.5 * (self.truth.T_C + T_C)
-        cem = self.truth.CEM_min + float(cem43_increment(mean_C, self.dt_s, self.config.cem))
+        cem = self.truth.CEM_min + cem43_increment_scalar(mean_C, self.dt_s, self.config.cem)
         profile = None if self._profile is None else self._profile.step(u_C)[0]
         self.truth = Truth(T_C, cem, profile)
         return self.truth

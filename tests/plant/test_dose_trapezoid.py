@@ -106,3 +106,16 @@ def test_crossing_43_has_both_pieces() -> None:
     cem = cumulative_cem43(41.0 + t / 60.0, 0.1)
     assert cem[-1] == pytest.approx(expected, rel=1e-6)
     assert cem[1200] == pytest.approx((1.0 - 0.25**2) / math.log(4.0), rel=1e-6)  # at 43 C
+
+
+def test_the_scalar_increment_is_the_array_increment_bit_for_bit() -> None:
+    import numpy as np
+
+    from plant.dose import CemParameters, cem43_increment, cem43_increment_scalar
+
+    params = CemParameters().with_errors(0.2)
+    T = np.concatenate([np.random.default_rng(3).uniform(30.0, 60.0, 5000), [43.0, 42.5, 43.5]])
+    for t in T:
+        assert cem43_increment_scalar(float(t), 1.0, params) == float(
+            cem43_increment(t, 1.0, params)
+        ), t
