@@ -53,20 +53,25 @@ class StudyResults:
 
 
 def consistency(runs: list[RunResult], label: str) -> dict[str, dict[str, float]]:
-    """Run-averaged NEES (T and CEM, 2 dof) and NIS (1 dof) of one row against their bands."""
+    """Run-averaged NEES (T and CEM, 2 dof) and NIS (1 dof) of one row against their bands.
+
+    A run whose covariance cannot be factored has no NEES; it is left out of the
+    NEES and counted in ``nees["unfactored_runs"]``, never dropped silently.
+    """
     K = runs[0].series[label]["T_mean_C"].size
     nees_runs = np.full((len(runs), K - 1), np.nan)
     nis_runs = np.full((len(runs), K - 1), np.nan)
+    unfactored = 0
     for i, r in enumerate(runs):
         s = r.series[label]
         err = np.stack([s["T_mean_C"] - s["T_true_C"], s["cem_mean_min"] - s["cem_true_min"]], -1)
         try:
             nees_runs[i] = nees(err[1:], s["cov"][1:])
         except np.linalg.LinAlgError:
-            pass
+            unfactored += 1
         nis_runs[i] = s["nis"][1:]
     return {
-        "nees": per_step_consistency(nees_runs, dof=2),
+        "nees": {**per_step_consistency(nees_runs, dof=2), "unfactored_runs": unfactored},
         "nis": per_step_consistency(nis_runs, dof=1),
     }
 

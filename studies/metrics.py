@@ -119,8 +119,9 @@ def run_metrics(s: RunSeries) -> dict[str, float]:
         "max_err_before_stop_C": max_before,
         "rmse_before_stop_C": rmse_before,
         "bias_before_stop_C": bias_before,
-        "max_err_C": float(np.max(np.abs(err))),
-        "rmse_C": float(np.sqrt(np.mean(err**2))),
+        # Sample 0 is the prior, the same in every run: errors are those of estimates.
+        "max_err_C": float(np.max(np.abs(err[1:]))),
+        "rmse_C": float(np.sqrt(np.mean(err[1:] ** 2))),
         "mean_nees": float(np.mean(nees_steps)),
         "mean_nis": float(np.nanmean(s.nis)) if np.any(np.isfinite(s.nis)) else math.nan,
         "coverage95": coverage(s.T_true_C[1:], s.T_mean_C[1:], T_std[1:]),
@@ -181,25 +182,34 @@ def per_step_consistency(nees_runs: np.ndarray, dof: int, p: float = 0.95) -> di
     Parameters
     ----------
     nees_runs : (runs, K)
-        The statistic per run and step (NaN where undefined).
+        The statistic per run and step (NaN where undefined: a missing
+        measurement, a run whose covariance could not be factored).
 
     Returns
     -------
     dict
         ``mean`` (time average of the run average), ``inside`` (fraction of steps
-        whose run average lies in the band), ``lo``, ``hi`` (the band).
+        whose run average lies in its band), ``lo``, ``hi`` (the band with every
+        run present). A step's average is over the runs that have the statistic
+        there, and its band is that of that many runs, so missing values neither
+        bias the average nor narrow the band.
     """
     runs = nees_runs.shape[0]
     lo, hi = chi2_band(dof, runs, p)
     finite = np.isfinite(nees_runs)
     count = finite.sum(axis=0)
     # steps where no run has the statistic (e.g. no measurement) are left out
-    avg = np.where(finite, nees_runs, 0.0).sum(axis=0)[count > 0] / count[count > 0]
+    present = count > 0
+    n = count[present]
+    avg = np.where(finite, nees_runs, 0.0).sum(axis=0)[present] / n
     if avg.size == 0:
         return {"mean": math.nan, "inside": math.nan, "lo": lo, "hi": hi}
+    a = (1.0 - p) / 2.0
+    lo_k = stats.chi2.ppf(a, dof * n) / n
+    hi_k = stats.chi2.ppf(1.0 - a, dof * n) / n
     return {
         "mean": float(avg.mean()),
-        "inside": float(np.mean((avg >= lo) & (avg <= hi))),
+        "inside": float(np.mean((avg >= lo_k) & (avg <= hi_k))),
         "lo": lo,
         "hi": hi,
     }

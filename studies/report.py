@@ -30,6 +30,15 @@ def _f(v: float | None, digits: int = 2) -> str:
     return f"{v:.{digits}f}"
 
 
+def _pct(v: float) -> str:
+    return "-" if not math.isfinite(v) else f"{v * 100:.0f} %"
+
+
+def _unfactored(c: dict[str, Any]) -> str:
+    n = c.get("unfactored_runs", 0)
+    return f"; {n} run{'s' if n != 1 else ''} without a NEES" if n else ""
+
+
 def _m(rec: dict[str, Any], key: str, stat: str = "mean") -> float:
     return rec["metrics"].get(key, {}).get(stat, math.nan)
 
@@ -37,7 +46,8 @@ def _m(rec: dict[str, Any], key: str, stat: str = "mean") -> float:
 def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
     lines = [
         "| estimator | max abs err before stop (C), mean | worst | RMSE before stop (C) "
-        "| bias (C) | max abs err overall (C) | 95 % coverage | NEES (band) | NIS |",
+        "| bias (C) | max abs err overall (C) | 95 % coverage "
+        "| NEES, mean (steps inside the 95 % band) | NIS |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
@@ -47,7 +57,7 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
             f"| {_f(_m(r, 'max_err_before_stop_C', 'worst'))} "
             f"| {_f(_m(r, 'rmse_before_stop_C'))} | {_f(_m(r, 'bias_before_stop_C'))} "
             f"| {_f(_m(r, 'max_err_C'))} | {_f(_m(r, 'coverage95'))} "
-            f"| {_f(c['mean'], 1)} ({_f(c['lo'], 1)}-{_f(c['hi'], 1)}) "
+            f"| {_f(c['mean'], 1)} ({_pct(c['inside'])}{_unfactored(c)}) "
             f"| {_f(r['consistency']['nis']['mean'], 2)} |"
         )
     return lines

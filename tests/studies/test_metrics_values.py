@@ -62,9 +62,9 @@ def test_every_entry_of_one_run() -> None:
     assert m["max_err_before_stop_C"] == 2.0
     assert m["rmse_before_stop_C"] == pytest.approx(math.sqrt(2.5), rel=1e-15)
     assert m["bias_before_stop_C"] == -0.5
-    # whole run, index 0 included
+    # whole run after the prior (index 0 left out)
     assert m["max_err_C"] == 2.0
-    assert m["rmse_C"] == pytest.approx(math.sqrt(np.mean(err**2)), rel=1e-15)
+    assert m["rmse_C"] == pytest.approx(math.sqrt(np.mean(err[1:] ** 2)), rel=1e-15)
     # NEES at steps 1..5: e_T^2 / 0.25 + 0.5^2 / 1
     assert m["mean_nees"] == pytest.approx(np.mean(err[1:] ** 2 / 0.25 + 0.25), rel=1e-14)
     assert math.isnan(m["mean_nis"])
@@ -244,3 +244,29 @@ def test_per_step_consistency_without_any_value() -> None:
     out = per_step_consistency(np.full((3, 4), np.nan), dof=1)
     assert math.isnan(out["mean"]) and math.isnan(out["inside"])
     assert (out["lo"], out["hi"]) == chi2_band(1, 3)
+
+
+def test_overall_errors_leave_out_the_prior() -> None:
+    # A prior 3 C off, then exact estimates: the estimator made no error.
+    s = _series(
+        [37.0, 40.0, 44.0],
+        [40.0, 40.0, 44.0],
+        t0=0.0,
+        dt=1.0,
+        T_var=0.25,
+        cem_err=0.0,
+        stop_index=None,
+    )
+    m = run_metrics(s)
+    assert m["max_err_C"] == 0.0 and m["rmse_C"] == 0.0
+
+
+def test_per_step_consistency_with_missing_values_keeps_its_level() -> None:
+    # A perfectly consistent NIS (chi-square, 1 dof) with 30 % of the values missing:
+    # each step's average is over the runs present, so its band must be theirs too.
+    rng = np.random.default_rng(7)
+    nis_runs = rng.chisquare(1, size=(50, 4000))
+    nis_runs[rng.random(nis_runs.shape) < 0.3] = np.nan
+    inside = per_step_consistency(nis_runs, dof=1)["inside"]
+    # 4000 steps: the fraction inside has a binomial sd of 0.0034 around 0.95.
+    assert 0.94 <= inside <= 0.96, inside
