@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from studies.config import StudyConfig
-from studies.metrics import aggregate, nees, per_step_consistency
+from studies.metrics import aggregate, nees, nees_T, per_step_consistency
 from studies.runs import RunResult, make_specs
 from studies.storage import finished_specs, load_run, pairs_of, run_path
 
@@ -53,24 +53,32 @@ class StudyResults:
 
 
 def consistency(runs: list[RunResult], label: str) -> dict[str, dict[str, float]]:
-    """Run-averaged NEES (T and CEM, 2 dof) and NIS (1 dof) of one row against their bands.
+    """Run-averaged NEES and NIS of one row against their bands.
 
-    A run whose covariance cannot be factored has no NEES; it is left out of the
-    NEES and counted in ``nees["unfactored_runs"]``, never dropped silently.
+    ``nees_T`` is the NEES of the temperature alone (1 dof), the headline: the dose
+    is measured, so a joint NEES is dominated by it under dose-model errors.
+    ``nees`` is that of (T, CEM) together (2 dof), ``nis`` that of the
+    measurements (1 dof). A run whose covariance cannot be factored has no joint
+    NEES; it is left out and counted in ``nees["unfactored_runs"]``, never dropped
+    silently.
     """
     K = runs[0].series[label]["T_mean_C"].size
     nees_runs = np.full((len(runs), K - 1), np.nan)
+    nees_T_runs = np.full((len(runs), K - 1), np.nan)
     nis_runs = np.full((len(runs), K - 1), np.nan)
     unfactored = 0
     for i, r in enumerate(runs):
         s = r.series[label]
-        err = np.stack([s["T_mean_C"] - s["T_true_C"], s["cem_mean_min"] - s["cem_true_min"]], -1)
+        err_T = s["T_mean_C"] - s["T_true_C"]
+        err = np.stack([err_T, s["cem_mean_min"] - s["cem_true_min"]], -1)
         try:
             nees_runs[i] = nees(err[1:], s["cov"][1:])
         except np.linalg.LinAlgError:
             unfactored += 1
+        nees_T_runs[i] = nees_T(err_T[1:], s["cov"][1:, 0, 0])
         nis_runs[i] = s["nis"][1:]
     return {
+        "nees_T": per_step_consistency(nees_T_runs, dof=1),
         "nees": {**per_step_consistency(nees_runs, dof=2), "unfactored_runs": unfactored},
         "nis": per_step_consistency(nis_runs, dof=1),
     }

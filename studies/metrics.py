@@ -23,6 +23,7 @@ __all__ = [
     "chi2_band",
     "coverage",
     "nees",
+    "nees_T",
     "per_step_consistency",
     "run_metrics",
 ]
@@ -77,6 +78,16 @@ def nees(err: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return np.sum(z * z, axis=-1)
 
 
+def nees_T(err_T: np.ndarray, var_T: np.ndarray) -> np.ndarray:
+    """NEES of the temperature alone (1 degree of freedom): ``e_T^2 / var_T``.
+
+    Infinite where the variance is not positive (a belief that claims certainty).
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(var_T > 0, err_T**2 / np.where(var_T > 0, var_T, 1.0), np.inf)
+    return out
+
+
 def chi2_band(dof: int, n_runs: int, p: float = 0.95) -> tuple[float, float]:
     """Two-sided band of a run-averaged chi-square statistic with ``dof`` degrees of freedom.
 
@@ -123,6 +134,7 @@ def run_metrics(s: RunSeries) -> dict[str, float]:
         "max_err_C": float(np.max(np.abs(err[1:]))),
         "rmse_C": float(np.sqrt(np.mean(err[1:] ** 2))),
         "mean_nees": float(np.mean(nees_steps)),
+        "mean_nees_T": float(np.mean(nees_T(err[1:], s.cov[1:, 0, 0]))),
         "mean_nis": float(np.nanmean(s.nis)) if np.any(np.isfinite(s.nis)) else math.nan,
         "coverage95": coverage(s.T_true_C[1:], s.T_mean_C[1:], T_std[1:]),
         "stop_time_s": float(s.t_s[stop]) if stop < K1 else math.nan,

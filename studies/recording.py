@@ -58,7 +58,7 @@ RECORDING_NAME = "recording.rrd"
 #: Depths of the logged temperature profile (mm from the ablation surface).
 DEPTHS_MM = np.asarray(PROFILE_DEPTHS_M) * 1e3
 _PERCENTILES = (5, 50, 95)
-_OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees")
+_OPEN_METRICS = ("max_err_before_stop_C", "rmse_before_stop_C", "coverage95", "mean_nees_T")
 _CLOSED_METRICS = (
     "stop_time_s",
     "peak_T_after_stop_C",

@@ -36,7 +36,7 @@ def _pct(v: float) -> str:
 
 def _unfactored(c: dict[str, Any]) -> str:
     n = c.get("unfactored_runs", 0)
-    return f"; {n} run{'s' if n != 1 else ''} without a NEES" if n else ""
+    return f"; {n} run{'s' if n != 1 else ''} without a joint NEES" if n else ""
 
 
 def _m(rec: dict[str, Any], key: str, stat: str = "mean") -> float:
@@ -47,17 +47,17 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
     lines = [
         "| estimator | max abs err before stop (C), mean | worst | RMSE before stop (C) "
         "| bias (C) | max abs err overall (C) | 95 % coverage "
-        "| NEES, mean (steps inside the 95 % band) | NIS |",
+        "| NEES of T, mean (steps inside the 95 % band) | NIS |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
-        c = r["consistency"]["nees"]
+        c = r["consistency"]["nees_T"]
         lines.append(
             f"| {r['estimator']} | {_f(_m(r, 'max_err_before_stop_C'))} "
             f"| {_f(_m(r, 'max_err_before_stop_C', 'worst'))} "
             f"| {_f(_m(r, 'rmse_before_stop_C'))} | {_f(_m(r, 'bias_before_stop_C'))} "
             f"| {_f(_m(r, 'max_err_C'))} | {_f(_m(r, 'coverage95'))} "
-            f"| {_f(c['mean'], 1)} ({_pct(c['inside'])}{_unfactored(c)}) "
+            f"| {_f(c['mean'], 2)} ({_pct(c['inside'])}{_unfactored(r['consistency']['nees'])}) "
             f"| {_f(r['consistency']['nis']['mean'], 2)} |"
         )
     return lines

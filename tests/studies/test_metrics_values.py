@@ -67,6 +67,8 @@ def test_every_entry_of_one_run() -> None:
     assert m["rmse_C"] == pytest.approx(math.sqrt(np.mean(err[1:] ** 2)), rel=1e-15)
     # NEES at steps 1..5: e_T^2 / 0.25 + 0.5^2 / 1
     assert m["mean_nees"] == pytest.approx(np.mean(err[1:] ** 2 / 0.25 + 0.25), rel=1e-14)
+    # the NEES of T alone: e_T^2 / 0.25
+    assert m["mean_nees_T"] == pytest.approx(np.mean(err[1:] ** 2 / 0.25), rel=1e-14)
     assert math.isnan(m["mean_nis"])
     # sd 0.5: |e| <= 0.98 at steps 3, 4, 5, not at 1 and 2
     assert m["coverage95"] == pytest.approx(0.6)
@@ -139,6 +141,11 @@ def test_an_indefinite_covariance_makes_the_nees_infinite() -> None:
     m = run_metrics(RunSeries(s.t_s, s.T_true_C, s.cem_true_min, s.T_mean_C, s.cem_mean_min,
                               cov, s.nis, None))  # fmt: skip
     assert m["mean_nees"] == math.inf
+    assert m["mean_nees_T"] == 0.0  # T's own variance is fine
+    cov[1] = np.diag([0.0, 1.0])
+    m = run_metrics(RunSeries(s.t_s, s.T_true_C, s.cem_true_min, s.T_mean_C + 0.1,
+                              s.cem_mean_min, cov, s.nis, None))  # fmt: skip
+    assert m["mean_nees_T"] == math.inf  # certain of a wrong temperature
 
 
 def test_nees_works_over_leading_batch_axes() -> None:

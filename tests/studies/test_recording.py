@@ -174,7 +174,7 @@ def test_envelope_and_summary_cover_every_run(recording) -> None:
             )
             p50 = _scalars(data[entity_path(cond.name, "envelope", label, "T_err_C", "p50")])[1]
             np.testing.assert_allclose(p50, np.nanpercentile(err, 50, axis=0), atol=1e-12)
-            metric = "stop_time_s" if results.study.kind == "closed_loop" else "mean_nees"
+            metric = "stop_time_s" if results.study.kind == "closed_loop" else "mean_nees_T"
             (batch,) = data[entity_path(cond.name, "summary", metric, label)]
             (tensor,) = batch.column("BarChart:values").to_pylist()[0]
             expected = np.nan_to_num([r.metrics[label][metric] for r in runs], nan=0.0)
