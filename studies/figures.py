@@ -351,7 +351,7 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
 
 
 def _errors(results: Any, cond: Any, path: Path) -> Path | None:
-    from studies.metrics import chi2_band, nees
+    from studies.metrics import chi2_band, nees_T
 
     runs = results.runs_of(cond.name)
     if not runs:
@@ -375,15 +375,12 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
         vals = np.full((len(runs), err.shape[1]), np.nan)
         for i, r in enumerate(runs):
             s = r.series[label]
-            e = np.stack([s["T_mean_C"] - s["T_true_C"], s["cem_mean_min"] - s["cem_true_min"]], -1)
-            try:
-                vals[i, 1:] = nees(e[1:], s["cov"][1:])
-            except np.linalg.LinAlgError:
-                pass
+            vals[i, 1:] = nees_T(err[i, 1:], s["cov"][1:, 0, 0])
+        vals[~np.isfinite(vals)] = np.nan
         with np.errstate(all="ignore"):
             avg = np.nanmean(vals, axis=0)
         axN.plot(t, avg, color=color, ls=_linestyle(pair), lw=1.2, label=label)
-    lo, hi = chi2_band(2, len(runs))
+    lo, hi = chi2_band(1, len(runs))
     if t is not None:
         axN.fill_between(
             t, lo, hi, color="#2ca02c", alpha=0.2, lw=0, label=f"95 % band ({len(runs)} runs)"
@@ -395,7 +392,7 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
     axE.grid(True, alpha=0.3)
     axE.legend(fontsize=7)
     axN.set_yscale("log")
-    axN.set_title("Run-averaged NEES (2 dof) per step", fontsize=10)
+    axN.set_title("Run-averaged NEES of T (1 dof) per step", fontsize=10)
     axN.set_xlabel("t (s)")
     axN.set_ylabel("NEES")
     axN.grid(True, alpha=0.3)
