@@ -151,3 +151,15 @@ def test_condition_fields_and_errors_become_error_models_in_order() -> None:
     ]
     assert c.errors == (("shift", (("shift", 0.2),)),)
     assert Condition().error_models() == ()
+
+
+def test_the_safety_preset_tries_every_error_both_ways_and_the_worst_pairs() -> None:
+    (study,) = load_study("safety")
+    assert study.kind == "closed_loop" and study.runs == 100
+    errors = {(c.d_alpha, c.d_R, c.shift) for c in study.conditions}
+    for single in [(-0.2, 0, 0), (0.2, 0, 0), (0, -0.2, 0), (0, 0.2, 0), (0, 0, -0.2), (0, 0, 0.2)]:
+        assert single in errors, single
+    assert {(0.2, 0.2, 0), (0.2, 0, -0.2), (0.2, -0.2, 0)} <= errors
+    # Every run differs: the sensor's random error is on in every condition.
+    assert all(c.random_halfwidth == 0.2 for c in study.conditions)
+    assert [r.controller.name for r in study.rows()][:3] == ["oracle", "paper", "predictive"]
