@@ -14,8 +14,9 @@ import numpy as np
 
 from estimators import Gaussian, StateLayout
 from plant.protocols import DEVICE_MIN_C
+from plant.target import Truth
 
-__all__ = ["NO_STOP", "OFF_C", "T_LIMIT_C", "ControlContext", "Controller"]
+__all__ = ["NO_STOP", "OFF_C", "T_LIMIT_C", "ControlContext", "Controller", "Plant"]
 
 #: Surface temperature of a device switched off (body temperature, C).
 OFF_C = DEVICE_MIN_C
@@ -51,6 +52,25 @@ class Controller(Protocol):
         y
             The measurement taken now, ``(p,)``; NaN where nothing arrived.
         """
+        ...
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """The truth a simulation steps (:class:`plant.target.TargetPlant` is one).
+
+    ``reset()`` and ``step(u_C)`` return a truth with ``T_C`` and ``CEM_min`` at the
+    target and ``profile_C`` (temperatures at depth, or None).
+    """
+
+    dt_s: float
+
+    def reset(self) -> Truth:
+        """Back to rest; the initial truth."""
+        ...
+
+    def step(self, u_C: float) -> Truth:
+        """Advance one step with surface temperature ``u_C``; the new truth."""
         ...
 
 

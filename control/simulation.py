@@ -13,8 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.interfaces import NO_STOP, Controller
-from estimators import Gaussian
+from control.interfaces import NO_STOP, Controller, Plant
+from estimators import Estimator, Gaussian
+from plant.sensors import Sensor
 
 __all__ = ["SimulationRecord", "simulate"]
 
@@ -61,9 +62,9 @@ class SimulationRecord:
 
 
 def simulate(
-    plant: object,
-    sensor: object,
-    estimator: object | None,
+    plant: Plant,
+    sensor: Sensor,
+    estimator: Estimator | None,
     controller: Controller,
     steps: int,
     rng: np.random.Generator,
@@ -89,10 +90,10 @@ def simulate(
     prior
         The estimator's initial belief (required with an estimator).
     """
-    truth = plant.reset()  # type: ignore[attr-defined]
-    dt = float(plant.dt_s)  # type: ignore[attr-defined]
+    truth = plant.reset()
+    dt = float(plant.dt_s)
     t = np.arange(steps + 1) * dt
-    y0 = np.atleast_1d(sensor.observe(truth, 0, rng))  # type: ignore[attr-defined]
+    y0 = np.atleast_1d(sensor.observe(truth, 0, rng))
     y = np.full((steps + 1, y0.size), np.nan)
     y[0] = y0
     u = np.empty(steps + 1)
@@ -110,9 +111,9 @@ def simulate(
     if estimator is not None:
         if prior is None:
             raise ValueError("simulate needs the estimator's prior")
-        estimator.reset(prior)  # type: ignore[attr-defined]
-        belief = estimator.estimate  # type: ignore[attr-defined]
-        names = tuple(estimator.dynamics.state_names)  # type: ignore[attr-defined]
+        estimator.reset(prior)
+        belief = estimator.estimate
+        names = tuple(estimator.dynamics.state_names)
         mean = np.empty((steps + 1, belief.mean.size))
         cov = np.empty((steps + 1, belief.mean.size, belief.mean.size))
         mean[0], cov[0] = belief.mean, belief.cov
@@ -123,15 +124,15 @@ def simulate(
             stop_index = k
         if k == steps:
             break
-        truth = plant.step(u[k])  # type: ignore[attr-defined]
+        truth = plant.step(u[k])
         T[k + 1], cem[k + 1] = truth.T_C, truth.CEM_min
         if profile is not None:
             profile[k + 1] = truth.profile_C
-        y[k + 1] = sensor.observe(truth, k + 1, rng)  # type: ignore[attr-defined]
+        y[k + 1] = sensor.observe(truth, k + 1, rng)
         if estimator is not None:
-            belief = estimator.step(u[k : k + 1], y[k + 1])  # type: ignore[attr-defined]
-            mean[k + 1], cov[k + 1] = belief.mean, belief.cov  # type: ignore[index]
-            nis[k + 1] = estimator.last_step.nis  # type: ignore[attr-defined]
+            belief = estimator.step(u[k : k + 1], y[k + 1])
+            mean[k + 1], cov[k + 1] = belief.mean, belief.cov
+            nis[k + 1] = estimator.last_step.nis
     return SimulationRecord(
         t, u, T, cem, y, mean, cov, nis, names, stop_index, controller.stop_reason, profile
     )
