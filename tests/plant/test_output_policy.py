@@ -14,6 +14,7 @@ import pytest
 
 from plant.errors import DataError
 from plant.output_paths import check_output, output_file, write_output_bytes, write_output_text
+from tests.conftest import HANG_TIMEOUT_S
 
 
 def _leftovers(directory: Path) -> list[str]:
@@ -84,7 +85,7 @@ def test_a_fifo_is_written_directly_and_stays_a_fifo(tmp_path) -> None:
     reader = threading.Thread(target=lambda: received.append(fifo.read_bytes()))
     reader.start()
     write_output_bytes(fifo, b"t_s,u_C\n0,37\n")
-    reader.join(timeout=30)
+    reader.join(timeout=HANG_TIMEOUT_S)
     assert not reader.is_alive()
     assert received == [b"t_s,u_C\n0,37\n"]
     assert stat.S_ISFIFO(fifo.lstat().st_mode)

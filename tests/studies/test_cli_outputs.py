@@ -14,6 +14,7 @@ import pytest
 
 from plant.io import read_csv_columns, write_csv_columns
 from studies.cli import main
+from tests.conftest import HANG_TIMEOUT_S
 from tests.plant.test_output_policy import read_only_directory
 from tests.studies.test_cli_estimate import sim_csv, toy_model  # noqa: F401  (fixtures)
 
@@ -48,7 +49,7 @@ def test_simulate_into_a_fifo_read_by_a_thread(tmp_path) -> None:
     reader = threading.Thread(target=lambda: received.write(fifo.read_bytes()))
     reader.start()
     assert main([*SIM, "--out", str(fifo)]) == 0
-    reader.join(timeout=60)
+    reader.join(timeout=HANG_TIMEOUT_S)
     assert not reader.is_alive()
     assert received.getvalue().decode().splitlines()[0] == "t_s,u_C,T_C,CEM_min,y_CEM_min"
     assert stat.S_ISFIFO(fifo.lstat().st_mode)

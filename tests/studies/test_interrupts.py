@@ -22,6 +22,7 @@ import plant.output_paths
 import studies.montecarlo as montecarlo
 from studies.cli import main
 from studies.interrupts import Terminated
+from tests.conftest import HANG_TIMEOUT_S
 from tests.studies.test_montecarlo import TINY, _write_toml
 
 RUNS = 3
@@ -123,10 +124,10 @@ def _start(cfg: Path, out: Path, runs: int, *extra: str) -> subprocess.Popen:
 
 
 def _wait_for_a_run_file(proc: subprocess.Popen, out: Path) -> None:
-    deadline = time.monotonic() + 300  # a bound for a stuck process, not a timing assumption
+    deadline = time.monotonic() + HANG_TIMEOUT_S
     while not _run_files(out):
         assert proc.poll() is None, f"the study ended early: {proc.stderr.read()}"
-        assert time.monotonic() < deadline, "no run file after 300 s"
+        assert time.monotonic() < deadline, f"no run file after {HANG_TIMEOUT_S:g} s"
         time.sleep(0.02)
 
 
@@ -139,7 +140,7 @@ def test_a_real_signal_stops_the_study_cleanly(tmp_path, config, whole, sig) -> 
     proc = _start(config, out, 5000)
     _wait_for_a_run_file(proc, out)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=300)
+    _, err = proc.communicate(timeout=HANG_TIMEOUT_S)
     assert proc.returncode == 128 + sig
     last = err.strip().splitlines()[-1]
     match = re.fullmatch(
@@ -159,7 +160,7 @@ def test_ctrl_c_stops_a_process_pool_study(tmp_path, config, whole) -> None:
     proc = _start(config, out, 5000, "--executor", "process", "--workers", "2")
     _wait_for_a_run_file(proc, out)
     os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=300)
+    _, err = proc.communicate(timeout=HANG_TIMEOUT_S)
     assert proc.returncode == 130
     assert "Traceback" not in err
     assert re.search(r"interrupted after \d+ of 10000 runs; --resume continues\n?$", err), err
@@ -174,7 +175,7 @@ def test_sigkill_then_resume_gives_the_same_numbers(tmp_path, config, whole) -> 
     proc = _start(config, out, 5000)
     _wait_for_a_run_file(proc, out)
     os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate(timeout=60)
+    proc.communicate(timeout=HANG_TIMEOUT_S)
     assert proc.returncode == -signal.SIGKILL
     assert main(_cmd(config, out, "--resume", "--runs", str(RUNS))) == 0
     assert _temporaries(out) == []

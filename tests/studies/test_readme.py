@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from studies.config import study_from_dict
+from tests.conftest import HANG_TIMEOUT_S
 
 ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
@@ -68,7 +69,7 @@ def test_readme_shell_snippets_run(tmp_path) -> None:
             env=env,
             capture_output=True,
             text=True,
-            timeout=300,
+            timeout=HANG_TIMEOUT_S,
         )
         assert proc.returncode == 0, f"snippet {i} failed:\n{block}\n{proc.stderr[-3000:]}"
         if "necrotherm view" in block:

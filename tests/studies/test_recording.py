@@ -26,6 +26,7 @@ from studies.recording import (  # noqa: E402
     write_recording,
 )
 from studies.study_toml import study_toml  # noqa: E402
+from tests.conftest import HANG_TIMEOUT_S  # noqa: E402
 
 RERUN = Path(sys.executable).with_name("rerun")
 
@@ -119,7 +120,10 @@ def test_rerun_verifies_the_file(recording) -> None:
     if not RERUN.exists():
         pytest.skip("rerun executable not beside the interpreter")
     proc = subprocess.run(
-        [str(RERUN), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+        [str(RERUN), "rrd", "verify", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=HANG_TIMEOUT_S,
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
 
