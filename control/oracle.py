@@ -46,6 +46,6 @@ class OracleStop(SafetyStop):
         super().__init__(context, params)
         self._off = [OFF_C] * round(params.horizon_s / context.dt_s)
 
-    def too_hot(self, k: int, belief: Gaussian | None, u_now_C: float) -> bool:
+    def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
         future = self.context.plant.forecast_T_C(np.array([u_now_C, *self._off]))
         return bool(future.max() >= self.params.T_limit_C)

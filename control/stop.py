@@ -124,8 +124,8 @@ class SafetyStop:
         plan = self.context.plan_C
         return self.params.level_C if plan is None else float(plan[k])
 
-    def too_hot(self, k: int, belief: Gaussian | None, u_now_C: float) -> bool:
-        """Whether the temperature calls for a stop now (none: never)."""
+    def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
+        """Whether the temperature calls for a stop now, ablating at ``u_now_C`` (none: never)."""
         return False
 
     def act(self, t_s: float, belief: Gaussian | None, y: np.ndarray) -> float:
@@ -137,7 +137,7 @@ class SafetyStop:
         target = self.params.cem_target_min
         if target > 0 and y[0] >= target:
             self.stop_reason = NECROSIS
-        elif self.too_hot(k, belief, u_now):
+        elif self.too_hot(belief, u_now):
             self.stop_reason = TEMPERATURE
         return OFF_C if self.stop_reason != NO_STOP else u_now
 
@@ -155,7 +155,7 @@ class PaperStop(SafetyStop):
         super().__init__(context, params)
         self._i_T = context.layout.index("T_C")
 
-    def too_hot(self, k: int, belief: Gaussian | None, u_now_C: float) -> bool:
+    def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
         assert belief is not None
         return paper_rule(belief.mean[self._i_T], self.params.T_limit_C, self.params.buffer_C)
 
@@ -169,7 +169,7 @@ class PredictiveStop(SafetyStop):
         super().__init__(context, params)
         self._horizon_steps = round(params.horizon_s / context.dt_s)
 
-    def too_hot(self, k: int, belief: Gaussian | None, u_now_C: float) -> bool:
+    def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
         assert belief is not None
         p = self.params
         stop, _ = predictive_rule(

@@ -169,3 +169,58 @@ def test_simulate_needs_a_prior_with_an_estimator() -> None:
     c = make_controller("necrosis", _context())
     with pytest.raises(ValueError, match="prior"):
         simulate(_Plant(), _Exact(), object(), c, 3, np.random.default_rng(0))
+
+
+def test_the_step_index_is_the_time_over_the_time_step() -> None:
+    plan = np.array([50.0, 55.0, 60.0, 65.0])
+    ctx = ControlContext(dt_s=2.0, steps=3, dynamics=_Names("T_C", "CEM_min"), plan_C=plan)
+    assert [make_controller("protocol", ctx).act(t, None, NO_Y) for t in (0.0, 2.0, 6.0)] == [
+        50.0,
+        55.0,
+        65.0,
+    ]
+    assert make_controller("necrosis", ctx).act(4.0, None, NO_Y) == 60.0
+
+
+def test_the_predictive_stop_passes_its_settings_to_the_rule() -> None:
+    from control.forecast import predictive_rule
+    from nss import load_dynamics
+
+    dyn = load_dynamics("paper")
+    settings = {"z": 6.0, "margin_C": 0.4, "horizon_s": 8.0, "T_limit_C": 45.0}
+    # A time step of 2 s makes the horizon 4 steps, not 8 (nor 16).
+    ctx = ControlContext(dt_s=2.0, steps=10, dynamics=dyn)
+    decisions, by_rule, other_z, other_horizon = [], [], [], []
+    x = dyn.rest_state()
+    for _ in range(70):  # the model heated at 70 C: states with a real profile behind T
+        x = dyn.f(x, 70.0)
+        g = Gaussian(x, np.diag([0.05, 1e-4, 1e-4, 1e-4, 1e-4]))
+        c = make_controller("predictive", ctx, settings)
+        decisions.append(c.act(0.0, g, NO_Y) == OFF_C)
+        kw = {"u_now_C": 70.0, "T_limit_C": 45.0, "margin_C": 0.4}
+        by_rule.append(predictive_rule(dyn, g, z=6.0, horizon_steps=4, **kw)[0])
+        other_z.append(predictive_rule(dyn, g, z=2.0, horizon_steps=4, **kw)[0])
+        other_horizon.append(predictive_rule(dyn, g, z=6.0, horizon_steps=16, **kw)[0])
+    assert decisions == by_rule
+    # The grid tells the settings apart, so a controller that dropped one would fail.
+    assert by_rule != other_z and by_rule != other_horizon
+
+
+@pytest.mark.parametrize(
+    ("name", "settings", "message"),
+    [
+        ("paper", {"T_limit_C": float("nan")}, "T_limit_C"),
+        ("paper", {"cem_target_min": -1.0}, "cem_target_min"),
+        ("paper", {"buffer_C": -0.1}, "buffer_C"),
+        ("predictive", {"margin_C": -0.1}, "margin_C"),
+        ("predictive", {"z": -1.0}, "z must"),
+        ("predictive", {"horizon_s": 0.0}, "horizon_s must be"),
+        ("predictive", {"horizon_s": 2e6}, "horizon_s must be at most"),
+        ("oracle", {"horizon_s": -5.0}, "horizon_s must be"),
+        ("necrosis", {"level_C": 30.0}, "level_C 30 C is outside"),
+    ],
+)
+def test_every_setting_is_checked_by_name(name, settings, message) -> None:
+    with pytest.raises(ConfigError, match=message) as info:
+        CONTROLLERS.params(name, settings)
+    assert "\n" not in str(info.value)

@@ -491,3 +491,15 @@ def test_the_first_row_of_a_representative_run_reads_the_depth_profile(closed_st
     assert all("profile_C" not in s for s in rest)
     later = execute_run(RunSpec(closed_study.with_runs(5), 0, 4))
     assert all("profile_C" not in s for s in later.series.values())
+
+
+def test_the_plant_runs_as_far_as_the_longest_forecast_of_any_controller() -> None:
+    from studies.runs import _horizon_steps
+
+    raw = {**CLOSED, "stop": {**STOP, "horizon_s": 12.0}}
+    assert _horizon_steps(_study(raw), 1.0) == 12
+    assert _horizon_steps(_study(raw), 2.0) == 6
+    longer = {**raw, "controllers": [{"name": "oracle", "settings": {"horizon_s": 30.0}}]}
+    assert _horizon_steps(_study(longer), 1.0) == 30
+    shorter = {**raw, "controllers": [{"name": "predictive", "settings": {"horizon_s": 5.0}}]}
+    assert _horizon_steps(_study(shorter), 1.0) == 12  # [stop]'s own 12 s still counts
