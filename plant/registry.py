@@ -86,6 +86,7 @@ class Registry:
         self.kind = kind
         self._builtins = dict(builtins)
         self._registered: dict[str, Registration] = {}
+        self._from_entry_points: set[str] = set()
         self._broken: dict[str, str] = {}
         self._entry_points_read = False
 
@@ -98,7 +99,9 @@ class Registry:
 
     def reload_entry_points(self) -> None:
         """Forget what was read from entry points; read them again on next use."""
-        self._registered = {n: r for n, r in self._registered.items() if n in self._builtins}
+        for name in self._from_entry_points:
+            self._registered.pop(name, None)
+        self._from_entry_points.clear()
         self._broken.clear()
         self._entry_points_read = False
 
@@ -120,6 +123,7 @@ class Registry:
                 )
                 continue
             self._registered[ep.name] = dataclasses.replace(obj, name=ep.name)
+            self._from_entry_points.add(ep.name)
 
     def get(self, name: str) -> Registration:
         """The registration of ``name``."""
