@@ -37,7 +37,6 @@ class OracleParams(StopParams):
 class OracleStop(SafetyStop):
     """Stop when one more step, then off, would take the true peak to the limit."""
 
-    needs_estimator = False
     params: OracleParams
 
     def __init__(self, context: ControlContext, params: OracleParams) -> None:

@@ -21,8 +21,6 @@ class PlaybackParams:
 class ProtocolPlayback:
     """Plays the planned inputs whatever the belief (open loop); never stops."""
 
-    needs_estimator = True
-
     def __init__(self, context: ControlContext, params: PlaybackParams | None = None) -> None:
         if context.plan_C is None:
             raise ConfigError("protocol playback needs a protocol (ControlContext.plan_C)")

@@ -112,8 +112,6 @@ class SafetyStop:
     Subclasses say when the temperature calls for a stop (:meth:`too_hot`).
     """
 
-    needs_estimator = True
-
     def __init__(self, context: ControlContext, params: StopParams) -> None:
         self.context = context
         self.params = params
