@@ -1,7 +1,9 @@
 """Control: what decides the ablation input, and the loop that runs it.
 
-``control`` sits between ``estimators`` and ``studies``: it imports ``plant``,
-``nss`` and ``estimators`` and is imported by ``studies``. A controller
+``control`` sits between ``estimators`` and ``studies``: it may import ``plant``,
+``nss`` and ``estimators`` (it uses ``plant`` and ``estimators``; a model-based
+controller gets its model through :class:`ControlContext`) and is imported by
+``studies``. A controller
 (:class:`Controller`) decides each step's surface temperature from the
 estimator's belief and the measurement; :func:`simulate` runs plant, sensor,
 estimator and controller together, open and closed loop alike. Controllers are
