@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -219,12 +220,16 @@ def _metrics(
 
 
 def _run_row(
-    spec: RunSpec, row: Row, plant: TargetPlant, law: CemSensor, plan_C: np.ndarray | None
+    spec: RunSpec,
+    row: Row,
+    plant: TargetPlant,
+    law: CemSensor,
+    plan_C: np.ndarray | None,
+    dynamics: Any,
+    layout: StateLayout,
 ) -> SimulationRecord:
-    """Simulate one row on its own rollout of the plant."""
+    """Simulate one row on its own rollout of the plant, over the assumed ``dynamics``."""
     study = spec.study
-    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
-    layout = StateLayout.of(dynamics)
     context = ControlContext(
         dt_s=plant.dt_s,
         steps=study.steps,
@@ -268,13 +273,13 @@ def execute_run(spec: RunSpec) -> RunResult:
     t = np.arange(K + 1) * dt
     eval_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
     dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
+    layout = StateLayout.of(dynamics)
     series, metrics, pairs = {}, {}, {}
     for i, row in enumerate(study.rows()):
         profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
         plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile)
-        rec = _run_row(spec, row, plant, law, plan)
-        layout = StateLayout.of(dynamics) if row.estimator is not None else None
-        arrays = _arrays(rec, layout)
+        rec = _run_row(spec, row, plant, law, plan, dynamics, layout)
+        arrays = _arrays(rec, layout if row.estimator is not None else None)
         stop_index = eval_index if open_loop else rec.stop_index
         series[row.label] = arrays
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
