@@ -31,9 +31,12 @@ def test_forecast_on_a_linear_model_is_exact() -> None:
     assert fc.time_to_peak_s == 1.0
     # variance: the estimate's, propagated (0.81 * 0.04), plus one step of process noise
     assert fc.std_C == pytest.approx(np.sqrt(0.81 * 0.04 + 0.01), rel=1e-6)
-    stop, _ = predictive_rule(dyn, est, u_now_C=70.0, T_limit_C=43.0 + 2 * fc.std_C, z=2.0)
+    # The rule stops at the limit itself (>=) and not a hair above it.
+    upper = fc.upper_C(2.0)
+    assert upper == pytest.approx(43.0 + 2 * fc.std_C, abs=1e-12)
+    stop, _ = predictive_rule(dyn, est, u_now_C=70.0, T_limit_C=upper, z=2.0)
     assert stop
-    stop, _ = predictive_rule(dyn, est, u_now_C=70.0, T_limit_C=43.01 + 2 * fc.std_C, z=2.0)
+    stop, _ = predictive_rule(dyn, est, u_now_C=70.0, T_limit_C=upper + 1e-9, z=2.0)
     assert not stop
 
 
