@@ -48,6 +48,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from control.interfaces import T_LIMIT_C
 from control.oracle import ORACLE
 from control.registry import CONTROLLERS, needs_estimator
@@ -75,6 +77,7 @@ from plant.validation import (
     check_seed,
     check_std,
 )
+from studies.spread import TRUNCATION_SD, Spread, as_spread_or_value, bounds, draw, mean_of
 
 __all__ = [
     "Condition",
@@ -104,6 +107,22 @@ def _fmt_pct(v: float) -> str:
     return f"{v * 100:+g}pct"
 
 
+def _fmt_value(v: float | Spread) -> str:
+    """``+20pct``, or ``+20pct-sd5pct`` for a spread."""
+    if isinstance(v, Spread):
+        return f"{_fmt_pct(v.mean)}-sd{v.sd * 100:g}pct"
+    return _fmt_pct(v)
+
+
+def _given(v: float | Spread) -> bool:
+    """Whether a condition's field applies an error (a spread always does)."""
+    return isinstance(v, Spread) or bool(v)
+
+
+#: Condition fields that may be given as a spread over runs.
+_SPREAD_FIELDS = ("d_alpha", "d_R", "shift")
+
+
 def _error_specs(raw: Any, where: str) -> tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]:
     """``errors = [{ model = NAME, setting = value, ... }, ...]`` as (name, settings) pairs."""
     if not isinstance(raw, list | tuple):
@@ -131,13 +150,15 @@ class Condition:
     name
         Identifier; derived from the errors when empty.
     d_alpha
-        Relative error of the plant's thermal diffusivity.
+        Relative error of the plant's thermal diffusivity: a value, or a
+        :class:`studies.spread.Spread` (``{mean = 0.2, sd = 0.05}``) that each run
+        draws from.
     d_R
-        Relative error of the plant's R_high in CEM43.
+        Relative error of the plant's R_high in CEM43 (a value or a spread).
     random_halfwidth
         Half-width r of the sensor's random relative error.
     shift
-        Constant relative shift of the sensor.
+        Constant relative shift of the sensor (a value or a spread).
     noise
         ``"uniform"`` or ``"gaussian"``.
     dropout_prob
@@ -152,10 +173,10 @@ class Condition:
     """
 
     name: str = ""
-    d_alpha: float = 0.0
-    d_R: float = 0.0
+    d_alpha: float | Spread = 0.0
+    d_R: float | Spread = 0.0
     random_halfwidth: float = 0.0
-    shift: float = 0.0
+    shift: float | Spread = 0.0
     noise: str = "uniform"
     dropout_prob: float = 0.0
     protocol: str = ""
@@ -163,8 +184,21 @@ class Condition:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "errors", _error_specs(self.errors, "condition"))
-        # The error models' own checks, and the combined sensor law's: one place per concept.
-        apply_errors(self.error_models(), PlantConfig(), CemSensor())
+        for name in _SPREAD_FIELDS:
+            object.__setattr__(self, name, as_spread_or_value(name, getattr(self, name)))
+        # The error models' own checks, and the combined sensor law's: one place per
+        # concept, at every corner of the range that spreads can draw from.
+        corners = itertools.product(*(bounds(getattr(self, n)) for n in _SPREAD_FIELDS))
+        for values in dict.fromkeys(corners):
+            try:
+                apply_errors(self._models(*values), PlantConfig(), CemSensor())
+            except ConfigError as exc:
+                if not self.has_spreads:
+                    raise
+                raise ConfigError(
+                    f"{exc} (at a value the condition's spreads can draw, "
+                    f"mean +- {TRUNCATION_SD:g} sd)"
+                ) from None
         if not isinstance(self.protocol, str):
             raise ConfigError(f"protocol must be a string, got {self.protocol!r}")
         if self.protocol:
@@ -178,17 +212,39 @@ class Condition:
                 f"condition name {self.name!r} may use letters, digits and _.+-= only"
             )
 
+    @property
+    def has_spreads(self) -> bool:
+        """Whether runs draw some of the errors (see :meth:`drawn`)."""
+        return any(isinstance(getattr(self, n), Spread) for n in _SPREAD_FIELDS)
+
+    def drawn(self, rng: np.random.Generator) -> Condition:
+        """The condition one run sees: each spread replaced by a draw from ``rng``.
+
+        Draws ``d_alpha``, ``d_R``, ``shift`` in that order, and nothing for a
+        value given as a number, so a condition without spreads uses no random
+        numbers and returns itself.
+        """
+        if not self.has_spreads:
+            return self
+        return dataclasses.replace(self, **{n: draw(getattr(self, n), rng) for n in _SPREAD_FIELDS})
+
     def error_models(self) -> tuple[ErrorModel, ...]:
-        """The condition's errors as error models, in the order they apply."""
+        """The condition's errors as error models, in the order they apply.
+
+        Spreads enter at their means; a run applies :meth:`drawn`'s values.
+        """
+        return self._models(*(mean_of(getattr(self, n)) for n in _SPREAD_FIELDS))
+
+    def _models(self, d_alpha: float, d_R: float, shift: float) -> tuple[ErrorModel, ...]:
         models: list[ErrorModel] = []
-        if self.d_alpha:
-            models.append(Diffusivity(self.d_alpha))
-        if self.d_R:
-            models.append(DoseConstant(self.d_R))
+        if d_alpha:
+            models.append(Diffusivity(d_alpha))
+        if d_R:
+            models.append(DoseConstant(d_R))
         if self.random_halfwidth or self.noise != "uniform":
             models.append(RandomSensorError(self.random_halfwidth, self.noise))
-        if self.shift:
-            models.append(SensorShift(self.shift))
+        if shift:
+            models.append(SensorShift(shift))
         if self.dropout_prob:
             models.append(Dropout(self.dropout_prob))
         for name, settings in self.errors:
@@ -198,16 +254,16 @@ class Condition:
     def default_name(self) -> str:
         """A readable identifier such as ``alpha+20pct_random20pct``."""
         parts = []
-        if self.d_alpha:
-            parts.append(f"alpha{_fmt_pct(self.d_alpha)}")
-        if self.d_R:
-            parts.append(f"R{_fmt_pct(self.d_R)}")
+        if _given(self.d_alpha):
+            parts.append(f"alpha{_fmt_value(self.d_alpha)}")
+        if _given(self.d_R):
+            parts.append(f"R{_fmt_value(self.d_R)}")
         if self.random_halfwidth:
             parts.append(f"random{self.random_halfwidth * 100:g}pct")
             if self.noise == "gaussian":
                 parts.append("gaussian")
-        if self.shift:
-            parts.append(f"shift{_fmt_pct(self.shift)}")
+        if _given(self.shift):
+            parts.append(f"shift{_fmt_value(self.shift)}")
         if self.dropout_prob:
             parts.append(f"dropout{self.dropout_prob * 100:g}pct")
         for model, settings in self.errors:
@@ -378,16 +434,26 @@ class PriorSpec:
 
     ``parameter_std`` is that of a model's parameter states (its ``parameters``
     group), which start at their nominal value 0.
+
+    With ``truth_from_prior`` (the default) each run's truth draws its body
+    temperature from this prior, ``N(T_blood, T_std_C^2)``, so the estimators'
+    prior is the truth's distribution and their consistency can be judged from
+    the first step; false starts every run at the blood temperature.
     """
 
     T_std_C: float = 0.5
     cem_std_min: float = 0.01
     parameter_std: float = 0.1
+    truth_from_prior: bool = True
 
     def __post_init__(self) -> None:
         check_std("[prior] T_std_C", self.T_std_C)
         check_std("[prior] cem_std_min", self.cem_std_min)
         check_std("[prior] parameter_std", self.parameter_std)
+        if not isinstance(self.truth_from_prior, bool):
+            raise ConfigError(
+                f"[prior] truth_from_prior must be true or false, got {self.truth_from_prior!r}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -518,6 +584,8 @@ class StudyConfig:
             d.pop("controllers")
         if d["prior"]["parameter_std"] == PriorSpec().parameter_std:
             d["prior"].pop("parameter_std")
+        # ``truth_from_prior`` stays in at its default: runs that draw their truth
+        # differ from those of the versions before it, which must not be resumed.
         for c in d["conditions"]:
             if not c["errors"]:
                 c.pop("errors")

@@ -6,7 +6,9 @@ Every file is written atomically through :mod:`plant.output_paths`.
 ``runs.csv`` has one row per run and row label: ``condition``, ``run``, ``estimator``
 (the row label, e.g. ``ekf`` or ``ekf/paper`` or ``oracle``), then the row's pair as
 ``estimator_label`` (``""`` for the oracle) and ``controller`` (``protocol`` in open
-loop, the stop rule or ``oracle`` in closed loop), then one column per metric.
+loop, the stop rule or ``oracle`` in closed loop), then one column per metric,
+then what the run drew for its truth (``true_T0_C``, ``true_d_alpha``, ``true_d_R``,
+``true_shift``; :data:`studies.runs.TRUTH_KEYS`).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from plant.errors import ConfigError
 from plant.output_paths import write_output_text
 from plant.version import package_version
 from studies.config import StudyConfig
-from studies.runs import RunResult
+from studies.runs import TRUTH_KEYS, RunResult
 from studies.storage import pairs_of
 
 __all__ = [
@@ -70,9 +72,13 @@ def runs_csv(runs: Sequence[RunResult]) -> str:
             break
         if keys:
             break
-    writer.writerow(["condition", "run", "estimator", "estimator_label", "controller", *keys])
+    truth = [f"true_{k}" for k in TRUTH_KEYS]
+    writer.writerow(
+        ["condition", "run", "estimator", "estimator_label", "controller", *keys, *truth]
+    )
     for r in sorted(runs, key=lambda r: (r.condition, r.run)):
         pairs = pairs_of(r)
+        drawn = [csv_field(r.truth.get(k, math.nan)) for k in TRUTH_KEYS]
         for label, m in r.metrics.items():
             writer.writerow(
                 [
@@ -81,6 +87,7 @@ def runs_csv(runs: Sequence[RunResult]) -> str:
                     label,
                     *pairs[label],
                     *(csv_field(m[k]) for k in keys),
+                    *drawn,
                 ]
             )
     return buf.getvalue()

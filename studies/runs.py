@@ -24,6 +24,7 @@ from control import ControlContext, SimulationRecord, make_controller, simulate
 from control.oracle import ORACLE
 from estimators import LATENT, PARAMETERS, Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
+from plant.dose import CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
 from plant.protocols import parse as parse_protocol
 from plant.sensors import SampledSensor
@@ -36,6 +37,7 @@ __all__ = [
     "ORACLE",
     "PROFILE_DEPTHS_M",
     "STOP_REASONS",
+    "TRUTH_KEYS",
     "RunResult",
     "RunSpec",
     "execute_run",
@@ -49,6 +51,8 @@ __all__ = [
 STOP_REASONS = ("none", "temperature", "necrosis")
 #: Depths of the temperature profile kept for the representative runs (0-20 mm).
 PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
+#: What a run's truth draws, as recorded in :attr:`RunResult.truth` (and runs.csv).
+TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift")
 #: Prior variance of the latent states: a model's latent states start at rest, known well.
 _LATENT_PRIOR_VAR = 1e-6
 
@@ -102,6 +106,9 @@ class RunResult:
         the estimator is ``""`` for a controller that needs none (the oracle).
     state_names
         Names of the columns of ``x_mean`` and ``x_std``.
+    truth
+        What the run drew for its truth (:data:`TRUTH_KEYS`): the initial
+        temperature at the target and the condition's errors.
     """
 
     condition: str
@@ -111,6 +118,7 @@ class RunResult:
     t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
     pairs: dict[str, tuple[str, str]] = field(default_factory=dict)
     state_names: tuple[str, ...] = ()
+    truth: dict[str, float] = field(default_factory=dict)
 
 
 def make_specs(study: StudyConfig) -> list[RunSpec]:
@@ -221,6 +229,7 @@ def _metrics(
 
 def _run_row(
     spec: RunSpec,
+    cond: Condition,
     row: Row,
     plant: TargetPlant,
     law: CemSensor,
@@ -248,7 +257,7 @@ def _run_row(
         estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
     # Drawn once per run from stream 0: every row sees the same sensor errors.
     sampled = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
-    sensor = wrap_sensor(spec.condition.error_models(), sampled)
+    sensor = wrap_sensor(cond.error_models(), sampled)
     return simulate(
         plant,
         sensor,
@@ -260,9 +269,35 @@ def _run_row(
     )
 
 
+def _applied_truth(config: PlantConfig, law: CemSensor, offset_C: float) -> dict[str, float]:
+    """The run's truth as the plant and sensor apply it, whichever error models set it."""
+    return {
+        "T0_C": config.tissue.T_blood_C + offset_C,
+        "d_alpha": config.tissue.k_W_per_m_C / BRAIN.k_W_per_m_C - 1.0,
+        "d_R": config.cem.R_high / CemParameters().R_high - 1.0,
+        "shift": law.shift,
+    }
+
+
+def run_truth(spec: RunSpec) -> tuple[Condition, float]:
+    """What one run draws for its truth: its condition's errors and its body offset (C).
+
+    From their own streams, so one draw never shifts the other: the body
+    temperature's offset from the prior (``[prior] T_std_C``, unless
+    ``truth_from_prior`` is false), the condition's spreads in field order.
+    """
+    study = spec.study
+    offset_C = 0.0
+    if study.prior.truth_from_prior:
+        offset_C = float(np.random.default_rng(spec.seed(3, 0)).normal(0.0, study.prior.T_std_C))
+    cond = spec.condition.drawn(np.random.default_rng(spec.seed(3, 1)))
+    return cond, offset_C
+
+
 def execute_run(spec: RunSpec) -> RunResult:
     """Run one Monte Carlo run (pure: same spec, same result, on any executor)."""
-    study, cond = spec.study, spec.condition
+    study = spec.study
+    cond, offset_C = run_truth(spec)
     K = study.steps
     plant_config, law = study_truth(study, cond)
     dt = plant_config.scheme.dt_s
@@ -277,8 +312,8 @@ def execute_run(spec: RunSpec) -> RunResult:
     series, metrics, pairs = {}, {}, {}
     for i, row in enumerate(study.rows()):
         profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
-        plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile)
-        rec = _run_row(spec, row, plant, law, plan, dynamics, layout)
+        plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
+        rec = _run_row(spec, cond, row, plant, law, plan, dynamics, layout)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
         stop_index = eval_index if open_loop else rec.stop_index
         series[row.label] = arrays
@@ -287,6 +322,7 @@ def execute_run(spec: RunSpec) -> RunResult:
             "" if row.estimator is None else row.estimator.label,
             row.controller.label,
         )
+    truth = _applied_truth(plant_config, law, offset_C)
     return RunResult(
-        cond.name, spec.run_index, series, metrics, t, pairs, tuple(dynamics.state_names)
+        cond.name, spec.run_index, series, metrics, t, pairs, tuple(dynamics.state_names), truth
     )

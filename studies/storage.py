@@ -96,6 +96,7 @@ def save_run(path: Path, result: RunResult) -> None:
         "labels": list(result.series),
         "pairs": {label: list(pair) for label, pair in pairs_of(result).items()},
         "state_names": list(result.state_names),
+        "truth": result.truth,
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(json.dumps(meta)), **arrays)
@@ -127,6 +128,7 @@ def load_run(path: Path) -> RunResult:
             z["t_s"],
             pairs,
             tuple(str(n) for n in meta.get("state_names", ())),
+            {str(k): float(v) for k, v in meta.get("truth", {}).items()},
         )
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise DataError(f"cannot read run file {path}: {exc!r}") from None

@@ -59,11 +59,13 @@ def run(request):
     return study, execute_run(RunSpec(study, 0, 0))
 
 
-def _plant() -> PlantConfig:
-    """The truth of COND, built here from the condition's errors."""
+def _plant(result) -> PlantConfig:
+    """The truth of COND, built here from the condition's errors, with the run's body
+    temperature (drawn from the prior): the FEM of a warmer or cooler body."""
+    tissue = dataclasses.replace(BRAIN, T_blood_C=result.truth["T0_C"])
     return PlantConfig(
         domain=Domain(dim=1, cells_x=100),
-        tissue=BRAIN.with_errors(COND.d_alpha),
+        tissue=tissue.with_errors(COND.d_alpha),
         cem=CemParameters().with_errors(COND.d_R),
     )
 
@@ -81,14 +83,14 @@ def test_true_temperature_is_the_plant_under_the_recorded_input(run) -> None:
     study, result = run
     depth = study.plant.depth_m
     for label, s in result.series.items():
-        T_direct, _ = simulate_at_depth(s["u_C"][:-1], depth, _plant(), method="direct")
+        T_direct, _ = simulate_at_depth(s["u_C"][:-1], depth, _plant(result), method="direct")
         np.testing.assert_allclose(s["T_true_C"], T_direct, rtol=0, atol=1e-9, err_msg=label)
 
 
 def test_true_dose_is_the_cumulative_cem43_of_the_true_temperature(run) -> None:
     """Guards the closed-loop true dose using the step's end sample instead of its mean."""
     _, result = run
-    plant = _plant()
+    plant = _plant(result)
     for label, s in result.series.items():
         expected = cumulative_cem43(s["T_true_C"], plant.scheme.dt_s, plant.cem)
         np.testing.assert_allclose(s["cem_true_min"], expected, rtol=1e-12, err_msg=label)
@@ -103,7 +105,7 @@ def test_input_goes_off_where_the_rule_first_held(run) -> None:
     stop = study.stop
     t = result.t_s
     dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
-    horizon = round(stop.horizon_s / _plant().scheme.dt_s)
+    horizon = round(stop.horizon_s / _plant(result).scheme.dt_s)
     reasons = set()
     for label, s in result.series.items():
         j_off = _first_off(s["u_C"], stop.level_C)
@@ -161,10 +163,10 @@ def test_oracle_stop_is_the_last_safe_one(run) -> None:
     j_off = _first_off(s["u_C"], stop.level_C)
     tail = np.full(60, OFF)  # long enough to see the peak after the stop
     u = np.concatenate([s["u_C"][:-1], tail])
-    T_now, _ = simulate_at_depth(u, study.plant.depth_m, _plant(), method="direct")
+    T_now, _ = simulate_at_depth(u, study.plant.depth_m, _plant(result), method="direct")
     u_late = u.copy()
     u_late[j_off] = stop.level_C
-    T_late, _ = simulate_at_depth(u_late, study.plant.depth_m, _plant(), method="direct")
+    T_late, _ = simulate_at_depth(u_late, study.plant.depth_m, _plant(result), method="direct")
     # the oracle's forecast one step before the stop found this trajectory safe
     assert T_now.max() < stop.T_limit_C
     if s["y_cem_min"][j_off] >= stop.cem_target_min:  # the dose target came first

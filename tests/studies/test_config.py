@@ -100,15 +100,16 @@ def test_bad_files(tmp_path) -> None:
         load_study(tmp_path / "missing.toml")
 
 
-#: The presets' fingerprints as the version before controllers and error models wrote
-#: them: study directories written then must still resume.
+#: The presets' fingerprints since runs draw their truth (``[prior] truth_from_prior``):
+#: directories written before hold other numbers and must not resume; since then, a new
+#: field at its default must leave these unchanged.
 _PRESET_FINGERPRINTS = {
-    "fig5": "50dda9a2328a3035715d2799fc0dae1525acc4b3ef69866c47405cff8cb1e0fb",
-    "fig6": "d191c8d2578cfd6f2e97e748f2e8f45cb8afc11ad0bed6e421e1d66446cd800c",
-    "fig7": "32b59ff973eed1b612c78c0b15b132bcce87a1777df41ef8db2ba8cc1ffd0d74",
-    "fig8": "a89a1d791d4d2734f7b571762c9522ef6ac335f0535ef2bb8dc97f7b15796d0e",
-    "fig9": "ae8a6fb8f6828d74fcd5f388ed1e8632aeb2841ae32b46851d722e9a6a1f2345",
-    "sweep": "1d8c3e524be00811ea350d79a5edf074e2cbbfff2183f706cde318b5f66295cd",
+    "fig5": "db5e76a1af8eb63a48ed1724e71a516b6b7d2b3c88e5cdfb2394d12b9d002cde",
+    "fig6": "49566456cfe6019886cec6bfcacd4e328d55b33f89e7c963c7d12a711c4a40f7",
+    "fig7": "7bbf967d1683b9d53728fd965d296a38234a30846e339667c27759d6f88f819f",
+    "fig8": "15c7b83306dcbc2f1c0b3d5c97e3c23d7e794a3f4219c328b2004c84df63ac18",
+    "fig9": "c8bad3f699ab45ca3ff14e57ad7f69d7c638900e730f5a0ec2f6869a950006d8",
+    "sweep": "98bcc72aecfdee62c50c140cce58b1a65c361ffeff5ee108685763ad27cdda39",
 }
 
 

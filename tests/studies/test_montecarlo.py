@@ -77,14 +77,23 @@ def test_study_outputs_and_values(tmp_path) -> None:
     }
     rec = recs[("random20pct", "ekf")]
     assert rec["n_runs"] == 3 and rec["metrics"]["max_err_before_stop_C"]["n"] == 3
-    # the open-loop baseline on a noise-free nominal-free condition: identical across runs
+    # a noise-free sensor, yet the runs differ: each draws its body temperature
     ol = recs[("alpha+20pct", "openloop")]["metrics"]["max_err_before_stop_C"]
-    assert ol["std"] == 0.0 and ol["mean"] > 0.3  # alpha +20 % is a real model error
+    assert ol["std"] > 0.01 and ol["mean"] > 0.3  # alpha +20 % is a real model error
     # aggregated mean equals the mean of runs.csv rows
     rows = [line.split(",") for line in _runs_csv(tmp_path).splitlines()]
     col = rows[0].index("max_err_before_stop_C")
     vals = [float(r[col]) for r in rows[1:] if r[0] == "random20pct" and r[2] == "ekf"]
     assert np.mean(vals) == pytest.approx(rec["metrics"]["max_err_before_stop_C"]["mean"], rel=1e-5)
+    # ... and runs.csv says what each drew, the same for every row of a run
+    t0 = rows[0].index("true_T0_C")
+    drawn = {(r[0], r[1]): {r[t0]} for r in rows[1:]}
+    for r in rows[1:]:
+        drawn[(r[0], r[1])].add(r[t0])
+    assert all(len(v) == 1 for v in drawn.values()) and len(drawn) == 6
+    assert len({next(iter(v)) for v in drawn.values()}) == 6
+    alpha = rows[0].index("true_d_alpha")
+    assert {r[alpha] for r in rows[1:] if r[0] == "alpha+20pct"} == {"0.2"}
     assert "## random20pct" in (tmp_path / "report.md").read_text()
     assert res.runs_of("random20pct")[0].series["ekf"]["T_mean_C"].shape == (61,)
 

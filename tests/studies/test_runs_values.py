@@ -7,6 +7,7 @@ estimators replayed step by step, the stop rules re-evaluated) and compares.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zlib
 
@@ -86,19 +87,26 @@ def _study(raw: dict, **changes):
     return study_from_dict({**raw, **changes})
 
 
-def _truth_plant(study, cond) -> PlantConfig:
+def _truth_plant(study, cond, T0_C: float = BRAIN.T_blood_C) -> PlantConfig:
+    """The condition's plant for a body (tissue and blood) at ``T0_C``."""
     return PlantConfig(
         domain=Domain(dim=study.plant.dim, cells_x=study.plant.cells_x),
-        tissue=BRAIN.with_errors(cond.d_alpha),
+        tissue=dataclasses.replace(BRAIN, T_blood_C=T0_C).with_errors(cond.d_alpha),
         cem=CemParameters().with_errors(cond.d_R),
     )
 
 
-def _truth_T(study, cond, u_steps: np.ndarray) -> np.ndarray:
-    """The plant's temperature at the readout depth under inputs ``u`` (K,), by the FEM."""
-    return fem_simulate(u_steps, _truth_plant(study, cond).operator(), (study.plant.depth_m,))[
-        0, :, 0
-    ]
+def _T0(spec: RunSpec) -> float:
+    """The run's body temperature, drawn by hand from the prior on stream (3, 0)."""
+    offset = np.random.default_rng(spec.seed(3, 0)).normal(0.0, spec.study.prior.T_std_C)
+    return BRAIN.T_blood_C + offset
+
+
+def _truth_T(study, cond, u_steps: np.ndarray, T0_C: float) -> np.ndarray:
+    """The temperature at the readout depth under inputs ``u`` (K,) of a body at ``T0_C``,
+    by the FEM solved from that body's uniform field."""
+    plant = _truth_plant(study, cond, T0_C)
+    return fem_simulate(u_steps, plant.operator(), (study.plant.depth_m,))[0, :, 0]
 
 
 def _factors(spec: RunSpec) -> np.ndarray:
@@ -299,7 +307,9 @@ def test_open_loop_truth_is_the_plant_under_the_protocol(open_study, open_result
     assert (open_result.condition, open_result.run) == (cond.name, 1)
     np.testing.assert_array_equal(open_result.t_s, np.arange(K + 1) * 1.0)
     u = parse_protocol(cond.protocol).values(K + 1, 1.0)
-    T = _truth_T(open_study, cond, u[:K])
+    T0 = _T0(RunSpec(open_study, 1, 1))
+    assert abs(T0 - BRAIN.T_blood_C) > 0.01  # drawn, not the prior mean
+    T = _truth_T(open_study, cond, u[:K], T0)
     cem = cumulative_cem43(T, 1.0, CemParameters().with_errors(0.2))
     y = cem * _factors(RunSpec(open_study, 1, 1))
     assert list(open_result.series) == ["ekf", "pf-small"]
@@ -310,7 +320,10 @@ def test_open_loop_truth_is_the_plant_under_the_protocol(open_study, open_result
         np.testing.assert_allclose(arrays["y_cem_min"], y, rtol=1e-8, atol=1e-15)
     assert T.max() > 40.0  # it heats
     for arrays in open_result.series.values():
-        assert arrays["T_true_C"][0] == BRAIN.T_blood_C  # the initial state, exactly
+        assert arrays["T_true_C"][0] == pytest.approx(T0, abs=1e-12)  # the drawn initial state
+    assert open_result.truth == pytest.approx(
+        {"T0_C": T0, "d_alpha": 0.1, "d_R": 0.2, "shift": 0.05}, abs=1e-12
+    )
 
 
 def test_open_loop_estimators_see_the_runs_measurements(open_study, open_result) -> None:
@@ -347,7 +360,7 @@ def test_open_loop_limit_is_the_studys(open_study) -> None:
 
 
 # ----------------------------------------------------------------- closed loop
-def _check_rollout(study, cond, arrays, stop_index) -> None:
+def _check_rollout(study, cond, arrays, stop_index, T0_C: float) -> None:
     """u is the level until the stop and off after it; T, CEM and y follow from u."""
     K, level = study.steps, study.stop.level_C
     u = arrays["u_C"]
@@ -355,9 +368,9 @@ def _check_rollout(study, cond, arrays, stop_index) -> None:
     assert stop_index is not None and 1 <= stop_index < K
     np.testing.assert_array_equal(u[:stop_index], level)
     np.testing.assert_array_equal(u[stop_index:], 37.0)
-    T = _truth_T(study, cond, u[:K])
+    T = _truth_T(study, cond, u[:K], T0_C)
     np.testing.assert_allclose(arrays["T_true_C"], T, rtol=1e-10)
-    assert arrays["T_true_C"][0] == BRAIN.T_blood_C  # the initial state, exactly
+    assert arrays["T_true_C"][0] == pytest.approx(T0_C, abs=1e-12)  # the initial state
     np.testing.assert_allclose(
         arrays["cem_true_min"],
         cumulative_cem43(T, 1.0, CemParameters().with_errors(cond.d_R)),
@@ -366,11 +379,11 @@ def _check_rollout(study, cond, arrays, stop_index) -> None:
     )
 
 
-def _oracle_would_stop(study, cond, k: int) -> bool:
+def _oracle_would_stop(study, cond, k: int, T0_C: float) -> bool:
     """At step k (T[k+1] known): would one more step at the level, then off, reach the limit?"""
     horizon = round(study.stop.horizon_s)
     u = np.array([study.stop.level_C] * (k + 2) + [37.0] * horizon)
-    return bool(_truth_T(study, cond, u)[k + 2 :].max() >= study.stop.T_limit_C)
+    return bool(_truth_T(study, cond, u, T0_C)[k + 2 :].max() >= study.stop.T_limit_C)
 
 
 def test_closed_loop_labels_and_shared_sensor(closed_study, closed_result) -> None:
@@ -392,9 +405,10 @@ def test_closed_loop_oracle_stops_on_the_true_forecast(closed_study, closed_resu
     arrays = closed_result.series[ORACLE]
     m = closed_result.metrics[ORACLE]
     s = int(m["stop_time_s"])
-    _check_rollout(closed_study, cond, arrays, s)
-    assert _oracle_would_stop(closed_study, cond, s - 1)
-    assert not _oracle_would_stop(closed_study, cond, s - 2)
+    T0 = _T0(RunSpec(closed_study, 0, 0))
+    _check_rollout(closed_study, cond, arrays, s, T0)
+    assert _oracle_would_stop(closed_study, cond, s - 1, T0)
+    assert not _oracle_would_stop(closed_study, cond, s - 2, T0)
     # it stops just in time: the truth stays below the limit
     assert m["peak_T_C"] < closed_study.stop.T_limit_C and m["exceeded_limit"] == 0.0
     # the oracle's "estimate" is the truth, with a negligible covariance and no NIS
@@ -417,7 +431,7 @@ def test_closed_loop_controllers_stop_by_their_rule(closed_study, closed_result)
         arrays = closed_result.series[label]
         m = closed_result.metrics[label]
         s = int(m["stop_time_s"])
-        _check_rollout(closed_study, cond, arrays, s)
+        _check_rollout(closed_study, cond, arrays, s, _T0(spec))
         # replay the estimator on the run's inputs and measurements
         est, dyn = _replica(spec, label, "ekf", {"iterations": 2})
         est.reset(_prior_by_hand(closed_study, dyn.dim))
