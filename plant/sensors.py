@@ -119,6 +119,11 @@ class CemMeasurement:
 
         R(x) = rel_std^2 (CEM^2 + floor_min^2).
 
+    With ``shift_index``, the sensor's relative shift is a state too (named
+    ``sensor_shift``, estimated jointly with the rest) and
+    ``h(x) = CEM (1 + sensor_shift)``; ``R`` is unchanged, since the sensor's
+    random error is relative to the true dose.
+
     Why the floor: relative noise vanishes at CEM = 0, where the learned model's
     own dose is least accurate in relative terms; without a floor every filter
     trusts the first, near-zero measurements absolutely and becomes overconfident.
@@ -136,20 +141,29 @@ class CemMeasurement:
     dose_index
         Index of the ``CEM_min`` state (a model's layout tells it:
         ``StateLayout.of(dynamics).index("CEM_min")``).
+    shift_index
+        Index of the ``sensor_shift`` state, or None for a sensor assumed unbiased.
     """
 
     rel_std: float
     floor_min: float = 0.005
     dose_index: int = 1
     output_names: tuple[str, ...] = ("CEM_min",)
+    shift_index: int | None = None
 
     def __post_init__(self) -> None:
         check_positive("rel_std", self.rel_std)
         check_positive("floor_min", self.floor_min)
-        if isinstance(self.dose_index, bool) or not isinstance(self.dose_index, int):
-            raise ConfigError(f"dose_index must be an integer, got {self.dose_index!r}")
-        if self.dose_index < 0:
-            raise ConfigError(f"dose_index must be >= 0, got {self.dose_index}")
+        for name in ("dose_index", "shift_index"):
+            i = getattr(self, name)
+            if i is None and name == "shift_index":
+                continue
+            if isinstance(i, bool) or not isinstance(i, int):
+                raise ConfigError(f"{name} must be an integer, got {i!r}")
+            if i < 0:
+                raise ConfigError(f"{name} must be >= 0, got {i}")
+        if self.shift_index == self.dose_index:
+            raise ConfigError("shift_index and dose_index must be different states")
 
     @classmethod
     def for_sensor(
@@ -174,18 +188,29 @@ class CemMeasurement:
     def h(self, x: np.ndarray) -> np.ndarray:
         """Predicted measurement, shape (..., 1)."""
         i = self.dose_index
-        return np.asarray(x, dtype=float)[..., i : i + 1]
+        x = np.asarray(x, dtype=float)
+        if self.shift_index is None:
+            return x[..., i : i + 1]
+        j = self.shift_index
+        return x[..., i : i + 1] * (1.0 + x[..., j : j + 1])
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """dh/dx, shape (..., 1, n)."""
         x = np.asarray(x, dtype=float)
         if x.ndim == 1:  # one state (a filter's per-step call): skip the general indexing
             H = np.zeros((1, x.shape[0]))
-            H[0, self.dose_index] = 1.0
+            self._fill_jacobian(H, x)
             return H
         H = np.zeros((*x.shape[:-1], 1, x.shape[-1]))
-        H[..., 0, self.dose_index] = 1.0
+        self._fill_jacobian(H, x)
         return H
+
+    def _fill_jacobian(self, H: np.ndarray, x: np.ndarray) -> None:
+        if self.shift_index is None:
+            H[..., 0, self.dose_index] = 1.0
+            return
+        H[..., 0, self.dose_index] = 1.0 + x[..., self.shift_index]
+        H[..., 0, self.shift_index] = x[..., self.dose_index]
 
     def linearize(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``h(x)``, ``dh/dx`` and ``R(x)`` in one call (what an EKF update needs).
@@ -194,7 +219,7 @@ class CemMeasurement:
         equal to :meth:`h`, :meth:`jacobian` and :meth:`noise` (the first a copy).
         """
         x = np.asarray(x, dtype=float)
-        if x.ndim == 1:  # one state (a filter's per-step call), in Python floats
+        if x.ndim == 1 and self.shift_index is None:  # a filter's per-step call, in floats
             c = float(x[self.dose_index])
             y = np.empty(1)
             y[0] = c

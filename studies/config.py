@@ -119,6 +119,13 @@ def _given(v: float | Spread) -> bool:
     return isinstance(v, Spread) or bool(v)
 
 
+#: Fields added to a section since its first version, left out of the fingerprint at
+#: their defaults (their defaults give the numbers of before).
+_ADDED_DEFAULTS = {
+    "prior": ("parameter_std", "d_alpha_halfwidth", "d_R_halfwidth", "sensor_shift_halfwidth"),
+    "measurement": ("estimate_shift", "shift_walk_std"),
+}
+
 #: Condition fields that may be given as a spread over runs.
 _SPREAD_FIELDS = ("d_alpha", "d_R", "shift")
 
@@ -418,22 +425,38 @@ _PLAYBACK = ControllerSpec(name="protocol")
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MeasurementModel:
-    """The sensor model the estimators assume (the same in every condition)."""
+    """The sensor model the estimators assume (the same in every condition).
+
+    With ``estimate_shift`` the sensor's relative shift is a state ``sensor_shift``
+    after the model's own (``h = CEM (1 + sensor_shift)``), estimated jointly with
+    the rest from the prior ``[prior] sensor_shift_halfwidth``, with a random walk
+    of ``shift_walk_std`` per step.
+    """
 
     rel_std: float = 0.2 / 3**0.5
     floor_min: float = 0.005
+    estimate_shift: bool = False
+    shift_walk_std: float = 1e-4
 
     def __post_init__(self) -> None:
         check_positive("[measurement] rel_std", self.rel_std)
         check_positive("[measurement] floor_min", self.floor_min)
+        if not isinstance(self.estimate_shift, bool):
+            raise ConfigError(
+                f"[measurement] estimate_shift must be true or false, got {self.estimate_shift!r}"
+            )
+        check_std("[measurement] shift_walk_std", self.shift_walk_std)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PriorSpec:
     """Initial belief: body temperature and zero dose, with these standard deviations.
 
-    ``parameter_std`` is that of a model's parameter states (its ``parameters``
-    group), which start at their nominal value 0.
+    A model's parameter states (its ``parameters`` group) start at their nominal
+    value 0. ``d_alpha``, ``d_R`` and ``sensor_shift`` are known by name: each is
+    assumed uniform within +- its ``*_halfwidth`` (what ``bayes`` takes), which
+    the Gaussian estimators see as its standard deviation ``halfwidth / sqrt(3)``;
+    any other parameter state gets ``parameter_std``.
 
     With ``truth_from_prior`` (the default) each run's truth draws its body
     temperature from this prior, ``N(T_blood, T_std_C^2)``, so the estimators'
@@ -445,11 +468,26 @@ class PriorSpec:
     cem_std_min: float = 0.01
     parameter_std: float = 0.1
     truth_from_prior: bool = True
+    d_alpha_halfwidth: float = 0.3
+    d_R_halfwidth: float = 0.3
+    sensor_shift_halfwidth: float = 0.6
 
     def __post_init__(self) -> None:
         check_std("[prior] T_std_C", self.T_std_C)
         check_std("[prior] cem_std_min", self.cem_std_min)
         check_std("[prior] parameter_std", self.parameter_std)
+        for name in ("d_alpha_halfwidth", "d_R_halfwidth", "sensor_shift_halfwidth"):
+            if check_std(f"[prior] {name}", getattr(self, name)) >= 1.0:
+                # a relative error of -100 % or beyond: no tissue, no dose, no signal
+                raise ConfigError(f"[prior] {name} must be < 1, got {getattr(self, name):g}")
+
+    def parameter_stds(self) -> dict[str, float]:
+        """The standard deviation the Gaussian estimators assume, per named parameter."""
+        return {
+            "d_alpha": self.d_alpha_halfwidth / math.sqrt(3.0),
+            "d_R": self.d_R_halfwidth / math.sqrt(3.0),
+            "sensor_shift": self.sensor_shift_halfwidth / math.sqrt(3.0),
+        }
         if not isinstance(self.truth_from_prior, bool):
             raise ConfigError(
                 f"[prior] truth_from_prior must be true or false, got {self.truth_from_prior!r}"
@@ -582,8 +620,10 @@ class StudyConfig:
         d.pop("representative_runs")
         if not d["controllers"]:
             d.pop("controllers")
-        if d["prior"]["parameter_std"] == PriorSpec().parameter_std:
-            d["prior"].pop("parameter_std")
+        for section, defaults in (("prior", PriorSpec()), ("measurement", MeasurementModel())):
+            for key in _ADDED_DEFAULTS[section]:
+                if d[section][key] == getattr(defaults, key):
+                    d[section].pop(key)
         # ``truth_from_prior`` stays in at its default: runs that draw their truth
         # differ from those of the versions before it, which must not be resumed.
         for c in d["conditions"]:

@@ -14,6 +14,7 @@ same numbers.
 
 from __future__ import annotations
 
+import math
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,7 @@ import numpy as np
 from control import ControlContext, SimulationRecord, make_controller, simulate
 from control.oracle import ORACLE
 from estimators import LATENT, PARAMETERS, Gaussian, StateLayout, create
+from estimators.augment import ConstantStates
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
 from plant.dose import CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
@@ -36,12 +38,14 @@ from studies.wiring import assumed_dynamics
 __all__ = [
     "ORACLE",
     "PROFILE_DEPTHS_M",
+    "SENSOR_SHIFT",
     "STOP_REASONS",
     "TRUTH_KEYS",
     "RunResult",
     "RunSpec",
     "execute_run",
     "make_specs",
+    "run_dynamics",
     "study_plant",
     "study_truth",
 ]
@@ -53,6 +57,8 @@ STOP_REASONS = ("none", "temperature", "necrosis")
 PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
 #: What a run's truth draws, as recorded in :attr:`RunResult.truth` (and runs.csv).
 TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift")
+#: Name of the sensor's relative shift as a state.
+SENSOR_SHIFT = "sensor_shift"
 #: Prior variance of the latent states: a model's latent states start at rest, known well.
 _LATENT_PRIOR_VAR = 1e-6
 
@@ -140,7 +146,8 @@ def study_plant(study: StudyConfig, cond: Condition) -> PlantConfig:
 
 
 def _prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
-    """Body temperature and no dose; latent states at rest; parameters at their nominal 0."""
+    """Body temperature and no dose; latent states at rest; parameters at their nominal 0,
+    with the spread ``[prior]`` gives each by name (``parameter_std`` for the others)."""
     mean = np.zeros(layout.dim)
     mean[layout.index("T_C")] = BRAIN.T_blood_C
     var = layout.per_group(
@@ -149,14 +156,31 @@ def _prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
     )
     var[layout.index("T_C")] = study.prior.T_std_C**2
     var[layout.index("CEM_min")] = study.prior.cem_std_min**2
+    for name, std in study.prior.parameter_stds().items():
+        if name in layout.group(PARAMETERS):
+            var[layout.index(name)] = std**2
     return Gaussian(mean, np.diag(var))
 
 
 def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
+    """The assumed sensor; shifted by the ``sensor_shift`` state when the model has one."""
     m = study.measurement
     return CemMeasurement(
-        rel_std=m.rel_std, floor_min=m.floor_min, dose_index=layout.index("CEM_min")
+        rel_std=m.rel_std,
+        floor_min=m.floor_min,
+        dose_index=layout.index("CEM_min"),
+        shift_index=layout.index(SENSOR_SHIFT) if SENSOR_SHIFT in layout.names else None,
     )
+
+
+def run_dynamics(study: StudyConfig) -> Any:
+    """The dynamics the study's estimators assume: the tuned learned model, with the
+    ``sensor_shift`` state appended when ``[measurement] estimate_shift`` asks for it."""
+    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
+    m = study.measurement
+    if m.estimate_shift and SENSOR_SHIFT not in StateLayout.of(dynamics).names:
+        dynamics = ConstantStates(dynamics, (SENSOR_SHIFT,), m.shift_walk_std)
+    return dynamics
 
 
 def _horizon_steps(study: StudyConfig, dt_s: float) -> int:
@@ -225,6 +249,29 @@ def _metrics(
     m: dict[str, float | str] = dict(metrics)
     m["stop_reason"] = reason
     return m
+
+
+def _parameter_metrics(
+    arrays: dict[str, np.ndarray], layout: StateLayout, stop_index: int | None
+) -> dict[str, float]:
+    """Each parameter state's posterior mean and sd at the stop and at the end.
+
+    ``{name}_mean_stop``, ``{name}_std_stop``, ``{name}_mean_end``, ``{name}_std_end``;
+    NaN for a row without an estimator (the same columns on every row). At the
+    stop means at ``stop_index`` (the end of the evaluation window in open loop),
+    or at the end when there was none.
+    """
+    out: dict[str, float] = {}
+    x_mean, x_std = arrays["x_mean"], arrays["x_std"]
+    known = x_mean.shape[1] == layout.dim
+    end = x_mean.shape[0] - 1
+    at = {"stop": end if stop_index is None else stop_index, "end": end}
+    for name in layout.group(PARAMETERS):
+        i = layout.index(name)
+        for when, k in at.items():
+            out[f"{name}_mean_{when}"] = float(x_mean[k, i]) if known else math.nan
+            out[f"{name}_std_{when}"] = float(x_std[k, i]) if known else math.nan
+    return out
 
 
 def _run_row(
@@ -307,7 +354,7 @@ def execute_run(spec: RunSpec) -> RunResult:
     steps = K if open_loop else K + _horizon_steps(study, dt) + 1
     t = np.arange(K + 1) * dt
     eval_index = int(np.searchsorted(t, study.eval_until_s, side="right") - 1)
-    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
+    dynamics = run_dynamics(study)
     layout = StateLayout.of(dynamics)
     series, metrics, pairs = {}, {}, {}
     for i, row in enumerate(study.rows()):
@@ -318,6 +365,7 @@ def execute_run(spec: RunSpec) -> RunResult:
         stop_index = eval_index if open_loop else rec.stop_index
         series[row.label] = arrays
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
+        metrics[row.label].update(_parameter_metrics(arrays, layout, stop_index))
         pairs[row.label] = (
             "" if row.estimator is None else row.estimator.label,
             row.controller.label,

@@ -1,0 +1,118 @@
+"""A ``Dynamics`` with constant parameter states appended: joint state-parameter estimation.
+
+An uncertain constant that only the measurement sees (a sensor's gain, say)
+becomes a state that ``f`` leaves unchanged, with a small random walk in ``Q``
+so that a filter never becomes certain of it for good. Every estimator then
+estimates it jointly with the rest, with no estimator-specific code: the states
+are named in the ``parameters`` group of the layout, after the base model's.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from estimators.errors import EstimatorConfigError
+from estimators.interfaces import FloatArray, linearize_dynamics
+from estimators.layout import PARAMETERS, StateLayout
+
+__all__ = ["ConstantStates"]
+
+
+class ConstantStates:
+    """``base`` with the constant states ``names`` appended.
+
+    ``x = [x_base, theta]``: ``f(x, u) = [f_base(x_base, u), theta]`` and
+    ``Q = blockdiag(Q_base, walk_std^2 I)``.
+
+    Parameters
+    ----------
+    base
+        The model; its states come first, unchanged.
+    names
+        Names of the appended states (in the ``parameters`` group).
+    walk_std
+        Standard deviation of each appended state's random walk per step (>= 0).
+    """
+
+    def __init__(self, base: Any, names: tuple[str, ...], walk_std: float = 0.0) -> None:
+        if not names:
+            raise EstimatorConfigError("ConstantStates needs at least one state name")
+        walk = float(walk_std)
+        if not np.isfinite(walk) or walk < 0:
+            raise EstimatorConfigError(f"walk_std must be finite and >= 0, got {walk_std!r}")
+        base_layout = StateLayout.of(base)
+        groups = [(g, tuple(n)) for g, n in base_layout.groups]
+        if groups and groups[-1][0] == PARAMETERS:
+            groups[-1] = (PARAMETERS, groups[-1][1] + tuple(names))
+        elif PARAMETERS in dict(groups):
+            raise EstimatorConfigError(
+                "the base model's parameters group is not last: appended states would not be in it"
+            )
+        else:
+            groups.append((PARAMETERS, tuple(names)))
+        self.layout = StateLayout.from_groups(dict(groups))
+        self.state_groups = dict(self.layout.groups)
+        self.state_names = self.layout.names
+        self.dt_s = getattr(base, "dt_s", None)
+        self.walk_std = walk
+        self._base = base
+        self._n = int(base.dim)
+        self._m = len(names)
+
+    @property
+    def base(self) -> Any:
+        """The model the states are appended to."""
+        return self._base
+
+    @property
+    def dim(self) -> int:
+        """State dimension: the base's plus the appended states."""
+        return self._n + self._m
+
+    def f(self, x: FloatArray, u: Any) -> FloatArray:
+        """Next state: the base model's, the appended states unchanged (batches too)."""
+        x = np.asarray(x, dtype=float)
+        return np.concatenate([self._base.f(x[..., : self._n], u), x[..., self._n :]], axis=-1)
+
+    def jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray]:
+        """``F`` with an identity block for the appended states, and ``G`` with zero rows."""
+        x = np.asarray(x, dtype=float)
+        F_b, G_b = self._base.jacobian(x[..., : self._n], u)
+        return self._block(F_b), self._pad_rows(G_b)
+
+    def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f``, ``F`` and ``Q`` in one pass (see ``Dynamics.linearize``)."""
+        x = np.asarray(x, dtype=float)
+        fx, F, Q = linearize_dynamics(self._base, x[: self._n], u)
+        out = np.empty(self.dim)
+        out[: self._n] = fx
+        out[self._n :] = x[self._n :]
+        return out, self._block(F), self._noise_block(Q)
+
+    def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
+        """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""
+        x = np.asarray(x, dtype=float)
+        return self._noise_block(np.asarray(self._base.process_noise(x[..., : self._n], u)))
+
+    def _block(self, F_b: FloatArray) -> FloatArray:
+        F_b = np.asarray(F_b, dtype=float)
+        F = np.zeros((*F_b.shape[:-2], self.dim, self.dim))
+        F[..., : self._n, : self._n] = F_b
+        idx = np.arange(self._n, self.dim)
+        F[..., idx, idx] = 1.0
+        return F
+
+    def _pad_rows(self, G_b: FloatArray) -> FloatArray:
+        G_b = np.asarray(G_b, dtype=float)
+        G = np.zeros((*G_b.shape[:-2], self.dim, G_b.shape[-1]))
+        G[..., : self._n, :] = G_b
+        return G
+
+    def _noise_block(self, Q_b: FloatArray) -> FloatArray:
+        Q = np.zeros((*Q_b.shape[:-2], self.dim, self.dim))
+        Q[..., : self._n, : self._n] = Q_b
+        idx = np.arange(self._n, self.dim)
+        Q[..., idx, idx] = self.walk_std**2
+        return Q
