@@ -174,16 +174,20 @@ class CemMeasurement:
         min_rel_std: float = 0.02,
         floor_min: float = 0.005,
         dose_index: int = 1,
+        shift_index: int | None = None,
     ) -> CemMeasurement:
         """The model matched to a sensor with the given random error.
 
         ``min_rel_std`` keeps R positive for a nominally noise-free sensor (model
-        error remains); ``dose_index`` is that of the ``CEM_min`` state.
+        error remains); ``dose_index`` is that of the ``CEM_min`` state,
+        ``shift_index`` that of a ``sensor_shift`` state (None: none).
         """
         if noise not in _NOISE_KINDS:
             raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {noise!r}")
         rel = max(random_halfwidth / np.sqrt(3.0), min_rel_std)
-        return cls(rel_std=float(rel), floor_min=floor_min, dose_index=dose_index)
+        return cls(
+            rel_std=float(rel), floor_min=floor_min, dose_index=dose_index, shift_index=shift_index
+        )
 
     def h(self, x: np.ndarray) -> np.ndarray:
         """Predicted measurement, shape (..., 1)."""

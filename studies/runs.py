@@ -23,8 +23,7 @@ import numpy as np
 
 from control import ControlContext, SimulationRecord, make_controller, simulate
 from control.oracle import ORACLE
-from estimators import LATENT, PARAMETERS, Gaussian, StateLayout, create
-from estimators.augment import ConstantStates
+from estimators import PARAMETERS, Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
 from plant.dose import CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
@@ -33,7 +32,7 @@ from plant.sensors import SampledSensor
 from plant.target import TargetPlant
 from studies.config import OPEN_LOOP_PROTOCOL, Condition, Row, StudyConfig
 from studies.metrics import RunSeries, run_metrics
-from studies.wiring import assumed_dynamics
+from studies.wiring import SENSOR_SHIFT, assumed_dynamics, prior_belief, with_sensor_shift
 
 __all__ = [
     "ORACLE",
@@ -57,8 +56,6 @@ STOP_REASONS = ("none", "temperature", "necrosis")
 PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
 #: What a run's truth draws, as recorded in :attr:`RunResult.truth` (and runs.csv).
 TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift")
-#: Name of the sensor's relative shift as a state.
-SENSOR_SHIFT = "sensor_shift"
 #: Prior variance of the latent states: a model's latent states start at rest, known well.
 _LATENT_PRIOR_VAR = 1e-6
 
@@ -148,18 +145,16 @@ def study_plant(study: StudyConfig, cond: Condition) -> PlantConfig:
 def _prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
     """Body temperature and no dose; latent states at rest; parameters at their nominal 0,
     with the spread ``[prior]`` gives each by name (``parameter_std`` for the others)."""
-    mean = np.zeros(layout.dim)
-    mean[layout.index("T_C")] = BRAIN.T_blood_C
-    var = layout.per_group(
-        {LATENT: _LATENT_PRIOR_VAR, PARAMETERS: study.prior.parameter_std**2},
-        default=_LATENT_PRIOR_VAR,
+    p = study.prior
+    return prior_belief(
+        layout,
+        T_mean_C=BRAIN.T_blood_C,
+        T_std_C=p.T_std_C,
+        cem_std_min=p.cem_std_min,
+        parameter_stds=p.parameter_stds(),
+        parameter_std=p.parameter_std,
+        latent_var=_LATENT_PRIOR_VAR,
     )
-    var[layout.index("T_C")] = study.prior.T_std_C**2
-    var[layout.index("CEM_min")] = study.prior.cem_std_min**2
-    for name, std in study.prior.parameter_stds().items():
-        if name in layout.group(PARAMETERS):
-            var[layout.index(name)] = std**2
-    return Gaussian(mean, np.diag(var))
 
 
 def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
@@ -178,9 +173,7 @@ def run_dynamics(study: StudyConfig) -> Any:
     ``sensor_shift`` state appended when ``[measurement] estimate_shift`` asks for it."""
     dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
     m = study.measurement
-    if m.estimate_shift and SENSOR_SHIFT not in StateLayout.of(dynamics).names:
-        dynamics = ConstantStates(dynamics, (SENSOR_SHIFT,), m.shift_walk_std)
-    return dynamics
+    return with_sensor_shift(dynamics, m.shift_walk_std) if m.estimate_shift else dynamics
 
 
 def _horizon_steps(study: StudyConfig, dt_s: float) -> int:

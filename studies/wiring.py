@@ -12,10 +12,22 @@ from typing import Any
 
 import numpy as np
 
+from estimators.augment import ConstantStates
+from estimators.gaussian import Gaussian
 from estimators.interfaces import linearize_dynamics
-from estimators.layout import LATENT, StateLayout
+from estimators.layout import LATENT, PARAMETERS, StateLayout
 
-__all__ = ["InflatedNoise", "assumed_dynamics", "build_dynamics"]
+__all__ = [
+    "SENSOR_SHIFT",
+    "InflatedNoise",
+    "assumed_dynamics",
+    "build_dynamics",
+    "prior_belief",
+    "with_sensor_shift",
+]
+
+#: Name of the sensor's relative shift as a state.
+SENSOR_SHIFT = "sensor_shift"
 
 
 class InflatedNoise:
@@ -80,3 +92,38 @@ def build_dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) ->
 #: :func:`build_dynamics`, memoised: loading a checkpoint is pure, so each Monte
 #: Carlo worker process loads a model once.
 assumed_dynamics = functools.lru_cache(maxsize=8)(build_dynamics)
+
+
+def with_sensor_shift(dynamics: Any, walk_std: float) -> Any:
+    """``dynamics`` with the state ``sensor_shift`` appended (unless it has one already)."""
+    if SENSOR_SHIFT in StateLayout.of(dynamics).names:
+        return dynamics
+    return ConstantStates(dynamics, (SENSOR_SHIFT,), walk_std)
+
+
+def prior_belief(
+    layout: StateLayout,
+    *,
+    T_mean_C: float,
+    T_std_C: float,
+    cem_std_min: float,
+    parameter_stds: dict[str, float],
+    parameter_std: float,
+    latent_var: float,
+) -> Gaussian:
+    """The estimators' initial belief, by state name and group.
+
+    ``T_C ~ N(T_mean_C, T_std_C^2)``, ``CEM_min ~ N(0, cem_std_min^2)``, latent
+    states at rest with variance ``latent_var``, parameter states at their
+    nominal 0 with the standard deviation ``parameter_stds`` gives by name, or
+    ``parameter_std``; independent.
+    """
+    mean = np.zeros(layout.dim)
+    mean[layout.index("T_C")] = T_mean_C
+    var = layout.per_group({LATENT: latent_var, PARAMETERS: parameter_std**2}, default=latent_var)
+    var[layout.index("T_C")] = T_std_C**2
+    var[layout.index("CEM_min")] = cem_std_min**2
+    for name, std in parameter_stds.items():
+        if name in layout.group(PARAMETERS):
+            var[layout.index(name)] = std**2
+    return Gaussian(mean, np.diag(var))

@@ -6,6 +6,11 @@ Row ``k``'s ``u_C`` is the surface temperature during ``t_k -> t_{k+1}``; row 0 
 prior (``--prior-T``, ``--prior-T-std``, CEM 0 with ``--prior-CEM-std``), and row
 ``k + 1`` is ``step(u[k], y[k+1])``. ``y`` on row 0 is not used (the prior is given),
 and ``u`` on the last row is not used.
+
+A model with parameter states (its layout's ``parameters`` group: ``d_alpha``,
+``d_R`` of a parametric model; ``sensor_shift`` with ``--estimate-shift``) adds
+``NAME_mean`` and ``NAME_std`` per parameter, with priors from ``--prior-*-halfwidth``
+as in a study's ``[prior]`` table.
 """
 
 from __future__ import annotations
@@ -71,6 +76,38 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1e-3,
         metavar="MIN",
         help="prior std of CEM around 0 (default 1e-3)",
+    )
+    for name, default, what in (
+        ("d-alpha", 0.3, "diffusivity error"),
+        ("d-R", 0.3, "R_high error"),
+        ("sensor-shift", 0.6, "sensor's relative shift"),
+    ):
+        parser.add_argument(
+            f"--prior-{name}-halfwidth",
+            type=std,
+            default=default,
+            metavar="H",
+            help=f"a model's {what} state: uniform prior within +-H (default {default:g}; "
+            "the Gaussian estimators take sd H/sqrt 3)",
+        )
+    parser.add_argument(
+        "--prior-parameter-std",
+        type=std,
+        default=0.1,
+        metavar="S",
+        help="prior std of any other parameter state of the model (default 0.1)",
+    )
+    parser.add_argument(
+        "--estimate-shift",
+        action="store_true",
+        help="make the sensor's relative shift a state sensor_shift, estimated with the rest",
+    )
+    parser.add_argument(
+        "--shift-walk-std",
+        type=std,
+        default=1e-4,
+        metavar="S",
+        help="random walk of sensor_shift per step (default 1e-4)",
     )
     parser.add_argument(
         "--q-scale",
@@ -197,11 +234,12 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from estimators import EstimatorError, Gaussian, create
+    from estimators import PARAMETERS, EstimatorError, StateLayout, create
     from plant.errors import ConfigError, DataError
     from plant.io import read_csv_columns, write_csv_columns
     from plant.output_paths import check_output
     from plant.sensors import CemMeasurement
+    from studies.wiring import SENSOR_SHIFT, prior_belief, with_sensor_shift
 
     config = _parse_config(args.config)
     if not 0 <= args.random_halfwidth < 1:
@@ -214,6 +252,8 @@ def run(args: argparse.Namespace) -> int:
     out = check_output(args.out, allow_stdout=True, make_parents=True)
     cols = read_csv_columns(args.csv, INPUT_COLUMNS)
     dynamics = _load_model(args.model, args.q_scale, args.latent_std)
+    if args.estimate_shift:
+        dynamics = with_sensor_shift(dynamics, args.shift_walk_std)
     names = tuple(dynamics.state_names)
     try:
         i_T, i_cem = names.index("T_C"), names.index("CEM_min")
@@ -222,14 +262,30 @@ def run(args: argparse.Namespace) -> int:
     t, u, y = _check_inputs(
         cols, args.csv, float(dynamics.dt_s), allow_raw_doses=args.allow_raw_doses
     )
-    measurement = CemMeasurement.for_sensor(args.random_halfwidth, noise=args.noise)
-
-    n = int(dynamics.dim)
-    mean = np.zeros(n)
-    mean[i_T] = args.prior_T
-    std = np.zeros(n)
-    std[i_T], std[i_cem] = args.prior_T_std, args.prior_CEM_std
-    prior = Gaussian(mean, np.diag(std**2))
+    layout = StateLayout.of(dynamics)
+    measurement = CemMeasurement.for_sensor(
+        args.random_halfwidth,
+        noise=args.noise,
+        dose_index=i_cem,
+        shift_index=layout.index(SENSOR_SHIFT) if SENSOR_SHIFT in names else None,
+    )
+    halfwidths = {
+        "d_alpha": args.prior_d_alpha_halfwidth,
+        "d_R": args.prior_d_R_halfwidth,
+        "sensor_shift": args.prior_sensor_shift_halfwidth,
+    }
+    for name, h in halfwidths.items():
+        if h >= 1.0:
+            raise ConfigError(f"--prior-{name.replace('_', '-')}-halfwidth must be < 1, got {h:g}")
+    prior = prior_belief(
+        layout,
+        T_mean_C=args.prior_T,
+        T_std_C=args.prior_T_std,
+        cem_std_min=args.prior_CEM_std,
+        parameter_stds={k: h / np.sqrt(3.0) for k, h in halfwidths.items()},
+        parameter_std=args.prior_parameter_std,
+        latent_var=0.0,
+    )
     rng = np.random.default_rng(np.random.SeedSequence(args.seed))
     try:
         est = create(args.estimator, dynamics, measurement, config, rng)
@@ -243,16 +299,17 @@ def run(args: argparse.Namespace) -> int:
     except (ArithmeticError, np.linalg.LinAlgError) as exc:
         raise DataError(f"{args.estimator} failed on {args.csv}: {exc}") from None
     stds = traj.stds
-    write_csv_columns(
-        out,
-        {
-            "t_s": t,
-            "T_mean_C": traj.means[:, i_T],
-            "T_std_C": stds[:, i_T],
-            "CEM_mean_min": traj.means[:, i_cem],
-            "CEM_std_min": stds[:, i_cem],
-        },
-    )
+    columns = {
+        "t_s": t,
+        "T_mean_C": traj.means[:, i_T],
+        "T_std_C": stds[:, i_T],
+        "CEM_mean_min": traj.means[:, i_cem],
+        "CEM_std_min": stds[:, i_cem],
+    }
+    for name in layout.group(PARAMETERS):
+        columns[f"{name}_mean"] = traj.means[:, layout.index(name)]
+        columns[f"{name}_std"] = stds[:, layout.index(name)]
+    write_csv_columns(out, columns)
     n_missing = int(np.count_nonzero(np.isnan(y[1:])))
     # With the CSV on standard output, the human summary goes to stderr.
     report = sys.stderr if out.mode == "stdout" else sys.stdout

@@ -168,3 +168,29 @@ def test_estimate_on_a_simulated_run_with_the_shipped_model(tmp_path, capsys):
     assert len(est["t_s"]) == 151
     # issue 4's bound: max |T error| before the switch-off below 1 C
     assert np.max(np.abs(est["T_mean_C"][:101] - truth["T_C"][:101])) < 1.0
+
+
+def test_estimate_shift_adds_the_parameter_columns_and_finds_the_shift(tmp_path, capsys) -> None:
+    """On the shipped model: a sensor that over-reads by 30 % is estimated, not absorbed."""
+    sim = tmp_path / "sim.csv"
+    argv = ["simulate", "--dim", "1", "--cells-x", "60", "--protocol", "step-off:100"]
+    assert main([*argv, "--random", "0.2", "--shift", "0.3", "--seed", "1", "--out", str(sim)]) == 0
+    truth = read_csv_columns(sim, ("t_s", "CEM_min"))
+    out = tmp_path / "est.csv"
+    assert main(["estimate", str(sim), "--estimate-shift", "--out", str(out)]) == 0
+    header = out.read_text().splitlines()[0]
+    assert header == OUT_COLUMNS + ",sensor_shift_mean,sensor_shift_std"
+    est = read_csv_columns(out, ("sensor_shift_mean", "sensor_shift_std", "CEM_mean_min"))
+    assert est["sensor_shift_std"][0] == pytest.approx(0.6 / np.sqrt(3), rel=1e-9)
+    assert abs(est["sensor_shift_mean"][-1] - 0.3) < 2 * est["sensor_shift_std"][-1]
+    assert est["sensor_shift_std"][-1] < 0.6 * est["sensor_shift_std"][0]
+    # the dose the shift-aware filter believes is the true one, not the over-read one
+    plain = tmp_path / "plain.csv"
+    assert main(["estimate", str(sim), "--out", str(plain)]) == 0
+    cem_true = truth["CEM_min"][-1]
+    cem_plain = read_csv_columns(plain, ("CEM_mean_min",))["CEM_mean_min"][-1]
+    assert abs(est["CEM_mean_min"][-1] - cem_true) < 0.5 * abs(cem_plain - cem_true)
+    capsys.readouterr()
+    assert main(["estimate", str(sim), "--prior-d-R-halfwidth", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--prior-d-R-halfwidth must be < 1" in err and len(err.splitlines()) == 1

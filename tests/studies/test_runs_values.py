@@ -213,13 +213,16 @@ def test_prior_is_body_temperature_and_no_dose() -> None:
 
 
 def test_prior_is_found_by_name_and_parameters_get_their_own_spread() -> None:
-    study = _study(OPEN, prior={"T_std_C": 0.3, "cem_std_min": 0.02, "parameter_std": 0.25})
+    prior = {"T_std_C": 0.3, "cem_std_min": 0.02, "parameter_std": 0.25, "d_alpha_halfwidth": 0.6}
+    study = _study(OPEN, prior=prior)
     layout = StateLayout.from_groups(
-        {"latent": ("z_1",), "physical": ("CEM_min", "T_C"), "parameters": ("d_alpha", "d_R")}
+        {"latent": ("z_1",), "physical": ("CEM_min", "T_C"), "parameters": ("d_alpha", "k", "d_R")}
     )
     g = _prior(study, layout)
-    np.testing.assert_array_equal(g.mean, [0.0, 0.0, BRAIN.T_blood_C, 0.0, 0.0])
-    np.testing.assert_allclose(g.cov, np.diag([1e-6, 0.0004, 0.09, 0.0625, 0.0625]), rtol=1e-15)
+    np.testing.assert_array_equal(g.mean, [0.0, 0.0, BRAIN.T_blood_C, 0.0, 0.0, 0.0])
+    # d_alpha and d_R by name (uniform within +- halfwidth: variance h^2 / 3), k by the default
+    expected = [1e-6, 0.0004, 0.09, 0.36 / 3, 0.0625, 0.09 / 3]
+    np.testing.assert_allclose(g.cov, np.diag(expected), rtol=1e-14)
 
 
 def test_measurement_model_comes_from_the_study(open_study) -> None:
