@@ -14,6 +14,8 @@ Layout (entity paths come from :func:`entity_path`)::
     /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
     /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
     /cond/{cond}/run/{run:04d}/est/{label}/{T_true_C,u_C}   closed loop: its own plant
+    /cond/{cond}/run/{run:04d}/est/{label}/param/{name}/{mean,lo,hi}  parameter states
+    /cond/{cond}/run/{run:04d}/plant/param/{name}           the parameter's true value
     /cond/{cond}/run/{run:04d}/events                       stop and ablated, text logs
     /cond/{cond}/envelope/{label}/T_err_C/{p05,p50,p95}     across all runs
     /cond/{cond}/summary/{metric}/{label}                   per-run metric, every run
@@ -166,6 +168,21 @@ def default_blueprint(results: Any) -> rrb.Blueprint:
                 contents=_series_contents(p(), [p("est", label, "nis") for label in labels]),
                 name="NIS",
             ),
+        ]
+        for name in _parameters(results):
+            paths = [p("plant", "param", name)] + [
+                p("est", label, "param", name, k)
+                for label, pair in results.pairs().items()
+                if pair[0]
+                for k in ("mean", "lo", "hi")
+            ]
+            views.append(
+                rrb.TimeSeriesView(
+                    origin=p(), contents=_series_contents(p(), paths), name=f"{name}: estimates"
+                )
+            )
+        grid = len(views)
+        views += [
             rrb.BarChartView(origin=p("plant", "depth", "profile"), name="T along depth (C)"),
             rrb.TensorView(
                 origin=p("plant", "depth", "heatmap"),
@@ -176,8 +193,8 @@ def default_blueprint(results: Any) -> rrb.Blueprint:
         ]
         tabs.append(
             rrb.Vertical(
-                rrb.Grid(*views[:4], grid_columns=2),
-                rrb.Horizontal(*views[4:]),
+                rrb.Grid(*views[:grid], grid_columns=2),
+                rrb.Horizontal(*views[grid:]),
                 row_shares=[3, 1],
                 name=cond.name,
             )
@@ -244,6 +261,15 @@ def _t_axis(run: Any, n: int) -> np.ndarray:
     return t if t.size == n else np.arange(n, dtype=np.float64)
 
 
+#: The truth a parameter state estimates (``RunResult.truth`` key), where names differ.
+_TRUE_PARAMETER = {"sensor_shift": "shift"}
+
+
+def _parameters(results: Any) -> tuple[str, ...]:
+    """The parameter states of the study's assumed model, as its runs recorded them."""
+    return results.runs[0].parameter_names if results.runs else ()
+
+
 def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -> None:
     study = results.study
     closed = study.kind == "closed_loop"
@@ -266,6 +292,10 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         log.series(p("plant", key), t, val)
     log.style(p("sensor", "y_CEM_min"), "sensed CEM", "#7f7f7f", points=True)
     log.series(p("sensor", "y_CEM_min"), t, ref["y_cem_min"])
+    for name in _parameters(results):
+        true = run.truth.get(_TRUE_PARAMETER.get(name, name), float("nan"))
+        log.style(p("plant", "param", name), f"true {name}", truth, 2.5)
+        log.series(p("plant", "param", name), t, np.full(n, true))
 
     events: list[tuple[int, str, str]] = []
     for label in labels:
@@ -281,6 +311,18 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         ):
             log.style(p("est", label, key), name, color, width)
             log.series(p("est", label, key), t, val)
+        for name in _parameters(results):
+            if s["x_mean"].shape[1] != len(run.state_names):
+                break  # a row without an estimator
+            i = run.state_names.index(name)
+            pm, ps = s["x_mean"][:, i], s["x_std"][:, i]
+            for key, what, val, width in (
+                ("mean", name, pm, 2.0),
+                ("lo", f"{name} 2.5 %", pm - Z95 * ps, 0.75),
+                ("hi", f"{name} 97.5 %", pm + Z95 * ps, 0.75),
+            ):
+                log.style(p("est", label, "param", name, key), f"{label} {what}", color, width)
+                log.series(p("est", label, "param", name, key), t, val)
         if closed:
             log.style(p("est", label, "T_true_C"), f"{label} true T", color, 1.0)
             log.series(p("est", label, "T_true_C"), t, s["T_true_C"])

@@ -112,6 +112,9 @@ class RunResult:
     truth
         What the run drew for its truth (:data:`TRUTH_KEYS`): the initial
         temperature at the target and the condition's errors.
+    parameter_names
+        The model's parameter states (its layout's ``parameters`` group), a
+        subset of ``state_names``.
     """
 
     condition: str
@@ -122,6 +125,7 @@ class RunResult:
     pairs: dict[str, tuple[str, str]] = field(default_factory=dict)
     state_names: tuple[str, ...] = ()
     truth: dict[str, float] = field(default_factory=dict)
+    parameter_names: tuple[str, ...] = ()
 
 
 def make_specs(study: StudyConfig) -> list[RunSpec]:
@@ -365,5 +369,13 @@ def execute_run(spec: RunSpec) -> RunResult:
         )
     truth = _applied_truth(plant_config, law, offset_C)
     return RunResult(
-        cond.name, spec.run_index, series, metrics, t, pairs, tuple(dynamics.state_names), truth
+        cond.name,
+        spec.run_index,
+        series,
+        metrics,
+        t,
+        pairs,
+        tuple(dynamics.state_names),
+        truth,
+        layout.group(PARAMETERS),
     )

@@ -4,8 +4,9 @@ A run file is an ``.npz`` archive read with ``allow_pickle=False``:
 
 - ``t_s`` (K+1,): the time of each sample;
 - ``meta_json``: JSON text with ``condition``, ``run``, ``metrics`` (per row label),
-  ``labels`` (the row labels in order) and ``pairs`` (per row label, the
-  ``[estimator label, controller name]`` pair it stands for);
+  ``labels`` (the row labels in order), ``pairs`` (per row label, the
+  ``[estimator label, controller name]`` pair it stands for), ``state_names``,
+  ``truth`` (what the run drew) and ``parameter_names`` (the model's parameter states);
 - per row label, ``LABEL::NAME`` for each series of :attr:`studies.runs.RunResult.series`.
 
 Files written before ``pairs`` was stored lack it; :func:`pairs_from_labels` derives
@@ -97,6 +98,7 @@ def save_run(path: Path, result: RunResult) -> None:
         "pairs": {label: list(pair) for label, pair in pairs_of(result).items()},
         "state_names": list(result.state_names),
         "truth": result.truth,
+        "parameter_names": list(result.parameter_names),
     }
     buf = io.BytesIO()
     np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(json.dumps(meta)), **arrays)
@@ -129,6 +131,7 @@ def load_run(path: Path) -> RunResult:
             pairs,
             tuple(str(n) for n in meta.get("state_names", ())),
             {str(k): float(v) for k, v in meta.get("truth", {}).items()},
+            tuple(str(n) for n in meta.get("parameter_names", ())),
         )
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise DataError(f"cannot read run file {path}: {exc!r}") from None

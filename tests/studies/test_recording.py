@@ -220,3 +220,27 @@ def test_writing_reads_results_only(results, monkeypatch, tmp_path) -> None:
     monkeypatch.setattr(studies.runs, "execute_run", boom)
     monkeypatch.setattr(studies.runs, "assumed_dynamics", boom)
     assert write_recording(results, tmp_path / "again.rrd").stat().st_size > 0
+
+
+def test_parameter_states_are_logged_with_their_truth(tmp_path) -> None:
+    """A study estimating the sensor's shift: its posterior per row and its true value."""
+    study = dataclasses.replace(
+        tiny_study("open_loop"),
+        conditions=(Condition(shift=0.3, random_halfwidth=0.2),),
+        measurement=dataclasses.replace(StudyConfig(name="x").measurement, estimate_shift=True),
+        runs=1,
+        representative_runs=1,
+    )
+    res = run_study(study, tmp_path, executor=make_executor("local", 1))
+    data = _read(write_recording(res))
+    cond, run = study.conditions[0].name, res.runs[0]
+    _, true = _scalars(data[entity_path(cond, "plant", "param", "sensor_shift", run=0)])
+    np.testing.assert_array_equal(true, np.full(41, 0.3))
+    i = run.state_names.index("sensor_shift")
+    s = run.series["ekf"]
+    _, mean = _scalars(
+        data[entity_path(cond, "est", "ekf", "param", "sensor_shift", "mean", run=0)]
+    )
+    _, hi = _scalars(data[entity_path(cond, "est", "ekf", "param", "sensor_shift", "hi", run=0)])
+    np.testing.assert_allclose(mean, s["x_mean"][:, i], rtol=1e-12)
+    np.testing.assert_allclose(hi, s["x_mean"][:, i] + 1.959963984540054 * s["x_std"][:, i])
