@@ -862,6 +862,11 @@ def preset_path(name: str) -> Path:
 def load_study(name_or_path: str | Path) -> list[StudyConfig]:
     """Load a preset by name or a TOML file; a file may ``include`` other presets.
 
+    An include file's ``set`` table applies to every study it includes (``set =
+    { model = "parametric", measurement = { estimate_shift = true } }``): the
+    sections ``stop``, ``measurement``, ``prior`` and ``plant`` are merged key by
+    key, any other key replaces the study's.
+
     Parameters
     ----------
     name_or_path
@@ -880,7 +885,7 @@ def load_study(name_or_path: str | Path) -> list[StudyConfig]:
         include that is not a list of names or that includes itself, or an
         invalid study (:func:`study_from_dict`).
     """
-    return _load_study(name_or_path, ())
+    return _load_study(name_or_path, (), {})
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
@@ -902,7 +907,25 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from None
 
 
-def _load_study(name_or_path: object, chain: tuple[Path, ...]) -> list[StudyConfig]:
+#: Sections of a study that ``set`` merges key by key rather than replaces.
+_MERGED_SECTIONS = ("stop", "measurement", "prior", "plant")
+
+
+def _with_settings(raw: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[str, Any]:
+    """``raw`` with an include file's ``set`` applied: its sections merged, the rest replaced."""
+    out = dict(raw)
+    for key, value in settings.items():
+        if key in _MERGED_SECTIONS and isinstance(value, Mapping):
+            base = out.get(key, {})
+            out[key] = {**(base if isinstance(base, Mapping) else {}), **value}
+        else:
+            out[key] = value
+    return out
+
+
+def _load_study(
+    name_or_path: object, chain: tuple[Path, ...], settings: Mapping[str, Any]
+) -> list[StudyConfig]:
     if not isinstance(name_or_path, str | Path) or not str(name_or_path):
         raise ConfigError(f"a study is a preset name or a .toml file, got {name_or_path!r}")
     if "\0" in str(name_or_path):
@@ -915,7 +938,7 @@ def _load_study(name_or_path: object, chain: tuple[Path, ...]) -> list[StudyConf
         raise ConfigError(f"{path} includes itself ({cycle})")
     raw = _read_toml(path)
     if "include" in raw:
-        extra = _unknown(raw, {"include", "description"})
+        extra = _unknown(raw, {"include", "description", "set"})
         if extra:
             raise ConfigError(f"unknown key {extra[0]!r} beside include in {path}")
         names = raw["include"]
@@ -923,5 +946,12 @@ def _load_study(name_or_path: object, chain: tuple[Path, ...]) -> list[StudyConf
             raise ConfigError(
                 f"include in {path} must be a list of preset names or .toml files, got {names!r}"
             )
-        return [s for name in names for s in _load_study(name, (*chain, key))]
-    return [study_from_dict(raw, default_name=path.stem)]
+        own = raw.get("set", {})
+        if not isinstance(own, Mapping):
+            raise ConfigError(f"set in {path} must be a table of study settings")
+        if "name" in own or "include" in own:
+            raise ConfigError(f"set in {path} cannot set a study's name or include")
+        # The outer file's settings win over an inner one's.
+        merged = _with_settings(own, settings)
+        return [s for name in names for s in _load_study(name, (*chain, key), merged)]
+    return [study_from_dict(_with_settings(raw, settings), default_name=path.stem)]

@@ -164,3 +164,31 @@ def test_the_safety_preset_tries_every_error_both_ways_and_the_worst_pairs() -> 
     # Every run differs: the sensor's random error is on in every condition.
     assert all(c.random_halfwidth == 0.2 for c in study.conditions)
     assert [r.controller.name for r in study.rows()][:3] == ["oracle", "paper", "predictive"]
+
+
+def test_an_include_file_sets_fields_of_every_study_it_includes(tmp_path) -> None:
+    inner = tmp_path / "inner.toml"
+    inner.write_text(
+        'include = ["fig6", "fig9"]\nset = { q_scale = 3.0, stop = { margin_C = 0.4 } }\n'
+    )
+    outer = tmp_path / "outer.toml"
+    outer.write_text(
+        f'include = ["{inner}"]\n'
+        "set = { q_scale = 2.0, measurement = { estimate_shift = true }, runs = 7 }\n"
+    )
+    fig6, fig9 = load_study(outer)
+    (plain6,) = load_study("fig6")
+    assert (fig6.name, fig9.name) == ("fig6", "fig9")
+    assert fig6.q_scale == 2.0 and fig6.runs == 7  # the outer file wins
+    assert fig6.measurement.estimate_shift and fig9.measurement.estimate_shift
+    # merged sections keep the study's own keys
+    (plain9,) = load_study("fig9")
+    assert fig9.stop.margin_C == 0.4 and fig9.stop.rules == plain9.stop.rules
+    assert fig6.conditions == plain6.conditions and fig6.estimators == plain6.estimators
+    bad = tmp_path / "bad.toml"
+    bad.write_text('include = ["fig6"]\nset = { name = "x" }\n')
+    with pytest.raises(ConfigError, match="cannot set a study's name"):
+        load_study(bad)
+    bad.write_text('include = ["fig6"]\nset = { d_alpha = 0.1 }\n')
+    with pytest.raises(ConfigError, match="unknown key 'd_alpha'"):
+        load_study(bad)
