@@ -10,8 +10,10 @@ who knew the plant up to four numbers:
   blood, and any edge held at body temperature, all at ``T_b + delta``).
 
 ``d_alpha``, ``d_R`` and ``shift`` have uniform priors on their ranges, discretised
-by the midpoint rule (``count`` equal cells, a node at each centre, equal weights;
-an odd count puts a node on 0 for a symmetric range). ``delta`` has the Gaussian
+as ``count`` equally spaced nodes from end to end with equal weights (a discrete
+uniform prior). The defaults, 13 nodes on +-30 %, +-30 % and +-60 %, step by 5 %,
+5 % and 10 %: every error of the presets' conditions is a node, and an odd count
+puts a node on 0. ``delta`` has the Gaussian
 prior ``N(0, T_std_C^2)`` of the studies' ``[prior] T_std_C``. The posterior is
 exact on that grid: every grid point's plant is the FEM plant (through its step
 responses), its dose the trapezoid CEM43 of :class:`plant.target.TargetPlant`,
@@ -27,11 +29,14 @@ solve per ``d_alpha`` node then gives every ``(d_alpha, delta)`` trajectory.
 ``delta`` is integrated on nodes: by default (``delta_rule="grid"``) a regular
 grid of ``delta_count`` cell midpoints over ``+-delta_span_sd`` prior standard
 deviations, each weighted by the prior mass of its cell (renormalised over the
-span); or ``delta_rule="hermite"``, Gauss-Hermite nodes of the prior. The default
-is the grid: after a few tens of dose readings the likelihood in ``delta`` is far
-narrower than the prior, and Gauss-Hermite nodes, spread at the prior's scale,
-then leave one or two nodes with weight (an over-confident, jumpy posterior),
-whereas a regular grid keeps the same resolution wherever the likelihood peaks.
+span; 21 nodes over +-4 sd are 0.19 C apart for the default 0.5 C); or
+``delta_rule="hermite"``, Gauss-Hermite nodes of the prior. The default is the
+grid: Gauss-Hermite quadrature is exact for integrands smooth at the prior's
+scale, but after a few tens of dose readings the likelihood in ``delta`` is far
+narrower than the prior, and then only the nodes' spacing where it peaks
+matters; the grid's is uniform, the Hermite nodes' widens away from 0. (For a
+body at exactly 37 C, a node of both rules with an odd count, the two were
+measured to agree.)
 
 The likelihood
 --------------
@@ -64,6 +69,17 @@ the uniform law a sum of log densities times the indicator of ``s`` lying in an
 interval (the running intersection of each reading's interval). Each step's
 weights are normalised by log-sum-exp, and the posterior moments of ``T``, the
 dose and each parameter are those of the mixture.
+
+Accuracy
+--------
+The posterior is exact for the grid's discrete prior. A truth on the nodes (the
+presets' conditions: errors at multiples of 5 % or 10 %, the body at 37 C) is
+pinned down once the dose grows (on the presets' 2D plant the grid puts all
+weight on it within about 80 s under a uniform random +-20 %); a truth between nodes is
+not in the family, and once the data resolve the gap the posterior settles on
+a neighbouring node with a band far too narrow to cover it (measured: d_alpha =
++0.125 between nodes 0.10 and 0.15 covers 30-65 % of the samples before 300 s).
+Finer grids shrink the gap at a cost linear in each count.
 
 The family holds the condition's truth only for these error models (and random
 noise and dropout); a condition with other error models, or with errors outside
@@ -138,8 +154,8 @@ class BayesGrid:
     Parameters
     ----------
     d_alpha_range, d_alpha_count
-        Uniform prior of the diffusivity error and its count of midpoint nodes;
-        each node costs one FEM solve (memoised).
+        Uniform prior of the diffusivity error and its count of equally spaced
+        nodes (both ends included); each node costs one FEM solve (memoised).
     d_R_range, d_R_count
         Uniform prior of the dose-constant error (``R_high (1 + d_R)`` must stay
         in (0, 1) for the nominal plant; checked by :func:`grid_posterior`).
