@@ -35,6 +35,10 @@ class Controller(Protocol):
     stop_reason : str
         Why the device was switched off for good: :data:`NO_STOP` until then,
         else a name such as ``"temperature"`` or ``"necrosis"`` (never a number).
+
+    A controller may also have ``decision``, a ``dict[str, float]`` of the numbers
+    behind the decision that stopped (the predictive stop's forecast of the peak,
+    say); :func:`control.simulate` keeps it in its record.
     """
 
     stop_reason: str

@@ -9,7 +9,7 @@ the true plant and no estimator.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -45,6 +45,8 @@ class SimulationRecord:
         never) and the controller's reason.
     profile_C
         Temperatures at the plant's profile depths ``(K+1, D)``, when it reads them.
+    decision
+        The controller's ``decision`` once it stopped (empty for one without).
     """
 
     t_s: np.ndarray
@@ -59,6 +61,7 @@ class SimulationRecord:
     stop_index: int | None
     stop_reason: str
     profile_C: np.ndarray | None = None
+    decision: dict[str, float] = field(default_factory=dict)
 
 
 def simulate(
@@ -134,5 +137,17 @@ def simulate(
             mean[k + 1], cov[k + 1] = belief.mean, belief.cov
             nis[k + 1] = estimator.last_step.nis
     return SimulationRecord(
-        t, u, T, cem, y, mean, cov, nis, names, stop_index, controller.stop_reason, profile
+        t,
+        u,
+        T,
+        cem,
+        y,
+        mean,
+        cov,
+        nis,
+        names,
+        stop_index,
+        controller.stop_reason,
+        profile,
+        dict(getattr(controller, "decision", {})),
     )

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.forecast import paper_rule, predictive_rule
+from control.forecast import forecast_peak, paper_rule, predictive_rule
 from control.interfaces import NO_STOP, OFF_C, T_LIMIT_C, ControlContext
 from estimators import Gaussian
 from plant.dose import ABLATION_THRESHOLD_MIN
@@ -116,6 +116,8 @@ class SafetyStop:
         self.context = context
         self.params = params
         self.stop_reason = NO_STOP
+        #: Numbers behind the decision that stopped (empty until then; see ``Controller``).
+        self.decision: dict[str, float] = {}
 
     def ablation_C(self, k: int) -> float:
         """Input while ablating at step ``k``."""
@@ -179,4 +181,15 @@ class PredictiveStop(SafetyStop):
             z=p.z,
             horizon_steps=self._horizon_steps,
         )
+        if stop:
+            # What switching off now (not after one more step) will give: the forecast
+            # the true post-stop peak is judged against.
+            now = forecast_peak(
+                self.context.dynamics,
+                belief,
+                u_now_C=OFF_C,
+                horizon_steps=self._horizon_steps,
+                continue_steps=0,
+            )
+            self.decision = {"forecast_peak_C": now.mean_C, "forecast_peak_std_C": now.std_C}
         return stop

@@ -480,6 +480,10 @@ class PriorSpec:
             if check_std(f"[prior] {name}", getattr(self, name)) >= 1.0:
                 # a relative error of -100 % or beyond: no tissue, no dose, no signal
                 raise ConfigError(f"[prior] {name} must be < 1, got {getattr(self, name):g}")
+        if not isinstance(self.truth_from_prior, bool):
+            raise ConfigError(
+                f"[prior] truth_from_prior must be true or false, got {self.truth_from_prior!r}"
+            )
 
     def parameter_stds(self) -> dict[str, float]:
         """The standard deviation the Gaussian estimators assume, per named parameter."""
@@ -488,10 +492,6 @@ class PriorSpec:
             "d_R": self.d_R_halfwidth / math.sqrt(3.0),
             "sensor_shift": self.sensor_shift_halfwidth / math.sqrt(3.0),
         }
-        if not isinstance(self.truth_from_prior, bool):
-            raise ConfigError(
-                f"[prior] truth_from_prior must be true or false, got {self.truth_from_prior!r}"
-            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

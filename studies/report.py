@@ -67,8 +67,8 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
     lines = [
         "| controller | stop time (s), mean | peak T after stop (C), mean | worst "
         "| runs above limit | time above limit (s), mean | CEM delivered (min), mean "
-        "| max abs err before stop (C) |",
-        "|---|---|---|---|---|---|---|---|",
+        "| max abs err before stop (C) | forecast band holds the peak |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         exceeded = _m(r, "exceeded_limit") * r["n_runs"]
@@ -77,7 +77,7 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
             f"| {_f(_m(r, 'peak_T_after_stop_C'))} | {_f(_m(r, 'peak_T_after_stop_C', 'worst'))} "
             f"| {round(exceeded) if math.isfinite(exceeded) else '-'} / {r['n_runs']} "
             f"| {_f(_m(r, 'time_above_limit_s'), 1)} | {_f(_m(r, 'cem_delivered_min'), 1)} "
-            f"| {_f(_m(r, 'max_err_before_stop_C'))} |"
+            f"| {_f(_m(r, 'max_err_before_stop_C'))} | {_pct(_m(r, 'forecast_band_holds'))} |"
         )
     return lines
 

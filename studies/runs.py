@@ -248,6 +248,26 @@ def _metrics(
     return m
 
 
+#: The forecast a predictive stop made at its stop is judged by this band (mean +- z sd).
+FORECAST_BAND_Z = 2.0
+
+
+def _forecast_metrics(decision: dict[str, float], m: dict[str, Any]) -> dict[str, float]:
+    """A stop's forecast of the post-stop peak and whether its band held the true peak.
+
+    ``forecast_peak_C``, ``forecast_peak_std_C`` and ``forecast_band_holds`` (1 when
+    the true ``peak_T_after_stop_C`` lies within mean +- :data:`FORECAST_BAND_Z` sd,
+    else 0); NaN for a row whose controller made no forecast.
+    """
+    mean = float(decision.get("forecast_peak_C", math.nan))
+    std = float(decision.get("forecast_peak_std_C", math.nan))
+    peak = float(m["peak_T_after_stop_C"])
+    holds = math.nan
+    if math.isfinite(mean) and math.isfinite(peak):
+        holds = float(abs(peak - mean) <= FORECAST_BAND_Z * std)
+    return {"forecast_peak_C": mean, "forecast_peak_std_C": std, "forecast_band_holds": holds}
+
+
 def _parameter_metrics(
     arrays: dict[str, np.ndarray], layout: StateLayout, stop_index: int | None
 ) -> dict[str, float]:
@@ -363,6 +383,7 @@ def execute_run(spec: RunSpec) -> RunResult:
         series[row.label] = arrays
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
         metrics[row.label].update(_parameter_metrics(arrays, layout, stop_index))
+        metrics[row.label].update(_forecast_metrics(rec.decision, metrics[row.label]))
         pairs[row.label] = (
             "" if row.estimator is None else row.estimator.label,
             row.controller.label,

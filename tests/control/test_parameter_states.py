@@ -83,7 +83,8 @@ def _study(kind: str):
         "model": "paper",
         "latent_std": 0.01,
         "plant": {"dim": 1, "cells_x": 40},
-        "prior": {"parameter_std": 0.2},
+        # d_alpha and d_R are known by name: uniform within +- 0.2 sqrt 3 is sd 0.2
+        "prior": {"d_alpha_halfwidth": 0.2 * 3**0.5, "d_R_halfwidth": 0.2 * 3**0.5},
         "conditions": [{"random_halfwidth": 0.2, "d_alpha": 0.2, "protocol": "step-off:40"}],
         "estimators": ESTIMATORS,
     }

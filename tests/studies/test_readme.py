@@ -93,7 +93,9 @@ def test_readme_study_with_controllers_and_errors_loads() -> None:
         "pf/paper",
         "pf/predictive-z3",
     ]
-    sparse = study.conditions[1]
+    spread = study.conditions[1]
+    assert spread.has_spreads and spread.d_alpha.sd == 0.05
+    sparse = study.conditions[2]
     assert [type(e).__name__ for e in sparse.error_models()] == ["SensorShift", "Dropout"]
     assert study.rows()[2].controller.settings_with(study.stop)["z"] == 3.0
 

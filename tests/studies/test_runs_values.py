@@ -152,8 +152,13 @@ def _metrics_by_hand(t, arrays, stop_index, limit) -> dict:
     )
 
 
+#: Metrics of a stop's forecast (NaN unless a predictive stop made one; tested in
+#: tests/control/test_stop_decision.py).
+_FORECAST = {"forecast_peak_C", "forecast_peak_std_C", "forecast_band_holds"}
+
+
 def _assert_metrics(got: dict, expected: dict) -> None:
-    assert set(got) == {*expected, "stop_reason"}
+    assert set(got) == {*expected, "stop_reason", *_FORECAST}
     for k, v in expected.items():
         assert got[k] == pytest.approx(v, rel=1e-12, nan_ok=True), k
 
