@@ -3,8 +3,11 @@
 The package knows nothing of ablation: it sees a :class:`Dynamics` and a
 :class:`Measurement`. Estimators are built by name through :func:`create`;
 :func:`available` lists them (built-ins and plug-ins of the entry-point group
-``necrotherm.estimators``). Modules that need filterpy (``ukf``) or gtsam
-(``fixed_lag``) are imported only when those estimators are first used.
+``necrotherm.estimators``). A model's parameter states (its layout's ``parameters``
+group) are estimated jointly by every estimator, or hypothesised on a grid by
+``mm`` (:class:`MultipleModelEstimator`, a likelihood-weighted bank of EKFs).
+Modules that need filterpy (``ukf``) or gtsam (``fixed_lag``) are imported only
+when those estimators are first used.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from estimators.gaussian import Gaussian, Trajectory
 from estimators.interfaces import Dynamics, Measurement
 from estimators.layout import LATENT, PARAMETERS, PHYSICAL, StateLayout
 from estimators.linear import LinearDynamics, LinearMeasurement
+from estimators.multiple_model import MMConfig, MultipleModelEstimator
 from estimators.openloop import OpenLoop, OpenLoopConfig
 from estimators.particle import ParticleFilter, PFConfig
 from estimators.registry import (
@@ -44,7 +48,9 @@ __all__ = [
     "Gaussian",
     "LinearDynamics",
     "LinearMeasurement",
+    "MMConfig",
     "Measurement",
+    "MultipleModelEstimator",
     "OpenLoop",
     "OpenLoopConfig",
     "PFConfig",

@@ -118,6 +118,13 @@ _BUILTIN: dict[str, tuple[str, str, str, str, dict[str, Any]]] = {
         "gtsam incremental fixed-lag smoother; newest state + marginal covariance",
         {"kind": "smoother", "smoother_config": {"lag_steps": 100}},
     ),
+    "mm": (
+        "estimators.multiple_model",
+        "make",
+        "MMConfig",
+        "bank of EKFs over a grid of the parameter states, weighted by their likelihoods (MMAE)",
+        {},
+    ),
 }
 
 _registered: dict[str, Registration] = {}

@@ -9,7 +9,7 @@ import pytest
 from estimators import registry
 from estimators.testing import check_estimator
 
-BUILTINS = ("openloop", "ekf", "ukf", "pf", "fls")
+BUILTINS = ("openloop", "ekf", "ukf", "pf", "fls", "mm")
 
 
 def _checks():

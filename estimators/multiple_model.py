@@ -1,0 +1,594 @@
+"""Multiple-model adaptive estimation (MMAE): a bank of EKFs over a parameter grid.
+
+The model's parameter states (the ``parameters`` group of its
+:class:`~estimators.layout.StateLayout`: ``d_alpha``, ``d_R``, ``sensor_shift``, ...)
+are not estimated continuously, as the EKF does, but hypothesised on a grid: one
+extended Kalman filter (a *member*) per grid point, each with its parameters
+pinned at that point's values, and every member weighted by how well it predicted
+the measurements so far (Magill 1965; Maybeck 1982, ch. 10). The estimate is the
+mixture of the members' Gaussians.
+
+Grid (at :meth:`~estimators.base.Estimator.reset`)
+    ``points`` values per parameter state, equally spaced over
+    ``prior mean +- span * prior sd`` (``points = 1``: the mean alone; an odd count
+    keeps the mean on the grid); the bank is their product, ``points ** n_p``
+    members (at most :data:`MAX_MEMBERS`). The default ``span = sqrt(3)`` covers a
+    uniform prior of that sd (half-width ``sqrt(3) sd``) end to end.
+Initial weights
+    ``initial_weights = "prior"`` (default): the prior's Gaussian density at the
+    grid points, normalised; ``"uniform"``: equal weights.
+Members
+    Member ``i`` starts from the prior conditioned on its parameter values
+    ``theta_i``: mean ``m_r + P_rp P_pp^+ (theta_i - m_p)``, covariance the Schur
+    complement ``P_rr - P_rp P_pp^+ P_pr`` (``^+``: pseudo-inverse, so a parameter
+    of prior variance 0 is conditioned on exactly), the parameter states' variance
+    exactly 0 and their process noise zeroed (:class:`PinnedParameters` states it
+    as a model). Such a member is a Kalman filter over the other states only: with
+    the parameters' rows and columns of ``P`` zero, neither the predict nor the
+    update can move them or give them variance, so each member carries only the
+    reduced state (no jitter is needed, and every member covariance stays
+    positive definite for the compiled kernels). Parameter states are constant by
+    the layout's definition; their rows of ``f`` are not evaluated.
+Each step
+    All members predict and update together: one batched call of each model
+    function over the bank and the EKF's own kernels
+    (:func:`~estimators.kalman.predict_repaired`,
+    :func:`~estimators.kalman.update_repaired`), as in
+    :class:`~estimators.batch.BatchEKF`. Log-weights gain
+    ``log N(y; y_hat_i, S_i)`` (the member's predicted measurement and innovation
+    covariance) and are normalised with a log-sum-exp; then every weight is raised
+    to at least ``weight_floor`` and the weights renormalised (so a floored weight
+    ends a little below the floor), which lets a member that was unlikely for a
+    while recover. A missing measurement leaves the weights unchanged.
+Estimate
+    The mixture's moments, ``m = sum w_i m_i`` and
+    ``P = sum w_i (P_i + (m_i - m)(m_i - m)^T)`` (symmetric PSD).
+Diagnostics
+    :class:`~estimators.base.StepInfo` carries the mixture's predicted measurement:
+    ``innovation = y - sum w_i y_hat_i`` and
+    ``innovation_cov = sum w_i (S_i + (y_hat_i - y_hat)(y_hat_i - y_hat)^T)``
+    under the weights before the update, ``nis`` from these two, ``ess =
+    1 / sum w_i^2`` (the bank's effective number of models, after the step) and
+    the members' covariance repairs, summed.
+
+A model without parameter states gives a bank of one member: the EKF, to the
+last bit (same kernels, same order of operations).
+
+References
+----------
+Magill (1965), "Optimal adaptive estimation of sampled stochastic processes".
+Maybeck (1982), *Stochastic Models, Estimation, and Control*, vol. 2, sec. 10.8.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar, Literal
+
+import numba
+import numpy as np
+
+from estimators.augment import ConstantStates
+from estimators.base import Estimator, StepInfo, step_info
+from estimators.ekf import ExtendedKalmanFilter
+from estimators.errors import EstimatorConfigError, EstimatorError
+from estimators.gaussian import Gaussian
+from estimators.interfaces import (
+    Dynamics,
+    FloatArray,
+    Measurement,
+    linearize_dynamics,
+    linearize_measurement,
+)
+from estimators.kalman import chol_solve, predict_repaired, symmetrize, update_repaired
+from estimators.layout import PARAMETERS, StateLayout
+
+__all__ = ["MAX_MEMBERS", "MMConfig", "MultipleModelEstimator", "PinnedParameters", "make"]
+
+#: The largest bank :class:`MultipleModelEstimator` builds (``points ** n_p`` members).
+MAX_MEMBERS = 1000
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MMConfig:
+    """Configuration of :class:`MultipleModelEstimator`.
+
+    Parameters
+    ----------
+    points : int
+        Grid values per parameter state (odd, >= 1: the prior mean is one of them).
+    span : float
+        Half-width of each parameter's grid in prior standard deviations (> 0);
+        ``sqrt(3)`` spans a uniform prior of that standard deviation end to end.
+    weight_floor : float
+        Smallest weight a member keeps after each update (before renormalising);
+        0 disables the floor. Must stay below ``1 / members``.
+    initial_weights : {"prior", "uniform"}
+        The members' weights at reset: the prior's density at the grid points
+        (normalised), or equal.
+    """
+
+    points: int = 3
+    span: float = math.sqrt(3.0)
+    weight_floor: float = 1e-8
+    initial_weights: Literal["prior", "uniform"] = "prior"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.points, bool) or int(self.points) != self.points:
+            raise EstimatorConfigError(f"points must be an integer, got {self.points!r}")
+        points = int(self.points)
+        if points < 1 or points % 2 == 0:
+            raise EstimatorConfigError(f"points must be odd and >= 1, got {self.points}")
+        object.__setattr__(self, "points", points)
+        span = float(self.span)
+        if not (math.isfinite(span) and span > 0.0):
+            raise EstimatorConfigError(f"span must be finite and > 0, got {self.span}")
+        object.__setattr__(self, "span", span)
+        floor = float(self.weight_floor)
+        if not (math.isfinite(floor) and 0.0 <= floor < 1.0):
+            raise EstimatorConfigError(f"weight_floor must be in [0, 1), got {self.weight_floor}")
+        object.__setattr__(self, "weight_floor", floor)
+        if self.initial_weights not in ("prior", "uniform"):
+            raise EstimatorConfigError(
+                f"initial_weights must be 'prior' or 'uniform', got {self.initial_weights!r}"
+            )
+
+
+class PinnedParameters:
+    """``base`` with the process noise of its parameter states zeroed.
+
+    ``f`` and the Jacobians are the base model's; ``Q`` has the rows and columns of
+    the states ``indices`` set to zero, the rest unchanged. With a prior whose
+    variance on those states is zero too, an EKF over this model holds them fixed:
+    a member of :class:`MultipleModelEstimator` (which computes the same filter on
+    the other states only).
+
+    Parameters
+    ----------
+    base
+        The model (a :class:`~estimators.interfaces.Dynamics`).
+    indices
+        The states whose process noise is zeroed (default: the layout's
+        ``parameters`` group).
+    """
+
+    def __init__(self, base: Any, indices: tuple[int, ...] | None = None) -> None:
+        layout = StateLayout.of(base)
+        if indices is None:
+            indices = layout.indices(layout.group(PARAMETERS))
+        idx = np.array(indices, dtype=np.intp)
+        if idx.size and (idx.min() < 0 or idx.max() >= layout.dim):
+            raise EstimatorConfigError(f"state indices {tuple(indices)} out of range")
+        self._base = base
+        self._idx = idx
+        self.state_names = tuple(base.state_names)
+        self.state_groups = dict(layout.groups)
+        self.dt_s = getattr(base, "dt_s", None)
+
+    @property
+    def base(self) -> Any:
+        """The wrapped model."""
+        return self._base
+
+    @property
+    def dim(self) -> int:
+        """State dimension (the base's)."""
+        return int(self._base.dim)
+
+    def f(self, x: FloatArray, u: Any) -> FloatArray:
+        """The base model's next state."""
+        return np.asarray(self._base.f(x, u), dtype=np.float64)
+
+    def jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray]:
+        """The base model's Jacobians."""
+        F, G = self._base.jacobian(x, u)
+        return np.asarray(F, dtype=np.float64), np.asarray(G, dtype=np.float64)
+
+    def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
+        """The base model's ``Q`` with the pinned rows and columns zeroed."""
+        return self._zeroed(np.asarray(self._base.process_noise(x, u), dtype=np.float64))
+
+    def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f``, ``F`` and the zeroed ``Q`` (the base's one-pass method when it has one)."""
+        fx, F, Q = linearize_dynamics(self._base, x, u)
+        return fx, F, self._zeroed(Q)
+
+    def _zeroed(self, Q: FloatArray) -> FloatArray:
+        Q = np.array(Q, dtype=np.float64)
+        Q[..., self._idx, :] = 0.0
+        Q[..., :, self._idx] = 0.0
+        return Q
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """``idx`` as a slice when it is a contiguous run (cheaper indexing), else itself."""
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
+def _logsumexp(a: FloatArray) -> float:
+    """``log(sum(exp(a)))`` of a 1-D array, shifted by its maximum."""
+    m = float(np.max(a))
+    if not math.isfinite(m):
+        return m
+    return m + math.log(float(np.sum(np.exp(a - m))))
+
+
+# ------------------------------------------------------------ compiled kernels
+# The bank's per-step bookkeeping (a few dozen flops per member) in one call each:
+# as numpy it took a dozen small calls, more time than the members' Kalman kernels.
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _reweigh(
+    logw: FloatArray, nis: FloatArray, logdet: FloatArray, p: int, floor: float
+) -> tuple[FloatArray, FloatArray, float]:
+    """Weights times ``N(y; y_hat_i, S_i)``, normalised, floored and renormalised.
+
+    ``log N = -(nis_i + log det S_i + p log 2 pi) / 2``. Returns the new log-weights,
+    the weights and their ESS ``1 / sum w^2``; ``ess`` is NaN when no weight is
+    finite and positive (the caller raises).
+    """
+    M = logw.shape[0]
+    out = np.empty(M)
+    c = p * _LOG_2PI
+    top = -np.inf
+    for i in range(M):
+        out[i] = logw[i] - 0.5 * (nis[i] + logdet[i] + c)
+        if out[i] > top:
+            top = out[i]
+    w = np.empty(M)
+    if not np.isfinite(top):
+        w[:] = np.nan
+        return out, w, np.nan
+    total = 0.0
+    for i in range(M):
+        w[i] = math.exp(out[i] - top)
+        total += w[i]
+    low = np.inf
+    for i in range(M):
+        w[i] /= total
+        low = min(low, w[i])
+    if low < floor:
+        total = 0.0
+        for i in range(M):
+            w[i] = max(w[i], floor)
+            total += w[i]
+        for i in range(M):
+            w[i] /= total
+        for i in range(M):
+            out[i] = math.log(w[i])
+    else:
+        shift = top + math.log(total)
+        for i in range(M):
+            out[i] -= shift
+    sq = 0.0
+    for i in range(M):
+        sq += w[i] * w[i]
+    return out, w, 1.0 / sq
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _mixture(
+    w: FloatArray, X: FloatArray, P: FloatArray, r: np.ndarray
+) -> tuple[FloatArray, FloatArray]:
+    """Moments of the mixture ``sum w_i N(X_i, P_i)``, ``P_i`` given on the states ``r``
+    (sorted).
+
+    ``mean = sum w_i X_i``, ``cov = sum w_i (P_i + d_i d_i^T)`` with ``d_i = X_i - mean``
+    (``P_i`` zero outside the rows and columns ``r``); the covariance is computed on
+    and below the diagonal and mirrored, so it is exactly symmetric. Also the
+    moments of the predicted measurements (``X``: ``y_hat (M, p)``, ``P``: ``S``,
+    ``r``: every component).
+    """
+    M, n = X.shape
+    mean = np.zeros(n)
+    for i in range(M):
+        for a in range(n):
+            mean[a] += w[i] * X[i, a]
+    cov = np.zeros((n, n))
+    d = np.empty(n)
+    for i in range(M):
+        for a in range(n):
+            d[a] = X[i, a] - mean[a]
+        wi = w[i]
+        for a in range(n):
+            da = wi * d[a]
+            for b in range(a + 1):
+                cov[a, b] += da * d[b]
+        for a in range(r.shape[0]):  # r is sorted: r[b] <= r[a] for b <= a
+            ra = r[a]
+            for b in range(a + 1):
+                cov[ra, r[b]] += wi * P[i, a, b]
+    for a in range(n):
+        for b in range(a):
+            cov[b, a] = cov[a, b]
+    return mean, cov
+
+
+class MultipleModelEstimator(Estimator):
+    """A bank of EKFs over a grid of the parameter states, weighted by their likelihoods.
+
+    Parameters
+    ----------
+    dynamics, measurement, config, rng
+        See :class:`estimators.base.Estimator`; ``config`` is an :class:`MMConfig`;
+        ``rng`` is unused. Both models must accept a batch of states ``(M, n)``
+        (with inputs ``(M, m)``) when the bank has more than one member.
+
+    Raises
+    ------
+    EstimatorConfigError
+        If the grid would have more than :data:`MAX_MEMBERS` members, or the weight
+        floor is not below ``1 / members``.
+
+    Notes
+    -----
+    A model without parameter states makes a bank of one member, run by an
+    :class:`~estimators.ekf.ExtendedKalmanFilter` (default config) itself: the same
+    estimates bit for bit, and its diagnostics with ``ess = 1``.
+
+    Examples
+    --------
+    >>> from estimators.linear import LinearDynamics, LinearMeasurement
+    >>> from estimators.augment import ConstantStates
+    >>> dyn = ConstantStates(LinearDynamics([[0.9]], [[0.0]], [[0.01]]), ("bias",))
+    >>> mm = MultipleModelEstimator(dyn, LinearMeasurement([[1.0, 1.0]], [[0.01]]))
+    >>> mm.reset(Gaussian([0.0, 0.0], [[1.0, 0.0], [0.0, 1.0]]))
+    >>> mm.grid[:, 0].round(4)
+    array([-1.7321,  0.    ,  1.7321])
+    >>> for _ in range(20):
+    ...     _ = mm.step(0.0, 1.7)
+    >>> int(np.argmax(mm.weights))
+    2
+    """
+
+    name: ClassVar[str] = "mm"
+    config_type: ClassVar[type] = MMConfig
+
+    def __init__(
+        self,
+        dynamics: Dynamics,
+        measurement: Measurement,
+        config: MMConfig | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> None:
+        super().__init__(dynamics, measurement, config, rng)
+        cfg: MMConfig = self.config
+        layout = StateLayout.of(dynamics)
+        self.layout = layout
+        p_idx = np.array(sorted(layout.indices(layout.group(PARAMETERS))), dtype=np.intp)
+        r_idx = np.setdiff1d(np.arange(self._n), p_idx).astype(np.intp)
+        self._p_idx, self._r_idx = p_idx, r_idx
+        self._ps, self._rs = _as_slice(p_idx), _as_slice(r_idx)
+        self._has_params = bool(p_idx.size)
+        members = cfg.points ** int(p_idx.size)
+        if members > MAX_MEMBERS:
+            raise EstimatorConfigError(
+                f"mm: {cfg.points} points on each of {p_idx.size} parameter states "
+                f"({', '.join(layout.group(PARAMETERS))}) make {members} members, more than "
+                f"{MAX_MEMBERS}; use fewer points"
+            )
+        if cfg.weight_floor * members >= 1.0:
+            raise EstimatorConfigError(
+                f"mm: weight_floor {cfg.weight_floor:g} must be below 1 / {members} members"
+            )
+        self._members = members
+        self._single = members == 1
+        self._ekf = None if self._has_params else ExtendedKalmanFilter(dynamics, measurement)
+        # The model the members' predict runs on: ConstantStates only append parameter
+        # states (all pinned here, constant under f), so the bank calls the innermost
+        # base model on its own states, once for the whole bank.
+        core: Any = dynamics
+        while isinstance(core, ConstantStates):
+            core = core.base
+        self._core = core
+        self._n_core = int(core.dim)
+        # the non-parameter states, all among the core's (every appended state is one)
+        self._core_full = bool(np.array_equal(r_idx, np.arange(self._n_core)))
+        self._all = np.arange(self._p, dtype=np.intp)
+
+    # ------------------------------------------------------------------ bank
+    @property
+    def members(self) -> int:
+        """Number of members (grid points)."""
+        return self._members
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        """The gridded parameter states, in the order of :attr:`grid`'s columns."""
+        return tuple(self.layout.names[i] for i in self._p_idx)
+
+    @property
+    def grid(self) -> FloatArray:
+        """Each member's parameter values, shape (M, n_p) (a copy)."""
+        self._require_ready()
+        return self._theta.copy()
+
+    @property
+    def weights(self) -> FloatArray:
+        """The members' current weights, shape (M,), summing to 1 (a copy)."""
+        self._require_ready()
+        return self._w.copy()
+
+    @property
+    def member_means(self) -> FloatArray:
+        """Each member's mean over every state, shape (M, n) (a copy)."""
+        self._require_ready()
+        if self._ekf is not None:
+            return np.array(self._ekf._estimate().mean)[None, :]
+        return np.array(self._X, dtype=np.float64).reshape(self._members, self._n)
+
+    @property
+    def member_covs(self) -> FloatArray:
+        """Each member's covariance over every state, shape (M, n, n) (parameters: 0)."""
+        self._require_ready()
+        if self._ekf is not None:
+            return np.array(self._ekf._estimate().cov)[None, :, :]
+        P = np.zeros((self._members, self._n, self._n))
+        r = self._r_idx
+        P[:, r[:, None], r] = np.reshape(self._P, (self._members, r.size, r.size))
+        return P
+
+    # ----------------------------------------------------------------- hooks
+    def _reset(self, prior: Gaussian) -> None:
+        cfg: MMConfig = self.config
+        if self._ekf is not None:
+            self._theta = np.zeros((1, 0))
+            self._logw = np.zeros(1)
+            self._w = np.ones(1)
+            self._ekf._reset(prior)
+            return
+        mean, cov = prior.mean, prior.cov
+        p, r = self._p_idx, self._r_idx
+        m_p, m_r = mean[p], mean[r]
+        P_pp = cov[np.ix_(p, p)]
+        P_rp = cov[np.ix_(r, p)]
+        P_rr = cov[np.ix_(r, r)]
+        sd = np.sqrt(np.maximum(np.diag(P_pp), 0.0))
+        offsets = np.linspace(-1.0, 1.0, cfg.points) if cfg.points > 1 else np.zeros(1)
+        axes = [m_p[j] + cfg.span * sd[j] * offsets for j in range(p.size)]
+        theta = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, p.size)
+        # Gaussian conditioning on theta: the pseudo-inverse for a degenerate P_pp
+        P_pp_inv = np.linalg.pinv(P_pp, hermitian=True)
+        d = theta - m_p
+        gain = P_rp @ P_pp_inv  # (n_r, n_p)
+        X_r = m_r + d @ gain.T
+        P_cond = symmetrize(P_rr - gain @ P_rp.T)
+        if cfg.initial_weights == "prior":
+            logw = -0.5 * np.einsum("ij,jk,ik->i", d, P_pp_inv, d)
+        else:
+            logw = np.zeros(theta.shape[0])
+        self._theta = theta
+        self._logw = logw - _logsumexp(logw)
+        self._w = np.exp(self._logw)
+        self._ess_now = 1.0 / float(self._w @ self._w)
+        X = np.empty((theta.shape[0], self._n))
+        X[:, self._rs] = X_r
+        X[:, self._ps] = theta
+        if self._single:
+            self._X = X[0].copy()
+            self._P = P_cond
+        else:
+            self._X = X
+            self._P = np.broadcast_to(P_cond, (theta.shape[0], *P_cond.shape)).copy()
+            self._u = np.empty((theta.shape[0], 0))
+
+    def _linearize_core(self, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f``, ``F`` and ``Q`` of the non-parameter states at every member's mean."""
+        X = self._X
+        Xc = X if self._n_core == self._n else X[..., : self._n_core]
+        if not self._single:  # one input per member: no broadcasting inside the model
+            if self._u.shape[1] != u.shape[0]:
+                self._u = np.empty((X.shape[0], u.shape[0]))
+            self._u[:] = u
+            u = self._u
+        fx, F, Q = linearize_dynamics(self._core, Xc, u)
+        if self._core_full:
+            return fx, F, Q
+        r = self._r_idx
+        return fx[..., self._rs], F[..., r[:, None], r], Q[..., r[:, None], r]
+
+    def _predict(self, u: FloatArray) -> StepInfo | None:
+        if self._ekf is not None:
+            return self._ekf._predict(u)
+        fx_r, F, Q = self._linearize_core(u)
+        x_r, P, repairs = predict_repaired(fx_r, self._P, F, Q)
+        X = np.empty_like(self._X)
+        X[..., self._rs] = x_r
+        X[..., self._ps] = self._X[..., self._ps]
+        self._X, self._P = X, P
+        return step_info(ess=self._ess_now, repairs=repairs)
+
+    def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
+        if self._ekf is not None:
+            return self._with_ess(self._ekf._update(y, measurement))
+        X = self._X
+        y_pred, H, R = linearize_measurement(measurement, X)
+        try:
+            res, repairs = update_repaired(
+                X[..., self._rs], self._P, y, y_pred, H[..., self._rs], R
+            )
+        except EstimatorError as exc:
+            raise EstimatorError(f"{self.name}: {exc}") from None
+        Xn = np.empty_like(X)
+        Xn[..., self._rs] = res.x
+        Xn[..., self._ps] = X[..., self._ps]
+        self._X, self._P = Xn, res.P
+        if self._single:  # weight 1: the member's own innovation statistics
+            return step_info(
+                updated=True,
+                innovation=res.innovation,
+                innovation_cov=res.S,
+                nis=float(res.nis),
+                ess=1.0,
+                repairs=repairs,
+            )
+        S = res.S  # (M, p, p)
+        # the mixture's predicted measurement, under the weights before this update
+        all_p = self._all if self._all.size == S.shape[-1] else np.arange(S.shape[-1])
+        y_hat, S_mix = _mixture(self._w, y_pred, S, all_p)
+        e_mix = y - y_hat
+        if S.shape[-1] == 1:
+            nis_mix = float(e_mix[0]) ** 2 / float(S_mix[0, 0])
+            logdet = np.log(S[:, 0, 0])
+        else:
+            nis_mix = float(e_mix @ chol_solve(S_mix, e_mix[:, None])[:, 0])
+            logdet = np.linalg.slogdet(S)[1]
+        logw, w, ess = _reweigh(
+            self._logw, np.asarray(res.nis), logdet, S.shape[-1], self.config.weight_floor
+        )
+        if not ess == ess:
+            raise EstimatorError(f"{self.name}: every member's likelihood is zero or not finite")
+        self._logw, self._w, self._ess_now = logw, w, ess
+        return step_info(
+            updated=True,
+            innovation=e_mix,
+            innovation_cov=S_mix,
+            nis=nis_mix,
+            ess=ess,
+            repairs=repairs,
+        )
+
+    def _step(self, u: FloatArray, y: FloatArray, measurement: Measurement) -> StepInfo:
+        if self._ekf is not None:  # the EKF's fused step
+            return self._with_ess(self._ekf._step(u, y, measurement))
+        return self._merged(self._predict(u), self._update(y, measurement))
+
+    @staticmethod
+    def _with_ess(info: StepInfo) -> StepInfo:
+        """The one member's diagnostics, with its ESS (1)."""
+        return step_info(
+            updated=info.updated,
+            innovation=info.innovation,
+            innovation_cov=info.innovation_cov,
+            nis=info.nis,
+            ess=1.0,
+            resampled=False,
+            repairs=info.repairs,
+        )
+
+    def _estimate(self) -> Gaussian:
+        if self._ekf is not None:
+            return self._ekf._estimate()
+        if self._single:
+            cov = np.zeros((self._n, self._n))
+            r = self._r_idx
+            cov[r[:, None], r] = self._P
+            return Gaussian.handed_over(self._X, cov)
+        mean, cov = _mixture(self._w, self._X, self._P, self._r_idx)
+        return Gaussian.handed_over(mean, cov)
+
+
+def make(
+    dynamics: Dynamics,
+    measurement: Measurement,
+    config: MMConfig | None = None,
+    rng: np.random.Generator | None = None,
+) -> MultipleModelEstimator:
+    """Factory used by the registry (the constructor)."""
+    return MultipleModelEstimator(dynamics, measurement, config, rng)
