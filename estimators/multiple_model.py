@@ -108,7 +108,20 @@ class MMConfig:
         0 disables the floor. Must stay below ``1 / members``.
     initial_weights : {"prior", "uniform"}
         The members' weights at reset: the prior's density at the grid points
-        (normalised), or equal.
+        (normalised), or equal. ``"prior"`` is the Bayes weighting under the
+        Gaussian prior the estimator is given; on the shipped model with the
+        sensor's shift as the parameter (studies of 40 runs, shifts +-0.3 and
+        drawn from the prior) the two differed by less than 0.01 C in the largest
+        temperature error before the stop (within 1.5 standard errors either way),
+        ``"prior"`` the smaller in about 3 runs of 4.
+
+    Notes
+    -----
+    The grid's resolution matters more than its weights: with ``points = 3`` a
+    shift of +-0.3 lies half way between grid points (-0.6, 0, 0.6) and the bank
+    settles on a wrong one, overconfident (95 % coverage 0.70-0.84 against the
+    EKF's 0.90-0.95); with ``points = 5`` (the shift on the grid) it matched the
+    EKF's temperature error and found the shift exactly.
     """
 
     points: int = 3
