@@ -303,6 +303,71 @@ def test_a_missing_measurement_leaves_the_weights_unchanged() -> None:
     assert not mm.last_step.updated and mm.last_step.ess == pytest.approx(1 / np.sum(w**2))
 
 
+class _BiasFirst:
+    """``dyn`` (states ``a, b, bias``) with its states reordered ``bias, a, b``."""
+
+    perm = np.array([2, 0, 1])
+
+    def __init__(self, dyn: Any) -> None:
+        self._dyn = dyn
+        self.dt_s = dyn.dt_s
+        self.state_names = ("bias", "a", "b")
+        self.state_groups = {"parameters": ("bias",), "physical": ("a", "b")}
+        self.dim = 3
+
+    def _in(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x)[..., np.argsort(self.perm)]
+
+    def f(self, x, u):
+        return self._dyn.f(self._in(x), u)[..., self.perm]
+
+    def jacobian(self, x, u):
+        F, G = self._dyn.jacobian(self._in(x), u)
+        return F[..., self.perm[:, None], self.perm], G[..., self.perm, :]
+
+    def process_noise(self, x, u):
+        return self._dyn.process_noise(self._in(x), u)[..., self.perm[:, None], self.perm]
+
+
+def test_parameter_states_anywhere_in_the_layout() -> None:
+    problem, dyn = _biased()
+    perm = _BiasFirst.perm
+    first = _BiasFirst(dyn)
+    H = problem.measurement.H[:, perm]
+    meas = LinearMeasurement(H, problem.measurement.R)
+    prior = Gaussian(problem.prior.mean[perm], problem.prior.cov[np.ix_(perm, perm)])
+    a = create("mm", dyn, problem.measurement, {"points": 5})
+    b = create("mm", first, meas, {"points": 5})
+    a.reset(problem.prior)
+    b.reset(prior)
+    ta, tb = a.run(problem.u, problem.y), b.run(problem.u, problem.y)
+    np.testing.assert_allclose(tb.means, ta.means[:, perm], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(tb.covs, ta.covs[:, perm[:, None], perm], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(b.weights, a.weights, rtol=1e-12)
+
+
+def test_a_partly_missing_measurement_uses_the_observed_components() -> None:
+    problem, dyn = _biased()
+    H1 = problem.measurement.H
+    two = LinearMeasurement(np.vstack([H1, [[0.0, 1.0, 0.0]]]), np.diag([0.04, 0.09]))
+    one = LinearMeasurement(H1, [[0.04]])
+    a, b = create("mm", dyn, two), create("mm", dyn, one)
+    a.reset(problem.prior)
+    b.reset(problem.prior)
+    for k in range(5):
+        y = problem.y[k, 0]
+        ga = a.step(problem.u[k], [y, np.nan])
+        gb = b.step(problem.u[k], y)
+        np.testing.assert_allclose(ga.mean, gb.mean, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(a.weights, b.weights, rtol=1e-13)
+    ga = a.step(problem.u[5], [problem.y[5, 0], 0.3])  # both seen: a 2-d innovation
+    info = a.last_step
+    assert info.innovation.shape == (2,) and info.innovation_cov.shape == (2, 2)
+    e, S = info.innovation, info.innovation_cov
+    assert info.nis == pytest.approx(float(e @ np.linalg.solve(S, e)), rel=1e-12)
+    assert abs(a.weights.sum() - 1.0) < 1e-14
+
+
 # ------------------------------------------------------------ configuration
 
 
