@@ -34,7 +34,10 @@ Each step
     function over the bank and the EKF's own kernels
     (:func:`~estimators.kalman.predict_repaired`,
     :func:`~estimators.kalman.update_repaired`), as in
-    :class:`~estimators.batch.BatchEKF`. Log-weights gain
+    :class:`~estimators.batch.BatchEKF` (states that a
+    :class:`~estimators.augment.ConstantStates` appended are parameters, constant
+    under ``f``: the bank calls the model they were appended to, on its own states).
+    Log-weights gain
     ``log N(y; y_hat_i, S_i)`` (the member's predicted measurement and innovation
     covariance) and are normalised with a log-sum-exp; then every weight is raised
     to at least ``weight_floor`` and the weights renormalised (so a floored weight
