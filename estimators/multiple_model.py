@@ -28,7 +28,7 @@ Members
     update can move them or give them variance, so each member carries only the
     reduced state (no jitter is needed, and every member covariance stays
     positive definite for the compiled kernels). Parameter states are constant by
-    the layout's definition; their rows of ``f`` are not evaluated.
+    the layout's definition; their rows of ``f`` are not used.
 Each step
     All members predict and update together: one batched call of each model
     function over the bank and the EKF's own kernels
