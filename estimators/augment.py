@@ -85,11 +85,11 @@ class ConstantStates:
     def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``Q`` in one pass (see ``Dynamics.linearize``)."""
         x = np.asarray(x, dtype=float)
-        fx, F, Q = linearize_dynamics(self._base, x[: self._n], u)
-        out = np.empty(self.dim)
-        out[: self._n] = fx
-        out[self._n :] = x[self._n :]
-        return out, self._block(F), self._noise_block(Q)
+        fx, F, Q = linearize_dynamics(self._base, x[..., : self._n], u)
+        out = np.empty(x.shape)
+        out[..., : self._n] = fx
+        out[..., self._n :] = x[..., self._n :]
+        return out, self._block(F), self._noise_block(np.asarray(Q))
 
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""

@@ -124,10 +124,11 @@ class MMConfig:
     shift of +-0.3 lies half way between grid points (-0.6, 0, 0.6) and the bank
     settles on a wrong one, overconfident (95 % coverage 0.70-0.84 against the
     EKF's 0.90-0.95); with ``points = 5`` (the shift on the grid) it matched the
-    EKF's temperature error and found the shift exactly.
+    EKF's temperature error and found the shift exactly, hence the default of 5
+    (125 members for three parameter states).
     """
 
-    points: int = 3
+    points: int = 5
     span: float = math.sqrt(3.0)
     weight_floor: float = 1e-8
     initial_weights: Literal["prior", "uniform"] = "prior"

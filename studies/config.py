@@ -80,6 +80,7 @@ from plant.validation import (
 from studies.spread import TRUNCATION_SD, Spread, as_spread_or_value, bounds, draw, mean_of
 
 __all__ = [
+    "BAYES",
     "Condition",
     "ControllerSpec",
     "EstimatorSpec",
@@ -125,6 +126,9 @@ _ADDED_DEFAULTS = {
     "prior": ("parameter_std", "d_alpha_halfwidth", "d_R_halfwidth", "sensor_shift_halfwidth"),
     "measurement": ("estimate_shift", "shift_walk_std"),
 }
+
+#: Label of the exact Bayesian reference's row (:mod:`studies.bayes`).
+BAYES = "bayes"
 
 #: Condition fields that may be given as a spread over runs.
 _SPREAD_FIELDS = ("d_alpha", "d_R", "shift")
@@ -543,6 +547,12 @@ class StudyConfig:
     controllers
         Closed loop: controllers by name; when empty, those of ``stop.rules``.
         The oracle is always added as a reference.
+    measurement, prior, plant
+        The sensor model and prior the estimators assume; the truth plant.
+    bayes
+        Open loop: add the row ``bayes``, the exact posterior over the physics
+        plant family (:mod:`studies.bayes`), the accuracy limit every estimator is
+        shown beside (``--no-bayes`` skips it).
     """
 
     name: str
@@ -562,8 +572,11 @@ class StudyConfig:
     measurement: MeasurementModel = field(default_factory=MeasurementModel)
     prior: PriorSpec = field(default_factory=PriorSpec)
     plant: PlantSpec = field(default_factory=PlantSpec)
+    bayes: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.bayes, bool):
+            raise ConfigError(f"bayes must be true or false, got {self.bayes!r}")
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
             raise ConfigError(f"study name {self.name!r} may use letters, digits and _.+-= only")
         if self.kind not in _RUN_KINDS:
@@ -589,6 +602,15 @@ class StudyConfig:
             dup = {n for n in items if items.count(n) > 1}
             if dup:
                 raise ConfigError(f"duplicate {what} {sorted(dup)[0]!r}")
+        if self.has_bayes and BAYES in [e.label for e in self.estimators]:
+            raise ConfigError(
+                f"estimator label {BAYES!r} is the exact reference's row; label it otherwise"
+            )
+
+    @property
+    def has_bayes(self) -> bool:
+        """Whether runs add the ``bayes`` reference row (open loop, unless ``bayes = false``)."""
+        return self.bayes and self.kind == "open_loop"
 
     def with_runs(self, runs: int) -> StudyConfig:
         """Copy with another number of runs."""

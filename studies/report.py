@@ -15,6 +15,9 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from studies.config import BAYES
 from studies.runs import ORACLE
 
 __all__ = ["render_report"]
@@ -44,16 +47,20 @@ def _m(rec: dict[str, Any], key: str, stat: str = "mean") -> float:
 
 
 def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
+    reference = next((r for r in records if r["estimator"] == BAYES), None)
+    ref = _m(reference, "max_err_before_stop_C") if reference else math.nan
     lines = [
-        "| estimator | max abs err before stop (C), mean | worst | RMSE before stop (C) "
-        "| bias (C) | max abs err overall (C) | 95 % coverage "
+        "| estimator | max abs err before stop (C), mean | x bayes | worst "
+        "| RMSE before stop (C) | bias (C) | max abs err overall (C) | 95 % coverage "
         "| NEES of T, mean (steps inside the 95 % band) | NIS |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in records:
         c = r["consistency"]["nees_T"]
+        err = _m(r, "max_err_before_stop_C")
+        ratio = err / ref if ref > 0 else math.nan
         lines.append(
-            f"| {r['estimator']} | {_f(_m(r, 'max_err_before_stop_C'))} "
+            f"| {r['estimator']} | {_f(err)} | {_f(ratio)} "
             f"| {_f(_m(r, 'max_err_before_stop_C', 'worst'))} "
             f"| {_f(_m(r, 'rmse_before_stop_C'))} | {_f(_m(r, 'bias_before_stop_C'))} "
             f"| {_f(_m(r, 'max_err_C'))} | {_f(_m(r, 'coverage95'))} "
@@ -82,6 +89,34 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+#: The truth (``RunResult.truth`` key) of each parameter state, where the names differ.
+_TRUE_PARAMETER = {"sensor_shift": "shift"}
+
+
+def _parameter_table(
+    records: list[dict[str, Any]], names: tuple[str, ...], runs: list[Any]
+) -> list[str]:
+    """Each row's parameter posterior at the stop (mean of the runs' means and sds)."""
+    truths = {}
+    for name in names:
+        values = [r.truth.get(_TRUE_PARAMETER.get(name, name), math.nan) for r in runs]
+        truths[name] = float(np.mean(values)) if values else math.nan
+    head = " | ".join(f"{n} at the stop: mean (sd)" for n in names)
+    lines = [
+        f"| estimator | {head} |",
+        "|---|" + "---|" * len(names),
+        "| truth (mean over runs) | " + " | ".join(_f(truths[n], 3) for n in names) + " |",
+    ]
+    for r in records:
+        cells = [
+            f"{_f(_m(r, f'{n}_mean_stop'), 3)} ({_f(_m(r, f'{n}_std_stop'), 3)})" for n in names
+        ]
+        if all(c == "- (-)" for c in cells):
+            continue
+        lines.append(f"| {r['estimator']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _estimator(rec: dict[str, Any], pairs: Pairs) -> str:
     """The estimator label of a record's row (``""`` for a row without one)."""
     return pairs[rec["estimator"]][0]
@@ -95,7 +130,9 @@ def _controller(rec: dict[str, Any], pairs: Pairs) -> str:
 def _open_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     key = "max_err_before_stop_C"
     filters = [
-        r for r in records if _estimator(r, pairs) != _OPEN_LOOP and math.isfinite(_m(r, key))
+        r
+        for r in records
+        if _estimator(r, pairs) not in (_OPEN_LOOP, BAYES) and math.isfinite(_m(r, key))
     ]
     base = next((r for r in records if _estimator(r, pairs) == _OPEN_LOOP), None)
     if not filters:
@@ -105,11 +142,22 @@ def _open_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
                 f"{_f(_m(base, key))} C on average."
             )
         return ""
-    best = min(filters, key=lambda r: _m(r, key))
+    ranked = sorted(filters, key=lambda r: _m(r, key))
+    best = ranked[0]
     text = (
         f"Best estimator: **{best['estimator']}**, max |T error| before the stop "
-        f"{_f(_m(best, key))} C on average (worst run {_f(_m(best, key, 'worst'))} C)."
+        f"{_f(_m(best, key))} C on average (worst run {_f(_m(best, key, 'worst'))} C)"
     )
+    if len(ranked) > 1:
+        gap = _m(ranked[1], key) - _m(best, key)
+        text += f", {_f(gap)} C ahead of {ranked[1]['estimator']}"
+    text += "."
+    reference = next((r for r in records if _estimator(r, pairs) == BAYES), None)
+    if reference is not None and _m(reference, key) > 0:
+        text += (
+            f" The exact posterior (bayes) reaches {_f(_m(reference, key))} C: the best is "
+            f"{_f(_m(best, key) / _m(reference, key))}x that."
+        )
     if base is not None:
         b = _m(base, key)
         verdict = "beats" if _m(best, key) < b else "does not beat"
@@ -226,5 +274,10 @@ def render_report(results: Any) -> str:
         )
         if verdict:
             lines += [verdict, ""]
+        runs = results.runs_of(cond.name)
+        names = runs[0].parameter_names if runs else ()
+        if names:
+            lines += ["Parameter estimates:", ""]
+            lines += [*_parameter_table(recs, names, runs), ""]
         lines += _figures(figures_dir, [f"{cond.name}_estimates.png", f"{cond.name}_errors.png"])
     return "\n".join(lines)

@@ -30,7 +30,8 @@ from plant.error_models import apply_errors, build_plant, wrap_sensor
 from plant.protocols import parse as parse_protocol
 from plant.sensors import SampledSensor
 from plant.target import TargetPlant
-from studies.config import OPEN_LOOP_PROTOCOL, Condition, Row, StudyConfig
+from studies.bayes import BayesPosterior, condition_posterior
+from studies.config import BAYES, OPEN_LOOP_PROTOCOL, Condition, Row, StudyConfig
 from studies.metrics import RunSeries, run_metrics
 from studies.wiring import SENSOR_SHIFT, assumed_dynamics, prior_belief, with_sensor_shift
 
@@ -268,6 +269,51 @@ def _forecast_metrics(decision: dict[str, float], m: dict[str, Any]) -> dict[str
     return {"forecast_peak_C": mean, "forecast_peak_std_C": std, "forecast_band_holds": holds}
 
 
+def _bayes_arrays(
+    posterior: BayesPosterior, shared: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """The ``bayes`` row's series: the posterior's moments on the run's shared rollout."""
+    K1 = posterior.T_mean_C.size
+    cov = np.zeros((K1, 2, 2))
+    cov[:, 0, 0] = posterior.T_std_C**2
+    cov[:, 1, 1] = posterior.cem_std_min**2
+    arrays = {
+        "T_mean_C": np.array(posterior.T_mean_C),
+        "T_std_C": np.array(posterior.T_std_C),
+        "cem_mean_min": np.array(posterior.cem_mean_min),
+        "cem_std_min": np.array(posterior.cem_std_min),
+        "cov": cov,
+        "nis": np.full(K1, np.nan),
+        "x_mean": np.zeros((K1, 0)),
+        "x_std": np.zeros((K1, 0)),
+    }
+    for key in ("u_C", "T_true_C", "cem_true_min", "y_cem_min"):
+        arrays[key] = shared[key]
+    return arrays
+
+
+#: The model's parameter state each of the exact posterior's parameters is.
+_BAYES_PARAMETERS = {"d_alpha": "d_alpha", "d_R": "d_R", "sensor_shift": "shift"}
+
+
+def _bayes_parameter_metrics(
+    posterior: BayesPosterior, layout: StateLayout, stop_index: int | None
+) -> dict[str, float]:
+    """The exact posterior's parameters under the model's parameter-state names."""
+    out: dict[str, float] = {}
+    end = posterior.T_mean_C.size - 1
+    at = {"stop": end if stop_index is None else stop_index, "end": end}
+    for name in layout.group(PARAMETERS):
+        field_ = _BAYES_PARAMETERS.get(name)
+        if field_ is None:
+            continue
+        mean, std = getattr(posterior, f"{field_}_mean"), getattr(posterior, f"{field_}_std")
+        for when, k in at.items():
+            out[f"{name}_mean_{when}"] = float(mean[k])
+            out[f"{name}_std_{when}"] = float(std[k])
+    return out
+
+
 def _parameter_metrics(
     arrays: dict[str, np.ndarray], layout: StateLayout, stop_index: int | None
 ) -> dict[str, float]:
@@ -388,6 +434,16 @@ def execute_run(spec: RunSpec) -> RunResult:
             "" if row.estimator is None else row.estimator.label,
             row.controller.label,
         )
+    if study.has_bayes:
+        first = series[study.rows()[0].label]
+        posterior = condition_posterior(study, cond, first["u_C"], first["y_cem_min"])
+        arrays = _bayes_arrays(posterior, first)
+        series[BAYES] = arrays
+        metrics[BAYES] = _metrics(t, arrays, eval_index, study.stop.T_limit_C, "none")
+        metrics[BAYES].update(_parameter_metrics(arrays, layout, eval_index))
+        metrics[BAYES].update(_bayes_parameter_metrics(posterior, layout, eval_index))
+        metrics[BAYES].update(_forecast_metrics({}, metrics[BAYES]))
+        pairs[BAYES] = (BAYES, study.rows()[0].controller.label)
     truth = _applied_truth(plant_config, law, offset_C)
     return RunResult(
         cond.name,

@@ -43,6 +43,14 @@ def warm_up() -> float:
             est.step(DEVICE_MAX_C, y)
         est.predict(DEVICE_MAX_C)
         est.update(0.1)
+    # mm's own kernels run only over parameter states: the sensor's shift, say
+    from estimators.augment import ConstantStates
+
+    shifted = ConstantStates(dyn, ("sensor_shift",), 1e-4)
+    mm = create("mm", shifted, CemMeasurement.for_sensor(0.2, shift_index=dyn.dim), None, None)
+    mm.reset(Gaussian(np.append(x0, 0.0), np.diag(np.append(np.diag(prior.cov), 0.1))))
+    for y in (0.1, float("nan"), 0.1):
+        mm.step(DEVICE_MAX_C, y)
     # read-only arrays (an estimate's mean is one) are a type of their own to numba
     x_ro = x0.copy()
     x_ro.flags.writeable = False

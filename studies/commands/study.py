@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
 HELP = "run a Monte Carlo study: a preset (fig5..fig9, paper, sweep) or a TOML file"
 
@@ -28,6 +29,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-recording", action="store_true", help="skip recording.rrd and figures"
     )
+    parser.add_argument(
+        "--no-bayes",
+        action="store_true",
+        help="skip the exact Bayesian reference row (bayes) of open-loop studies",
+    )
     parser.add_argument("--out", required=True, help="output directory")
 
 
@@ -42,6 +48,8 @@ def run(args: argparse.Namespace) -> int:
     studies = load_study(args.study)
     if args.runs is not None:
         studies = [s.with_runs(args.runs) for s in studies]
+    if args.no_bayes:
+        studies = [dataclasses.replace(s, bayes=False) for s in studies]
     check_estimators(studies)
     out = check_output_directory(args.out)
     counts = _RunCounts(sum(s.runs * len(s.conditions) for s in studies))

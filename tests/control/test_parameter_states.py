@@ -87,6 +87,7 @@ def _study(kind: str):
         "prior": {"d_alpha_halfwidth": 0.2 * 3**0.5, "d_R_halfwidth": 0.2 * 3**0.5},
         "conditions": [{"random_halfwidth": 0.2, "d_alpha": 0.2, "protocol": "step-off:40"}],
         "estimators": ESTIMATORS,
+        "bayes": False,  # the rows under test are the estimators'
     }
     if kind == "closed_loop":
         raw["controllers"] = [

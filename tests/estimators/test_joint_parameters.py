@@ -53,6 +53,13 @@ def test_constant_states_are_constant_and_named_as_parameters() -> None:
     batch = np.stack([x, x + 1.0])
     np.testing.assert_array_equal(dyn.f(batch, 1.0)[:, 2], batch[:, 2])
     assert dyn.process_noise(batch, 1.0).shape == (2, 3, 3)
+    # a batch of states linearises as each one does (what BatchEKF and mm call)
+    fb, Fb, Qb = dyn.linearize(batch, np.ones((2, 1)))
+    for b in range(2):
+        one = dyn.linearize(batch[b], 1.0)
+        np.testing.assert_allclose(fb[b], one[0], rtol=1e-15)
+        np.testing.assert_array_equal(Fb[b], one[1])
+        np.testing.assert_allclose(Qb[b], one[2], rtol=1e-15)
     layout = StateLayout.of(dyn)
     assert layout.group("parameters") == ("bias",) and layout.index("bias") == 2
     assert dyn.state_names == ("a", "b", "bias")

@@ -104,12 +104,12 @@ def test_bad_files(tmp_path) -> None:
 #: directories written before hold other numbers and must not resume; since then, a new
 #: field at its default must leave these unchanged.
 _PRESET_FINGERPRINTS = {
-    "fig5": "db5e76a1af8eb63a48ed1724e71a516b6b7d2b3c88e5cdfb2394d12b9d002cde",
-    "fig6": "49566456cfe6019886cec6bfcacd4e328d55b33f89e7c963c7d12a711c4a40f7",
-    "fig7": "7bbf967d1683b9d53728fd965d296a38234a30846e339667c27759d6f88f819f",
-    "fig8": "15c7b83306dcbc2f1c0b3d5c97e3c23d7e794a3f4219c328b2004c84df63ac18",
-    "fig9": "c8bad3f699ab45ca3ff14e57ad7f69d7c638900e730f5a0ec2f6869a950006d8",
-    "sweep": "98bcc72aecfdee62c50c140cce58b1a65c361ffeff5ee108685763ad27cdda39",
+    "fig5": "e49ebb8123ce4542b607dd71ebf6a1aef710ce08f3c73d7e45ea51ef9832bb00",
+    "fig6": "c16e5a5308c5dd332b42ec8f9285bda1d9494422a00bf7dfd0f474ddd383fac8",
+    "fig7": "84c77ba92fe7e09298e815c07ada238601e6185b6d88125a35e1016a2129bd83",
+    "fig8": "49fd87b324d9a9c515728cb89d3df4c290aeaf705240b7c04bb454f13ac8598b",
+    "fig9": "504470fab7c7f737c6a3e5bcff55f658448c4f248ee220e39a6a585980a379c3",
+    "sweep": "b1f592610910f09497edafa9251ad3059f78176200effe970ffaae45d5910b2a",
 }
 
 

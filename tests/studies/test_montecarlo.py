@@ -46,7 +46,8 @@ def test_local_and_process_executors_give_identical_numbers(tmp_path) -> None:
     a = run_study(study, tmp_path / "local", executor=make_executor("local"))
     b = run_study(study, tmp_path / "process", executor=make_executor("process", 2))
     assert _runs_csv(tmp_path / "local") == _runs_csv(tmp_path / "process")
-    assert len(a.runs) == 6 and {r["estimator"] for r in a.summary} == {"openloop", "ekf"}
+    assert len(a.runs) == 6
+    assert {r["estimator"] for r in a.summary} == {"openloop", "ekf", "bayes"}
     ra, rb = (
         sorted(a.runs, key=lambda r: (r.condition, r.run)),
         sorted(b.runs, key=lambda r: (r.condition, r.run)),
@@ -73,7 +74,7 @@ def test_study_outputs_and_values(tmp_path) -> None:
     summary = json.loads((tmp_path / "summary.json").read_text())
     recs = {(r["condition"], r["estimator"]): r for r in summary["records"]}
     assert set(recs) == {
-        (c, e) for c in ("random20pct", "alpha+20pct") for e in ("openloop", "ekf")
+        (c, e) for c in ("random20pct", "alpha+20pct") for e in ("openloop", "ekf", "bayes")
     }
     rec = recs[("random20pct", "ekf")]
     assert rec["n_runs"] == 3 and rec["metrics"]["max_err_before_stop_C"]["n"] == 3

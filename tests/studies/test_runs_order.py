@@ -31,6 +31,7 @@ SMALL = {
         {"name": "b_random", "random_halfwidth": 0.2},
     ],
     "estimators": [{"name": "openloop"}, {"name": "ekf"}],
+    "bayes": False,  # the reference row's place is tested in test_bayes_row.py
 }
 
 EXPECTED = [

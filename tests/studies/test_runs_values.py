@@ -61,6 +61,7 @@ OPEN = {
     "prior": {"T_std_C": 0.3, "cem_std_min": 0.02},
     "measurement": {"rel_std": 0.1, "floor_min": 0.01},
     "conditions": [{"name": "first"}, COND],
+    "bayes": False,  # the reference row: tests/studies/test_bayes_row.py
     "estimators": [
         {"name": "ekf"},
         {"name": "pf", "label": "pf-small", "settings": {"n_particles": 40}},
