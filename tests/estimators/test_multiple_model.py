@@ -190,7 +190,7 @@ def test_the_grid_is_the_product_over_the_parameter_states() -> None:
     problem, dyn = _biased()
     two = ConstantStates(dyn, ("gain",), 0.0)
     meas = LinearMeasurement([[1.0, 0.5, 1.0, 0.0]], problem.measurement.R)
-    mm = create("mm", two, meas)
+    mm = create("mm", two, meas, {"points": 3})
     assert mm.members == 9 and mm.parameter_names == ("bias", "gain")
     mm.reset(Gaussian([1.0, 0.0, 0.5, -1.0], np.diag([0.5, 0.3, 0.75, 3.0])))
     b = 0.5 + 1.5 * np.array([-1.0, 0.0, 1.0])
@@ -206,7 +206,7 @@ def test_the_grid_is_the_product_over_the_parameter_states() -> None:
 
 def test_the_weights_are_the_members_gaussian_likelihoods() -> None:
     problem, dyn = _biased()
-    mm = create("mm", dyn, problem.measurement, {"weight_floor": 0.0})
+    mm = create("mm", dyn, problem.measurement, {"points": 3, "weight_floor": 0.0})
     mm.reset(problem.prior)
     grid = mm.grid[:, 0]
     np.testing.assert_allclose(grid, [-BIAS, 0.0, BIAS], rtol=1e-15)
@@ -259,7 +259,7 @@ def test_the_true_member_wins_and_the_estimate_becomes_its_kalman_filter() -> No
     # the bias is weakly identifiable here (the input barely excites the states):
     # the true member's weight passes 0.99 after about 300 steps, 1 - 1e-7 by 1000
     problem, dyn = _biased(steps=1000)
-    mm = create("mm", dyn, problem.measurement)
+    mm = create("mm", dyn, problem.measurement, {"points": 3})
     mm.reset(problem.prior)
     traj = mm.run(problem.u, problem.y)
     w = mm.weights
@@ -279,7 +279,7 @@ def test_the_weight_floor_lets_a_member_recover() -> None:
     y[300:] -= 2 * BIAS  # the bias jumps from +0.7 to -0.7 (grid points 2 and 0)
     weights = {}
     for floor in (1e-8, 0.0):
-        mm = create("mm", dyn, problem.measurement, {"weight_floor": floor})
+        mm = create("mm", dyn, problem.measurement, {"points": 3, "weight_floor": floor})
         mm.reset(problem.prior)
         mm.run(problem.u[:300], y[:300])
         assert mm.weights[2] > 0.9999
@@ -294,7 +294,7 @@ def test_the_weight_floor_lets_a_member_recover() -> None:
 
 def test_a_missing_measurement_leaves_the_weights_unchanged() -> None:
     problem, dyn = _biased()
-    mm = create("mm", dyn, problem.measurement)
+    mm = create("mm", dyn, problem.measurement, {"points": 3})
     mm.reset(problem.prior)
     mm.step(problem.u[0], problem.y[0])
     w = mm.weights
