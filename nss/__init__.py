@@ -43,13 +43,28 @@ def pretrained_path(name: str) -> Path:
     return _PRETRAINED_DIR / f"{name}.safetensors"
 
 
-def load_dynamics(name_or_path: str | Path = "default") -> NSSDynamics:
-    """Load a shipped model by name (``"paper"``, ``"default"``) or a ``.safetensors`` path.
+def load_dynamics(
+    name_or_path: str | Path = "default", *, parameter_std: float | None = None
+) -> NSSDynamics:
+    """Load a shipped model by name (``"paper"``, ``"default"``, ``"parametric"``) or a
+    ``.safetensors`` path.
+
+    Parameters
+    ----------
+    name_or_path
+        Shipped model or checkpoint file.
+    parameter_std
+        Random walk of the parameter states per step (standard deviation of their
+        process noise), instead of the checkpoint's; only for a model with
+        parameter states (``parametric``).
 
     Raises
     ------
     CheckpointError
         Unknown name, missing or invalid file (one line).
+    ConfigError
+        ``parameter_std`` not a positive number, or given for a model without
+        parameter states.
     """
     s = str(name_or_path)
     path = pretrained_path(s) if s in PRETRAINED else Path(s)
@@ -57,4 +72,4 @@ def load_dynamics(name_or_path: str | Path = "default") -> NSSDynamics:
         raise CheckpointError(
             f"{s!r} is neither a shipped model ({', '.join(PRETRAINED)}) nor a .safetensors file"
         )
-    return load(path).dynamics()
+    return load(path).dynamics(parameter_std=parameter_std)

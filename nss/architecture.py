@@ -2,10 +2,19 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from nss.layout import PHYSICAL_STATES, StateSlices, slices, state_groups
+from nss.layout import (
+    D_ALPHA,
+    D_R,
+    PHYSICAL_STATES,
+    StateSlices,
+    check_parameters,
+    slices,
+    state_groups,
+)
 from plant.errors import ConfigError
 
 __all__ = ["ACTIVATIONS", "NSSArchitecture"]
@@ -18,12 +27,14 @@ ACTIVATIONS = ("tanh",)
 class NSSArchitecture:
     """Structure of the neural state-space map ``x[k+1] = f(x[k], u[k])``.
 
-    The public state is ``[T_C, CEM_min, z1 .. zm]`` with ``m = n_latent``
-    latent states (dimensionless, zero at rest), declared by group in
+    The public state is ``[T_C, CEM_min, z1 .. zm, p...]`` with ``m = n_latent``
+    latent states (dimensionless, zero at rest) and the parameter states ``p``
+    (:attr:`parameters`, zero at the nominal model), declared by group in
     :attr:`state_groups` (see :mod:`nss.layout`). One MLP maps the normalised
-    features ``[t, (c), z, v]`` (temperature, optionally the log dose, latent
-    states, input) to ``1 + m + 1`` outputs: the temperature increment, the
-    latent increments and the log dose rate.
+    features ``[t, (c), z, (a), v]`` (temperature, optionally the log dose, latent
+    states, optionally the diffusivity error, input) to ``1 + m + 1`` outputs: the
+    temperature increment, the latent increments and the log dose rate. The
+    parameter states are constant under the map.
 
     Parameters
     ----------
@@ -56,6 +67,19 @@ class NSSArchitecture:
     init_scale
         Standard deviation of the output layer's initial weights: the map
         starts near the identity (residual form).
+    parameters
+        Uncertain parameters carried as states, after the latent states, from
+        :data:`nss.layout.PARAMETER_STATES`: ``d_alpha``, the relative error of the
+        thermal diffusivity, enters the MLP as the feature ``a = d_alpha /
+        parameter_scale`` (the net learns what the diffusivity does); ``d_R``, the
+        relative error of CEM43's ``R_high``, enters the structured dose rate as
+        physics: ``log R`` above the breakpoint gains ``log(1 + d_R)``, as the
+        plant's ``DoseConstant`` error scales ``R_high`` (``R_low`` unchanged).
+        Nothing else depends on ``d_R``: the dose does not feed back into the
+        temperature. Empty (the default) for a nominal model.
+    parameter_scale
+        Scale of the ``d_alpha`` feature (about the standard deviation of the
+        training range).
     """
 
     hidden: tuple[int, ...] = (32, 64, 32)
@@ -66,9 +90,18 @@ class NSSArchitecture:
     dose_structure: bool = True
     dose_breakpoint_C: float = 43.0
     init_scale: float = 1e-3
+    parameters: tuple[str, ...] = ()
+    parameter_scale: float = 0.2
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "parameters", check_parameters(self.parameters))
+        if D_R in self.parameters and not self.dose_structure:
+            raise ConfigError(f"the parameter state {D_R!r} needs dose_structure=True")
+        scale = float(self.parameter_scale)
+        if not (math.isfinite(scale) and scale > 0):
+            raise ConfigError(f"parameter_scale must be finite and > 0, got {scale}")
+        object.__setattr__(self, "parameter_scale", scale)
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ConfigError(f"hidden widths must be positive integers, got {self.hidden}")
         if self.activation not in ACTIVATIONS:
@@ -80,13 +113,18 @@ class NSSArchitecture:
 
     @property
     def n_state(self) -> int:
-        """Dimension of the public state ``[T_C, CEM_min, z...]``."""
-        return len(PHYSICAL_STATES) + self.n_latent
+        """Dimension of the public state ``[T_C, CEM_min, z..., p...]``."""
+        return len(PHYSICAL_STATES) + self.n_latent + len(self.parameters)
+
+    @property
+    def alpha_feature(self) -> bool:
+        """Whether the MLP reads the diffusivity error (``d_alpha`` is a state)."""
+        return D_ALPHA in self.parameters
 
     @property
     def n_features(self) -> int:
         """Width of the MLP input."""
-        return 1 + int(self.dose_input) + self.n_latent + 1
+        return 1 + int(self.dose_input) + self.n_latent + int(self.alpha_feature) + 1
 
     @property
     def n_outputs(self) -> int:
@@ -96,8 +134,8 @@ class NSSArchitecture:
     @property
     def state_groups(self) -> dict[str, tuple[str, ...]]:
         """The states by group, in state order: ``physical`` (``T_C``, ``CEM_min``),
-        ``latent`` (``z1 .. zm``) and ``parameters`` (none). A fresh dict."""
-        return state_groups(self.n_latent)
+        ``latent`` (``z1 .. zm``) and ``parameters`` (:attr:`parameters`). A fresh dict."""
+        return state_groups(self.n_latent, self.parameters)
 
     @property
     def state_names(self) -> tuple[str, ...]:
@@ -107,7 +145,7 @@ class NSSArchitecture:
     @property
     def slices(self) -> StateSlices:
         """Where each group lies in the state (see :class:`nss.layout.StateSlices`)."""
-        return slices(self.n_latent)
+        return slices(self.n_latent, self.parameters)
 
     def layer_shapes(self) -> list[tuple[int, int]]:
         """``(out, in)`` shape of each linear layer's weight, input to output."""
@@ -115,9 +153,14 @@ class NSSArchitecture:
         return [(widths[i + 1], widths[i]) for i in range(len(widths) - 1)]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready record."""
+        """JSON-ready record; a model without parameter states leaves their fields out
+        (its record is the one written before they existed)."""
         d = asdict(self)
         d["hidden"] = list(self.hidden)
+        if self.parameters:
+            d["parameters"] = list(self.parameters)
+        else:
+            del d["parameters"], d["parameter_scale"]
         return d
 
     @classmethod
@@ -132,8 +175,10 @@ class NSSArchitecture:
             "dose_structure",
             "dose_breakpoint_C",
             "init_scale",
+            "parameters",
+            "parameter_scale",
         }
         unknown = set(d) - known
         if unknown:
             raise ConfigError(f"unknown architecture keys: {sorted(unknown)}")
-        return cls(**{k: (tuple(v) if k == "hidden" else v) for k, v in d.items()})
+        return cls(**{k: (tuple(v) if k in ("hidden", "parameters") else v) for k, v in d.items()})

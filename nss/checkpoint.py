@@ -1,7 +1,9 @@
 """Checkpoints: safetensors weights (float32) + JSON metadata. Nothing is unpickled.
 
 ``model.safetensors`` holds the tensors; ``model.json`` beside it holds the format
-version, package version, architecture, normaliser, process noise, state and input
+version, package version, architecture (with ``parameters`` and ``parameter_scale``
+for a model with parameter states), normaliser, process noise (with
+``n_parameters`` and ``parameter_std`` for one), state and input
 names with units, the states by group (``state_groups``, ``[[group, [names]], ...]``
 in state order; derived from the architecture for a checkpoint written before it
 was recorded), ``dt_s``, training configuration, dataset hash, validation
@@ -12,6 +14,7 @@ line) on any mismatch.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -113,8 +116,21 @@ class NSSCheckpoint:
         """The states by group, in state order (those of the architecture; checked on load)."""
         return self.arch.state_groups
 
-    def dynamics(self) -> NSSDynamics:
-        """The float64 numpy :class:`NSSDynamics` of these weights."""
+    def dynamics(self, *, parameter_std: float | None = None) -> NSSDynamics:
+        """The float64 numpy :class:`NSSDynamics` of these weights.
+
+        Parameters
+        ----------
+        parameter_std
+            Random walk of the parameter states per step (standard deviation),
+            instead of the checkpoint's ``process_noise.parameter_std``; only for a
+            model with parameter states.
+        """
+        noise = self.noise
+        if parameter_std is not None:
+            if not self.arch.parameters:
+                raise ConfigError("parameter_std is for a model with parameter states")
+            noise = dataclasses.replace(noise, parameter_std=parameter_std)
         t = self.tensors
         n_layers = len(self.arch.hidden) + 1
         layers = [(t[f"mlp.{2 * i}.weight"], t[f"mlp.{2 * i}.bias"]) for i in range(n_layers)]
@@ -125,7 +141,7 @@ class NSSCheckpoint:
             t.get("bypass.weight"),
             t.get("log_R"),
             self.dt_s,
-            self.noise,
+            noise,
         )
 
     def net(self) -> NSSNet:
@@ -296,11 +312,17 @@ def _check_metadata_types(meta: dict[str, Any]) -> None:
         check_finite("architecture dose_breakpoint_C", arch["dose_breakpoint_C"])
     if "init_scale" in arch:
         check_nonnegative("architecture init_scale", arch["init_scale"])
+    if "parameters" in arch:
+        params = arch["parameters"]
+        if not isinstance(params, list) or not all(isinstance(p, str) for p in params):
+            raise ConfigError(f"architecture parameters must be a list of names, got {params!r}")
+    if "parameter_scale" in arch:
+        check_positive("architecture parameter_scale", arch["parameter_scale"])
     for name, value in meta["normalizer"].items():
         check_finite(f"normalizer {name}", value)
     for name, value in meta["process_noise"].items():
-        if name == "n_latent":
-            check_count("process_noise n_latent", value, minimum=0)
+        if name in ("n_latent", "n_parameters"):
+            check_count(f"process_noise {name}", value, minimum=0)
         else:
             check_finite(f"process_noise {name}", value)
     check_positive("dt_s", meta["dt_s"])
@@ -356,7 +378,7 @@ def load(path: str | Path) -> NSSCheckpoint:
         # OverflowError: plant.validation converts an integer beyond a float.
         raise CheckpointError(f"{meta_file.name}: {exc}") from None
     dt_s = float(meta["dt_s"])
-    if noise.n_latent != arch.n_latent:
+    if noise.n_latent != arch.n_latent or noise.n_parameters != len(arch.parameters):
         raise CheckpointError(f"{meta_file.name}: process noise is for another state size")
     try:
         tensors = st_load(blob)

@@ -15,6 +15,13 @@ step, for one state or for thousands of particles):
   pass over each), spread over :attr:`NSSDynamics.threads` threads from
   :data:`PARALLEL_MIN_STATES` states on. The Jacobian is the reverse-mode chain
   rule from the few outputs.
+
+Parameter states (``arch.parameters``) need no kernel of their own: they are
+states, so they are in the MLP input vector ``y`` of the kernels; ``d_alpha``'s
+row of the first layer holds its feature's weights, ``d_R``'s is zero, and their
+rows of the output layer are the identity (constant under the map). Only the
+dose rate reads ``d_R`` (``log R_high + log(1 + d_R)``, in the kernels), and its
+Jacobian column.
 """
 
 from __future__ import annotations
@@ -63,8 +70,10 @@ class NSSDynamics:
     """The NSS map ``x[k+1] = f(x[k], u[k])`` in float64 numpy.
 
     Satisfies the estimators' ``Dynamics`` protocol structurally: ``state_names``
-    (``("T_C", "CEM_min", "z1", ...)``: the physical states first, then the
-    dimensionless latent states, zero at rest), ``state_groups`` (the same names by
+    (``("T_C", "CEM_min", "z1", ..., "d_alpha", "d_R")``: the physical states first,
+    then the dimensionless latent states, zero at rest, then the parameter states
+    of a parametric model, zero at the nominal model and constant under ``f``),
+    ``state_groups`` (the same names by
     group, which ``StateLayout.of`` reads), ``dt_s``, ``dim``, ``f``,
     ``jacobian`` (analytic) and ``process_noise``. The equations are those of
     :class:`nss.model.NSSNet`; every method is vectorised over leading axes.
@@ -150,19 +159,23 @@ class NSSDynamics:
         wl = self._hidden[-1]
         # Rows of y = [1, x..., u] (the dose as CEM or log(CEM + eps)): state i at 1 + i.
         yT, yC, yz, yu = 1 + s.T, 1 + s.CEM, slice(1 + s.latent.start, 1 + s.latent.stop), n + 1
-        # Features a = y @ M, columns [t, (c), z, v] (the MLP's input order).
+        # Features a = y @ M, columns [t, (c), z, (a), v] (the MLP's input order).
         M = np.zeros((n + 2, nf))
         M[0, 0], M[yT, 0] = -nm.T_mean_C / nm.T_std_C, 1.0 / nm.T_std_C
         if arch.dose_input:
             M[0, 1], M[yC, 1] = -nm.logc_mean / nm.logc_std, 1.0 / nm.logc_std
         j = 1 + int(arch.dose_input)
         M[yz, j : j + m] = np.eye(m)
+        if s.d_alpha is not None:
+            M[1 + s.d_alpha, nf - 2] = 1.0 / arch.parameter_scale
         M[0, nf - 1], M[yu, nf - 1] = -nm.u_mean_C / nm.u_std_C, 1.0 / nm.u_std_C
-        # MLP outputs [dT, dz..., log rate] into state order, scaled to physical units.
-        perm = np.empty(n, dtype=np.int64)
+        # MLP outputs [dT, dz..., log rate] into state order, scaled to physical units;
+        # the parameter states (after the others) get none.
+        nc = s.parameters.start
+        perm = np.empty(nc, dtype=np.int64)
         perm[s.T], perm[s.CEM], perm[s.latent] = 0, no - 1, np.arange(1, 1 + m)
         scale = np.array([nm.dT_scale_C, *([nm.z_scale] * m), nm.lograte_std])[perm]
-        shift = np.zeros(n)
+        shift = np.zeros(nc)
         if self._log_R is None:
             shift[s.CEM] = nm.lograte_mean
         #: ``(n + 2, h1)``: the first layer on ``y``.
@@ -174,18 +187,22 @@ class NSSDynamics:
             np.ascontiguousarray(np.vstack([W.T, b]))
             for W, b in zip(self._W[1:-1], self._b[1:-1], strict=True)
         ]
-        #: Output layer on ``[h_last, 1, x, u]`` -> ``[T_next, log rate, CEM-free, z_next]``:
+        #: Output layer on ``[h_last, 1, x, u]`` -> ``[T_next, log rate, z_next, p_next]``:
         #: scaled MLP output, bypass, residual identity (the dose row is finished later).
-        byp = np.zeros((n + 2, n)) if self._L is None else (M @ self._L.T)[:, perm] * scale
+        byp = np.zeros((n + 2, n))
+        if self._L is not None:
+            byp[:, :nc] = (M @ self._L.T)[:, perm] * scale
         Wl, bl = self._W[-1], self._b[-1]
         out = np.zeros((wl + n + 2, n))
-        out[:wl] = Wl.T[:, perm] * scale
-        out[wl] = bl[perm] * scale + shift + byp[0]
+        out[:wl, :nc] = Wl.T[:, perm] * scale
+        out[wl, :nc] = bl[perm] * scale + shift + byp[0, :nc]
         out[wl + 1 :] = byp[1:]
-        # Residual identity on T and z (the dose's own increment is added in the kernels).
+        # Residual identity on T, z and p (the dose's own increment is added in the kernels).
         out[wl + yT, s.T] += 1.0
         for i in range(m):
             out[wl + yz.start + i, s.latent.start + i] += 1.0
+        for i in range(s.parameters.start, s.parameters.stop):
+            out[wl + 1 + i, i] += 1.0
         self._Wlast = np.ascontiguousarray(out)
         # Process noise: ProcessNoise.matrix with the dose entry left for each call.
         q = self.noise
@@ -216,6 +233,7 @@ class NSSDynamics:
             n_hidden=len(self._hidden),
             q_rel=self._q_rel,
             q_abs2=self._q_abs2,
+            i_dR=s.d_R,
         )
         self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
         self._shape1 = (n,)
@@ -248,11 +266,11 @@ class NSSDynamics:
     # -- protocol -----------------------------------------------------------------
     @property
     def dim(self) -> int:
-        """State dimension ``n = 2 + n_latent``."""
+        """State dimension ``n = 2 + n_latent + len(parameters)``."""
         return self.arch.n_state
 
     def rest_state(self, T_C: float = BRAIN.T_blood_C) -> FloatArray:
-        """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent states."""
+        """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent and parameter states."""
         x = np.zeros(self.dim)
         x[self._slices.T] = T_C
         return x

@@ -11,6 +11,10 @@ described in :mod:`nss.dynamics`):
   states, each a few BLAS products with the bias, ``tanh`` and ``1 - tanh^2`` applied
   in one pass over each product; the chunks are spread over numba's threads.
 
+Parameter states need nothing of their own but the dose's ``d_R`` (``params``
+slot ``_I_DR``, see :func:`pack_params`): they are entries of ``x`` like the
+others, folded into the matrices (see :mod:`nss.dynamics`).
+
 One state and the same state inside a batch agree to rounding (about 1e-13
 relative, tested), not bit for bit: the sums run in different orders.
 
@@ -47,8 +51,8 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 # Scalar slots of the ``params`` vector (filled by pack_params).
-_EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN, _Q_REL, _Q_ABS2 = range(10)
-N_PARAMS = 10
+_EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN, _Q_REL, _Q_ABS2, _I_DR = range(11)
+N_PARAMS = 11
 
 # Kinds of matrix in the layout table (``layout[kind, k]``); the kinds with one
 # matrix per hidden-to-hidden layer (``_WA``, ``_WA_W``, ``_WA_B``, ``_WH``) hold
@@ -127,12 +131,17 @@ def pack_params(
     n_hidden: int,
     q_rel: float,
     q_abs2: float,
+    i_dR: int | None = None,
 ) -> FloatArray:
     """The scalars of one model, by name, in the ``params`` vector the kernels read.
 
     ``log_R``: ``log R`` below and above the breakpoint (structured dose), or None.
     ``q_rel``, ``q_abs2``: the dose noise's relative std and absolute variance.
+    ``i_dR``: index of the state ``d_R`` (``log R`` above the breakpoint gains
+    ``log(1 + d_R)``), or None for a model without it.
     """
+    if i_dR is not None and log_R is None:
+        raise ValueError("the state d_R needs the structured dose rate (log_R)")
     params = np.zeros(N_PARAMS)
     params[_EPS] = cem_eps_min
     params[_BP] = dose_breakpoint_C
@@ -143,6 +152,7 @@ def pack_params(
     params[_N_HIDDEN] = n_hidden
     params[_Q_REL] = q_rel
     params[_Q_ABS2] = q_abs2
+    params[_I_DR] = -1.0 if i_dR is None else float(i_dR)
     return params
 
 
@@ -223,6 +233,22 @@ def _tanh_layer(inp: FloatArray, W: FloatArray, out: FloatArray) -> None:
         out[j] = _tanh(out[j])
 
 
+@numba.njit(inline="always", **_JIT)
+def _log_R(x: FloatArray, Tm: float, params: FloatArray) -> tuple[float, float]:
+    """``log R`` at the step-mean temperature ``Tm`` and its derivative in ``d_R``.
+
+    At or above the breakpoint ``log R_high + log(1 + d_R)`` (derivative
+    ``1 / (1 + d_R)``) when ``d_R`` is a state, else the learned constant
+    (derivative 0).
+    """
+    if Tm >= params[_BP]:
+        i_r = int(params[_I_DR])
+        if i_r >= 0:
+            return params[_R1] + math.log1p(x[i_r]), 1.0 / (1.0 + x[i_r])
+        return params[_R1], 0.0
+    return params[_R0], 0.0
+
+
 @numba.njit(**_JIT)
 def _forward(
     x: FloatArray,
@@ -232,8 +258,13 @@ def _forward(
     params: FloatArray,
     hbuf: FloatArray,
     xn: FloatArray,
-) -> tuple[float, float]:
-    """Forward pass into ``xn``; hidden activations into ``hbuf``; returns ``(inc, a)``."""
+) -> tuple[float, float, float]:
+    """Forward pass into ``xn``; hidden activations into ``hbuf``.
+
+    Returns ``(inc, a, g)``: the dose increment, ``a = -log R / 2`` (the log rate's
+    derivative in ``T`` and in ``T_next``, through ``Tm``) and ``g = d log rate / d d_R``
+    (0 without the state ``d_R`` or below the breakpoint).
+    """
     n = x.shape[0]
     L = int(params[_N_HIDDEN])
     A1 = _mat(w, layout, _A1)
@@ -275,14 +306,16 @@ def _forward(
             xn[j] += a * Wl[wl + 1 + i, j]
     lr = xn[1]
     a_half = 0.0
+    g_R = 0.0
     if params[_HAS_R] != 0.0:
         Tm = 0.5 * (x[0] + xn[0])
-        logR = params[_R1] if Tm >= params[_BP] else params[_R0]
+        logR, dlogR = _log_R(x, Tm, params)
         lr += (params[_BP] - Tm) * logR
         a_half = -0.5 * logR
+        g_R = (params[_BP] - Tm) * dlogR
     inc = params[_DT_MIN] * math.exp(lr)
     xn[1] = x[1] + inc
-    return inc, a_half
+    return inc, a_half, g_R
 
 
 @numba.njit(**_JIT)
@@ -321,7 +354,7 @@ def fj_one(
     hbuf = np.empty(hsize)
     out = np.empty((2 * n + 2, n))
     xn = out[0]
-    inc, a_half = _forward(x, u, w, layout, params, hbuf, xn)
+    inc, a_half, g_R = _forward(x, u, w, layout, params, hbuf, xn)
     # Offsets of each hidden layer's activations in hbuf.
     offs = np.empty(L + 1, dtype=np.int64)
     offs[0] = 0
@@ -355,11 +388,14 @@ def fj_one(
         sc = 1.0 / (x[1] + params[_EPS])
         for r in range(n):
             J[r, 1] *= sc
-    # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+    # Dose row: inc * (d lr - logR/2 (e_T + d T_next) + g_R e_dR) + e_CEM.
     for c in range(n + 1):
         J[1, c] = inc * (J[1, c] + a_half * J[0, c])
     J[1, 0] += a_half * inc
     J[1, 1] += 1.0
+    i_r = int(params[_I_DR])
+    if i_r >= 0:
+        J[1, i_r] += inc * g_R
     for r in range(n):
         for c in range(n):
             out[1 + r, c] = J[r, c]
@@ -430,6 +466,7 @@ def _chunk(
     has_R = params[_HAS_R] != 0.0
     inc = np.empty(m)
     a_half = np.zeros(m)
+    g_R = np.zeros(m)
     for b in range(m):
         g = i0 + b
         for j in range(n):
@@ -437,9 +474,10 @@ def _chunk(
         lr = O[b, 1]
         if has_R:
             Tm = 0.5 * (X[g, 0] + O[b, 0])
-            logR = params[_R1] if Tm >= params[_BP] else params[_R0]
+            logR, dlogR = _log_R(X[g], Tm, params)
             lr += (params[_BP] - Tm) * logR
             a_half[b] = -0.5 * logR
+            g_R[b] = (params[_BP] - Tm) * dlogR
         inc[b] = params[_DT_MIN] * math.exp(lr)
         XN[g, 1] = X[g, 1] + inc[b]
     if not jac:
@@ -465,6 +503,7 @@ def _chunk(
         D = E
     Jc = np.dot(D, _mat(w, layout, _A1JH))
     Jdir = _mat(w, layout, _JDIR)
+    i_r = int(params[_I_DR])
     for b in range(m):
         g = i0 + b
         for r in range(n):
@@ -474,11 +513,13 @@ def _chunk(
             sc = 1.0 / (X[g, 1] + params[_EPS])
             for r in range(n):
                 J[g, r, 1] *= sc
-        # Dose row: inc * (d lr - logR/2 (e_T + d T_next)) + e_CEM.
+        # Dose row: inc * (d lr - logR/2 (e_T + d T_next) + g_R e_dR) + e_CEM.
         for c in range(n + 1):
             J[g, 1, c] = inc[b] * (J[g, 1, c] + a_half[b] * J[g, 0, c])
         J[g, 1, 0] += a_half[b] * inc[b]
         J[g, 1, 1] += 1.0
+        if i_r >= 0:
+            J[g, 1, i_r] += inc[b] * g_R[b]
 
 
 @numba.njit(**_JIT)

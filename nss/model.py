@@ -15,17 +15,21 @@ __all__ = ["NSSNet"]
 class NSSNet(nn.Module):
     """Residual neural state-space map in physical units.
 
-    With ``x = [T_C, CEM_min, z1..zm]`` (``arch.state_groups``) and input ``u_C``::
+    With ``x = [T_C, CEM_min, z1..zm, p...]`` (``arch.state_groups``) and input ``u_C``::
 
-        a = [t, (c), z, v]                       normalised features (Normalizer)
+        a = [t, (c), z, (d_alpha / s_a), v]      normalised features (Normalizer)
         o = MLP(a) + L a                         hidden widths arch.hidden, tanh;
                                                  L the optional linear bypass
         T_next   = T + dT_scale * o[0]
         z_next   = z + z_scale * o[1:1+m]
         CEM_next = CEM + dt_min * exp(g + lograte_std * o[-1])
+        p_next   = p
 
     where ``g = (43 - Tm) log R(Tm)`` at ``Tm = (T + T_next) / 2`` with learned
-    ``log R`` (``arch.dose_structure``), else ``g = lograte_mean``.
+    ``log R`` (``arch.dose_structure``), else ``g = lograte_mean``. With the
+    parameter state ``d_R``, ``log R`` at or above the breakpoint is the learned
+    one plus ``log(1 + d_R)`` (``R_high (1 + d_R)``, as the plant's dose-constant
+    error); ``s_a`` is ``arch.parameter_scale``.
 
     The MLP's output layer starts near zero, so the map starts near the
     identity in ``T`` and ``z``. Trained in float32; ``.double()`` gives the
@@ -59,6 +63,9 @@ class NSSNet(nn.Module):
         self._T = slice(s.T, s.T + 1)
         self._CEM = slice(s.CEM, s.CEM + 1)
         self._latent = s.latent
+        self._params = s.parameters
+        self._alpha = None if s.d_alpha is None else slice(s.d_alpha, s.d_alpha + 1)
+        self._dR = s.d_R
         layers: list[nn.Module] = []
         for i, (n_out, n_in) in enumerate(arch.layer_shapes()):
             lin = nn.Linear(n_in, n_out)
@@ -95,6 +102,8 @@ class NSSNet(nn.Module):
             cols.append((torch.log(x[:, self._CEM] + nm.cem_eps_min) - nm.logc_mean) / nm.logc_std)
         if self.arch.n_latent:
             cols.append(x[:, self._latent])
+        if self._alpha is not None:
+            cols.append(x[:, self._alpha] / self.arch.parameter_scale)
         cols.append(((u - nm.u_mean_C) / nm.u_std_C).unsqueeze(1))
         return torch.cat(cols, dim=1)
 
@@ -111,14 +120,19 @@ class NSSNet(nn.Module):
         lograte = nm.lograte_std * o[:, -1:]
         if self.log_R is not None:
             Tm = 0.5 * (T + T_next)
-            log_R = torch.where(Tm >= self.arch.dose_breakpoint_C, self.log_R[1], self.log_R[0])
+            log_R_high = self.log_R[1]
+            if self._dR is not None:
+                log_R_high = log_R_high + torch.log1p(x[:, self._dR : self._dR + 1])
+            log_R = torch.where(Tm >= self.arch.dose_breakpoint_C, log_R_high, self.log_R[0])
             lograte = lograte + (self.arch.dose_breakpoint_C - Tm) * log_R
         else:
             lograte = lograte + nm.lograte_mean
         c_next = x[:, self._CEM] + (self.dt_s / 60.0) * torch.exp(lograte)
-        parts = [T_next, c_next]  # in state order: physical, then latent
+        parts = [T_next, c_next]  # in state order: physical, latent, parameters
         if self.arch.n_latent:
             parts.append(x[:, self._latent] + nm.z_scale * o[:, 1:-1])
+        if self.arch.parameters:
+            parts.append(x[:, self._params])
         unit = (lograte[:, 0] - nm.lograte_mean) / nm.lograte_std
         return torch.cat(parts, dim=1), unit
 
@@ -146,7 +160,8 @@ class NSSNet(nn.Module):
         return torch.stack(xs, dim=1), torch.stack(rs, dim=1)
 
     def rest_state(self, batch: int, T_C: float = BRAIN.T_blood_C) -> torch.Tensor:
-        """``(batch, n)`` initial state at rest: ``T_C``, zero dose, zero latents."""
+        """``(batch, n)`` initial state at rest: ``T_C``, zero dose, zero latents and
+        parameters (the nominal model)."""
         x0 = torch.zeros(batch, self.n_state, dtype=self.mlp[0].weight.dtype)
         x0[:, self._T] = T_C
         return x0

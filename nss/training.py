@@ -18,24 +18,40 @@ from numpy.typing import NDArray
 
 from nss.architecture import NSSArchitecture
 from nss.initialization import init_from_linear
+from nss.layout import PARAMETER_STATES, check_parameters
 from nss.model import NSSNet
 from nss.noise import ProcessNoise, estimate_process_noise
 from nss.normalization import Normalizer
 from nss.windows import chunk_bounds
 from plant.errors import ConfigError, DataError
 
-__all__ = ["EpochInfo", "TrainResult", "TrainingConfig", "Trajectories", "evaluate", "train"]
+__all__ = [
+    "EpochInfo",
+    "TrainResult",
+    "TrainingConfig",
+    "Trajectories",
+    "evaluate",
+    "start_parameters",
+    "train",
+]
 
 
 @dataclass(frozen=True, slots=True)
 class Trajectories:
-    """Training data: ``u_C (E, K)``, ``T_C (E, K+1)``, ``cem_min (E, K+1)``, step ``dt_s``."""
+    """Training data: ``u_C (E, K)``, ``T_C (E, K+1)``, ``cem_min (E, K+1)``, step ``dt_s``.
+
+    ``params (E, p)`` are the values of the parameter states ``param_names`` (from
+    :data:`nss.layout.PARAMETER_STATES`) under which each episode was simulated,
+    constant over it; none (``(E, 0)``) for nominal data.
+    """
 
     u_C: NDArray[np.float64]
     T_C: NDArray[np.float64]
     cem_min: NDArray[np.float64]
     dt_s: float
     content_hash: str = ""
+    params: NDArray[np.float64] | None = None
+    param_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         u, T, c = (np.asarray(a, dtype=np.float64) for a in (self.u_C, self.T_C, self.cem_min))
@@ -53,32 +69,82 @@ class Trajectories:
             raise DataError(f"dt_s must be > 0, got {self.dt_s}")
         for name, a in (("u_C", u), ("T_C", T), ("cem_min", c)):
             object.__setattr__(self, name, a)
+        names = check_parameters(self.param_names)
+        p = np.zeros((u.shape[0], 0)) if self.params is None else self.params
+        p = np.asarray(p, dtype=np.float64)
+        if p.shape != (u.shape[0], len(names)):
+            raise DataError(
+                f"need params (E, {len(names)}) for the parameters {list(names)}, got {p.shape}"
+            )
+        if not np.isfinite(p).all():
+            raise DataError("parameter values contain NaN or inf")
+        object.__setattr__(self, "params", p)
+        object.__setattr__(self, "param_names", names)
 
     @property
     def n_episodes(self) -> int:
         """Number of episodes ``E``."""
         return self.u_C.shape[0]
 
+    def parameter_columns(self, names: tuple[str, ...]) -> NDArray[np.float64]:
+        """``(E, len(names))``: the values of the parameters ``names``, in that order.
+
+        Raises
+        ------
+        DataError
+            ``names`` are not the data's parameters.
+        """
+        if set(names) != set(self.param_names):
+            raise DataError(
+                f"the model's parameter states {list(names)} are not those of the data "
+                f"{list(self.param_names)}"
+            )
+        assert self.params is not None  # set by __post_init__
+        return self.params[:, [self.param_names.index(n) for n in names]]
+
     @classmethod
     def from_dataset(cls, *datasets: Any) -> Trajectories:
-        """Concatenate ``plant.dataset.Dataset`` records (same ``dt_s`` and length)."""
+        """Concatenate ``plant.dataset.Dataset`` records (same ``dt_s``, length and
+        per-episode parameters, if any)."""
         if not datasets:
             raise DataError("no dataset given")
         dts = {float(d.dt_s) for d in datasets}
         ks = {np.shape(d.u_C)[1] for d in datasets}
         if len(dts) != 1 or len(ks) != 1:
             raise DataError(f"datasets differ in dt_s {sorted(dts)} or length {sorted(ks)}")
+        keys = {tuple(sorted(getattr(d, "parameters", {}))) for d in datasets}
+        if len(keys) != 1:
+            raise DataError(f"datasets differ in their per-episode parameters {sorted(keys)}")
+        names = tuple(sorted(check_parameters(keys.pop()), key=PARAMETER_STATES.index))
+        params = np.concatenate(
+            [
+                np.array([d.parameters[n] for n in names], dtype=np.float64)
+                .reshape(len(names), np.shape(d.u_C)[0])
+                .T
+                for d in datasets
+            ]
+        )
         return cls(
             u_C=np.concatenate([d.u_C for d in datasets]),
             T_C=np.concatenate([d.T_C for d in datasets]),
             cem_min=np.concatenate([d.cem_min for d in datasets]),
             dt_s=dts.pop(),
             content_hash="+".join(str(d.content_hash) for d in datasets),
+            params=params,
+            param_names=names,
         )
 
     def subset(self, idx: NDArray[np.int64]) -> Trajectories:
         """Episodes ``idx``."""
-        return Trajectories(self.u_C[idx], self.T_C[idx], self.cem_min[idx], self.dt_s)
+        assert self.params is not None  # set by __post_init__
+        return Trajectories(
+            self.u_C[idx],
+            self.T_C[idx],
+            self.cem_min[idx],
+            self.dt_s,
+            params=self.params[idx],
+            param_names=self.param_names,
+        )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -218,6 +284,12 @@ def _loss(
     return cfg.weight_T * l_T + cfg.weight_logcem * l_c + cfg.weight_rate * l_r
 
 
+def start_parameters(net: NSSNet, data: Trajectories) -> torch.Tensor:
+    """``(E, p)``: the parameter states of ``net`` for each episode of ``data``."""
+    dtype = net.mlp[0].weight.dtype
+    return torch.as_tensor(data.parameter_columns(net.arch.parameters), dtype=dtype)
+
+
 def _unit_lograte(data: Trajectories, nm: Normalizer) -> NDArray[np.float64]:
     rate = np.maximum(np.diff(data.cem_min, axis=1), 1e-300) / (data.dt_s / 60.0)
     return (np.log(rate) - nm.lograte_mean) / nm.lograte_std
@@ -243,7 +315,9 @@ def evaluate(
     dtype = net.mlp[0].weight.dtype
     u = torch.as_tensor(data.u_C, dtype=dtype)
     E, K = u.shape
-    states, _ = net.rollout(net.rest_state(E), u)
+    x_rest = net.rest_state(E)
+    x_rest[:, net.arch.slices.parameters] = start_parameters(net, data)
+    states, _ = net.rollout(x_rest, u)
     s = states.double().numpy()
     iT, iC = net.arch.slices.T, net.arch.slices.CEM
     T_err = np.abs(s[:, :, iT] - data.T_C)
@@ -290,7 +364,9 @@ def train(
     Parameters
     ----------
     data
-        Episodes starting at rest (``T_C[:, 0]`` the rest temperature, zero dose).
+        Episodes starting at rest (``T_C[:, 0]`` the rest temperature, zero dose);
+        each under its own parameter values when the architecture has parameter
+        states (``data.param_names`` must be ``arch.parameters``, in any order).
     arch
         Architecture; default :class:`NSSArchitecture()`.
     config
@@ -314,6 +390,7 @@ def train(
     t_start = time.perf_counter()
     if data.n_episodes < 2:
         raise DataError(f"need at least 2 episodes (train and validation), got {data.n_episodes}")
+    data.parameter_columns(arch.parameters)  # the data's parameters are the model's
     gen = torch.Generator().manual_seed(cfg.seed)
     train_idx, val_idx = _split(data.n_episodes, cfg.val_fraction, gen)
     tr, va = data.subset(train_idx), data.subset(val_idx)
@@ -326,6 +403,7 @@ def train(
     u_all = torch.as_tensor(tr.u_C, dtype=f32)
     T_all = torch.as_tensor(tr.T_C, dtype=f32)
     c_all = torch.as_tensor(tr.cem_min, dtype=f32)
+    p_all = start_parameters(net, tr)
     r_all = torch.as_tensor(_unit_lograte(tr, nm), dtype=f32)
     E, K = u_all.shape
     T0 = float(np.median(tr.T_C[:, 0]))
@@ -374,6 +452,7 @@ def train(
             x = net.rest_state(len(ib), T0)
             x[:, st.T] = T_all[ib, 0]
             x[:, st.CEM] = c_all[ib, 0]
+            x[:, st.parameters] = p_all[ib]
             for k0, k1 in chunk_bounds(K, cfg.chunk_steps):
                 states, lograte = net.rollout(x.detach(), u_all[ib, k0:k1])
                 loss = _loss(
@@ -404,6 +483,7 @@ def train(
     x0 = net.rest_state(E, T0)
     x0[:, st.T] = T_all[:, 0]
     x0[:, st.CEM] = c_all[:, 0]
+    x0[:, st.parameters] = p_all
     epoch = 0
     stop = out_of_time()
     for n_round in rounds:

@@ -48,6 +48,8 @@ def noise_for(arch: NSSArchitecture) -> ProcessNoise:
         cem_abs_std_min=1e-9,
         latent_std=0.002,
         n_latent=arch.n_latent,
+        n_parameters=len(arch.parameters),
+        parameter_std=1e-3,
     )
 
 
@@ -59,7 +61,27 @@ ARCHS = {
     "dose_input_latent": NSSArchitecture(
         hidden=(6, 6), n_latent=1, dose_input=True, linear_bypass=False
     ),
+    # parameter states: both, as shipped; and in the other order with the other flags
+    "parametric": NSSArchitecture(hidden=(8, 16, 8), n_latent=2, parameters=("d_alpha", "d_R")),
+    "parametric_reversed": NSSArchitecture(
+        hidden=(6, 6),
+        n_latent=1,
+        dose_input=True,
+        linear_bypass=False,
+        parameters=("d_R", "d_alpha"),
+        parameter_scale=0.3,
+    ),
 }
+
+
+def random_states(dim: int, arch: NSSArchitecture, N: int, rng: np.random.Generator) -> np.ndarray:
+    """``(N, dim)`` states: T in [37, 60] C, CEM in [0, 20] min, normal latent states and
+    parameter states in +-0.4 (``d_R > -1``: the dose constant stays positive)."""
+    X = np.column_stack(
+        [rng.uniform(37, 60, N), rng.uniform(0, 20, N), rng.normal(size=(N, dim - 2))]
+    )
+    X[:, arch.slices.parameters] = rng.uniform(-0.4, 0.4, (N, len(arch.parameters)))
+    return X
 
 
 @pytest.fixture(params=sorted(ARCHS))

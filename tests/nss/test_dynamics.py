@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from nss.checkpoint import NSSCheckpoint
 from nss.dynamics import NSSDynamics
-from tests.nss.conftest import ARCHS, make_net, noise_for
+from tests.nss.conftest import ARCHS, make_net, noise_for, random_states
 
 DYNS = {k: NSSCheckpoint.from_net(make_net(a), noise_for(a)).dynamics() for k, a in ARCHS.items()}
 NETS64 = {
@@ -17,10 +17,12 @@ NETS64 = {
 }
 
 
-def _state(dyn: NSSDynamics, T: float, logc: float, z: list[float]) -> np.ndarray:
+def _state(dyn: NSSDynamics, T: float, logc: float, z: list[float], p: list[float]) -> np.ndarray:
+    s = dyn.arch.slices
     x = np.zeros(dyn.dim)
     x[0], x[1] = T, 10.0**logc
-    x[2:] = z[: dyn.dim - 2]
+    x[s.latent] = z[: dyn.arch.n_latent]
+    x[s.parameters] = p[: len(dyn.arch.parameters)]
     return x
 
 
@@ -30,15 +32,17 @@ states = st.tuples(
     st.floats(-4.0, 3.0),
     st.lists(st.floats(-2.0, 2.0), min_size=2, max_size=2),
     st.floats(37.0, 70.0),
+    st.lists(st.floats(-0.4, 0.4), min_size=2, max_size=2),
 )
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(states)
 def test_jacobian_matches_autograd_and_central_differences(case) -> None:
-    name, T, logc, z, u = case
+    """For every architecture, parameter columns (d_alpha, d_R) and rows included."""
+    name, T, logc, z, u, p = case
     dyn, net = DYNS[name], NETS64[name]
-    x = _state(dyn, T, logc, z)
+    x = _state(dyn, T, logc, z, p)
     F, G = dyn.jacobian(x, u)
     # torch.func.jacrev on the float64 torch model (same float32 weights).
     Fx, Gu = torch.func.jacrev(lambda a, b: net(a[None], b[None])[0], argnums=(0, 1))(
@@ -67,9 +71,7 @@ def test_jacobian_matches_autograd_and_central_differences(case) -> None:
 def test_batch_equals_loop_and_broadcasting() -> None:
     rng = np.random.default_rng(1)
     for dyn in DYNS.values():
-        X = np.column_stack(
-            [rng.uniform(37, 60, 7), rng.uniform(0, 20, 7), rng.normal(size=(7, dyn.dim - 2))]
-        )
+        X = random_states(dyn.dim, dyn.arch, 7, rng)
         U = rng.uniform(37, 70, 7)
         fb = dyn.f(X, U)
         Fb, Gb = dyn.jacobian(X, U)
@@ -97,9 +99,7 @@ def test_float64_wrapper_equals_torch_model() -> None:
     for name, a in ARCHS.items():
         net32 = make_net(a)
         dyn = DYNS[name]
-        X = np.column_stack(
-            [rng.uniform(37, 60, 50), rng.uniform(0, 20, 50), rng.normal(size=(50, dyn.dim - 2))]
-        )
+        X = random_states(dyn.dim, dyn.arch, 50, rng)
         U = rng.uniform(37, 70, 50)
         with torch.no_grad():
             ref32 = (
@@ -140,7 +140,7 @@ def test_residual_structure_near_identity_at_init() -> None:
 # -- fast paths vs a plain reference ----------------------------------------------
 def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
     """Straightforward f, F, G of one state, layer by layer from the stored weights."""
-    nm, arch = dyn.norm, dyn.arch
+    nm, arch, s = dyn.norm, dyn.arch, dyn.arch.slices
     n = dyn.dim
     a = [(x[0] - nm.T_mean_C) / nm.T_std_C]
     da = [np.eye(n + 1)[0] / nm.T_std_C]  # d feature / d [x, u]
@@ -150,6 +150,9 @@ def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
     for i in range(arch.n_latent):
         a.append(x[2 + i])
         da.append(np.eye(n + 1)[2 + i])
+    if s.d_alpha is not None:
+        a.append(x[s.d_alpha] / arch.parameter_scale)
+        da.append(np.eye(n + 1)[s.d_alpha] / arch.parameter_scale)
     a.append((u - nm.u_mean_C) / nm.u_std_C)
     da.append(np.eye(n + 1)[n] / nm.u_std_C)
     a, da = np.array(a), np.array(da)
@@ -167,14 +170,20 @@ def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
     lr, dlr = nm.lograte_std * o[-1], nm.lograte_std * do[-1]
     if dyn._log_R is not None:
         Tm, dTm = 0.5 * (x[0] + T_next), 0.5 * (np.eye(n + 1)[0] + dT_next)
-        logR = dyn._log_R[1] if Tm >= arch.dose_breakpoint_C else dyn._log_R[0]
+        above = Tm >= arch.dose_breakpoint_C
+        logR = dyn._log_R[1] if above else dyn._log_R[0]
+        if above and s.d_R is not None:  # R_high (1 + d_R)
+            logR = logR + np.log1p(x[s.d_R])
+            dlr = dlr + (arch.dose_breakpoint_C - Tm) / (1.0 + x[s.d_R]) * np.eye(n + 1)[s.d_R]
         lr, dlr = lr + (arch.dose_breakpoint_C - Tm) * logR, dlr - logR * dTm
     else:
         lr = lr + nm.lograte_mean
     inc = dyn.dt_s / 60.0 * np.exp(lr)
-    f = np.concatenate([[T_next, x[1] + inc], x[2:] + nm.z_scale * o[1:-1]])
+    m, p = arch.n_latent, s.parameters
+    f = np.concatenate([[T_next, x[1] + inc], x[s.latent] + nm.z_scale * o[1:-1], x[p]])
+    eye = np.eye(n + 1)
     J = np.vstack(
-        [dT_next, np.eye(n + 1)[1] + inc * dlr, np.eye(n + 1)[2:n] + nm.z_scale * do[1:-1]]
+        [dT_next, eye[1] + inc * dlr, eye[2 : 2 + m] + nm.z_scale * do[1:-1], eye[p.start : p.stop]]
     )
     return f, J[:, :n], J[:, n:]
 
@@ -183,6 +192,8 @@ def _random_states(dyn: NSSDynamics, N: int, rng: np.random.Generator):
     X = np.column_stack(
         [rng.uniform(37, 65, N), 10.0 ** rng.uniform(-4, 3, N), rng.normal(size=(N, dyn.dim - 2))]
     )
+    p = dyn.arch.slices.parameters
+    X[:, p] = rng.uniform(-0.4, 0.4, (N, p.stop - p.start))
     X[:3, 0] = 43.0  # on the dose breakpoint
     X[3, 1] = 0.0
     return X, rng.uniform(37, 70, N)
