@@ -1,4 +1,5 @@
-"""Learning datasets: the paper's 500 step-off episodes and an extended set.
+"""Learning datasets: the paper's 500 step-off episodes, an extended set, and both
+under per-episode modelling errors (the parametric set).
 
 Episodes are built from step responses (:func:`plant.bioheat.simulate_superposition`),
 exact for the linear time-invariant scheme and about two orders of magnitude
@@ -22,7 +23,7 @@ import numpy as np
 
 from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, simulate_superposition
 from plant.dose import CemParameters, cumulative_cem43
-from plant.errors import DataError
+from plant.errors import ConfigError, DataError
 from plant.geometry import Domain
 from plant.io import read_npz
 from plant.output_paths import write_output_bytes
@@ -30,17 +31,25 @@ from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.tissue import BRAIN, TissueProperties
 
 __all__ = [
+    "EPISODE_PARAMETERS",
     "GENERATOR_VERSION",
     "Dataset",
     "PlantConfig",
     "load_dataset",
     "make_extended_dataset",
     "make_paper_dataset",
+    "make_parametric_dataset",
     "save_dataset",
     "simulate_at_depth",
 ]
 
 GENERATOR_VERSION = "1"
+
+#: Modelling errors a dataset may vary per episode, named as the error models'
+#: fields: ``d_alpha`` (``Diffusivity``) and ``d_R`` (``DoseConstant``).
+EPISODE_PARAMETERS = ("d_alpha", "d_R")
+#: Prefix of the per-episode parameters' arrays in a dataset file.
+_PARAM_PREFIX = "param_"
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -118,6 +127,10 @@ class Dataset:
         Step (s) and depth (m).
     meta
         Generation parameters.
+    parameters
+        Per-episode modelling errors the episodes were simulated under, by name
+        (from :data:`EPISODE_PARAMETERS`), each of shape (E,); empty for a nominal
+        dataset.
     """
 
     name: str
@@ -127,6 +140,7 @@ class Dataset:
     dt_s: float
     depth_m: float
     meta: dict[str, Any] = field(default_factory=dict)
+    parameters: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for attr in ("u_C", "T_C", "cem_min"):
@@ -139,6 +153,19 @@ class Dataset:
                 f"dataset arrays disagree: u_C {self.u_C.shape}, T_C {self.T_C.shape}, "
                 f"cem_min {self.cem_min.shape}; expected (E, K), (E, K+1), (E, K+1)"
             )
+        params: dict[str, np.ndarray] = {}
+        for name in sorted(self.parameters, key=str):
+            if name not in EPISODE_PARAMETERS:
+                raise DataError(
+                    f"unknown episode parameter {name!r}; choose from "
+                    f"{', '.join(EPISODE_PARAMETERS)}"
+                )
+            arr = np.array(self.parameters[name], dtype=float)
+            if arr.shape != (E,) or not np.isfinite(arr).all():
+                raise DataError(f"episode parameter {name} must be {E} finite values")
+            arr.setflags(write=False)
+            params[name] = arr
+        object.__setattr__(self, "parameters", params)
 
     @property
     def n_episodes(self) -> int:
@@ -157,12 +184,17 @@ class Dataset:
         for arr in (self.u_C, self.T_C, self.cem_min):
             h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
         h.update(repr((float(self.dt_s), float(self.depth_m))).encode())
+        for name, arr in self.parameters.items():  # none in a nominal dataset
+            h.update(name.encode())
+            h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
         return h.hexdigest()
 
     def concat(self, other: Dataset, name: str | None = None) -> Dataset:
-        """Episodes of both datasets (same K, dt and depth)."""
+        """Episodes of both datasets (same K, dt, depth and episode parameters)."""
         if (self.n_steps, self.dt_s, self.depth_m) != (other.n_steps, other.dt_s, other.depth_m):
             raise DataError("datasets differ in steps, dt or depth and cannot be joined")
+        if set(self.parameters) != set(other.parameters):
+            raise DataError("datasets differ in their episode parameters and cannot be joined")
         return Dataset(
             name=name or f"{self.name}+{other.name}",
             u_C=np.vstack([self.u_C, other.u_C]),
@@ -171,6 +203,9 @@ class Dataset:
             dt_s=self.dt_s,
             depth_m=self.depth_m,
             meta={"parts": [self.meta, other.meta]},
+            parameters={
+                k: np.concatenate([v, other.parameters[k]]) for k, v in self.parameters.items()
+            },
         )
 
 
@@ -254,6 +289,88 @@ def make_extended_dataset(
     return _build("extended", u, depth_m, plant, method, {"seed": seed})
 
 
+def make_parametric_dataset(
+    plant: PlantConfig = PlantConfig(),
+    *,
+    n_extended: int = 500,
+    steps: int = 500,
+    seed: int = 0,
+    halfwidth: float = 0.35,
+    n_alpha: int = 11,
+    depth_m: float = 0.005,
+    method: str = "superposition",
+) -> Dataset:
+    """The paper's and the extended inputs, each episode under its own modelling errors.
+
+    The inputs are those of :func:`make_paper_dataset` (``steps`` step-offs) then
+    of :func:`make_extended_dataset` (``n_extended`` episodes, ``seed``). Episode
+    ``i`` is simulated with the diffusivity ``(1 + d_alpha[i])`` times ``plant``'s
+    and CEM43's ``R_high`` ``(1 + d_R[i])`` times (``R_low`` unchanged), as the
+    error models ``Diffusivity`` and ``DoseConstant`` change a plant. ``d_R`` is
+    uniform in ``+-halfwidth``; ``d_alpha`` takes ``n_alpha`` evenly spaced values
+    in ``+-halfwidth`` (one FEM solve each: the episodes of one value come from
+    its step responses; an odd count includes the nominal 0), in equal shares
+    assigned in random order. Both come from ``numpy.random.default_rng([seed,
+    1])``, apart from the inputs' generator. The dose needs no FEM solve: it is
+    accumulated from each episode's temperature with its own ``R_high``.
+
+    Returns
+    -------
+    Dataset
+        ``name="parametric"``, ``parameters={"d_alpha": ..., "d_R": ...}``.
+    """
+    if not 0.0 <= halfwidth < 1.0:
+        raise ConfigError(f"halfwidth must lie in [0, 1), got {halfwidth}")
+    plant.cem.with_errors(halfwidth)  # R_high (1 + halfwidth) must stay below 1
+    if int(n_alpha) != n_alpha or n_alpha < 1:
+        raise ConfigError(f"n_alpha must be a positive integer, got {n_alpha}")
+    k_drop = np.arange(1, steps + 1)
+    u_paper = np.where(np.arange(steps)[None, :] < k_drop[:, None], DEVICE_MAX_C, DEVICE_MIN_C)
+    u_ext = _extended_inputs(n_extended, steps, plant.scheme.dt_s, np.random.default_rng(seed))
+    u = np.vstack([u_paper, u_ext])
+    E = u.shape[0]
+    rng = np.random.default_rng([seed, 1])
+    grid = np.linspace(-halfwidth, halfwidth, int(n_alpha))
+    d_alpha = rng.permutation(np.resize(grid, E))
+    d_R = rng.uniform(-halfwidth, halfwidth, E)
+    T = np.empty((E, steps + 1))
+    for a in grid:
+        idx = np.flatnonzero(d_alpha == a)
+        if idx.size:
+            tissue = plant.tissue.with_errors(float(a))
+            T[idx] = simulate_at_depth(
+                u[idx], depth_m, dataclasses.replace(plant, tissue=tissue), method=method
+            )[0]
+    cem = np.stack(
+        [cumulative_cem43(T[i], plant.scheme.dt_s, plant.cem.with_errors(d_R[i])) for i in range(E)]
+    )
+    meta = {
+        "name": "parametric",
+        "generator_version": GENERATOR_VERSION,
+        "method": method,
+        "depth_m": depth_m,
+        "dt_s": plant.scheme.dt_s,
+        "n_nodes": plant.domain.n_nodes,
+        "plant": plant.to_dict(),
+        "k_drop": [1, steps],
+        "level_C": DEVICE_MAX_C,
+        "seed": seed,
+        "n_extended": n_extended,
+        "halfwidth": halfwidth,
+        "alpha_values": grid.tolist(),
+    }
+    return Dataset(
+        name="parametric",
+        u_C=u,
+        T_C=T,
+        cem_min=cem,
+        dt_s=plant.scheme.dt_s,
+        depth_m=depth_m,
+        meta=meta,
+        parameters={"d_alpha": d_alpha, "d_R": d_R},
+    )
+
+
 def save_dataset(path: str | Path, dataset: Dataset) -> Path:
     """Write ``dataset`` as ``.npz`` with JSON metadata (atomically for a regular file)."""
     meta = {**dataset.meta, "content_hash": dataset.content_hash}
@@ -267,6 +384,7 @@ def save_dataset(path: str | Path, dataset: Dataset) -> Path:
         depth_m=np.float64(dataset.depth_m),
         name=np.str_(dataset.name),
         meta_json=np.str_(json.dumps(meta, sort_keys=True, default=str)),
+        **{_PARAM_PREFIX + k: v for k, v in dataset.parameters.items()},
     )
     return write_output_bytes(path, buf.getvalue())
 
@@ -286,6 +404,9 @@ def load_dataset(path: str | Path) -> Dataset:
             dt_s=float(z["dt_s"]),
             depth_m=float(z["depth_m"]),
             meta=meta,
+            parameters={
+                k[len(_PARAM_PREFIX) :]: v for k, v in z.items() if k.startswith(_PARAM_PREFIX)
+            },
         )
     except KeyError as exc:
         raise DataError(f"dataset {path} lacks the array {exc}") from None

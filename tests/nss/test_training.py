@@ -68,3 +68,31 @@ def test_windows_are_views() -> None:
     w = sliding_windows(a, 3, stride=2)
     assert w.shape == (2, 2, 3, 2) and np.shares_memory(w, a)
     np.testing.assert_array_equal(w[1, 1], a[1, 2:5])
+
+
+def test_trains_a_parametric_model_on_parametric_data() -> None:
+    from nss.noise import DEFAULT_PARAMETER_STD
+    from plant import Domain, PlantConfig
+    from plant.dataset import make_parametric_dataset
+
+    small = PlantConfig(domain=Domain(dim=1, cells_x=60))
+    ds = make_parametric_dataset(small, n_extended=8, steps=40, seed=1, n_alpha=3)
+    data = Trajectories.from_dataset(ds)
+    assert data.param_names == ("d_alpha", "d_R") and data.params.shape == (48, 2)
+    np.testing.assert_array_equal(data.params[:, 1], ds.parameters["d_R"])
+    np.testing.assert_array_equal(data.subset(np.array([3, 5])).params, data.params[[3, 5]])
+    np.testing.assert_array_equal(data.parameter_columns(("d_R", "d_alpha")), data.params[:, ::-1])
+    arch = NSSArchitecture(hidden=(8, 8), n_latent=1, parameters=("d_alpha", "d_R"))
+    res = train(data, arch, FAST)
+    assert res.noise.n_parameters == 2 and res.noise.parameter_std == DEFAULT_PARAMETER_STD
+    dyn = NSSCheckpoint.from_training(res).dynamics()
+    assert dyn.state_names == ("T_C", "CEM_min", "z1", "d_alpha", "d_R")
+    assert np.isfinite(res.metrics["val_max_abs_T_err_C"])
+    # The model's parameters must be the data's.
+    with pytest.raises(DataError, match="parameter states"):
+        train(data, ARCH, FAST)
+    nominal = Trajectories(data.u_C, data.T_C, data.cem_min, data.dt_s)
+    with pytest.raises(DataError, match="parameter states"):
+        train(nominal, arch, FAST)
+    with pytest.raises(DataError, match="params"):
+        Trajectories(data.u_C, data.T_C, data.cem_min, 1.0, params=data.params)
