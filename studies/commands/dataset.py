@@ -4,31 +4,45 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "build the paper's 500-episode dataset (or the extended one) as .npz"
+HELP = "build the paper's 500-episode dataset (or the extended or parametric one) as .npz"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the options."""
-    from studies.commands._common import add_plant_arguments, count, positive, seed
+    from studies.commands._common import add_plant_arguments, count, fraction, positive, seed
 
     parser.add_argument(
         "--kind",
-        choices=("paper", "extended", "both"),
+        choices=("paper", "extended", "both", "parametric"),
         default="paper",
         help="paper: 70 C switched off at k_drop = 1..500; extended: random "
-        "levels, ramps, pulses in [37, 70] C; both: concatenated",
+        "levels, ramps, pulses in [37, 70] C; both: concatenated; parametric: both, "
+        "each episode under its own diffusivity and R_high errors (d_alpha, d_R)",
     )
     parser.add_argument(
         "--episodes",
         type=count(1, 1_000_000),
         default=500,
-        help="episodes of the extended dataset (default 500)",
+        help="episodes of the extended dataset, or of the parametric one's extended part "
+        "(default 500)",
     )
     parser.add_argument(
         "--steps", type=count(1, 1_000_000), default=500, help="steps per episode (default 500)"
     )
     parser.add_argument("--seed", type=seed, default=0, help="seed of the extended dataset")
     parser.add_argument("--depth-mm", type=positive, default=5.0, help="target depth in mm")
+    parser.add_argument(
+        "--halfwidth",
+        type=fraction,
+        default=0.35,
+        help="parametric: d_alpha and d_R within +-halfwidth (default 0.35)",
+    )
+    parser.add_argument(
+        "--alpha-values",
+        type=count(1, 1000),
+        default=11,
+        help="parametric: evenly spaced d_alpha values, one FEM solve each (default 11)",
+    )
     parser.add_argument(
         "--method",
         choices=("superposition", "direct"),
@@ -44,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
+    from plant.dataset import make_parametric_dataset
     from plant.errors import ConfigError
     from plant.output_paths import check_output
     from studies.commands._common import plant_from_args
@@ -59,10 +74,19 @@ def run(args: argparse.Namespace) -> int:
         parts.append(
             make_extended_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
         )
+    if args.kind == "parametric":
+        parts.append(
+            make_parametric_dataset(
+                plant,
+                n_extended=args.episodes,
+                seed=args.seed,
+                halfwidth=args.halfwidth,
+                n_alpha=args.alpha_values,
+                **common,
+            )
+        )
     if not parts:  # argparse lets `--kind=--` through with no value
-        raise ConfigError(f"--kind must be paper, extended or both, got {args.kind!r}")
-    if not parts:  # argparse lets `--kind=--` through with no value
-        raise ConfigError(f"--kind must be paper, extended or both, got {args.kind!r}")
+        raise ConfigError(f"--kind must be paper, extended, both or parametric, got {args.kind!r}")
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
     save_dataset(out.path, ds)
     elapsed = time.perf_counter() - start

@@ -51,6 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", default="32,64,32", help="hidden widths (default 32,64,32)")
     parser.add_argument("--max-minutes", type=positive, help="stop training after this long")
     parser.add_argument(
+        "--parameter-std",
+        type=positive,
+        help="random walk per step of the parameter states, for data with per-episode "
+        "parameters (`dataset --kind parametric`; default 1e-4)",
+    )
+    parser.add_argument(
         "--threads", type=count(1, 1024), default=1, help="torch threads (default 1)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -80,7 +86,6 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"--hidden must be comma-separated integers, got {args.hidden!r}"
         ) from None
-    arch = NSSArchitecture(hidden=hidden, n_latent=args.latent, dose_input=args.latent == 0)
     cfg = replace(TrainingConfig(seed=args.seed), **PRESETS[args.preset])  # type: ignore[arg-type]
     if args.epochs is not None:
         cfg = replace(cfg, epochs=args.epochs, restarts=())
@@ -92,6 +97,15 @@ def run(args: argparse.Namespace) -> int:
     check_output(metadata_path(out))
     datasets = [load_dataset(p) for p in args.data]
     data = Trajectories.from_dataset(*datasets)
+    # Data under per-episode parameters make a model with those parameter states.
+    if args.parameter_std is not None and not data.param_names:
+        raise ConfigError("--parameter-std is for data with per-episode parameters")
+    arch = NSSArchitecture(
+        hidden=hidden,
+        n_latent=args.latent,
+        dose_input=args.latent == 0,
+        parameters=data.param_names,
+    )
 
     torch.set_num_threads(args.threads)
     bar = (
@@ -119,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+    if args.parameter_std is not None:
+        result = replace(result, noise=replace(result.noise, parameter_std=args.parameter_std))
     command = "necrotherm train " + " ".join(shlex.quote(a) for a in _argv_of(args))
     ckpt = NSSCheckpoint.from_training(
         result,
@@ -148,7 +164,7 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
         argv += ["--latent", str(args.latent)]
     if args.hidden != "32,64,32":
         argv += ["--hidden", args.hidden]
-    for name in ("epochs", "warmup_epochs", "max_minutes"):
+    for name in ("epochs", "warmup_epochs", "max_minutes", "parameter_std"):
         v = getattr(args, name)
         if v is not None:
             argv += [f"--{name.replace('_', '-')}", str(v)]

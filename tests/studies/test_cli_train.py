@@ -101,3 +101,25 @@ def test_tampered_checkpoint_exits_2_on_load(tiny_data: Path, tmp_path: Path, ca
 
     with pytest.raises(CheckpointError, match="hash"):
         load_dynamics(out)
+
+
+def test_parametric_dataset_trains_a_model_with_parameter_states(tmp_path: Path) -> None:
+    data = tmp_path / "p.npz"
+    plant = ["--dim", "1", "--cells-x", "20", "--steps", "30"]
+    argv = ["dataset", "--kind", "parametric", *plant, "--episodes", "6", "--alpha-values", "3"]
+    assert main([*argv, "--halfwidth", "0.3", "--out", str(data)]) == 0
+    out = tmp_path / "m.safetensors"
+    base = ["train", "--data", str(data), "--out", str(out), "--preset", "fast", "--quiet"]
+    assert main([*base, "--hidden", "4", "--latent", "1", "--parameter-std", "0.002"]) == 0
+    dyn = load_dynamics(out)
+    assert dyn.state_groups["parameters"] == ("d_alpha", "d_R")
+    assert dyn.noise.parameter_std == 0.002
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert "--parameter-std 0.002" in meta["train_command"]
+
+
+def test_parameter_std_needs_parametric_data(tiny_data: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "m.safetensors"
+    argv = ["train", "--data", str(tiny_data), "--out", str(out), "--parameter-std", "1e-3"]
+    assert main([*argv, "--quiet"]) == 2
+    assert "per-episode parameters" in capsys.readouterr().err
