@@ -71,7 +71,8 @@ class NSSArchitecture:
         Uncertain parameters carried as states, after the latent states, from
         :data:`nss.layout.PARAMETER_STATES`: ``d_alpha``, the relative error of the
         thermal diffusivity, enters the MLP as the feature ``a = d_alpha /
-        parameter_scale`` (the net learns what the diffusivity does); ``d_R``, the
+        parameter_scale`` (the net learns what the diffusivity does; see also
+        :attr:`alpha_time_scale`); ``d_R``, the
         relative error of CEM43's ``R_high``, enters the structured dose rate as
         physics: ``log R`` above the breakpoint gains ``log(1 + d_R)``, as the
         plant's ``DoseConstant`` error scales ``R_high`` (``R_low`` unchanged).
@@ -80,6 +81,14 @@ class NSSArchitecture:
     parameter_scale
         Scale of the ``d_alpha`` feature (about the standard deviation of the
         training range).
+    alpha_time_scale
+        With ``d_alpha``, scale the temperature and latent increments by ``1 +
+        d_alpha``: the heat equation with the diffusivity ``alpha (1 + d)`` is the
+        nominal one with time running ``1 + d`` times as fast, so this is the
+        diffusivity's first-order effect on one step (measured on the FEM: the
+        shipped nominal model with its increments so scaled is within 0.15 C of the
+        plant at ``d_alpha = +-0.3``, against 2-3 C unscaled); the MLP learns the
+        rest from the feature.
     """
 
     hidden: tuple[int, ...] = (32, 64, 32)
@@ -92,6 +101,7 @@ class NSSArchitecture:
     init_scale: float = 1e-3
     parameters: tuple[str, ...] = ()
     parameter_scale: float = 0.2
+    alpha_time_scale: bool = True
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -120,6 +130,11 @@ class NSSArchitecture:
     def alpha_feature(self) -> bool:
         """Whether the MLP reads the diffusivity error (``d_alpha`` is a state)."""
         return D_ALPHA in self.parameters
+
+    @property
+    def time_scaled(self) -> bool:
+        """Whether ``d_alpha`` scales the temperature and latent increments."""
+        return self.alpha_feature and self.alpha_time_scale
 
     @property
     def n_features(self) -> int:
@@ -160,7 +175,7 @@ class NSSArchitecture:
         if self.parameters:
             d["parameters"] = list(self.parameters)
         else:
-            del d["parameters"], d["parameter_scale"]
+            del d["parameters"], d["parameter_scale"], d["alpha_time_scale"]
         return d
 
     @classmethod
@@ -177,6 +192,7 @@ class NSSArchitecture:
             "init_scale",
             "parameters",
             "parameter_scale",
+            "alpha_time_scale",
         }
         unknown = set(d) - known
         if unknown:

@@ -281,7 +281,7 @@ def save(path: str | Path, ckpt: NSSCheckpoint) -> Path:
     return path
 
 
-_ARCH_FLAGS = ("dose_input", "linear_bypass", "dose_structure")
+_ARCH_FLAGS = ("dose_input", "linear_bypass", "dose_structure", "alpha_time_scale")
 
 
 def _check_metadata_types(meta: dict[str, Any]) -> None:

@@ -21,7 +21,9 @@ states, so they are in the MLP input vector ``y`` of the kernels; ``d_alpha``'s
 row of the first layer holds its feature's weights, ``d_R``'s is zero, and their
 rows of the output layer are the identity (constant under the map). Only the
 dose rate reads ``d_R`` (``log R_high + log(1 + d_R)``, in the kernels), and its
-Jacobian column.
+Jacobian column. With ``arch.alpha_time_scale``, the output layer's temperature and
+latent rows are increments without the identity, which the kernels scale by
+``1 + d_alpha`` and add to the state.
 """
 
 from __future__ import annotations
@@ -197,10 +199,12 @@ class NSSDynamics:
         out[:wl, :nc] = Wl.T[:, perm] * scale
         out[wl, :nc] = bl[perm] * scale + shift + byp[0, :nc]
         out[wl + 1 :] = byp[1:]
-        # Residual identity on T, z and p (the dose's own increment is added in the kernels).
-        out[wl + yT, s.T] += 1.0
-        for i in range(m):
-            out[wl + yz.start + i, s.latent.start + i] += 1.0
+        # Residual identity on T, z and p (the dose's own increment is added in the kernels;
+        # with time scaled by d_alpha, T's and z's too: these rows are then increments).
+        if not arch.time_scaled:
+            out[wl + yT, s.T] += 1.0
+            for i in range(m):
+                out[wl + yz.start + i, s.latent.start + i] += 1.0
         for i in range(s.parameters.start, s.parameters.stop):
             out[wl + 1 + i, i] += 1.0
         self._Wlast = np.ascontiguousarray(out)
@@ -234,6 +238,8 @@ class NSSDynamics:
             q_rel=self._q_rel,
             q_abs2=self._q_abs2,
             i_dR=s.d_R,
+            i_ts=s.d_alpha if arch.time_scaled else None,
+            n_core=nc,
         )
         self._kernel_args = (flat, layout, params, int(sum(self._hidden)))
         self._shape1 = (n,)

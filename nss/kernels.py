@@ -51,8 +51,22 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 # Scalar slots of the ``params`` vector (filled by pack_params).
-_EPS, _BP, _R0, _R1, _HAS_R, _DOSE_IN, _DT_MIN, _N_HIDDEN, _Q_REL, _Q_ABS2, _I_DR = range(11)
-N_PARAMS = 11
+(
+    _EPS,
+    _BP,
+    _R0,
+    _R1,
+    _HAS_R,
+    _DOSE_IN,
+    _DT_MIN,
+    _N_HIDDEN,
+    _Q_REL,
+    _Q_ABS2,
+    _I_DR,
+    _I_TS,
+    _N_CORE,
+) = range(13)
+N_PARAMS = 13
 
 # Kinds of matrix in the layout table (``layout[kind, k]``); the kinds with one
 # matrix per hidden-to-hidden layer (``_WA``, ``_WA_W``, ``_WA_B``, ``_WH``) hold
@@ -131,14 +145,21 @@ def pack_params(
     n_hidden: int,
     q_rel: float,
     q_abs2: float,
+    n_core: int,
     i_dR: int | None = None,
+    i_ts: int | None = None,
 ) -> FloatArray:
     """The scalars of one model, by name, in the ``params`` vector the kernels read.
 
     ``log_R``: ``log R`` below and above the breakpoint (structured dose), or None.
     ``q_rel``, ``q_abs2``: the dose noise's relative std and absolute variance.
+    ``n_core``: the states before the parameter states (the MLP's outputs).
     ``i_dR``: index of the state ``d_R`` (``log R`` above the breakpoint gains
     ``log(1 + d_R)``), or None for a model without it.
+    ``i_ts``: index of the state ``d_alpha`` when it scales time (the increments of
+    the states ``0`` and ``2 .. n_core - 1``, temperature and latent, are
+    ``(1 + d_alpha)`` times the output layer's, which then holds no identity on
+    them), or None.
     """
     if i_dR is not None and log_R is None:
         raise ValueError("the state d_R needs the structured dose rate (log_R)")
@@ -153,6 +174,8 @@ def pack_params(
     params[_Q_REL] = q_rel
     params[_Q_ABS2] = q_abs2
     params[_I_DR] = -1.0 if i_dR is None else float(i_dR)
+    params[_I_TS] = -1.0 if i_ts is None else float(i_ts)
+    params[_N_CORE] = n_core
     return params
 
 
@@ -261,6 +284,10 @@ def _forward(
 ) -> tuple[float, float, float]:
     """Forward pass into ``xn``; hidden activations into ``hbuf``.
 
+    With a time-scaling state (``_I_TS``) the output layer's temperature and latent
+    rows are their increments at the nominal time scale, kept in ``hbuf`` after the
+    activations (``hbuf`` has room for ``n`` more) for the Jacobian.
+
     Returns ``(inc, a, g)``: the dose increment, ``a = -log R / 2`` (the log rate's
     derivative in ``T`` and in ``T_next``, through ``Tm``) and ``g = d log rate / d d_R``
     (0 without the state ``d_R`` or below the breakpoint).
@@ -304,6 +331,16 @@ def _forward(
         a = y[1 + i]
         for j in range(n):
             xn[j] += a * Wl[wl + 1 + i, j]
+    i_a = int(params[_I_TS])
+    if i_a >= 0:  # time runs 1 + d_alpha times as fast: the T and z increments scale
+        sa = 1.0 + x[i_a]
+        nc = int(params[_N_CORE])
+        lin = hbuf[off : off + n]
+        for j in range(nc):
+            lin[j] = xn[j]
+        xn[0] = x[0] + sa * xn[0]
+        for j in range(2, nc):
+            xn[j] = x[j] + sa * xn[j]
     lr = xn[1]
     a_half = 0.0
     g_R = 0.0
@@ -329,7 +366,7 @@ def f_one(
 ) -> FloatArray:
     """Next state ``(n,)`` of one state ``x (n,)`` under input ``u`` [C]."""
     xn = np.empty(x.shape[0])
-    _forward(x, u, w, layout, params, np.empty(hsize), xn)
+    _forward(x, u, w, layout, params, np.empty(hsize + x.shape[0]), xn)
     return xn
 
 
@@ -347,11 +384,13 @@ def fj_one(
     Rows: ``0`` the next state; ``1 .. n`` ``F = df/dx``; ``n + 1`` ``G^T = (df/du)^T``;
     ``n + 2 .. 2n + 1`` the process noise ``Q``. One returned array, because numba
     boxes each returned array at a cost comparable to this kernel's arithmetic.
-    The Jacobian is the reverse-mode chain rule from the ``n`` outputs.
+    The Jacobian is the reverse-mode chain rule from the MLP's outputs, the first
+    ``nc`` rows (the parameter states' rows are the identity of ``Jdir``).
     """
     n = x.shape[0]
+    nc = int(params[_N_CORE])
     L = int(params[_N_HIDDEN])
-    hbuf = np.empty(hsize)
+    hbuf = np.empty(hsize + n)
     out = np.empty((2 * n + 2, n))
     xn = out[0]
     inc, a_half, g_R = _forward(x, u, w, layout, params, hbuf, xn)
@@ -363,9 +402,9 @@ def fj_one(
         offs[k + 1] = offs[k] + layout[_WA, k - 1, 2]
     Wout = _mat(w, layout, _WOUT)
     wl = Wout.shape[1]
-    D = np.empty((n, wl))
+    D = np.empty((nc, wl))
     hl = hbuf[offs[L - 1] : offs[L]]
-    for r in range(n):
+    for r in range(nc):
         for j in range(wl):
             D[r, j] = Wout[r, j] * (1.0 - hl[j] * hl[j])
     for k in range(L - 2, -1, -1):
@@ -373,21 +412,35 @@ def fj_one(
         m = Wb.shape[1]
         E = np.dot(D, Wb)
         hk = hbuf[offs[k] : offs[k + 1]]
-        for r in range(n):
+        for r in range(nc):
             for i in range(m):
                 E[r, i] *= 1.0 - hk[i] * hk[i]
         D = E
     A1Jh = _mat(w, layout, _A1JH)  # (h1, n + 1)
     Jdir = _mat(w, layout, _JDIR)  # (n, n + 1)
     # J[r, c] = d f_r / d [x, u]_c, written as F (rows 1..n) and G^T (row n + 1)
-    J = np.dot(D, A1Jh)
-    for r in range(n):
+    Jc = np.dot(D, A1Jh)
+    J = np.empty((n, n + 1))
+    for r in range(nc):
         for c in range(n + 1):
-            J[r, c] += Jdir[r, c]
+            J[r, c] = Jc[r, c] + Jdir[r, c]
+    for r in range(nc, n):
+        for c in range(n + 1):
+            J[r, c] = Jdir[r, c]
     if params[_DOSE_IN] != 0.0:
         sc = 1.0 / (x[1] + params[_EPS])
         for r in range(n):
             J[r, 1] *= sc
+    i_a = int(params[_I_TS])
+    if i_a >= 0:  # T and z rows: e_r + (1 + d_alpha) d inc + inc e_dalpha
+        sa = 1.0 + x[i_a]
+        lin = hbuf[hsize : hsize + n]
+        for r in range(nc):
+            if r != 1:
+                for c in range(n + 1):
+                    J[r, c] *= sa
+                J[r, r] += 1.0
+                J[r, i_a] += lin[r]
     # Dose row: inc * (d lr - logR/2 (e_T + d T_next) + g_R e_dR) + e_CEM.
     for c in range(n + 1):
         J[1, c] = inc * (J[1, c] + a_half * J[0, c])
@@ -413,8 +466,9 @@ def fj_one(
 
 
 #: States per chunk of the batched kernels. The Jacobian's products have
-#: ``CHUNK * n`` rows; ``rows * 64 * 32`` stays below 2**18, from which OpenBLAS goes
-#: multi-threaded inside each call (up to 50x slower on a busy machine, measured).
+#: ``CHUNK * nc`` rows (``nc <= n`` the states before the parameter states);
+#: ``rows * 64 * 32`` stays below 2**18, from which OpenBLAS goes multi-threaded
+#: inside each call (up to 50x slower on a busy machine, measured).
 CHUNK = 25
 
 
@@ -464,6 +518,8 @@ def _chunk(
         H = H2
     O = np.dot(H, _mat(w, layout, _WLAST_H)) + np.dot(Y, _mat(w, layout, _WLAST_Y))
     has_R = params[_HAS_R] != 0.0
+    i_a = int(params[_I_TS])
+    nc = int(params[_N_CORE])
     inc = np.empty(m)
     a_half = np.zeros(m)
     g_R = np.zeros(m)
@@ -471,9 +527,14 @@ def _chunk(
         g = i0 + b
         for j in range(n):
             XN[g, j] = O[b, j]
+        if i_a >= 0:  # time runs 1 + d_alpha times as fast: the T and z increments scale
+            sa = 1.0 + X[g, i_a]
+            XN[g, 0] = X[g, 0] + sa * O[b, 0]
+            for j in range(2, nc):
+                XN[g, j] = X[g, j] + sa * O[b, j]
         lr = O[b, 1]
         if has_R:
-            Tm = 0.5 * (X[g, 0] + O[b, 0])
+            Tm = 0.5 * (X[g, 0] + XN[g, 0])
             logR, dlogR = _log_R(X[g], Tm, params)
             lr += (params[_BP] - Tm) * logR
             a_half[b] = -0.5 * logR
@@ -484,13 +545,15 @@ def _chunk(
         return
     Wout = _mat(w, layout, _WOUT)
     wl = Wout.shape[1]
-    D = np.empty((m * n, wl))
+    # The MLP's outputs only: the first nc rows of each state (the parameter states'
+    # rows are the identity of Jdir).
+    D = np.empty((m * nc, wl))
     hl = acts[L - 1]
     for b in range(m):
         for j in range(wl):
             sj = 1.0 - hl[b, j] * hl[b, j]
-            for r in range(n):
-                D[b * n + r, j] = Wout[r, j] * sj
+            for r in range(nc):
+                D[b * nc + r, j] = Wout[r, j] * sj
     for k in range(L - 2, -1, -1):
         E = np.dot(D, _mat(w, layout, _WH, k))
         hk = acts[k]
@@ -498,21 +561,32 @@ def _chunk(
         for b in range(m):
             for i in range(mk):
                 si = 1.0 - hk[b, i] * hk[b, i]
-                for r in range(n):
-                    E[b * n + r, i] *= si
+                for r in range(nc):
+                    E[b * nc + r, i] *= si
         D = E
     Jc = np.dot(D, _mat(w, layout, _A1JH))
     Jdir = _mat(w, layout, _JDIR)
     i_r = int(params[_I_DR])
     for b in range(m):
         g = i0 + b
-        for r in range(n):
+        for r in range(nc):
             for c in range(n + 1):
-                J[g, r, c] = Jc[b * n + r, c] + Jdir[r, c]
+                J[g, r, c] = Jc[b * nc + r, c] + Jdir[r, c]
+        for r in range(nc, n):
+            for c in range(n + 1):
+                J[g, r, c] = Jdir[r, c]
         if params[_DOSE_IN] != 0.0:
             sc = 1.0 / (X[g, 1] + params[_EPS])
             for r in range(n):
                 J[g, r, 1] *= sc
+        if i_a >= 0:  # T and z rows: e_r + (1 + d_alpha) d inc + inc e_dalpha
+            sa = 1.0 + X[g, i_a]
+            for r in range(nc):
+                if r != 1:
+                    for c in range(n + 1):
+                        J[g, r, c] *= sa
+                    J[g, r, r] += 1.0
+                    J[g, r, i_a] += O[b, r]
         # Dose row: inc * (d lr - logR/2 (e_T + d T_next) + g_R e_dR) + e_CEM.
         for c in range(n + 1):
             J[g, 1, c] = inc[b] * (J[g, 1, c] + a_half[b] * J[g, 0, c])

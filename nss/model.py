@@ -20,8 +20,8 @@ class NSSNet(nn.Module):
         a = [t, (c), z, (d_alpha / s_a), v]      normalised features (Normalizer)
         o = MLP(a) + L a                         hidden widths arch.hidden, tanh;
                                                  L the optional linear bypass
-        T_next   = T + dT_scale * o[0]
-        z_next   = z + z_scale * o[1:1+m]
+        T_next   = T + s (dT_scale * o[0])
+        z_next   = z + s (z_scale * o[1:1+m])
         CEM_next = CEM + dt_min * exp(g + lograte_std * o[-1])
         p_next   = p
 
@@ -29,7 +29,8 @@ class NSSNet(nn.Module):
     ``log R`` (``arch.dose_structure``), else ``g = lograte_mean``. With the
     parameter state ``d_R``, ``log R`` at or above the breakpoint is the learned
     one plus ``log(1 + d_R)`` (``R_high (1 + d_R)``, as the plant's dose-constant
-    error); ``s_a`` is ``arch.parameter_scale``.
+    error); ``s_a`` is ``arch.parameter_scale``; ``s = 1 + d_alpha`` with
+    ``arch.alpha_time_scale`` (time runs that much faster), else 1.
 
     The MLP's output layer starts near zero, so the map starts near the
     identity in ``T`` and ``z``. Trained in float32; ``.double()`` gives the
@@ -66,6 +67,7 @@ class NSSNet(nn.Module):
         self._params = s.parameters
         self._alpha = None if s.d_alpha is None else slice(s.d_alpha, s.d_alpha + 1)
         self._dR = s.d_R
+        self._time_scale = self._alpha if arch.time_scaled else None
         layers: list[nn.Module] = []
         for i, (n_out, n_in) in enumerate(arch.layer_shapes()):
             lin = nn.Linear(n_in, n_out)
@@ -116,7 +118,12 @@ class NSSNet(nn.Module):
         a = self.features(x, u)
         o = self.mlp(a) if self.bypass is None else self.mlp(a) + self.bypass(a)
         T = x[:, self._T]
-        T_next = T + nm.dT_scale_C * o[:, :1]
+        dT = nm.dT_scale_C * o[:, :1]
+        dz = nm.z_scale * o[:, 1:-1]
+        if self._time_scale is not None:
+            sa = 1.0 + x[:, self._time_scale]
+            dT, dz = sa * dT, sa * dz
+        T_next = T + dT
         lograte = nm.lograte_std * o[:, -1:]
         if self.log_R is not None:
             Tm = 0.5 * (T + T_next)
@@ -130,7 +137,7 @@ class NSSNet(nn.Module):
         c_next = x[:, self._CEM] + (self.dt_s / 60.0) * torch.exp(lograte)
         parts = [T_next, c_next]  # in state order: physical, latent, parameters
         if self.arch.n_latent:
-            parts.append(x[:, self._latent] + nm.z_scale * o[:, 1:-1])
+            parts.append(x[:, self._latent] + dz)
         if self.arch.parameters:
             parts.append(x[:, self._params])
         unit = (lograte[:, 0] - nm.lograte_mean) / nm.lograte_std

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from nss.architecture import NSSArchitecture
 from nss.initialization import init_from_linear
-from nss.layout import PARAMETER_STATES, check_parameters
+from nss.layout import D_ALPHA, PARAMETER_STATES, check_parameters
 from nss.model import NSSNet
 from nss.noise import ProcessNoise, estimate_process_noise
 from nss.normalization import Normalizer
@@ -92,12 +92,12 @@ class Trajectories:
         Raises
         ------
         DataError
-            ``names`` are not the data's parameters.
+            One of ``names`` is not among the data's parameters.
         """
-        if set(names) != set(self.param_names):
+        missing = [n for n in names if n not in self.param_names]
+        if missing:
             raise DataError(
-                f"the model's parameter states {list(names)} are not those of the data "
-                f"{list(self.param_names)}"
+                f"the data have no parameter {missing[0]!r} (they have {list(self.param_names)})"
             )
         assert self.params is not None  # set by __post_init__
         return self.params[:, [self.param_names.index(n) for n in names]]
@@ -152,7 +152,9 @@ class TrainingConfig:
     """How to train; every field is recorded in the checkpoint.
 
     Start (``linear_init``): the linear bypass is set from a linear model
-    identified from the data (:mod:`nss.initialization`). Then two phases.
+    identified from the data (:mod:`nss.initialization`; for a model with the
+    state ``d_alpha``, from the episodes nearest the nominal diffusivity). Then two
+    phases.
     *Warm-up*: truncated back-propagation through time over
     mini-batches of episodes, chunks of ``chunk_steps`` steps, the state carried
     (detached) between chunks, one Adam step per chunk. *Rollout*: full-episode
@@ -290,6 +292,13 @@ def start_parameters(net: NSSNet, data: Trajectories) -> torch.Tensor:
     return torch.as_tensor(data.parameter_columns(net.arch.parameters), dtype=dtype)
 
 
+def _nearest_nominal(data: Trajectories) -> Trajectories:
+    """The episodes with the smallest ``|d_alpha|``: the linear start is the nominal model
+    (the diffusivity's effect is the time scale, or the MLP's to learn)."""
+    a = np.abs(data.parameter_columns((D_ALPHA,))[:, 0])
+    return data.subset(np.flatnonzero(a == a.min()))
+
+
 def _unit_lograte(data: Trajectories, nm: Normalizer) -> NDArray[np.float64]:
     rate = np.maximum(np.diff(data.cem_min, axis=1), 1e-300) / (data.dt_s / 60.0)
     return (np.log(rate) - nm.lograte_mean) / nm.lograte_std
@@ -390,7 +399,11 @@ def train(
     t_start = time.perf_counter()
     if data.n_episodes < 2:
         raise DataError(f"need at least 2 episodes (train and validation), got {data.n_episodes}")
-    data.parameter_columns(arch.parameters)  # the data's parameters are the model's
+    if set(arch.parameters) != set(data.param_names):
+        raise DataError(
+            f"the model's parameter states {list(arch.parameters)} are not those of the data "
+            f"{list(data.param_names)}"
+        )
     gen = torch.Generator().manual_seed(cfg.seed)
     train_idx, val_idx = _split(data.n_episodes, cfg.val_fraction, gen)
     tr, va = data.subset(train_idx), data.subset(val_idx)
@@ -398,7 +411,8 @@ def train(
     net = NSSNet(arch, nm, data.dt_s, generator=gen)
     init_metrics: dict[str, float] = {}
     if cfg.linear_init and arch.linear_bypass:
-        init_metrics = init_from_linear(net, tr.T_C, tr.cem_min, tr.u_C, float(tr.T_C[0, 0]))
+        lin = _nearest_nominal(tr) if arch.alpha_feature else tr
+        init_metrics = init_from_linear(net, lin.T_C, lin.cem_min, lin.u_C, float(lin.T_C[0, 0]))
     f32 = torch.float32
     u_all = torch.as_tensor(tr.u_C, dtype=f32)
     T_all = torch.as_tensor(tr.T_C, dtype=f32)

@@ -61,7 +61,8 @@ ARCHS = {
     "dose_input_latent": NSSArchitecture(
         hidden=(6, 6), n_latent=1, dose_input=True, linear_bypass=False
     ),
-    # parameter states: both, as shipped; and in the other order with the other flags
+    # parameter states: both, as shipped (d_alpha scaling time); and in the other order
+    # with the other flags
     "parametric": NSSArchitecture(hidden=(8, 16, 8), n_latent=2, parameters=("d_alpha", "d_R")),
     "parametric_reversed": NSSArchitecture(
         hidden=(6, 6),
@@ -70,6 +71,7 @@ ARCHS = {
         linear_bypass=False,
         parameters=("d_R", "d_alpha"),
         parameter_scale=0.3,
+        alpha_time_scale=False,
     ),
 }
 

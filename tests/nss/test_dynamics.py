@@ -165,8 +165,17 @@ def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
     if dyn._L is not None:
         o = o + dyn._L @ a
         do = do + dyn._L @ da
-    T_next = x[0] + nm.dT_scale_C * o[0]
-    dT_next = nm.dT_scale_C * do[0] + np.eye(n + 1)[0]
+    eye = np.eye(n + 1)
+    # Increments of T and z, scaled by 1 + d_alpha when d_alpha scales time.
+    inc_T, dinc_T = nm.dT_scale_C * o[0], nm.dT_scale_C * do[0]
+    inc_z, dinc_z = nm.z_scale * o[1:-1], nm.z_scale * do[1:-1]
+    if arch.time_scaled:
+        sa, e_a = 1.0 + x[s.d_alpha], eye[s.d_alpha]
+        dinc_T = sa * dinc_T + inc_T * e_a
+        dinc_z = sa * dinc_z + inc_z[:, None] * e_a
+        inc_T, inc_z = sa * inc_T, sa * inc_z
+    T_next = x[0] + inc_T
+    dT_next = dinc_T + eye[0]
     lr, dlr = nm.lograte_std * o[-1], nm.lograte_std * do[-1]
     if dyn._log_R is not None:
         Tm, dTm = 0.5 * (x[0] + T_next), 0.5 * (np.eye(n + 1)[0] + dT_next)
@@ -180,11 +189,8 @@ def _reference(dyn: NSSDynamics, x: np.ndarray, u: float):
         lr = lr + nm.lograte_mean
     inc = dyn.dt_s / 60.0 * np.exp(lr)
     m, p = arch.n_latent, s.parameters
-    f = np.concatenate([[T_next, x[1] + inc], x[s.latent] + nm.z_scale * o[1:-1], x[p]])
-    eye = np.eye(n + 1)
-    J = np.vstack(
-        [dT_next, eye[1] + inc * dlr, eye[2 : 2 + m] + nm.z_scale * do[1:-1], eye[p.start : p.stop]]
-    )
+    f = np.concatenate([[T_next, x[1] + inc], x[s.latent] + inc_z, x[p]])
+    J = np.vstack([dT_next, eye[1] + inc * dlr, eye[2 : 2 + m] + dinc_z, eye[p.start : p.stop]])
     return f, J[:, :n], J[:, n:]
 
 

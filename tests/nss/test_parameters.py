@@ -246,3 +246,26 @@ def test_torch_model_carries_the_parameters() -> None:
     with torch.no_grad():
         xn = net(x, torch.full((4,), 60.0, dtype=torch.float64))
     assert torch.equal(xn[:, s.parameters], x[:, s.parameters])
+
+
+def test_d_alpha_scales_time_when_the_net_ignores_it() -> None:
+    """With its feature's weights zero, d_alpha only scales the T and z increments by
+    1 + d_alpha (time runs that much faster); without alpha_time_scale, not at all."""
+    for name in PARAMETRIC:
+        arch = ARCHS[name]
+        net = make_net(arch)
+        with torch.no_grad():
+            net.mlp[0].weight[:, arch.n_features - 2] = 0.0  # the feature a = d_alpha / scale
+            if net.bypass is not None:
+                net.bypass.weight[:, arch.n_features - 2] = 0.0
+        dyn = NSSCheckpoint.from_net(net, noise_for(arch)).dynamics()
+        s = arch.slices
+        X, U = _states(dyn, 30, 5)
+        nominal = X.copy()
+        nominal[:, s.d_alpha] = 0.0
+        rows = [s.T, *range(s.latent.start, s.latent.stop)]
+        got = dyn.f(X, U)[:, rows] - X[:, rows]
+        ref = dyn.f(nominal, U)[:, rows] - X[:, rows]
+        factor = (1.0 + X[:, s.d_alpha, None]) if arch.time_scaled else 1.0
+        np.testing.assert_allclose(got, factor * ref, rtol=1e-9, atol=1e-13)
+    assert ARCHS["parametric"].time_scaled and not ARCHS["parametric_reversed"].time_scaled
