@@ -31,8 +31,10 @@ __all__ = [
 ]
 
 _PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-#: Shipped models: ``paper`` (paper dataset only), ``default`` (paper + extended).
-PRETRAINED = ("paper", "default")
+#: Shipped models: ``paper`` (paper dataset only), ``default`` (paper + extended),
+#: ``parametric`` (paper + extended inputs under per-episode errors of the diffusivity
+#: and of R_high, carried as the parameter states ``d_alpha`` and ``d_R``).
+PRETRAINED = ("paper", "default", "parametric")
 
 
 def pretrained_path(name: str) -> Path:

@@ -19,14 +19,14 @@ def _rollout_err(dyn, spec: str) -> tuple[np.ndarray, np.ndarray]:
     return np.abs(x[:, 0] - T), np.abs(x[:, 1] - c)
 
 
-@pytest.mark.parametrize("name", ["paper", "default"])
+@pytest.mark.parametrize("name", ["paper", "default", "parametric"])
 def test_paper_protocol(name: str) -> None:
     eT, ec = _rollout_err(load_dynamics(name), "step-off:100")
     assert eT[:101].max() <= 0.5 and eT[101:].max() <= 1.0
     assert ec[:101].max() <= 1.0 and ec[101:].max() <= 5.0
 
 
-@pytest.mark.parametrize("name", ["paper", "default"])
+@pytest.mark.parametrize("name", ["paper", "default", "parametric"])
 def test_all_training_episodes(name: str) -> None:
     dyn = load_dynamics(name)
     ds = make_paper_dataset()
@@ -42,7 +42,7 @@ def test_default_held_out(spec: str) -> None:
     assert eT.max() <= 1.0
 
 
-@pytest.mark.parametrize("name", ["paper", "default"])
+@pytest.mark.parametrize("name", ["paper", "default", "parametric"])
 def test_perturbed_starts_stay_bounded_and_return(name: str) -> None:
     dyn = load_dynamics(name)
     u = parse("step-off:100").values(500)
