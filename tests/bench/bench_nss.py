@@ -100,3 +100,43 @@ def test_bench_dynamics_timing() -> None:
         f"  10,000 states: f_and_jacobian {t['fjb'] * 1e3:.2f} ms (target 2 ms), "
         f"f {t['fb'] * 1e3:.2f} ms, process_noise {t['qb'] * 1e3:.2f} ms"
     )
+
+
+def test_bench_parametric_vs_default() -> None:
+    """What one EKF step costs with the parameter states (n = 7) and without (n = 5)."""
+    from estimators import Gaussian, create
+    from plant.sensors import CemMeasurement
+
+    meas = CemMeasurement.for_sensor(0.2)
+    steps = 300
+    u = np.where(np.arange(steps) < 100, 70.0, 37.0)
+    cases: dict = {}
+    for name in ("default", "parametric"):
+        dyn = load_dynamics(name)
+        x1 = dyn.rest_state(45.0)
+        x1[dyn.arch.slices.parameters] = (0.1, -0.1)[: len(dyn.arch.parameters)]
+        u1 = np.array([60.0])
+        xs = [dyn.rest_state()]
+        for k in range(steps):
+            xs.append(dyn.f(xs[-1], u[k]))
+        y = np.array(xs)[1:, 1] * 1.05
+        P0 = np.diag([0.25, 1e-6] + [1e-4] * dyn.arch.n_latent + [0.04] * len(dyn.arch.parameters))
+        prior = Gaussian(dyn.rest_state(), P0)
+        ekf = create("ekf", dyn, meas)
+
+        def run(ekf=ekf, prior=prior, y=y) -> None:
+            ekf.reset(prior)
+            for k in range(steps):
+                ekf.step(u[k], y[k])
+
+        cases[f"{name}/lin"] = ((lambda d=dyn, x=x1, v=u1: d.linearize(x, v)), 500)
+        cases[f"{name}/fj"] = ((lambda d=dyn, x=x1, v=u1: d.f_and_jacobian(x, v)), 500)
+        cases[f"{name}/ekf"] = (run, 1)
+    t = _median_times(cases)
+    print("\nOne EKF-style step, default (n=5) vs parametric (n=7), median of interleaved rounds:")
+    for name in ("default", "parametric"):
+        print(
+            f"  {name:10s}: linearize {t[f'{name}/lin'] * 1e6:.1f} us, "
+            f"f_and_jacobian {t[f'{name}/fj'] * 1e6:.1f} us, "
+            f"EKF step {t[f'{name}/ekf'] / steps * 1e6:.1f} us (target 25 us)"
+        )
