@@ -11,9 +11,11 @@ described in :mod:`nss.dynamics`):
   states, each a few BLAS products with the bias, ``tanh`` and ``1 - tanh^2`` applied
   in one pass over each product; the chunks are spread over numba's threads.
 
-Parameter states need nothing of their own but the dose's ``d_R`` (``params``
-slot ``_I_DR``, see :func:`pack_params`): they are entries of ``x`` like the
-others, folded into the matrices (see :mod:`nss.dynamics`).
+Parameter states are entries of ``x`` like the others, folded into the matrices
+(see :mod:`nss.dynamics`); two things are their own (``params`` slots, see
+:func:`pack_params`): ``d_R`` in the dose rate (``_I_DR``) and ``d_alpha`` scaling
+the temperature and latent increments (``_I_TS``). The reverse pass runs over the
+``n_core`` states before them (``_N_CORE``): their own rows are the identity.
 
 One state and the same state inside a batch agree to rounding (about 1e-13
 relative, tested), not bit for bit: the sums run in different orders.
