@@ -192,3 +192,24 @@ def test_an_include_file_sets_fields_of_every_study_it_includes(tmp_path) -> Non
     bad.write_text('include = ["fig6"]\nset = { d_alpha = 0.1 }\n')
     with pytest.raises(ConfigError, match="unknown key 'd_alpha'"):
         load_study(bad)
+
+
+def test_the_joint_presets_estimate_the_parameters_of_the_papers_errors() -> None:
+    (joint,) = load_study("joint")
+    assert joint.model == "parametric" and joint.measurement.estimate_shift and joint.has_bayes
+    # Figs. 6-8's errors, every one with the sensor noise the estimators assume
+    alpha = {c.d_alpha for c in joint.conditions if c.d_alpha and not c.d_R}
+    assert alpha == {-0.2, -0.1, 0.1, 0.2}
+    assert {c.d_R for c in joint.conditions if c.d_R and not c.d_alpha} == {-0.2, -0.1, 0.1, 0.2}
+    assert {c.shift for c in joint.conditions if c.shift} == {-0.5, -0.2, 0.2, 0.5}
+    assert all(c.random_halfwidth >= 0.2 for c in joint.conditions)
+    assert "mm" in [e.label for e in joint.estimators]
+    fig9, safety = load_study("joint-safety")
+    (plain,) = load_study("safety")
+    assert (
+        safety.conditions == plain.conditions
+        and fig9.conditions == load_study("fig9")[0].conditions
+    )
+    for s in (fig9, safety):
+        assert s.model == "parametric" and s.measurement.estimate_shift and s.stop.margin_C == 0.0
+        assert [e.label for e in s.estimators] == ["openloop", "ekf", "ukf", "pf", "fls", "mm"]
