@@ -39,6 +39,11 @@ from estimators.resampling import get_resampler
 
 __all__ = ["PFConfig", "ParticleFilter", "make"]
 
+#: Factor on the resampling threshold that absorbs the round-off of the ESS: the ESS
+#: of ``N`` equal weights ``exp(-log N)`` comes out a few ulps below ``N``, so with
+#: ``resample_threshold = 1`` uniform weights would be resampled.
+_ESS_ROUNDING = 1.0 - 1e-9
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PFConfig:
@@ -212,7 +217,7 @@ class ParticleFilter(Estimator):
         cfg: PFConfig = self.config
         N = cfg.n_particles
         resampled = False
-        if self._ess() < cfg.resample_threshold * N:
+        if self._ess() < cfg.resample_threshold * N * _ESS_ROUNDING:
             idx = self._resample(self._logw, self.rng)
             self._X = self._X[idx]
             self._set_log_weights(np.full(N, -math.log(N)))
