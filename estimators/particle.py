@@ -1,4 +1,4 @@
-"""Bootstrap particle filter, vectorised over particles.
+"""Particle filter, vectorised over particles, regularised by a kernel after resampling.
 
 Predict: each particle moves through ``f`` (one batched call) plus a draw from
 ``N(0, Q(x, u))``. Update: log-weights gain ``log N(y; h(x_i), R(x_i))`` (one batched
@@ -8,23 +8,64 @@ start of the next predict and happens only when the effective sample size fell b
 weighted mean and covariance of the (not yet resampled) particles, which has the
 lower Monte Carlo variance.
 
+Regularisation. After resampling, the particles are copies of the heavier ones; a
+model whose process noise is small next to the posterior spread (the shipped NSS:
+``T`` sd 1.5e-3 C per step) cannot spread the copies apart again, so the cloud
+collapses onto a few ancestors and stops responding to the measurements. With
+``regularization`` set, the resampled particles are moved by a Gaussian kernel whose
+covariance is ``h^2 C``, ``C`` the weighted covariance of the particles before
+resampling and ``h`` the optimal bandwidth of a Gaussian kernel for a Gaussian
+density, ``h = bandwidth_scale * (4 / (N (n + 2)))^(1/(n + 4))`` (:func:`kernel_move`,
+:func:`silverman_bandwidth`):
+
+``"gaussian_kernel"``
+    the regularised particle filter of Musso, Oudjane & Le Gland (2001):
+    ``x_i <- x_i + h L eps_i`` (``L L^T = C``). The kernel adds ``h^2 C`` to the
+    covariance at each resampling, an extra process noise that does not vanish
+    quickly with ``N`` (``h`` falls as ``N^(-1/(n + 4))``): on a linear-Gaussian
+    system with small process noise its covariance ends well above the Kalman
+    filter's.
+``"shrinkage_kernel"``
+    the same draw, with the particles first shrunk towards their mean (West 1993):
+    ``x_i <- s x_i + (1 - s) m + h L eps_i``, ``s = sqrt(1 - h^2)`` (``h`` capped at
+    1), which keeps the particles' mean and covariance (in expectation) and still
+    makes every particle distinct. It tracks the exact Kalman filter on
+    linear-Gaussian systems (``tests/estimators/test_pf_regularization.py``).
+
+States of the ``parameters`` group (:class:`estimators.layout.StateLayout`),
+constant up to a small random walk, get Liu-West (2001) shrinkage instead,
+``theta_i <- a theta_i + (1 - a) m_theta + sqrt(1 - a^2) V^(1/2) eps_i`` with
+``a = (3 delta - 1) / (2 delta)`` from the discount factor ``delta``
+(``parameter_discount``) and ``V`` their weighted covariance; it keeps their mean and
+covariance. The other states keep their regression on the parameters (that part
+moves with the parameters; the kernel acts on the residual), so the
+cross-covariances are kept as well.
+
 Optional roughening (Gordon, Salmond & Smith 1993) adds, after resampling, Gaussian
 jitter with per-component standard deviation ``roughening * E_j * N^(-1/n)`` where
-``E_j`` is the range of component ``j`` over the particles.
+``E_j`` is the range of component ``j`` over the particles; it is applied before the
+kernel when both are set.
 
-The prior is sampled at :meth:`reset`, from the estimator's random stream.
+The prior is sampled at :meth:`reset`, from the estimator's random stream; every
+draw (prior, process noise, resampling, kernel) comes from that stream.
 
 References
 ----------
 Gordon, Salmond & Smith (1993), "Novel approach to nonlinear/non-Gaussian Bayesian
-state estimation".
+state estimation", IEE Proceedings F 140(2).
+Musso, Oudjane & Le Gland (2001), "Improving regularised particle filters", in
+Doucet, de Freitas & Gordon (eds.), Sequential Monte Carlo Methods in Practice.
+Liu & West (2001), "Combined parameter and state estimation in simulation-based
+filtering", ibid.
+West (1993), "Approximating posterior distributions by mixtures", JRSS B 55(2).
+Silverman (1986), Density Estimation for Statistics and Data Analysis, sec. 4.3.2.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
@@ -34,10 +75,22 @@ from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import Dynamics, FloatArray, Measurement
 from estimators.kalman import nis, psd_repair
+from estimators.layout import PARAMETERS, StateLayout
 from estimators.numeric import NAN
 from estimators.resampling import get_resampler
 
-__all__ = ["PFConfig", "ParticleFilter", "make"]
+__all__ = [
+    "PFConfig",
+    "ParticleFilter",
+    "kernel_move",
+    "liu_west_shrinkage",
+    "make",
+    "silverman_bandwidth",
+    "weighted_moments",
+]
+
+#: Regularisation schemes (:attr:`PFConfig.regularization`).
+REGULARIZATIONS = ("shrinkage_kernel", "gaussian_kernel", "none")
 
 #: Factor on the resampling threshold that absorbs the round-off of the ESS: the ESS
 #: of ``N`` equal weights ``exp(-log N)`` comes out a few ulps below ``N``, so with
@@ -60,6 +113,25 @@ class PFConfig:
         Resampling scheme (:mod:`estimators.resampling`).
     roughening : float
         Roughening constant ``K`` (0 disables it).
+    regularization : {"shrinkage_kernel", "gaussian_kernel", "none"}
+        What moves the particles after a resampling (see the module docstring): a
+        draw from ``N(0, h^2 C)`` after shrinking them towards their mean (keeps the
+        mean and covariance), the same draw without shrinking (Musso et al.'s
+        regularised particle filter; adds ``h^2 C`` to the covariance), or nothing
+        (the bootstrap filter; the default). Parameter states get Liu-West shrinkage
+        under either kernel.
+    bandwidth_scale : float
+        Factor ``c > 0`` on the optimal bandwidth: ``h = c (4 / (N (n + 2)))^(1/(n + 4))``,
+        ``n`` the state dimension (1: optimal for a Gaussian posterior; smaller for a
+        multimodal one).
+    parameter_discount : float
+        Liu-West discount factor ``delta`` in ``[1/3, 1]`` of the parameter states: the
+        shrinkage ``a = (3 delta - 1) / (2 delta)`` and the kernel variance ``1 - a^2``
+        (``delta = 1``: the parameters are not moved, and collapse like the bootstrap
+        filter's; 0.95-0.99 is the usual range, smaller values move them more). 0.98:
+        on a constant drift measured through its integral, the parameter's mean and
+        variance track the Kalman filter's at 500 particles over 300 steps, where 0.99
+        has twice the Monte Carlo error and 1 collapses.
     process_noise_at : {"particles", "mean"}
         Where ``Q(x, u)`` is evaluated: at every particle (exact for state-dependent
         noise) or once at the weighted mean (one model call instead of a batch; an
@@ -70,6 +142,9 @@ class PFConfig:
     resample_threshold: float = 0.5
     resampler: Literal["systematic", "stratified", "multinomial"] = "systematic"
     roughening: float = 0.0
+    regularization: Literal["shrinkage_kernel", "gaussian_kernel", "none"] = "none"
+    bandwidth_scale: float = 1.0
+    parameter_discount: float = 0.98
     process_noise_at: Literal["particles", "mean"] = "particles"
 
     def __post_init__(self) -> None:
@@ -82,6 +157,22 @@ class PFConfig:
             )
         if float(self.roughening) < 0.0:
             raise EstimatorConfigError(f"roughening must be >= 0, got {self.roughening}")
+        if self.regularization not in REGULARIZATIONS:
+            raise EstimatorConfigError(
+                f"regularization must be {', '.join(REGULARIZATIONS)}, got {self.regularization!r}"
+            )
+        scale = float(self.bandwidth_scale)
+        if not (math.isfinite(scale) and scale > 0.0):
+            raise EstimatorConfigError(
+                f"bandwidth_scale must be a finite number > 0, got {self.bandwidth_scale}"
+            )
+        object.__setattr__(self, "bandwidth_scale", scale)
+        delta = float(self.parameter_discount)
+        if not 1.0 / 3.0 <= delta <= 1.0:
+            raise EstimatorConfigError(
+                f"parameter_discount must be in [1/3, 1], got {self.parameter_discount}"
+            )
+        object.__setattr__(self, "parameter_discount", delta)
         get_resampler(self.resampler)
         if self.process_noise_at not in ("particles", "mean"):
             raise EstimatorConfigError(
@@ -141,8 +232,155 @@ def _chol1(M: FloatArray) -> FloatArray:
         return V * np.sqrt(np.maximum(lam, 0.0))
 
 
+def silverman_bandwidth(n_particles: int, dim: int, scale: float = 1.0) -> float:
+    """Bandwidth of the regularised particle filter's Gaussian kernel.
+
+    ``h = scale * (4 / (N (n + 2)))^(1 / (n + 4))``: the bandwidth that minimises the
+    mean integrated squared error of a Gaussian-kernel density estimate of a Gaussian
+    density from ``N`` equally weighted samples in ``n`` dimensions (Silverman 1986;
+    Musso, Oudjane & Le Gland 2001), in units of the samples' covariance.
+
+    Parameters
+    ----------
+    n_particles : int
+        ``N``.
+    dim : int
+        ``n``.
+    scale : float
+        Factor on the optimal value (below 1 when the density is multimodal).
+
+    Returns
+    -------
+    float
+    """
+    return float(scale * (4.0 / (n_particles * (dim + 2.0))) ** (1.0 / (dim + 4.0)))
+
+
+def liu_west_shrinkage(discount: float) -> float:
+    """Liu-West shrinkage ``a = (3 delta - 1) / (2 delta)`` of a discount factor ``delta``.
+
+    With it, ``a theta + (1 - a) mean + sqrt(1 - a^2) V^(1/2) eps`` keeps the mean and
+    the covariance ``V`` of the parameter particles (Liu & West 2001, from West's
+    discount of the kernel variance, ``h^2 = 1 - ((3 delta - 1) / (2 delta))^2``).
+    """
+    return (3.0 * discount - 1.0) / (2.0 * discount)
+
+
+def weighted_moments(X: FloatArray, w: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Weighted mean ``(n,)`` and covariance ``(n, n)`` of particles ``X (N, n)``.
+
+    ``w`` are normalised weights; the covariance is ``sum_i w_i d_i d_i^T`` with
+    ``d_i = x_i - mean`` (the filter's own estimate, without a small-sample correction).
+    """
+    mean = w @ X
+    d = X - mean
+    return mean, (d * w[:, None]).T @ d
+
+
+def _regression_on(C_xp: FloatArray, V: FloatArray) -> FloatArray:
+    """``C_xp V^+``: the coefficients of the other states' regression on the parameters.
+
+    The pseudo-inverse is taken on the correlation scale (so parameters of very
+    different scales are treated alike); a parameter every particle agrees on
+    (zero variance) gets a zero column.
+    """
+    d = np.sqrt(np.maximum(np.diag(V), 0.0))
+    live = d > 0.0
+    B = np.zeros_like(C_xp)
+    if np.any(live):
+        dl = d[live]
+        corr = V[np.ix_(live, live)] / np.outer(dl, dl)
+        B[:, live] = (C_xp[:, live] / dl) @ np.linalg.pinv(corr, rcond=1e-12, hermitian=True) / dl
+    return B
+
+
+def _factor(C: FloatArray) -> FloatArray:
+    """A square root ``L`` of ``C`` (``L L^T = C``), after a PSD repair; see :func:`_chol1`."""
+    return _chol1(psd_repair(C)[0])
+
+
+def kernel_move(
+    X: FloatArray,
+    mean: FloatArray,
+    cov: FloatArray,
+    rng: np.random.Generator,
+    *,
+    bandwidth: float,
+    shrink: bool = False,
+    parameters: np.ndarray | None = None,
+    parameter_shrinkage: float = 1.0,
+) -> FloatArray:
+    """Move (resampled) particles by a Gaussian kernel; Liu-West for parameter states.
+
+    Without parameter states the move is ``x_i <- s x_i + (1 - s) m + h L eps_i``,
+    ``eps_i ~ N(0, I)``, ``L L^T = C``: the added draw has covariance ``h^2 C``. With
+    ``s = 1`` (``shrink=False``) this is the regularised particle filter's kernel
+    (Musso, Oudjane & Le Gland 2001), which leaves the mean and adds ``h^2 C`` to the
+    covariance; with ``s = sqrt(1 - h^2)`` (``shrink=True``, ``h`` capped at 1) the
+    particles' mean ``m`` and covariance ``C`` are kept (West 1993).
+
+    Parameter states ``theta`` (indices ``parameters``) get Liu-West (2001) shrinkage,
+    ``theta_i <- a theta_i + (1 - a) m_theta + sqrt(1 - a^2) V^(1/2) eps_i`` with ``V``
+    their covariance, which keeps their mean and covariance. The other states ``x``
+    keep their regression on the parameters: ``x_i - m_x = B (theta_i - m_theta) + r_i``
+    with ``B = C_x,theta V^+``; the regression part moves with the parameters and the
+    residual ``r_i`` (covariance ``C_x|theta = C_xx - B C_theta,x``) gets the kernel
+    above. So the cross-covariance is kept too, and the only change to the covariance
+    is ``+ h^2 C_x|theta`` without shrinkage (none with it).
+
+    ``C`` is repaired to be PSD and factorised by Cholesky or, when singular (a state
+    every particle agrees on), through its eigenvectors with the negative eigenvalues
+    clipped: a direction without spread is not moved.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, n)
+        Particles (equally weighted, after resampling).
+    mean, cov : ndarray, shapes (n,) and (n, n)
+        The weighted mean and covariance of the particles before resampling.
+    rng : numpy.random.Generator
+        Source of ``eps`` (one ``(N, n)`` standard-normal draw).
+    bandwidth : float
+        ``h`` of the non-parameter states.
+    shrink : bool
+        Shrink the non-parameter states towards their mean (variance-preserving).
+    parameters : ndarray of int, optional
+        Indices of the parameter states (none by default).
+    parameter_shrinkage : float
+        Liu-West ``a`` in ``[0, 1]``.
+
+    Returns
+    -------
+    ndarray, shape (N, n)
+        New particles (``X`` is not modified).
+    """
+    cov = np.asarray(cov, dtype=np.float64)
+    h = min(bandwidth, 1.0) if shrink else bandwidth
+    s = math.sqrt(1.0 - h * h) if shrink else 1.0
+    eps = rng.standard_normal(X.shape)
+    n = X.shape[1]
+    p_idx = np.zeros(0, dtype=np.intp) if parameters is None else np.asarray(parameters, np.intp)
+    if p_idx.size == 0:
+        return s * X + (1.0 - s) * mean + h * (eps @ _factor(cov).T)
+    x_idx = np.setdiff1d(np.arange(n), p_idx)
+    a = parameter_shrinkage
+    V = cov[np.ix_(p_idx, p_idx)]
+    dtheta = X[:, p_idx] - mean[p_idx]
+    dtheta_new = a * dtheta + math.sqrt(max(1.0 - a * a, 0.0)) * (eps[:, p_idx] @ _factor(V).T)
+    out = np.empty_like(X)
+    out[:, p_idx] = mean[p_idx] + dtheta_new
+    if x_idx.size:
+        C_xp = cov[np.ix_(x_idx, p_idx)]
+        B = _regression_on(C_xp, V)
+        C_res = cov[np.ix_(x_idx, x_idx)] - B @ C_xp.T
+        r = X[:, x_idx] - mean[x_idx] - dtheta @ B.T
+        r_new = s * r + h * (eps[:, x_idx] @ _factor(C_res).T)
+        out[:, x_idx] = mean[x_idx] + dtheta_new @ B.T + r_new
+    return out
+
+
 class ParticleFilter(Estimator):
-    """Bootstrap particle filter with log-weights and ESS-triggered resampling.
+    """Particle filter with log-weights, ESS-triggered resampling and a kernel move.
 
     Parameters
     ----------
@@ -173,6 +411,19 @@ class ParticleFilter(Estimator):
         self._resample = get_resampler(self.config.resampler)
         self._ess_value: float | None = None
         self._w: FloatArray | None = None
+        self._kernel: dict[str, Any] | None = None
+        if self.config.regularization != "none":
+            self._kernel = self._kernel_settings()
+
+    def _kernel_settings(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`kernel_move` for this filter (fixed by the config)."""
+        cfg: PFConfig = self.config
+        return {
+            "bandwidth": silverman_bandwidth(cfg.n_particles, self._n, cfg.bandwidth_scale),
+            "shrink": cfg.regularization == "shrinkage_kernel",
+            "parameters": np.arange(self._n)[StateLayout.of(self.dynamics).slice(PARAMETERS)],
+            "parameter_shrinkage": liu_west_shrinkage(cfg.parameter_discount),
+        }
 
     @property
     def particles(self) -> FloatArray:
@@ -218,6 +469,8 @@ class ParticleFilter(Estimator):
         N = cfg.n_particles
         resampled = False
         if self._ess() < cfg.resample_threshold * N * _ESS_ROUNDING:
+            # the kernel is scaled by the moments of the weighted particles
+            moments = None if self._kernel is None else weighted_moments(self._X, self._weights())
             idx = self._resample(self._logw, self.rng)
             self._X = self._X[idx]
             self._set_log_weights(np.full(N, -math.log(N)))
@@ -226,6 +479,8 @@ class ParticleFilter(Estimator):
                 spread = np.ptp(self._X, axis=0)
                 sd = cfg.roughening * spread * N ** (-1.0 / self._n)
                 self._X = self._X + self.rng.standard_normal(self._X.shape) * sd
+            if self._kernel is not None and moments is not None:
+                self._X = kernel_move(self._X, *moments, self.rng, **self._kernel)
         X = self._X
         mean_next = np.asarray(self.dynamics.f(X, u), dtype=np.float64)
         at = X if cfg.process_noise_at == "particles" else self._weights() @ X
