@@ -25,7 +25,7 @@ density, ``h = bandwidth_scale * (4 / (N (n + 2)))^(1/(n + 4))`` (:func:`kernel_
     quickly with ``N`` (``h`` falls as ``N^(-1/(n + 4))``): on a linear-Gaussian
     system with small process noise its covariance ends well above the Kalman
     filter's.
-``"shrinkage_kernel"``
+``"shrinkage_kernel"`` (the default)
     the same draw, with the particles first shrunk towards their mean (West 1993):
     ``x_i <- s x_i + (1 - s) m + h L eps_i``, ``s = sqrt(1 - h^2)`` (``h`` capped at
     1), which keeps the particles' mean and covariance (in expectation) and still
@@ -40,6 +40,23 @@ constant up to a small random walk, get Liu-West (2001) shrinkage instead,
 covariance. The other states keep their regression on the parameters (that part
 moves with the parameters; the kernel acts on the residual), so the
 cross-covariances are kept as well.
+
+Why the shrinkage kernel at ``bandwidth_scale = 1.5`` is the default
+(``tests/bench/bench_pf_particles.py``: the shipped ``default`` NSS, open loop, the
+plant's R_high -20 %, 4 runs): at 500 particles the bootstrap filter's dose estimate
+ends 18 min low with a mean NIS of 6 (its particles are copies), and its errors still
+change between 3,000 and 10,000 particles (final CEM error -6.6 and -1.7 min). The
+shrinkage kernel's errors are flat in ``N``: maximum T error before 100 s 1.18 C at
+500 particles and 1.18 C at 10,000, final CEM error 0.3 and 0.9 min, NIS 1.17 and
+1.09 (the EKF: 1.20 C, 1.0 min, 1.08). At scale 1 it still half-collapses in some
+runs at 500 particles (here CEM error -1.9 +- 2.1 min, NIS 1.66; in 10-run sweeps
+NIS 1.15-1.7), at 1.5 it did not in any sweep (NIS 1.04-1.20), and in the nominal and
+R_high +20 % cases scales 1 and 1.5 give the same errors. The plain kernel does not
+collapse either, but its extra noise costs accuracy where the model is right: in the
+nominal case at 500 particles its maximum T error is 0.18 C against 0.15-0.16 C for
+the shrinkage kernel, the bootstrap filter and the EKF (10 runs), and on a
+linear-Gaussian system with small process noise its variances end 1.2-1.5 times the
+Kalman filter's at scale 1 (1.7-2.5 times at 1.5).
 
 Optional roughening (Gordon, Salmond & Smith 1993) adds, after resampling, Gaussian
 jitter with per-component standard deviation ``roughening * E_j * N^(-1/n)`` where
@@ -116,14 +133,17 @@ class PFConfig:
     regularization : {"shrinkage_kernel", "gaussian_kernel", "none"}
         What moves the particles after a resampling (see the module docstring): a
         draw from ``N(0, h^2 C)`` after shrinking them towards their mean (keeps the
-        mean and covariance), the same draw without shrinking (Musso et al.'s
-        regularised particle filter; adds ``h^2 C`` to the covariance), or nothing
-        (the bootstrap filter; the default). Parameter states get Liu-West shrinkage
+        mean and covariance; the default), the same draw without shrinking (Musso et
+        al.'s regularised particle filter; adds ``h^2 C`` to the covariance), or
+        nothing (the bootstrap filter). Parameter states get Liu-West shrinkage
         under either kernel.
     bandwidth_scale : float
         Factor ``c > 0`` on the optimal bandwidth: ``h = c (4 / (N (n + 2)))^(1/(n + 4))``,
-        ``n`` the state dimension (1: optimal for a Gaussian posterior; smaller for a
-        multimodal one).
+        ``n`` the state dimension. 1 is optimal for estimating a Gaussian density from
+        the particles; the default, 1.5, is what measured best for the shrinkage kernel,
+        whose larger moves cost no variance (see the module docstring); for the plain
+        kernel, whose every move adds ``h^2 C``, and for multimodal posteriors use 1 or
+        less.
     parameter_discount : float
         Liu-West discount factor ``delta`` in ``[1/3, 1]`` of the parameter states: the
         shrinkage ``a = (3 delta - 1) / (2 delta)`` and the kernel variance ``1 - a^2``
@@ -142,8 +162,8 @@ class PFConfig:
     resample_threshold: float = 0.5
     resampler: Literal["systematic", "stratified", "multinomial"] = "systematic"
     roughening: float = 0.0
-    regularization: Literal["shrinkage_kernel", "gaussian_kernel", "none"] = "none"
-    bandwidth_scale: float = 1.0
+    regularization: Literal["shrinkage_kernel", "gaussian_kernel", "none"] = "shrinkage_kernel"
+    bandwidth_scale: float = 1.5
     parameter_discount: float = 0.98
     process_noise_at: Literal["particles", "mean"] = "particles"
 
@@ -361,7 +381,13 @@ def kernel_move(
     n = X.shape[1]
     p_idx = np.zeros(0, dtype=np.intp) if parameters is None else np.asarray(parameters, np.intp)
     if p_idx.size == 0:
-        return s * X + (1.0 - s) * mean + h * (eps @ _factor(cov).T)
+        out = eps @ (h * _factor(cov)).T
+        if s == 1.0:
+            out += X
+        else:
+            out += (1.0 - s) * mean
+            out += s * X
+        return out
     x_idx = np.setdiff1d(np.arange(n), p_idx)
     a = parameter_shrinkage
     V = cov[np.ix_(p_idx, p_idx)]

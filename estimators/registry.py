@@ -108,7 +108,7 @@ _BUILTIN: dict[str, tuple[str, str, str, str, dict[str, Any]]] = {
         "estimators.particle",
         "make",
         "PFConfig",
-        "bootstrap particle filter; log-weights, ESS-triggered resampling",
+        "particle filter; log-weights, ESS-triggered resampling, shrinkage-kernel moves",
         {"exact": False},
     ),
     "fls": (

@@ -115,6 +115,16 @@ def test_settings_parse_from_strings_and_accept_their_bounds() -> None:
         make_config(PFConfig, {"bandwidth_scale": "0"}, name="pf")
 
 
+def test_the_default_is_the_shrinkage_kernel_at_1_5_times_the_optimal_bandwidth() -> None:
+    """The measured choice (see estimators/particle.py and tests/bench/bench_pf_particles.py)."""
+    cfg = PFConfig()
+    assert (cfg.regularization, cfg.bandwidth_scale, cfg.parameter_discount) == (
+        "shrinkage_kernel",
+        1.5,
+        0.98,
+    )
+
+
 # --------------------------------------------------------------- the kernel's numbers
 def test_bandwidth_is_the_optimal_gaussian_kernel_bandwidth() -> None:
     assert silverman_bandwidth(500, 5) == pytest.approx((4.0 / (500 * 7)) ** (1.0 / 9.0), rel=1e-15)
@@ -183,6 +193,7 @@ def test_the_filter_moves_resampled_particles_by_the_kernel_exactly(regularizati
         n_particles=N,
         resample_threshold=1.0,
         regularization=regularization,
+        bandwidth_scale=1.3,
         parameter_discount=0.95,
     )
     pf = ParticleFilter(dyn, meas, cfg, np.random.default_rng(seed))
@@ -199,7 +210,7 @@ def test_the_filter_moves_resampled_particles_by_the_kernel_exactly(regularizati
     w = np.exp(logw)
     m = w @ X
     C = ((X - m) * w[:, None]).T @ (X - m)
-    h = (4.0 / (N * 4.0)) ** (1.0 / 6.0)
+    h = 1.3 * (4.0 / (N * 4.0)) ** (1.0 / 6.0)
     a = (3 * 0.95 - 1) / (2 * 0.95)
     s = math.sqrt(1.0 - h * h) if regularization == "shrinkage_kernel" else 1.0
     # theta: Liu-West; pos: its regression on theta moves with theta, the residual
