@@ -110,7 +110,8 @@ def test_settings_parse_from_strings_and_accept_their_bounds() -> None:
         regularization="gaussian_kernel", bandwidth_scale=0.5, parameter_discount=1.0
     )
     assert PFConfig(parameter_discount=1.0 / 3.0).parameter_discount == pytest.approx(1.0 / 3.0)
-    assert PFConfig(regularization="none").regularization == "none"
+    # "none" is a choice here, not None
+    assert make_config(PFConfig, {"regularization": "none"}, name="pf").regularization == "none"
     with pytest.raises(EstimatorConfigError, match="bandwidth_scale"):
         make_config(PFConfig, {"bandwidth_scale": "0"}, name="pf")
 

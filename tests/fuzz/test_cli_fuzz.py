@@ -487,6 +487,9 @@ _CONFIG = {
         "resample_threshold": _number(st.floats(0, 1)),
         "resampler": _choice(["systematic", "stratified", "multinomial"], ["x"]),
         "roughening": _number(st.floats(0, 0.1)),
+        "regularization": _choice(["shrinkage_kernel", "gaussian_kernel", "none"], ["kernel"]),
+        "bandwidth_scale": _number(st.floats(0.1, 3)),
+        "parameter_discount": _number(st.floats(0.34, 1)),
         "process_noise_at": _choice(["particles", "mean"], ["?"]),
     },
     "fls": {
