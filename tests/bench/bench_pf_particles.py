@@ -8,7 +8,7 @@ measurements). Per row, the mean over runs of the maximum absolute temperature e
 before ``eval_until_s`` (100 s), the final dose error, and the mean NIS, next to the
 EKF's. Nothing is timed; the asserts are the convergence facts below.
 
-Measured (4 runs, seed 7, two worker processes, 145 s on a shared 2-core machine; mean
+Measured (4 runs, seed 7, two worker processes, 130-145 s on a shared 2-core machine; mean
 over runs, standard error in brackets; ``c`` is ``bandwidth_scale``, 1.5 where not
 given)::
 
@@ -34,12 +34,13 @@ given)::
 The point: the bootstrap filter (``regularization="none"``, the behaviour before the
 kernel) collapses at the presets' 500 particles (its particles become copies and the
 dose measurement stops moving them: the dose ends 18 min low, NIS 6), and its errors
-still change between 3,000 and 10,000 particles; its low temperature error there is
-luck, not accuracy. With the shrinkage kernel at ``c = 1.5`` (the default) the errors
-are flat from 100 particles on (1.14-1.18 C, CEM within 1 min, NIS 1.1-1.4), next to
-the EKF's. At ``c = 1`` the shrinkage kernel still lets one run in a few half-collapse
-at 500 particles (the CEM error's standard error); the plain kernel does not collapse
-but adds ``h^2 C`` at each resampling, which shows as a larger temperature error at 500
+still change between 3,000 and 10,000 particles; its lower temperature error there
+comes with a dose estimate the measurements contradict, not from following them.
+With the shrinkage kernel at ``c = 1.5`` (the default) the errors are flat from 100
+particles on (1.14-1.18 C, CEM within 1 min, NIS 1.1-1.4), next to the EKF's. At
+``c = 1`` the shrinkage kernel still lets one run in a few half-collapse at 500
+particles (the CEM error's standard error); the plain kernel does not collapse but
+adds ``h^2 C`` at each resampling, which shows as a larger temperature error at 500
 particles than at 10,000 (and in the nominal case: see estimators/particle.py).
 """
 
