@@ -1,0 +1,44 @@
+"""A small Monte Carlo of joint estimation: under Table II's errors every filter's 95 % band
+covers the truth (slow: 20 runs of 300 steps on the 2D plant)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from studies.config import study_from_dict
+from studies.runs import RunSpec, execute_run
+
+FILTERS = ("ekf", "ukf", "pf", "fls", "mm")
+
+
+@pytest.mark.slow
+def test_every_filter_covers_the_truth_under_alpha_and_R_errors() -> None:
+    study = study_from_dict(
+        {
+            "name": "joint-coverage",
+            "runs": 20,
+            "steps": 300,
+            "seed": 21,
+            "model": "parametric",
+            "measurement": {"estimate_shift": True},
+            "conditions": [{"d_alpha": 0.2, "d_R": -0.2, "random_halfwidth": 0.2}],
+            "estimators": [
+                "ekf",
+                "ukf",
+                {"name": "pf", "settings": {"n_particles": 500}},
+                {"name": "fls", "settings": {"lag_steps": 20}},
+                "mm",
+            ],
+            "bayes": False,
+        }
+    )
+    runs = [execute_run(RunSpec(study, 0, r)) for r in range(study.runs)]
+    for name in FILTERS:
+        coverage = np.mean([r.metrics[name]["coverage95"] for r in runs])
+        assert coverage >= 0.85, (name, coverage)
+    # the parameters are learnt: d_alpha and d_R within 0.05 of the truth on average
+    for name in ("ekf", "ukf"):
+        d_alpha = np.mean([r.metrics[name]["d_alpha_mean_end"] for r in runs])
+        d_R = np.mean([r.metrics[name]["d_R_mean_end"] for r in runs])
+        assert abs(d_alpha - 0.2) < 0.05 and abs(d_R + 0.2) < 0.05, (name, d_alpha, d_R)
