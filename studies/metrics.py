@@ -130,6 +130,8 @@ def run_metrics(s: RunSeries) -> dict[str, float]:
         "max_err_before_stop_C": max_before,
         "rmse_before_stop_C": rmse_before,
         "bias_before_stop_C": bias_before,
+        # After the switch-off the dose has spoken: what an estimator makes of it.
+        "max_err_after_stop_C": _stats_window(err[stop + 1 :])[0],
         # Sample 0 is the prior, the same in every run: errors are those of estimates.
         "max_err_C": float(np.max(np.abs(err[1:]))),
         "rmse_C": float(np.sqrt(np.mean(err[1:] ** 2))),

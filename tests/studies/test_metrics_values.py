@@ -62,6 +62,8 @@ def test_every_entry_of_one_run() -> None:
     assert m["max_err_before_stop_C"] == 2.0
     assert m["rmse_before_stop_C"] == pytest.approx(math.sqrt(2.5), rel=1e-15)
     assert m["bias_before_stop_C"] == -0.5
+    # after the stop: steps 3..5 (errors 0, 0.5, 0)
+    assert m["max_err_after_stop_C"] == 0.5
     # whole run after the prior (index 0 left out)
     assert m["max_err_C"] == 2.0
     assert m["rmse_C"] == pytest.approx(math.sqrt(np.mean(err[1:] ** 2)), rel=1e-15)
