@@ -91,10 +91,12 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.polynomial.hermite_e import hermegauss
+from scipy.interpolate import CubicSpline
 from scipy.special import ndtr
 
 from plant.dataset import PlantConfig
@@ -312,12 +314,42 @@ def _family_responses(
     return out
 
 
+def _nominal_body(
+    nominal: PlantConfig, depth_m: float, u: np.ndarray, d_alphas: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``T_37(u)`` and the unit-step response ``S`` of each ``d_alpha``, (n_a, K + 1)."""
+    K = u.size - 1
+    free, unit = _family_responses(nominal, tuple(float(d) for d in d_alphas), K, float(depth_m))
+    du = np.diff(u[:K], prepend=nominal.tissue.T_blood_C)  # du[j] = u[j] - u[j-1]
+    # T_37[k] = free[k] + sum_{j<k} du[j] unit[k - j]  (unit[0] = 0)
+    return free + np.array([np.convolve(du, s)[: K + 1] for s in unit]), unit
+
+
+def _interpolants(
+    nominal: PlantConfig, depth_m: float, u: np.ndarray, knots: np.ndarray
+) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """``T_37`` and ``S`` as functions of ``d_alpha``: cubic splines through FEM knots.
+
+    The not-a-knot cubic spline through the knots' responses (one FEM solve per
+    knot, memoised); a single knot gives constants. ``T_37`` is linear in the
+    unit-step response, so interpolating it is interpolating the responses.
+    """
+    T37, unit = _nominal_body(nominal, depth_m, u, knots)
+    if knots.size == 1:
+        return (
+            lambda d: np.repeat(T37, np.size(d), axis=0),
+            lambda d: np.repeat(unit, np.size(d), axis=0),
+        )
+    return CubicSpline(knots, T37, axis=0), CubicSpline(knots, unit, axis=0)
+
+
 def family_temperatures(
     nominal: PlantConfig,
     depth_m: float,
     u_C: np.ndarray,
     d_alphas: np.ndarray,
     deltas_C: np.ndarray,
+    knots: np.ndarray | None = None,
 ) -> np.ndarray:
     """Target temperatures of every ``(d_alpha, delta)`` plant under the inputs ``u_C``.
 
@@ -332,19 +364,24 @@ def family_temperatures(
         last one acts after the last sample and is not used).
     d_alphas, deltas_C
         Diffusivity errors and body offsets (C).
+    knots
+        ``None``: one FEM step response per ``d_alpha``. Otherwise increasing
+        ``d_alpha`` knots spanning ``d_alphas``: the responses are the cubic
+        spline through the knots' (what the continuous posterior uses).
 
     Returns
     -------
     numpy.ndarray
         Temperatures (C), shape (len(d_alphas), len(deltas_C), K + 1):
-        ``T_37(u) + delta (1 - S)`` from one FEM step response per ``d_alpha``.
+        ``T_37(u) + delta (1 - S)`` from the step responses of each ``d_alpha``.
     """
     u = np.asarray(u_C, dtype=float)
-    K = u.size - 1
-    free, unit = _family_responses(nominal, tuple(float(d) for d in d_alphas), K, float(depth_m))
-    du = np.diff(u[:K], prepend=nominal.tissue.T_blood_C)  # du[j] = u[j] - u[j-1]
-    # T_37[k] = free[k] + sum_{j<k} du[j] unit[k - j]  (unit[0] = 0)
-    T37 = free + np.array([np.convolve(du, s)[: K + 1] for s in unit])
+    d_alphas = np.asarray(d_alphas, dtype=float)
+    if knots is None:
+        T37, unit = _nominal_body(nominal, depth_m, u, d_alphas)
+    else:
+        f_T, f_S = _interpolants(nominal, depth_m, u, np.asarray(knots, dtype=float))
+        T37, unit = f_T(d_alphas), f_S(d_alphas)
     deltas = np.asarray(deltas_C, dtype=float)
     return T37[:, None, :] + deltas[None, :, None] * (1.0 - unit[:, None, :])
 
@@ -400,10 +437,10 @@ class _Stats:
     hi: np.ndarray | None = None
 
 
-def _gaussian_stats(
+def _gaussian_terms(
     cem: np.ndarray, y: np.ndarray, obs: np.ndarray, sigma: float, floor: float
 ) -> _Stats:
-    """Gaussian law: ``log L(s) = base - (Q - 2 B s + A s^2) / 2`` so far."""
+    """Gaussian law, each reading's terms: ``log L(s) = base - (Q - 2 B s + A s^2) / 2``."""
     V = cem * cem
     V += floor * floor
     V *= sigma * sigma
@@ -419,15 +456,21 @@ def _gaussian_stats(
     B = wc * r
     w *= r
     w *= r  # Q's terms
-    for arr in (log_norm, A, B, w):
-        np.cumsum(arr, axis=-1, out=arr)
     return _Stats(base=log_norm, A=A, B=B, Q=w)
 
 
-def _uniform_stats(
-    cem: np.ndarray, y: np.ndarray, obs: np.ndarray, sigma: float, floor: float
+def _uniform_terms(
+    cem: np.ndarray,
+    y: np.ndarray,
+    obs: np.ndarray,
+    sigma: float,
+    floor: float,
+    positive: bool = False,
 ) -> _Stats:
-    """Uniform law: ``log L(s) = base`` for ``lo <= s <= hi`` so far, else -inf."""
+    """Uniform law, each reading's terms: ``log L(s) = base`` for ``lo <= s <= hi``.
+
+    ``positive`` promises no dose of 0 (the checks for one are skipped).
+    """
     half = cem * cem
     half += floor * floor
     np.sqrt(half, out=half)
@@ -438,7 +481,8 @@ def _uniform_stats(
     base[..., ~obs] = 0.0  # a dropout contributes nothing
     with np.errstate(divide="ignore"):
         inv = np.reciprocal(cem)
-    inv[cem == 0.0] = 0.0  # handled below
+    if not positive:
+        inv[cem == 0.0] = 0.0  # handled below
     ratio = y * inv
     ratio -= 1.0
     half *= inv
@@ -446,17 +490,51 @@ def _uniform_stats(
     hi = ratio
     hi += half
     # No dose: the reading is consistent with every shift, or with none.
-    zero = np.nonzero(cem == 0.0)
-    if zero[0].size:
+    zero = () if positive else np.nonzero(cem == 0.0)
+    if zero and zero[0].size:
         inside = np.abs(y[zero[-1]]) <= np.sqrt(3.0) * sigma * floor
         lo[zero] = np.where(inside, -np.inf, np.inf)
         hi[zero] = np.where(inside, np.inf, -np.inf)
     lo[..., ~obs] = -np.inf
     hi[..., ~obs] = np.inf
-    np.cumsum(base, axis=-1, out=base)
-    np.maximum.accumulate(lo, axis=-1, out=lo)
-    np.minimum.accumulate(hi, axis=-1, out=hi)
     return _Stats(base=base, lo=lo, hi=hi)
+
+
+def _accumulate(terms: _Stats, carry: _Stats | None = None) -> _Stats:
+    """The terms summed (intervals intersected) along time, in place, after ``carry``.
+
+    ``carry`` holds the statistics at the step before the first (no time axis).
+    """
+    if terms.A is not None:
+        arrays = (terms.base, terms.A, terms.B, terms.Q)
+        before = (None,) * 4 if carry is None else (carry.base, carry.A, carry.B, carry.Q)
+        for arr, prev in zip(arrays, before, strict=True):
+            np.cumsum(arr, axis=-1, out=arr)
+            if prev is not None:
+                arr += prev[..., None]
+        return terms
+    np.cumsum(terms.base, axis=-1, out=terms.base)
+    if carry is not None:
+        np.add(terms.base, carry.base[..., None], out=terms.base)
+        np.maximum(terms.lo[..., 0], carry.lo, out=terms.lo[..., 0])
+        np.minimum(terms.hi[..., 0], carry.hi, out=terms.hi[..., 0])
+    np.maximum.accumulate(terms.lo, axis=-1, out=terms.lo)
+    np.minimum.accumulate(terms.hi, axis=-1, out=terms.hi)
+    return terms
+
+
+def _gaussian_stats(
+    cem: np.ndarray, y: np.ndarray, obs: np.ndarray, sigma: float, floor: float
+) -> _Stats:
+    """Gaussian law: ``log L(s) = base - (Q - 2 B s + A s^2) / 2`` so far."""
+    return _accumulate(_gaussian_terms(cem, y, obs, sigma, floor))
+
+
+def _uniform_stats(
+    cem: np.ndarray, y: np.ndarray, obs: np.ndarray, sigma: float, floor: float
+) -> _Stats:
+    """Uniform law: ``log L(s) = base`` for ``lo <= s <= hi`` so far, else -inf."""
+    return _accumulate(_uniform_terms(cem, y, obs, sigma, floor))
 
 
 def _weights(

@@ -208,6 +208,31 @@ def test_family_temperatures_are_the_target_plants():
 
 @pytest.mark.parametrize(
     "base",
+    [PlantConfig(domain=DOMAIN), PlantConfig(domain=Domain(dim=2, cells_x=20, cells_y=2))],
+    ids=["1d", "2d"],
+)
+def test_interpolated_step_responses_are_the_fem_between_knots(base):
+    """The continuous prior's ``d_alpha`` between its 13 FEM knots: measured within 2e-5 C.
+
+    (Seven knots miss by 2e-4 C, four by 2e-3 C.)
+    """
+    knots = BayesGrid().d_alpha_nodes
+    a = np.array([-0.2875, -0.13, 0.0123, 0.125, 0.2917])
+    deltas = np.array([0.0, -0.9])
+    got = family_temperatures(base, DEPTH_M, U, a, deltas, knots=knots)
+    want = family_temperatures(base, DEPTH_M, U, a, deltas)
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-4)
+    on_knots = knots[[2, 7]]
+    np.testing.assert_allclose(
+        family_temperatures(base, DEPTH_M, U, on_knots, deltas, knots=knots),
+        family_temperatures(base, DEPTH_M, U, on_knots, deltas),
+        rtol=0.0,
+        atol=1e-12,
+    )
+
+
+@pytest.mark.parametrize(
+    "base",
     [
         PlantConfig(domain=DOMAIN),
         PlantConfig(
