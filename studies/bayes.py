@@ -97,7 +97,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial.hermite_e import hermegauss
 from scipy.interpolate import CubicSpline
-from scipy.special import ndtr
+from scipy.special import log_ndtr, ndtr
 
 from plant.dataset import PlantConfig
 from plant.error_models import Diffusivity, apply_errors, build_plant
@@ -123,6 +123,9 @@ __all__ = [
 DELTA_RULES = ("grid", "hermite")
 #: Largest count of nodes along one axis (a bound on memory, not a recommendation).
 _MAX_NODES = 1001
+#: Largest count of cells per axis of a refined grid, and deepest refinement.
+_MAX_REFINE = 64
+_MAX_LEVELS = 40
 #: Grid points whose weight is below exp(-_LOG_CUTOFF) of a step's largest are
 #: skipped: a million of them change a sum by 1e-20 relative.
 _LOG_CUTOFF = 60.0
@@ -177,6 +180,21 @@ class BayesGrid:
         default is that of :meth:`plant.sensors.CemMeasurement.for_sensor`.
     floor_min
         Dose (min) below which the noise stops shrinking (as ``CemMeasurement``'s).
+    continuous
+        True (default): the posterior of the continuous prior (uniform densities
+        on the ranges, the Gaussian offset), by adaptive quadrature; the counts
+        are those of its first grid, the ``d_alpha`` nodes its FEM knots, and
+        ``shift_count`` is unused (the shift is integrated exactly). False: the
+        exact posterior of the discrete prior on the nodes.
+    refine_count
+        A refined grid's cells are ``2 * 4 / refine_count`` posterior standard
+        deviations wide when it is built (continuous prior).
+    max_levels
+        Deepest refinement (continuous prior); a step still unresolved there is
+        flagged (:attr:`BayesPosterior.unresolved`).
+    resolution
+        A grid resolves a step's posterior when its standard deviation along
+        every direction is at least this many node spacings (continuous prior).
     """
 
     d_alpha_range: tuple[float, float] = (-0.3, 0.3)
@@ -191,6 +209,10 @@ class BayesGrid:
     delta_span_sd: float = 4.0
     min_rel_std: float = 0.02
     floor_min: float = 0.005
+    continuous: bool = True
+    refine_count: int = 12
+    max_levels: int = 8
+    resolution: float = 0.7
 
     def __post_init__(self) -> None:
         for name, lower in (("d_alpha", -1.0), ("d_R", -1.0), ("shift", -1.0)):
@@ -208,6 +230,25 @@ class BayesGrid:
         check_positive("BayesGrid delta_span_sd", self.delta_span_sd)
         check_positive("BayesGrid min_rel_std", self.min_rel_std)
         check_positive("BayesGrid floor_min", self.floor_min)
+        if not isinstance(self.continuous, bool):
+            raise ConfigError(
+                f"BayesGrid continuous must be true or false, got {self.continuous!r}"
+            )
+        check_count("BayesGrid refine_count", self.refine_count, minimum=2, maximum=_MAX_REFINE)
+        check_count("BayesGrid max_levels", self.max_levels, minimum=0, maximum=_MAX_LEVELS)
+        check_positive("BayesGrid resolution", self.resolution)
+        if self.continuous:
+            if self.delta_rule != "grid":
+                raise ConfigError(
+                    "BayesGrid delta_rule 'hermite' is a rule of the discrete prior "
+                    "(continuous=False)"
+                )
+            lo, hi = self.d_alpha_range
+            if lo < hi and self.d_alpha_count < 2:
+                raise ConfigError(
+                    "BayesGrid d_alpha_count must be >= 2 (the FEM knots of the continuous "
+                    f"prior), got {self.d_alpha_count}"
+                )
 
     @classmethod
     def for_study(cls, study: StudyConfig, **overrides: object) -> BayesGrid:
@@ -248,9 +289,10 @@ class BayesGrid:
 
     @property
     def size(self) -> int:
-        """Grid points in all."""
+        """Grid points in all (continuous prior: of the first grid, the shift integrated)."""
         n_delta = 1 if self.T_std_C == 0.0 else self.delta_count
-        return self.d_alpha_count * self.d_R_count * self.shift_count * n_delta
+        n_shift = 1 if self.continuous else self.shift_count
+        return self.d_alpha_count * self.d_R_count * n_shift * n_delta
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,6 +312,12 @@ class BayesPosterior:
     fallback
         Steps whose posterior is that of the Gaussian law of equal variance
         because no grid point was consistent with the uniform law (bool).
+    grid_index
+        Which grid of the continuous posterior's sequence gave each step (0: the
+        first, on the prior's box; always 0 for the discrete prior).
+    unresolved
+        Steps whose posterior no grid down to ``max_levels`` resolved (bool;
+        continuous prior).
     """
 
     T_mean_C: np.ndarray
@@ -285,8 +333,15 @@ class BayesPosterior:
     delta_mean_C: np.ndarray
     delta_std_C: np.ndarray
     fallback: np.ndarray
+    grid_index: np.ndarray | None = None
+    unresolved: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        steps = np.shape(self.fallback)
+        if self.grid_index is None:
+            object.__setattr__(self, "grid_index", np.zeros(steps, dtype=int))
+        if self.unresolved is None:
+            object.__setattr__(self, "unresolved", np.zeros(steps, dtype=bool))
         for name in self.__dataclass_fields__:
             arr = np.array(getattr(self, name))
             arr.setflags(write=False)
@@ -296,6 +351,11 @@ class BayesPosterior:
     def n_fallback(self) -> int:
         """Steps that fell back to the Gaussian law."""
         return int(np.count_nonzero(self.fallback))
+
+    @property
+    def n_unresolved(self) -> int:
+        """Steps that no grid resolved."""
+        return int(np.count_nonzero(self.unresolved))
 
 
 @functools.lru_cache(maxsize=8)
@@ -614,6 +674,661 @@ def _check_series(u_C: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return u, yy
 
 
+# -------------------------------------------------------------- the continuous prior
+
+#: A refined grid reaches this many posterior standard deviations either side of
+#: the mean of each of its steps ...
+_BOX_SD = 4.0
+#: ... plus this many node spacings of the grid that measured it (a posterior
+#: collapsed onto a node lies within about a spacing of it).
+_BOX_PAD = 1.0
+#: A grid edge inside the prior's support cuts a step's posterior off when the
+#: cells along it hold more than this share of its mass.
+_EDGE_MASS = 1e-3
+#: ... and the next grid reaches this many times as far, with as many more cells
+#: (twice in a row at most).
+_WIDEN = 1.5
+#: A grid fitted to a posterior leaves out at most this mass beyond either end of each axis.
+_TAIL_MASS = 1e-5
+#: Steps a grid takes between checks that it still resolves the posterior.
+_CHUNK = 16
+#: A new grid gives again the (at most _REVISIT_STEPS) steps just before it whose grid
+#: resolved them with a sharpness below _REVISIT.
+_REVISIT = 1.0
+_REVISIT_STEPS = 32
+#: Steps a grid takes at once while it catches up.
+_CATCH_UP = 64
+#: A margin of consistent shifts this wide is as good as any wider.
+_FAR = 10.0
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True, slots=True)
+class _Family:
+    """What every grid of the continuous posterior shares: the plant family and the data."""
+
+    T37: Callable[[np.ndarray], np.ndarray]  # d_alpha (n,) -> nominal-body T (n, K + 1)
+    unit: Callable[[np.ndarray], np.ndarray]  # d_alpha (n,) -> unit-step response
+    ln_R_high: float
+    ln_R_low: float
+    breakpoint_C: float
+    dt_min: float
+    y: np.ndarray  # readings, 0 where missing
+    obs: np.ndarray
+    noise: str
+    sigma: float
+    floor: float
+    shift: tuple[float, float]
+    T_std_C: float
+    lo: np.ndarray  # (3,) the box of (d_alpha, d_R, delta) the first grid spans
+    hi: np.ndarray
+    active: np.ndarray  # (3,) axes of nonzero width
+    resolution: float
+
+
+@dataclass(frozen=True, slots=True)
+class _Result:
+    """Posterior moments at a run of consecutive steps (leading axis: the steps)."""
+
+    T_mean: np.ndarray
+    T_var: np.ndarray
+    cem_mean: np.ndarray
+    cem_var: np.ndarray
+    theta_mean: np.ndarray  # (S, 3) in the order (d_alpha, d_R, delta)
+    theta_cov: np.ndarray  # (S, 3, 3)
+    s_mean: np.ndarray
+    s_var: np.ndarray
+    fallback: np.ndarray
+    sharpness: np.ndarray  # the posterior's least sd along any direction, in node spacings
+    resolved: np.ndarray  # sharpness >= resolution
+    cut: np.ndarray  # a grid edge inside the prior's support holds mass
+    p: np.ndarray  # the weights, (n1, n2, n3, S)
+
+
+def _z_nodes(count: int) -> np.ndarray:
+    """Midpoints of ``count`` equal cells of [-1, 1] (0 for one)."""
+    return (np.arange(count) + 0.5) * (2.0 / count) - 1.0
+
+
+def _log_ndtr_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``log(Phi(b) - Phi(a))`` for ``a < b``, accurate in both tails."""
+    flip = a > 0.0  # in the upper tail: Phi(b) - Phi(a) = Phi(-a) - Phi(-b)
+    lo = np.where(flip, -b, a)
+    hi = np.where(flip, -a, b)
+    l_hi = log_ndtr(hi)
+    return l_hi + np.log1p(-np.exp(log_ndtr(lo) - l_hi))
+
+
+def _shift_integral(
+    stats: _Stats, shift: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``log int L ds`` over the shift's range, and the shift's conditional moments.
+
+    Exact: under the Gaussian law ``L`` is Gaussian in ``s`` (a truncated normal
+    integral), under the uniform law constant on the interval of consistent
+    shifts (its length). A range of zero width evaluates ``L`` at its one shift.
+    The uniform prior's density, a constant, is left out.
+
+    Returns
+    -------
+    log_w, s_mean, s_var
+        Shaped as the statistics; ``log_w`` is ``-inf`` where no shift is consistent.
+    """
+    s_lo, s_hi = shift
+    if stats.A is None:  # uniform law
+        lo = np.maximum(stats.lo, s_lo)
+        hi = np.minimum(stats.hi, s_hi)
+        length = hi - lo
+        ok = length >= 0.0 if s_lo == s_hi else length > 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            log_length = 0.0 if s_lo == s_hi else np.log(np.where(ok, length, 1.0))
+            log_w = np.where(ok, stats.base + log_length, -np.inf)
+        return log_w, 0.5 * (lo + hi), np.where(ok, length * length / 12.0, 0.0)
+    A, B = stats.A, stats.B
+    c0 = stats.base - 0.5 * stats.Q  # log L(s) = c0 + s B - s^2 A / 2
+    if s_lo == s_hi:
+        return c0 + s_lo * (B - 0.5 * s_lo * A), np.full(A.shape, s_lo), np.zeros(A.shape)
+    pos = A > 0.0
+    Ap = np.where(pos, A, 1.0)
+    m = B / Ap  # the likelihood's peak in s; A is its precision
+    r = np.sqrt(Ap)
+    alpha, beta = (s_lo - m) * r, (s_hi - m) * r
+    log_z = _log_ndtr_diff(alpha, beta)
+    log_w = np.where(
+        pos, c0 + 0.5 * B * m + _LOG_SQRT_2PI - np.log(r) + log_z, c0 + math.log(s_hi - s_lo)
+    )
+    phi_a = np.exp(-0.5 * alpha * alpha - _LOG_SQRT_2PI - log_z)  # phi(alpha) / Z
+    phi_b = np.exp(-0.5 * beta * beta - _LOG_SQRT_2PI - log_z)
+    mean = np.where(pos, m + (phi_a - phi_b) / r, 0.5 * (s_lo + s_hi))
+    var = (1.0 + alpha * phi_a - beta * phi_b - (phi_a - phi_b) ** 2) / Ap
+    var = np.where(pos, np.maximum(var, 0.0), (s_hi - s_lo) ** 2 / 12.0)
+    return log_w, mean, var
+
+
+def _last(stats: _Stats) -> _Stats:
+    """The statistics at the last step (copies, no time axis)."""
+    return _Stats(
+        *(
+            None if arr is None else arr[..., -1].copy()
+            for arr in (stats.base, stats.A, stats.B, stats.Q, stats.lo, stats.hi)
+        )
+    )
+
+
+def _inside_share(lo: np.ndarray, *, hi: np.ndarray, grad: np.ndarray) -> np.ndarray:
+    """Share of each node's cell where a linear coordinate lies within its range.
+
+    ``lo`` and ``hi`` are the node's distances to the range's ends (positive
+    inside), ``grad`` the coordinate's change across the cell along each axis;
+    the cell's spread along it is taken as uniform of equal variance. Exact for
+    an end that cuts the cell across one axis; the first grid's cells, inside
+    the range, have share 1.
+    """
+    w = math.sqrt(float(np.sum(grad * grad)))
+    if w == 0.0:
+        return ((lo >= 0.0) & (hi >= 0.0)).astype(float)
+    return np.clip(lo / w + 0.5, 0.0, 1.0) * np.clip(hi / w + 0.5, 0.0, 1.0)
+
+
+def _clip_box(
+    fam: _Family, mu: np.ndarray, L: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The box ``mu + L z`` less the slabs of ``z_j`` outside the prior's range of ``d_alpha``
+    and ``d_R`` for every value of the earlier ``z``: the same posterior on finer cells.
+
+    Returns the box and which ends of each ``z`` axis now lie on the range's end
+    (every node beyond them is outside it), (3, 2).
+    """
+    mu, L = mu.copy(), L.copy()
+    sides = np.zeros((3, 2), dtype=bool)
+    for j in (0, 1):
+        if not fam.active[j] or L[j, j] <= 0.0:
+            continue
+        slack = np.abs(L[j, :j]).sum()  # how far the earlier axes move theta_j
+        z_lo = (fam.lo[j] - mu[j] - slack) / L[j, j]
+        z_hi = (fam.hi[j] - mu[j] + slack) / L[j, j]
+        sides[j] = z_lo > -1.0, z_hi < 1.0
+        z_lo, z_hi = max(-1.0, z_lo), min(1.0, z_hi)
+        if not z_lo < z_hi:
+            continue  # nothing of the box inside: leave it (it weighs nothing)
+        mu += 0.5 * (z_lo + z_hi) * L[:, j]
+        L[:, j] *= 0.5 * (z_hi - z_lo)
+    return mu, L, sides
+
+
+class _Grid:
+    """One grid of the continuous posterior, stepped forward through the readings.
+
+    Its nodes are ``theta = mu + L z`` with ``theta = (d_alpha, d_R, delta)``,
+    ``L`` lower triangular (so ``d_alpha`` takes ``counts[0]`` values, one spline
+    evaluation each) and ``z`` the midpoints of ``counts`` equal cells of
+    ``[-1, 1]^3``: the midpoint rule of an affine box, each node weighted by the
+    prior's density. The dose and the likelihood's statistics are carried from
+    step to step, so a grid built late first catches up on the earlier readings.
+
+    Parameters
+    ----------
+    fam
+        The family and the data.
+    mu, L, counts
+        The box and its cells (count 1, a zero row and column of ``L``, on an
+        axis of zero width).
+    prior_sides
+        (3, 2): which ends of each ``z`` axis lie on the prior's range (the first
+        grid's ``d_alpha`` and ``d_R`` ends; a clipped box's): mass there is no cut.
+    widen
+        Its box reaches ``widen * _BOX_SD`` standard deviations (grows after a cut).
+    depth
+        How many times in a row a grid was refined for one step to get this one.
+    gaussian
+        Carry the Gaussian law's statistics under the uniform law too (the
+        fallback when no node is consistent with it).
+    """
+
+    def __init__(
+        self,
+        fam: _Family,
+        mu: np.ndarray,
+        L: np.ndarray,
+        counts: tuple[int, int, int],
+        *,
+        prior_sides: np.ndarray | None = None,
+        widen: float = 1.0,
+        depth: int = 0,
+        gaussian: bool = False,
+    ) -> None:
+        self.fam, self.mu, self.L, self.counts = fam, mu, L, counts
+        self.widen, self.depth = widen, depth
+        self.prior_sides = np.zeros((3, 2), dtype=bool) if prior_sides is None else prior_sides
+        z0, z1, z2 = self.z = [_z_nodes(n) for n in counts]
+        a = mu[0] + L[0, 0] * z0
+        R = mu[1] + L[1, 0] * z0[:, None] + L[1, 1] * z1[None, :]
+        self.delta = (
+            mu[2]
+            + L[2, 0] * z0[:, None, None]
+            + L[2, 1] * z1[None, :, None]
+            + L[2, 2] * z2[None, None, :]
+        )
+        # The prior's density up to a constant, times the share of each node's cell
+        # inside the ranges of d_alpha and d_R (nodes outside are evaluated at the edge).
+        h = np.array([2.0 / n for n in counts])
+        share = _inside_share(a - fam.lo[0], hi=fam.hi[0] - a, grad=L[0] * h)[:, None]
+        share = share * _inside_share(R - fam.lo[1], hi=fam.hi[1] - R, grad=L[1] * h)
+        with np.errstate(divide="ignore"):
+            self.log_prior = np.log(share)[:, :, None]
+        if fam.T_std_C > 0.0:
+            self.log_prior = self.log_prior - 0.5 * (self.delta / fam.T_std_C) ** 2
+        a = np.clip(a, fam.lo[0], fam.hi[0])
+        self.T37, self.unit = fam.T37(a), fam.unit(a)  # (n1, K + 1)
+        self.ln_R = (fam.ln_R_high + np.log1p(np.clip(R, fam.lo[1], fam.hi[1])))[:, :, None, None]
+        self.laws = ["uniform"] if fam.noise == "uniform" else []
+        if gaussian or fam.noise == "gaussian":
+            self.laws.append("gaussian")
+        self.next = 0  # the first step not yet taken
+        self.cem = np.zeros(self.delta.shape)  # at the last step taken
+        self.carry: dict[str, _Stats] = {}
+
+    def _temperatures(self, k0: int, k1: int) -> np.ndarray:
+        """Target temperatures of every node at steps k0..k1, (n1, n2, n3, k1 - k0 + 1)."""
+        S = self.unit[:, None, None, k0 : k1 + 1]
+        return self.T37[:, None, None, k0 : k1 + 1] + self.delta[..., None] * (1.0 - S)
+
+    def advance(self, k_end: int, moments: bool = True) -> _Result | None:
+        """Take the readings up to ``k_end``; the posterior at each step taken, if ``moments``.
+
+        Without moments (catching up), in pieces of ``_CATCH_UP`` steps, which bounds
+        the memory.
+        """
+        if not moments:
+            while self.next + _CATCH_UP <= k_end:
+                self._take(self.next + _CATCH_UP - 1, False)
+        return self._take(k_end, moments)
+
+    def _take(self, k_end: int, moments: bool) -> _Result | None:
+        fam, k0 = self.fam, self.next
+        start = max(k0 - 1, 0)
+        T = self._temperatures(start, k_end)
+        # The dose: the arithmetic of family_doses, each node with its own R_high.
+        x = T[..., :-1] + T[..., 1:]
+        x *= -0.5
+        x += fam.breakpoint_C  # 43 - the step's mean
+        x *= np.where(x <= 0.0, self.ln_R, fam.ln_R_low)
+        np.exp(x, out=x)
+        x *= fam.dt_min
+        if k0 == 0:
+            cem = np.zeros(T.shape)
+            np.cumsum(x, axis=-1, out=cem[..., 1:])
+        else:
+            cem = np.cumsum(x, axis=-1)
+            cem += self.cem[..., None]
+            T = T[..., 1:]
+        del x
+        self.cem = cem[..., -1].copy()
+        self.next = k_end + 1
+        y, obs = fam.y[k0 : k_end + 1], fam.obs[k0 : k_end + 1]
+        stats = {}
+        for law in self.laws:
+            if law == "uniform":  # after step 0 every node's dose is positive
+                terms = _uniform_terms(cem, y, obs, fam.sigma, fam.floor, positive=k0 > 0)
+            else:
+                terms = _gaussian_terms(cem, y, obs, fam.sigma, fam.floor)
+            stats[law] = _accumulate(terms, self.carry.get(law))
+            self.carry[law] = _last(stats[law])
+        if not moments:
+            return None
+        return self._moments(T, cem, stats)
+
+    def _moments(self, T: np.ndarray, cem: np.ndarray, stats: dict[str, _Stats]) -> _Result:
+        fam = self.fam
+        law = self.laws[0]
+        log_w, s_m, s_v = _shift_integral(stats[law], fam.shift)
+        if law == "uniform":
+            log_w = self._cell_walls(stats[law])
+        log_w += self.log_prior[..., None]
+        fallback = np.zeros(log_w.shape[-1], dtype=bool)
+        if law == "uniform":
+            fallback = ~np.isfinite(log_w).any(axis=(0, 1, 2))
+            if fallback.any() and "gaussian" in stats:  # the Gaussian law of equal variance
+                g = stats["gaussian"]
+                sub = _Stats(
+                    *(None if v is None else v[..., fallback] for v in (g.base, g.A, g.B, g.Q))
+                )
+                gw, gm, gv = _shift_integral(sub, fam.shift)
+                log_w[..., fallback] = gw + self.log_prior[..., None]
+                s_m[..., fallback] = gm
+                s_v[..., fallback] = gv
+        top = log_w.max(axis=(0, 1, 2))
+        top[~np.isfinite(top)] = 0.0  # no consistent node at all: weights 0
+        log_w -= top
+        p = np.exp(log_w, out=log_w)
+        total = p.sum(axis=(0, 1, 2))
+        empty = total == 0.0
+        p /= np.where(empty, 1.0, total)
+
+        def mean_var(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            mean = np.einsum("abcs,abcs->s", p, values)
+            dev = values - mean
+            return mean, np.einsum("abcs,abcs,abcs->s", p, dev, dev)
+
+        T_mean, T_var = mean_var(T)
+        cem_mean, cem_var = mean_var(cem)
+        s_mean = np.einsum("abcs,abcs->s", p, s_m)
+        s_m -= s_mean
+        s_m *= s_m
+        s_m += s_v
+        s_var = np.einsum("abcs,abcs->s", p, s_m)
+
+        # theta = mu + L z: the moments of z from its marginals.
+        zs, S = self.z, p.shape[-1]
+        marg = [p.sum(axis=(1, 2)), p.sum(axis=(0, 2)), p.sum(axis=(0, 1))]  # (n_j, S)
+        Ez = np.stack([z @ m for z, m in zip(zs, marg, strict=True)], axis=1)  # (S, 3)
+        zc = [z[:, None] - Ez[None, :, j] for j, z in enumerate(zs)]  # (n_j, S), centred
+        Czz = np.empty((S, 3, 3))
+        for j in range(3):
+            Czz[:, j, j] = np.einsum("is,is,is->s", zc[j], zc[j], marg[j])
+        pairs = {(0, 1): p.sum(axis=2), (0, 2): p.sum(axis=1), (1, 2): p.sum(axis=0)}
+        for (i, j), p_ij in pairs.items():
+            Czz[:, i, j] = Czz[:, j, i] = np.einsum("is,js,ijs->s", zc[i], zc[j], p_ij)
+        act = fam.active
+        if act.any():
+            h = np.array([2.0 / n for n in self.counts])[act]  # node spacings in z
+            scaled = Czz[:, act][:, :, act] / np.outer(h, h)
+            sharpness = np.sqrt(np.maximum(np.linalg.eigvalsh(scaled)[:, 0], 0.0))
+        else:
+            sharpness = np.full(S, np.inf)
+        cut = np.zeros(S, dtype=bool)
+        for j in np.flatnonzero(act):
+            low, high = ~self.prior_sides[j]
+            cut |= (low & (marg[j][0] > _EDGE_MASS)) | (high & (marg[j][-1] > _EDGE_MASS))
+        return _Result(
+            T_mean=T_mean,
+            T_var=T_var,
+            cem_mean=cem_mean,
+            cem_var=cem_var,
+            theta_mean=self.mu + Ez @ self.L.T,
+            theta_cov=self.L @ Czz @ self.L.T,
+            s_mean=s_mean,
+            s_var=s_var,
+            fallback=fallback | empty,
+            sharpness=sharpness,
+            resolved=(sharpness >= fam.resolution) & ~empty,
+            cut=cut,
+            p=p,
+        )
+
+    def _cell_walls(self, st: _Stats) -> np.ndarray:
+        """Uniform law: log weights with the consistent shifts averaged over each node's cell.
+
+        The length of consistent shifts ``l(theta) = min hi - max lo`` (within the
+        shift's range) varies smoothly across a cell, but the weight
+        ``exp(base) l_+`` has a kink where ``l`` crosses 0, the wall of the set of
+        parameters consistent with every reading, and the midpoint rule resolves
+        a wall poorly (with the shift known the weight is ``exp(base)`` times the
+        indicator of the margin ``min(hi - s, s - lo) >= 0``, a jump). Taking
+        ``l`` (the margin) linear across the cell, its change along each ``z``
+        axis the smaller of the one-sided differences to the neighbouring nodes
+        (none at a crest: a kink inside the set is not smoothed), and the cell's
+        spread along its gradient as uniform of equal variance (width ``w``),
+        the cell's average of ``l_+`` is ``l`` for ``l >= w / 2``, 0 for
+        ``l <= -w / 2`` and ``(l + w / 2)^2 / (2 w)`` between (of the indicator,
+        ``clip(l / w + 1 / 2, 0, 1)``). ``exp(base)`` stays at the node's value.
+        """
+        s_lo, s_hi = self.fam.shift
+        known = s_lo == s_hi  # then the weight is exp(base) 1[margin >= 0]
+        if known:  # the margin by which the one shift is consistent
+            length = np.minimum(st.hi - s_lo, s_lo - st.lo)
+        else:
+            length = np.minimum(st.hi, s_hi) - np.maximum(st.lo, s_lo)
+        np.clip(length, -_FAR, _FAR, out=length)  # no infinities (no reading, or a dose of 0)
+        var = np.zeros(length.shape)
+        for j, n in enumerate(self.counts):
+            if n < 2:
+                continue
+            step = np.diff(length, axis=j)  # the change from each node to the next
+            before = [(1, 0) if i == j else (0, 0) for i in range(length.ndim)]
+            after = [(0, 1) if i == j else (0, 0) for i in range(length.ndim)]
+            back = np.pad(step, before, mode="edge")
+            ahead = np.pad(step, after, mode="edge")
+            # minmod: the smaller one-sided change, none at a crest (no kink smoothed away)
+            change = np.where(np.abs(back) < np.abs(ahead), back, ahead)
+            change[back * ahead <= 0.0] = 0.0
+            var += change * change
+        w = np.sqrt(var)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = np.where(w > 0, length / w, np.where(length >= 0, np.inf, -np.inf))
+            if known:
+                ramp = np.clip(t + 0.5, 0.0, 1.0)
+            else:
+                ramp = np.where(
+                    t >= 0.5, length, np.where(t <= -0.5, 0.0, 0.5 * w * (t + 0.5) ** 2)
+                )
+            return np.where(ramp > 0, st.base + np.log(np.where(ramp > 0, ramp, 1.0)), -np.inf)
+
+    def nodes(self) -> np.ndarray:
+        """Every node's ``(d_alpha, d_R, delta)``, (n1 n2 n3, 3) in the order of the weights."""
+        z = np.stack(np.meshgrid(*self.z, indexing="ij"), axis=-1).reshape(-1, 3)
+        return self.mu + z @ self.L.T
+
+    def fitted(self, p: np.ndarray, mean: np.ndarray, cov: np.ndarray, refine_count: int) -> _Grid:
+        """A grid on the support of a posterior this grid resolved (weights ``p``).
+
+        In the posterior's own frame, ``u = chol(cov)^-1 (theta - mean)``, the box
+        spans along each axis the nodes' range that leaves out at most
+        ``_TAIL_MASS`` on either side, plus a cell of this grid (the posterior may
+        reach the neighbouring nodes, which weigh nothing, as at a wall); its cells
+        are ``2 W / refine_count`` standard deviations wide (``W = _BOX_SD``), as
+        many as that takes. The later posteriors, which narrow, lie within it
+        until they are too narrow for its cells.
+        """
+        fam = self.fam
+        act = np.flatnonzero(fam.active)
+        chol = np.linalg.cholesky(cov[np.ix_(act, act)])
+        inv = np.linalg.inv(chol)
+        u = (self.nodes()[:, act] - mean[act]) @ inv.T  # (N, D)
+        w = p.ravel()
+        cell = inv @ (self.L @ np.diag([2.0 / n for n in self.counts]))[act]
+        pad = np.abs(cell).sum(axis=1)  # a cell's extent along each u axis
+        lo, hi = np.empty(act.size), np.empty(act.size)
+        for j in range(act.size):
+            order = np.argsort(u[:, j])
+            mass = np.cumsum(w[order])
+            mass /= mass[-1]
+            lo[j] = u[order[min(np.searchsorted(mass, _TAIL_MASS), w.size - 1)], j]
+            hi[j] = u[order[min(np.searchsorted(mass, 1.0 - _TAIL_MASS), w.size - 1)], j]
+        lo -= pad
+        hi += pad
+        spacing = 2.0 * _BOX_SD / refine_count
+        n = np.clip(np.ceil((hi - lo) / spacing), 2, _MAX_REFINE).astype(int)
+        L = np.zeros((3, 3))
+        L[np.ix_(act, act)] = chol * (0.5 * (hi - lo))[None, :]
+        mu = self.mu.copy()
+        mu[act] = mean[act] + chol @ (0.5 * (lo + hi))
+        counts = [1, 1, 1]
+        for j, m in zip(act, n, strict=True):
+            counts[j] = int(m)
+        mu, L, sides = _clip_box(fam, mu, L)
+        return _Grid(fam, mu, L, tuple(counts), prior_sides=sides)
+
+    def refined(
+        self,
+        mean: np.ndarray,
+        cov: np.ndarray,
+        *,
+        pad: bool,
+        widen: float,
+        depth: int,
+        refine_count: int,
+    ) -> _Grid:
+        """A grid on the box of a posterior (``mean``, ``cov``) this grid measured.
+
+        The box is the ellipsoid ``C' = (f W)^2 C (+ P^2 H)``: ``C`` the
+        posterior's covariance, ``W = _BOX_SD``, ``f = widen``, and when the
+        posterior may be unresolved (``pad``) ``P = _BOX_PAD`` cells ``H`` of this
+        grid (a posterior collapsed onto a node lies within about a spacing of
+        it). With ``f n`` cells per axis its spacing is ``2 W / n`` standard deviations.
+        """
+        fam = self.fam
+        act = np.flatnonzero(fam.active)
+        want = (_BOX_SD * widen) ** 2 * cov
+        if pad:
+            cell = self.L @ np.diag([(2.0 / n) ** 2 for n in self.counts]) @ self.L.T
+            want = want + _BOX_PAD**2 * cell
+        want = want[np.ix_(act, act)]
+        L = np.zeros((3, 3))
+        L[np.ix_(act, act)] = np.linalg.cholesky(0.5 * (want + want.T))
+        mu = self.mu.copy()
+        mu[act] = mean[act]
+        n = min(math.ceil(refine_count * widen), _MAX_REFINE)
+        counts = tuple(n if fam.active[j] else 1 for j in range(3))
+        mu, L, sides = _clip_box(fam, mu, L)
+        return _Grid(fam, mu, L, counts, prior_sides=sides, widen=widen, depth=depth)
+
+
+def _continuous_posterior(
+    nominal: PlantConfig,
+    depth_m: float,
+    u: np.ndarray,
+    y: np.ndarray,
+    law: CemSensor,
+    grid: BayesGrid,
+) -> BayesPosterior:
+    """The posterior of the continuous prior by adaptive quadrature (see the module docstring)."""
+    sd = grid.T_std_C
+    span = grid.delta_span_sd * sd
+    lo = np.array([grid.d_alpha_range[0], grid.d_R_range[0], -span])
+    hi = np.array([grid.d_alpha_range[1], grid.d_R_range[1], span])
+    for d in grid.d_R_range:  # R_high (1 + d_R) must stay in (0, 1)
+        nominal.cem.with_errors(d)
+    T37, unit = _interpolants(nominal, depth_m, u, grid.d_alpha_nodes)
+    obs = np.isfinite(y)
+    fam = _Family(
+        T37=T37,
+        unit=unit,
+        ln_R_high=math.log(nominal.cem.R_high),
+        ln_R_low=math.log(nominal.cem.R_low),
+        breakpoint_C=nominal.cem.breakpoint_C,
+        dt_min=nominal.scheme.dt_s / 60.0,
+        y=np.where(obs, y, 0.0),
+        obs=obs,
+        noise=law.noise,
+        sigma=max(law.rel_std, grid.min_rel_std),
+        floor=grid.floor_min,
+        shift=grid.shift_range,
+        T_std_C=sd,
+        lo=lo,
+        hi=hi,
+        active=hi > lo,
+        resolution=grid.resolution,
+    )
+    counts = tuple(
+        n if fam.active[j] else 1
+        for j, n in enumerate((grid.d_alpha_count, grid.d_R_count, grid.delta_count))
+    )
+    sides = np.zeros((3, 2), dtype=bool)
+    sides[:2] = True  # the first grid spans the prior's ranges of d_alpha and d_R
+    g = _Grid(fam, 0.5 * (lo + hi), np.diag(0.5 * (hi - lo)), counts, prior_sides=sides)
+    K1 = u.size
+    T_mean, T_var, cem_mean, cem_var, s_mean, s_var = (np.zeros(K1) for _ in range(6))
+    theta_mean, theta_cov = np.zeros((K1, 3)), np.zeros((K1, 3, 3))
+    fallback, unresolved = np.zeros(K1, dtype=bool), np.zeros(K1, dtype=bool)
+    grid_index = np.zeros(K1, dtype=int)
+    sharpness = np.full(K1, -np.inf)  # that of the grid that gave each step
+
+    def store(res: _Result, start: int, idx: np.ndarray, flag: np.ndarray, index: int) -> None:
+        steps = start + idx
+        for out, got in (
+            (T_mean, res.T_mean),
+            (T_var, res.T_var),
+            (cem_mean, res.cem_mean),
+            (cem_var, res.cem_var),
+            (s_mean, res.s_mean),
+            (s_var, res.s_var),
+            (theta_mean, res.theta_mean),
+            (theta_cov, res.theta_cov),
+            (fallback, res.fallback),
+            (sharpness, res.sharpness),
+        ):
+            out[steps] = got[idx]
+        unresolved[steps] = flag
+        grid_index[steps] = index
+
+    n_grids, gave_up, k = 1, False, 0
+    last = None  # (weights, mean, cov) at the last step the current grid resolved
+    while k < K1:
+        res = g.advance(min(k + _CHUNK, K1) - 1)
+        ok = res.resolved & ~res.cut & ~res.fallback
+        take = ok.size if gave_up or ok.all() else int(np.argmin(ok))
+        if take == 0 and last is None and g.depth >= grid.max_levels:
+            # No grid resolved this step: keep the finest, flag what it gives from here on.
+            gave_up = True
+            g = _Grid(
+                fam,
+                g.mu,
+                g.L,
+                g.counts,
+                prior_sides=g.prior_sides,
+                widen=g.widen,
+                depth=g.depth,
+                gaussian=True,
+            )
+            if k > 0:
+                g.advance(k - 1, moments=False)
+            n_grids += 1
+            continue
+        store(res, k, np.arange(take), ~ok[:take], n_grids - 1)
+        k += take
+        if take > 0:
+            last = (res.p[..., take - 1], res.theta_mean[take - 1], res.theta_cov[take - 1])
+        if take == ok.size:
+            continue
+        # Step k is the first this grid does not resolve: a new grid, caught up to it.
+        widen = min(g.widen * (_WIDEN if res.cut[take] else 1.0), _WIDEN**2)
+        if last is not None:  # fitted to the last step it resolved
+            g = g.fitted(*last, grid.refine_count)
+        else:  # built for step k, and it does not resolve it: refine on what it measured
+            g = g.refined(
+                res.theta_mean[take],
+                res.theta_cov[take],
+                pad=True,
+                widen=widen,
+                depth=g.depth + 1,
+                refine_count=grid.refine_count,
+            )
+        n_grids += 1
+        last = None
+        # The steps just before k were given near the resolution limit: the new,
+        # finer grid gives them again on its way, and its values replace theirs where
+        # it resolves them better (and holds them whole).
+        j = k
+        while j > 0 and k - j < _REVISIT_STEPS and sharpness[j - 1] < _REVISIT:
+            j -= 1
+        if j > 0:
+            g.advance(j - 1, moments=False)
+        if j < k:
+            again = g.advance(k - 1)
+            good = again.resolved & ~again.cut & ~again.fallback
+            better = np.flatnonzero(good & (again.sharpness > sharpness[j:k]))
+            store(again, j, better, np.zeros(better.size, dtype=bool), n_grids - 1)
+    theta_sd = np.sqrt(np.maximum(np.diagonal(theta_cov, axis1=1, axis2=2), 0.0))
+    return BayesPosterior(
+        T_mean_C=T_mean,
+        T_std_C=np.sqrt(T_var),
+        cem_mean_min=cem_mean,
+        cem_std_min=np.sqrt(cem_var),
+        d_alpha_mean=theta_mean[:, 0],
+        d_alpha_std=theta_sd[:, 0],
+        d_R_mean=theta_mean[:, 1],
+        d_R_std=theta_sd[:, 1],
+        shift_mean=s_mean,
+        shift_std=np.sqrt(s_var),
+        delta_mean_C=theta_mean[:, 2],
+        delta_std_C=theta_sd[:, 2],
+        fallback=fallback,
+        grid_index=grid_index,
+        unresolved=unresolved,
+    )
+
+
 def grid_posterior(
     nominal: PlantConfig,
     depth_m: float,
@@ -649,6 +1364,8 @@ def grid_posterior(
     u, y = _check_series(u_C, y_cem_min)
     if law.noise not in NOISE_LAWS:  # pragma: no cover - CemSensor checks it
         raise ConfigError(f"noise must be 'uniform' or 'gaussian', got {law.noise!r}")
+    if grid.continuous:
+        return _continuous_posterior(nominal, float(depth_m), u, y, law, grid)
     d_alphas, d_Rs, shifts = grid.d_alpha_nodes, grid.d_R_nodes, grid.shift_nodes
     deltas, prior_d = grid.delta_nodes()
     R_high = np.array([nominal.cem.with_errors(float(d)).R_high for d in d_Rs])

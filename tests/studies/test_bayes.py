@@ -1,10 +1,13 @@
 """The grid posterior over the physics plant family, rebuilt by other routes.
 
-Every grid point's plant is simulated on its own (:class:`plant.target.TargetPlant`
-on a plant whose body, blood included, is at ``37 + delta``) and its likelihood
-multiplied out in a plain loop; the body-offset identity is checked against
-direct FEM solves; the posterior's bands are checked for calibration on truths
-drawn from the grid's own prior.
+The discrete prior (``continuous=False``): every grid point's plant is simulated
+on its own (:class:`plant.target.TargetPlant` on a plant whose body, blood
+included, is at ``37 + delta``) and its likelihood multiplied out in a plain
+loop; the body-offset identity is checked against direct FEM solves; the
+posterior's bands are checked for calibration on truths drawn from the grid's
+own prior. The continuous prior (the default): the interpolated step responses
+against the FEM, the exact shift integral and the adaptive quadrature against
+brute-force quadrature, and calibration on truths drawn from the continuous prior.
 """
 
 from __future__ import annotations
@@ -38,8 +41,9 @@ NOMINAL = PlantConfig(domain=DOMAIN)
 DEPTH_M = 0.003
 K = 40
 U = parse_protocol("step-off:25").values(K + 1, 1.0)
-#: 2 x 2 x 3 x 3 points: small enough to simulate each one on its own.
+#: 2 x 2 x 3 x 3 points of the discrete prior: small enough to simulate each one on its own.
 TINY = dict(
+    continuous=False,
     d_alpha_range=(-0.2, 0.2),
     d_alpha_count=2,
     d_R_range=(-0.2, 0.2),
@@ -208,31 +212,6 @@ def test_family_temperatures_are_the_target_plants():
 
 @pytest.mark.parametrize(
     "base",
-    [PlantConfig(domain=DOMAIN), PlantConfig(domain=Domain(dim=2, cells_x=20, cells_y=2))],
-    ids=["1d", "2d"],
-)
-def test_interpolated_step_responses_are_the_fem_between_knots(base):
-    """The continuous prior's ``d_alpha`` between its 13 FEM knots: measured within 2e-5 C.
-
-    (Seven knots miss by 2e-4 C, four by 2e-3 C.)
-    """
-    knots = BayesGrid().d_alpha_nodes
-    a = np.array([-0.2875, -0.13, 0.0123, 0.125, 0.2917])
-    deltas = np.array([0.0, -0.9])
-    got = family_temperatures(base, DEPTH_M, U, a, deltas, knots=knots)
-    want = family_temperatures(base, DEPTH_M, U, a, deltas)
-    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-4)
-    on_knots = knots[[2, 7]]
-    np.testing.assert_allclose(
-        family_temperatures(base, DEPTH_M, U, on_knots, deltas, knots=knots),
-        family_temperatures(base, DEPTH_M, U, on_knots, deltas),
-        rtol=0.0,
-        atol=1e-12,
-    )
-
-
-@pytest.mark.parametrize(
-    "base",
     [
         PlantConfig(domain=DOMAIN),
         PlantConfig(
@@ -268,7 +247,7 @@ def test_a_body_offset_from_an_explicit_initial_field():
 
 
 def test_posterior_concentrates_on_the_true_grid_point(rng):
-    grid = BayesGrid(d_alpha_count=5, d_R_count=5, shift_count=5, delta_count=5)
+    grid = BayesGrid(d_alpha_count=5, d_R_count=5, shift_count=5, delta_count=5, continuous=False)
     steps = 120
     u = parse_protocol("step-off:60").values(steps + 1, 1.0)
     a, R, s = grid.d_alpha_nodes[3], grid.d_R_nodes[1], grid.shift_nodes[3]
@@ -290,7 +269,7 @@ def test_posterior_concentrates_on_the_true_grid_point(rng):
 
 
 @pytest.mark.parametrize("noise", ["gaussian", "uniform"])
-def test_bands_cover_truths_drawn_from_the_prior(noise):
+def test_bands_cover_truths_drawn_from_the_discrete_prior(noise):
     """Calibration: truths drawn from the grid's prior, 95 % bands cover 95 % of them.
 
     The posterior is exact for the grid's (discrete) prior, so truths drawn from
@@ -298,7 +277,7 @@ def test_bands_cover_truths_drawn_from_the_prior(noise):
     resolution instead. Bands half as wide cover about 85 % here, so the lower
     bound fails a posterior twice too confident.
     """
-    grid = BayesGrid(d_alpha_count=7, d_R_count=7, shift_count=7, delta_count=7)
+    grid = BayesGrid(d_alpha_count=7, d_R_count=7, shift_count=7, delta_count=7, continuous=False)
     steps, runs = 60, 30
     u = parse_protocol("step-off:40").values(steps + 1, 1.0)
     law = CemSensor(random_halfwidth=0.2, noise=noise)
@@ -337,6 +316,13 @@ def test_bands_cover_truths_drawn_from_the_prior(noise):
         ({"delta_span_sd": 0.0}, "delta_span_sd"),
         ({"min_rel_std": 0.0}, "min_rel_std"),
         ({"floor_min": -1.0}, "floor_min"),
+        ({"continuous": 1}, "continuous must be true or false"),
+        ({"refine_count": 1}, "refine_count"),
+        ({"refine_count": 65}, "refine_count"),
+        ({"max_levels": -1}, "max_levels"),
+        ({"resolution": 0.0}, "resolution"),
+        ({"delta_rule": "hermite"}, "rule of the discrete prior"),
+        ({"d_alpha_count": 1}, "FEM knots"),
     ],
 )
 def test_bad_grid_values_raise(settings, match):
@@ -345,9 +331,10 @@ def test_bad_grid_values_raise(settings, match):
     assert "\n" not in str(info.value)
 
 
-def test_a_dose_constant_beyond_one_raises():
-    grid = BayesGrid(**{**TINY, "d_R_range": (0.0, 1.2)})  # R_high 0.5 x 2.2 > 1
-    with pytest.raises(ConfigError, match="d_R"):
+@pytest.mark.parametrize("continuous", [False, True])
+def test_a_dose_constant_beyond_one_raises(continuous):
+    grid = BayesGrid(**{**TINY, "d_R_range": (0.0, 1.2), "continuous": continuous})
+    with pytest.raises(ConfigError, match="d_R"):  # R_high 0.5 x 2.2 > 1
         grid_posterior(NOMINAL, DEPTH_M, U, np.zeros(U.size), CemSensor(), grid)
 
 
@@ -360,9 +347,11 @@ def test_a_dose_constant_beyond_one_raises():
         (U, np.full(U.size, np.inf), "infinite"),
     ],
 )
-def test_bad_series_raise(u, y, match):
+@pytest.mark.parametrize("continuous", [False, True])
+def test_bad_series_raise(u, y, match, continuous):
+    grid = BayesGrid(**{**TINY, "continuous": continuous})
     with pytest.raises(DataError, match=match):
-        grid_posterior(NOMINAL, DEPTH_M, u, y, CemSensor(), BayesGrid(**TINY))
+        grid_posterior(NOMINAL, DEPTH_M, u, y, CemSensor(), grid)
 
 
 def test_grid_nodes_and_delta_rules():
@@ -372,13 +361,14 @@ def test_grid_nodes_and_delta_rules():
     np.testing.assert_allclose(grid.d_alpha_nodes[[4, 8, 10]], [-0.1, 0.1, 0.2], atol=1e-15)
     np.testing.assert_allclose(grid.shift_nodes[[4, 8, 11]], [-0.2, 0.2, 0.5], atol=1e-15)
     for rule in ("grid", "hermite"):
-        x, w = BayesGrid(delta_rule=rule, delta_count=41).delta_nodes()
+        x, w = BayesGrid(delta_rule=rule, delta_count=41, continuous=False).delta_nodes()
         assert w.sum() == pytest.approx(1.0)
         assert w @ x == pytest.approx(0.0, abs=1e-12)
         assert w @ x**2 == pytest.approx(0.25, rel=5e-3)  # the prior variance, 0.5^2
     x, w = BayesGrid(T_std_C=0.0).delta_nodes()
     assert x.tolist() == [0.0] and w.tolist() == [1.0]
     assert BayesGrid(**TINY).size == 36
+    assert BayesGrid(**{**TINY, "continuous": True}).size == 12  # the shift is integrated
     assert BayesGrid(d_alpha_range=(0.1, 0.1), d_alpha_count=1).d_alpha_nodes.tolist() == [0.1]
 
 
@@ -410,3 +400,229 @@ def test_condition_posterior_is_the_grid_posterior_of_the_nominal_plant(rng):
     )
     for name, arr in _moments(got).items():
         np.testing.assert_array_equal(arr, _moments(want)[name], err_msg=name)
+
+
+# ------------------------------------------------------------------ the continuous prior
+
+#: Every unknown of the continuous prior fixed (zero-width ranges, a known body).
+FIXED = dict(
+    d_alpha_range=(0.1, 0.1),
+    d_alpha_count=1,
+    d_R_range=(0.0, 0.0),
+    d_R_count=1,
+    shift_range=(0.05, 0.05),
+    shift_count=1,
+    T_std_C=0.0,
+)
+
+
+def _midpoints(lo: float, hi: float, n: int) -> np.ndarray:
+    return lo + (np.arange(n) + 0.5) * (hi - lo) / n
+
+
+def _log_densities(y: float, cem: np.ndarray, shift: np.ndarray, law, grid) -> np.ndarray:
+    """:func:`_log_density` over arrays of doses and shifts."""
+    sigma = max(law.random_halfwidth / math.sqrt(3.0), grid.min_rel_std)
+    h = np.sqrt(cem * cem + grid.floor_min**2)
+    if law.noise == "uniform":
+        half = math.sqrt(3.0) * sigma * h
+        inside = np.abs(y - cem * (1.0 + shift)) <= half
+        return np.where(inside, -np.log(2.0 * half), -np.inf)
+    sd = sigma * h
+    z = (y - cem * (1.0 + shift)) / sd
+    return -0.5 * z * z - np.log(sd) - 0.5 * math.log(2.0 * math.pi)
+
+
+def _quadrature_moments(log_w: np.ndarray, values: dict[str, np.ndarray]) -> dict:
+    """Mean and sd of each value (broadcast to ``log_w``) under the weights ``exp(log_w)``."""
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    out = {}
+    for name, v in values.items():
+        v = np.broadcast_to(v, w.shape)
+        mean = float(np.sum(w * v))
+        out[name] = (mean, math.sqrt(max(float(np.sum(w * (v - mean) ** 2)), 0.0)))
+    return out
+
+
+@pytest.mark.parametrize(
+    "base",
+    [PlantConfig(domain=DOMAIN), PlantConfig(domain=Domain(dim=2, cells_x=20, cells_y=2))],
+    ids=["1d", "2d"],
+)
+def test_interpolated_step_responses_are_the_fem_between_knots(base):
+    """The continuous prior's ``d_alpha`` between its 13 FEM knots: measured within 2e-5 C.
+
+    (Seven knots miss by 2e-4 C, four by 2e-3 C.)
+    """
+    knots = BayesGrid().d_alpha_nodes
+    a = np.array([-0.2875, -0.13, 0.0123, 0.125, 0.2917])
+    deltas = np.array([0.0, -0.9])
+    got = family_temperatures(base, DEPTH_M, U, a, deltas, knots=knots)
+    want = family_temperatures(base, DEPTH_M, U, a, deltas)
+    np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-4)
+    on_knots = knots[[2, 7]]
+    np.testing.assert_allclose(
+        family_temperatures(base, DEPTH_M, U, on_knots, deltas, knots=knots),
+        family_temperatures(base, DEPTH_M, U, on_knots, deltas),
+        rtol=0.0,
+        atol=1e-12,
+    )
+
+
+@pytest.mark.parametrize("noise", ["uniform", "gaussian"])
+def test_the_shift_is_integrated_exactly(noise, rng):
+    """Only the shift unknown: its posterior against quadrature of the written-out likelihood.
+
+    The truth's shift sits near the range's end, so the prior's truncation matters.
+    """
+    grid = BayesGrid(**{**FIXED, "shift_range": (-0.3, 0.3)})
+    law = CemSensor(random_halfwidth=0.2, noise=noise)
+    T, cem = _truth(_plant(0.1, 0.0, 0.0), U)
+    y = _readings(cem, law, 0.27, rng)
+    y[[5, 20]] = np.nan
+    post = grid_posterior(NOMINAL, DEPTH_M, U, y, law, grid)
+    s = _midpoints(-0.3, 0.3, 200_000)
+    log_l = np.zeros(s.size)
+    want = []
+    for k in range(U.size):
+        if not math.isnan(y[k]):
+            log_l += _log_densities(y[k], cem[k], s, law, grid)
+        want.append(_quadrature_moments(log_l, {"s": s})["s"])
+    want = np.array(want)
+    np.testing.assert_allclose(post.shift_mean, want[:, 0], rtol=0.0, atol=1e-5)
+    np.testing.assert_allclose(post.shift_std, want[:, 1], rtol=2e-3, atol=1e-6)
+    np.testing.assert_allclose(post.T_mean_C, T, rtol=0.0, atol=1e-10)
+    np.testing.assert_allclose(post.cem_mean_min, cem, rtol=1e-10, atol=1e-14)
+    assert np.all(post.T_std_C == 0.0) and post.n_unresolved == 0
+    assert want[-1, 1] < 0.3 * want[1, 1]  # the readings narrow it
+
+
+#: An off-node truth of the two-unknown checks.
+OFF_NODE = {"d_alpha": 0.0731, "d_R": -0.0437, "delta": 0.213}
+
+
+def _fine_quadrature(free, y, law, grid, cells=400):
+    """Posterior moments at each step by the midpoint rule on ``cells`` per free axis."""
+    a = _midpoints(-0.3, 0.3, cells) if "d_alpha" in free else np.array([OFF_NODE["d_alpha"]])
+    R = _midpoints(-0.3, 0.3, cells) if "d_R" in free else np.array([OFF_NODE["d_R"]])
+    span = grid.delta_span_sd * grid.T_std_C
+    d = _midpoints(-span, span, cells) if "delta" in free else np.zeros(1)  # a known body
+    T = family_temperatures(NOMINAL, DEPTH_M, U, a, d, knots=grid.d_alpha_nodes)
+    R_high = np.array([NOMINAL.cem.with_errors(float(r)).R_high for r in R])
+    cem = family_doses(T, NOMINAL.scheme.dt_s, R_high, NOMINAL)  # (n_a, n_R, n_d, K + 1)
+    log_w = np.zeros(cem.shape[:-1])
+    if "delta" in free:
+        log_w -= 0.5 * (d / grid.T_std_C) ** 2
+    shift = grid.shift_range[0]
+    rows = []
+    for k in range(U.size):
+        log_w += _log_densities(y[k], cem[..., k], shift, law, grid)
+        rows.append(
+            _quadrature_moments(
+                log_w,
+                {
+                    "T": T[:, None, :, k],
+                    "d_alpha": a[:, None, None],
+                    "d_R": R[None, :, None],
+                    "delta": d[None, None, :],
+                },
+            )
+        )
+    return {n: np.array([r[n] for r in rows]) for n in rows[0]}
+
+
+@pytest.mark.parametrize(
+    ("free", "noise"),
+    [
+        (("d_alpha", "delta"), "uniform"),
+        (("d_R", "delta"), "uniform"),
+        (("d_alpha", "d_R"), "uniform"),
+        (("d_alpha", "delta"), "gaussian"),
+    ],
+)
+def test_the_adaptive_grids_against_a_fine_fixed_one(free, noise, rng):
+    """Two unknowns (the shift known), the truth off every node: the adaptive grids against
+    the midpoint rule on 400 x 400 cells of the prior (6 or more per posterior sd).
+
+    With the shift known the uniform law's consistent set has hard walls, the
+    hardest case. Measured (max / mean over the steps, in posterior sds): the
+    mean of ``T`` within 0.05 / 0.014, 0.11 / 0.037, 0.07 / 0.024 for the three
+    uniform cases, its sd within 6 % / 1.4 %; the plain midpoint rule (no
+    averaging of the walls over the cells) missed by up to 0.33 / 0.16.
+    """
+    settings: dict[str, object] = {**FIXED, "T_std_C": 0.5 if "delta" in free else 0.0}
+    for name in ("d_alpha", "d_R"):
+        if name in free:
+            settings.update({f"{name}_range": (-0.3, 0.3), f"{name}_count": 13})
+        else:
+            settings.update({f"{name}_range": (OFF_NODE[name],) * 2})
+    grid = BayesGrid(**settings)
+    law = CemSensor(random_halfwidth=0.5 if noise == "uniform" else 0.3, noise=noise)
+    delta = OFF_NODE["delta"] if "delta" in free else 0.0
+    _, cem = _truth(_plant(OFF_NODE["d_alpha"], OFF_NODE["d_R"], delta), U)
+    y = _readings(cem, law, grid.shift_range[0], rng)
+    post = grid_posterior(NOMINAL, DEPTH_M, U, y, law, grid)
+    want = _fine_quadrature(free, y, law, grid)
+    got = _moments(post)
+    for name in ("T", *free):
+        mean, sd = want[name][1:, 0], want[name][1:, 1]
+        err = np.abs(got[name][1:, 0] - mean) / sd
+        spread = np.abs(got[name][1:, 1] / sd - 1.0)
+        assert err.max() <= 0.2 and err.mean() <= 0.06, (name, err.max(), err.mean())
+        assert spread.max() <= 0.15 and spread.mean() <= 0.04, (name, spread.max(), spread.mean())
+    assert post.n_unresolved == 0 and post.grid_index.max() > 0  # it refined
+
+
+def test_bands_cover_truths_drawn_from_the_continuous_prior():
+    """Calibration on truths drawn from the continuous prior (the studies' runs).
+
+    Every truth is off the nodes. Measured: the bands cover 0.98 here; the
+    discrete prior's posterior (``continuous=False``, the default counts) covers
+    0.77 of the same truths, so the lower bound fails it.
+    """
+    grid = BayesGrid()
+    steps, runs = 60, 20
+    u = parse_protocol("step-off:40").values(steps + 1, 1.0)
+    law = CemSensor(random_halfwidth=0.2)
+    rng = np.random.default_rng(3)
+    hits = []
+    for _ in range(runs):
+        a, R, s = rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.6, 0.6)
+        d = rng.normal(0.0, grid.T_std_C)
+        T, cem = _truth(_plant(a, R, d), u)
+        post = grid_posterior(NOMINAL, DEPTH_M, u, _readings(cem, law, s, rng), law, grid)
+        assert post.n_unresolved == 0 and not post.fallback.any()
+        hits.append(np.abs(post.T_mean_C - T)[1:] <= 1.96 * post.T_std_C[1:])
+    coverage = float(np.mean(hits))
+    assert 0.9 <= coverage <= 0.995, coverage
+
+
+def test_continuous_without_a_consistent_node_falls_back_and_flags(rng):
+    """A shift far outside the range: no node is consistent with the uniform law; the
+    refinement gives up, and from that step on the Gaussian law's posterior is given,
+    finite and flagged."""
+    grid = BayesGrid(shift_range=(-0.1, 0.1), max_levels=2)
+    law = CemSensor(random_halfwidth=0.02)
+    _, cem = _truth(_plant(0.0, 0.0, 0.0), U)
+    post = grid_posterior(NOMINAL, DEPTH_M, U, _readings(cem, law, 0.5, rng), law, grid)
+    assert 0 < post.n_fallback < U.size
+    first = int(np.argmax(post.fallback))
+    assert post.fallback[first:].all() and post.unresolved[first:].all()
+    assert not post.unresolved[:first].any()
+    for name, got in _moments(post).items():
+        assert np.all(np.isfinite(got)), name
+    assert np.all(np.abs(post.shift_mean) <= 0.1)
+
+
+def test_continuous_grids_too_coarse_flag_what_they_cannot_resolve(rng):
+    """Two cells per axis, never refined for a step (``max_levels=0``): the steps no grid
+    resolves are flagged (and finite); the defaults resolve every step of the same data."""
+    law = CemSensor(random_halfwidth=0.2)
+    _, cem = _truth(_plant(0.0731, -0.0437, 0.213), U)
+    y = _readings(cem, law, 0.05, rng)
+    coarse = grid_posterior(NOMINAL, DEPTH_M, U, y, law, BayesGrid(refine_count=2, max_levels=0))
+    fine = grid_posterior(NOMINAL, DEPTH_M, U, y, law, BayesGrid())
+    assert coarse.n_unresolved > 0 and fine.n_unresolved == 0
+    assert np.all(np.isfinite(coarse.T_mean_C)) and np.all(np.isfinite(coarse.T_std_C))
+    assert fine.grid_index.max() > 0 and coarse.grid_index[0] == fine.grid_index[0] == 0
