@@ -252,11 +252,22 @@ class BayesGrid:
 
     @classmethod
     def for_study(cls, study: StudyConfig, **overrides: object) -> BayesGrid:
-        """The default grid with the study's ``[prior] T_std_C`` and ``[measurement] floor_min``."""
+        """The default grid under the study's prior: ``[prior] T_std_C`` and the ranges
+        ``+- d_alpha_halfwidth``, ``+- d_R_halfwidth``, ``+- sensor_shift_halfwidth``
+        (the estimators' own), and ``[measurement] floor_min``."""
+        p = study.prior
         settings: dict[str, object] = {
-            "T_std_C": study.prior.T_std_C,
+            "T_std_C": p.T_std_C,
             "floor_min": study.measurement.floor_min,
         }
+        for name, h in (
+            ("d_alpha", p.d_alpha_halfwidth),
+            ("d_R", p.d_R_halfwidth),
+            ("shift", p.sensor_shift_halfwidth),
+        ):
+            settings[f"{name}_range"] = (-h, h)
+            if h == 0.0:
+                settings[f"{name}_count"] = 1
         settings.update(overrides)
         return cls(**settings)  # type: ignore[arg-type]
 

@@ -66,3 +66,12 @@ def test_bayes_off_and_in_closed_loop_there_is_no_row(tmp_path, capsys) -> None:
     assert main([*argv, "--out", str(out)]) == 0
     _, *rows = (out / "runs.csv").read_text().splitlines()
     assert [r.split(",")[2] for r in rows] == ["ekf"]
+
+
+def test_the_reference_takes_the_studys_prior_ranges() -> None:
+    study = study_from_dict(
+        {**STUDY, "prior": {"d_alpha_halfwidth": 0.2, "d_R_halfwidth": 0.0, "T_std_C": 0.3}}
+    )
+    grid = BayesGrid.for_study(study)
+    assert grid.d_alpha_range == (-0.2, 0.2) and grid.shift_range == (-0.6, 0.6)
+    assert grid.d_R_range == (0.0, 0.0) and grid.d_R_count == 1 and grid.T_std_C == 0.3
