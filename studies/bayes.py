@@ -1,4 +1,4 @@
-"""The exact Bayesian reference: the grid posterior over the physics plant family.
+"""The Bayesian reference: the posterior over the physics plant family.
 
 Not an estimator of the learned model, but the posterior an observer would hold
 who knew the plant up to four numbers:
@@ -9,15 +9,22 @@ who knew the plant up to four numbers:
 - ``delta``: the body temperature's offset from the nominal 37 C (initial field,
   blood, and any edge held at body temperature, all at ``T_b + delta``).
 
-``d_alpha``, ``d_R`` and ``shift`` have uniform priors on their ranges, discretised
-as ``count`` equally spaced nodes from end to end with equal weights (a discrete
-uniform prior). The defaults, 13 nodes on +-30 %, +-30 % and +-60 %, step by 5 %,
-5 % and 10 %: every error of the presets' conditions is a node, and an odd count
-puts a node on 0. ``delta`` has the Gaussian
-prior ``N(0, T_std_C^2)`` of the studies' ``[prior] T_std_C``. The posterior is
-exact on that grid: every grid point's plant is the FEM plant (through its step
-responses), its dose the trapezoid CEM43 of :class:`plant.target.TargetPlant`,
-and its likelihood the condition's true sensor law.
+``d_alpha``, ``d_R`` and ``shift`` have uniform priors on their ranges (by
+default +-30 %, +-30 % and +-60 %), ``delta`` the Gaussian prior
+``N(0, T_std_C^2)`` of the studies' ``[prior] T_std_C``. Every plant of the
+family is the FEM plant (through its step responses), its dose the trapezoid
+CEM43 of :class:`plant.target.TargetPlant`, and its likelihood the condition's
+true sensor law. Two priors are offered:
+
+- the continuous prior (``BayesGrid(continuous=True)``, the default): the
+  densities above, as the studies draw their truths (every run's body offset
+  from ``N(0, T_std_C^2)``, a condition's spreads uniformly), integrated by
+  adaptive quadrature to a measured accuracy (below);
+- the discrete prior (``continuous=False``): ``count`` equally spaced nodes
+  from end to end of each range with equal weights, and the offset on nodes,
+  where the posterior is exact. The default 13 nodes step by 5 %, 5 % and
+  10 %: every error of the presets' conditions is a node, and an odd count puts
+  a node on 0.
 
 The body offset
 ---------------
@@ -26,17 +33,17 @@ The plant is linear, so a body at ``T_b + delta`` with surface input ``u`` is
 the nominal-body response and ``S`` the unit-step response at the target. One FEM
 solve per ``d_alpha`` node then gives every ``(d_alpha, delta)`` trajectory.
 
-``delta`` is integrated on nodes: by default (``delta_rule="grid"``) a regular
-grid of ``delta_count`` cell midpoints over ``+-delta_span_sd`` prior standard
-deviations, each weighted by the prior mass of its cell (renormalised over the
-span; 21 nodes over +-4 sd are 0.19 C apart for the default 0.5 C); or
-``delta_rule="hermite"``, Gauss-Hermite nodes of the prior. The default is the
-grid: Gauss-Hermite quadrature is exact for integrands smooth at the prior's
-scale, but after a few tens of dose readings the likelihood in ``delta`` is far
-narrower than the prior, and then only the nodes' spacing where it peaks
-matters; the grid's is uniform, the Hermite nodes' widens away from 0. (For a
-body at exactly 37 C, a node of both rules with an odd count, the two were
-measured to agree.)
+Under the discrete prior ``delta`` is integrated on nodes: by default
+(``delta_rule="grid"``) a regular grid of ``delta_count`` cell midpoints over
+``+-delta_span_sd`` prior standard deviations, each weighted by the prior mass
+of its cell (renormalised over the span; 21 nodes over +-4 sd are 0.19 C apart
+for the default 0.5 C); or ``delta_rule="hermite"``, Gauss-Hermite nodes of the
+prior. The default is the grid: Gauss-Hermite quadrature is exact for
+integrands smooth at the prior's scale, but after a few tens of dose readings
+the likelihood in ``delta`` is far narrower than the prior, and then only the
+nodes' spacing where it peaks matters; the grid's is uniform, the Hermite
+nodes' widens away from 0. (For a body at exactly 37 C, a node of both rules
+with an odd count, the two were measured to agree.)
 
 The likelihood
 --------------
@@ -54,32 +61,95 @@ keep every likelihood finite:
 
 Then ``"gaussian"``: ``y ~ N(CEM (1 + shift), (sigma h)^2)``; ``"uniform"``: ``y``
 uniform within ``+-sqrt(3) sigma h`` of ``CEM (1 + shift)`` (density
-``1 / (2 sqrt(3) sigma h)``, zero outside). Under the uniform law a coarse grid
-can leave no grid point consistent with every reading so far; from that step on
-(the consistent set only shrinks) the posterior is that of the Gaussian law of
+``1 / (2 sqrt(3) sigma h)``, zero outside). Under the uniform law a grid can
+leave no point consistent with every reading so far; from that step on (the
+consistent set only shrinks) the posterior is that of the Gaussian law of
 equal variance. Such steps are flagged (:attr:`BayesPosterior.fallback`) and
-counted, and no posterior is ever NaN.
+counted, and no posterior is ever NaN. (The continuous prior first looks for
+consistent points on finer grids; it falls back only when none is found, as
+when the truth's shift lies outside the range.)
 
-Computation
------------
 Log-likelihoods accumulate over time as cumulative sums of sufficient statistics
-per ``(d_alpha, d_R, delta)`` grid point: for the Gaussian law the log-likelihood
-is a quadratic in ``shift`` (``y_k - CEM_k (1 + s)`` is linear in ``s``), for
-the uniform law a sum of log densities times the indicator of ``s`` lying in an
+per ``(d_alpha, d_R, delta)`` point: for the Gaussian law the log-likelihood is
+a quadratic in ``shift`` (``y_k - CEM_k (1 + s)`` is linear in ``s``), for the
+uniform law a sum of log densities times the indicator of ``s`` lying in an
 interval (the running intersection of each reading's interval). Each step's
 weights are normalised by log-sum-exp, and the posterior moments of ``T``, the
-dose and each parameter are those of the mixture.
+dose and each parameter are those of the mixture. Under the discrete prior the
+shift is summed over its nodes.
+
+The continuous prior
+--------------------
+The dose pins the parameters far more finely than any fixed grid of the
+prior's ranges could follow (after 300 s on the presets' 2D plant under a
+uniform +-20 % the posterior sd of ``T`` is about 0.01-0.05 C, that of
+``delta`` 0.03 C, of ``d_R`` 0.001), and a truth between the nodes of a fixed
+grid is then covered by no band. So:
+
+- the shift is integrated exactly, per ``(d_alpha, d_R, delta)``: under the
+  Gaussian law a truncated normal integral over its range (with its
+  conditional mean and variance), under the uniform law the length of the
+  interval of consistent shifts within the range;
+- ``d_alpha`` between the ``d_alpha_count`` FEM knots (the discrete prior's
+  nodes) takes the not-a-knot cubic spline through the knots' step responses
+  (measured within 3e-5 C of the FEM at +-29 %, 1e-6 C inside, on both plants);
+- ``(d_alpha, d_R, delta)`` is integrated by the midpoint rule on a sequence of
+  grids, each an affine box ``mu + L z`` (``L`` lower triangular, the cells
+  equal in ``z``) stepped forward through the readings. The first spans the
+  prior's ranges (``d_alpha_count`` x ``d_R_count`` x ``delta_count`` cells,
+  ``delta`` over ``+-delta_span_sd`` sd). A grid gives each step while it
+  resolves it: the posterior's least standard deviation along any direction is
+  at least ``resolution`` node spacings, no edge inside the prior's ranges
+  holds more than 1e-3 of the mass, and some node is consistent. At the first
+  step it does not, the next grid is fitted to the last step it did: in that
+  posterior's own frame (its Cholesky factor) the box spans the nodes holding
+  all but 1e-5 of the mass on either side plus a cell, in cells of
+  ``8 / refine_count`` sd, less the slabs outside the prior's ranges; it is
+  caught up on the earlier readings and gives again the last steps its
+  predecessor resolved least well (where it resolves them better). A grid
+  that does not resolve the step it was built for is refined about what it
+  measured (``4`` sd plus a cell, 1.5 times as far and with 1.5 times the
+  cells if an edge cut it off), at most ``max_levels`` times in a row; a step
+  no grid resolves is flagged (:attr:`BayesPosterior.unresolved`, with
+  :attr:`BayesPosterior.grid_index` naming each step's grid);
+- the weight of a node is the prior's density times the likelihood at the
+  node, with two cell averages where the midpoint rule fails: the share of its
+  cell inside the prior's ranges of ``d_alpha`` and ``d_R``, and, under the
+  uniform law, the length of consistent shifts (or, with the shift known, the
+  indicator of consistency), which has a kink (a jump) at the wall of the
+  consistent set, averaged over the cell as a linear function (see
+  ``_Grid._cell_walls``).
 
 Accuracy
 --------
-The posterior is exact for the grid's discrete prior. A truth on the nodes (the
-presets' conditions: errors at multiples of 5 % or 10 %, the body at 37 C) is
-pinned down once the dose grows (on the presets' 2D plant the grid puts all
-weight on it within about 80 s under a uniform random +-20 %); a truth between nodes is
-not in the family, and once the data resolve the gap the posterior settles on
-a neighbouring node with a band far too narrow to cover it (measured: d_alpha =
+The discrete prior's posterior is exact for that prior. A truth on the nodes
+(the presets' conditions: errors at multiples of 5 % or 10 %, the body at
+37 C) is pinned down once the dose grows; a truth between nodes is not in the
+family, and once the data resolve the gap the posterior settles on a
+neighbouring node with a band far too narrow to cover it (measured: d_alpha =
 +0.125 between nodes 0.10 and 0.15 covers 30-65 % of the samples before 300 s).
-Finer grids shrink the gap at a cost linear in each count.
+
+The continuous prior's posterior is that of the continuous prior up to the
+quadrature's error, measured (in posterior standard deviations, over every
+step) against fixed 400 x 400 quadratures of problems with two unknowns (the
+tests'; the shift known, so the walls are jumps): the mean of ``T`` within
+0.05-0.11 (0.01-0.04 on average), its sd within 6 %; and on the presets' 2D
+plant (``step-off:100``, 300 steps, uniform +-20 %, all four unknowns) against
+the same quadrature with cells half as wide and twice the resolution: the mean
+of ``T`` within 0.19 (0.11 on average over runs of the largest per run), its
+sd within 7 % (4 %). On that plant, with truths drawn from the continuous
+prior (``delta ~ N(0, 0.5^2)``, ``d_alpha, d_R ~ U(-0.3, 0.3)``,
+``shift ~ U(-0.6, 0.6)``), the 95 % bands cover 0.96 of the samples 1..300 (30
+runs; 0.94 of 10 under the Gaussian law); with the truth fixed off the discrete prior's
+nodes, 0.95 (``d_alpha = +0.125``) and 0.96 (the body at +0.1 C), and with only
+the body drawn (``d_alpha = 0.2``, the study's condition), 0.91 (40 runs: a
+truth held fixed need not be covered as often as truths drawn from the prior;
+on the run covered least, the quadrature with cells half as wide gives the same
+bands). The discrete prior's posterior covers 0.31-0.35 of the same samples.
+After 100 s the mean of ``T`` is within 0.17 C of the truth (0.06 C on average
+over runs of the largest per run; 0.56-0.68 C and 0.30-0.37 C for the discrete
+prior). A 300-step run takes about 1.2 s on the 2D plant (two busy cores) once
+the 13 FEM knots are solved (memoised), and its arrays peak at about 40 MB.
 
 The family holds the condition's truth only for these error models (and random
 noise and dropout); a condition with other error models, or with errors outside
