@@ -51,7 +51,7 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
     ref = _m(reference, "max_err_before_stop_C") if reference else math.nan
     lines = [
         "| estimator | max abs err before stop (C), mean | x bayes | worst "
-        "| RMSE before stop (C) | bias (C) | max abs err overall (C) | 95 % coverage "
+        "| RMSE before stop (C) | bias (C) | max abs err after stop (C) | 95 % coverage "
         "| NEES of T, mean (steps inside the 95 % band) | NIS |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -63,7 +63,7 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
             f"| {r['estimator']} | {_f(err)} | {_f(ratio)} "
             f"| {_f(_m(r, 'max_err_before_stop_C', 'worst'))} "
             f"| {_f(_m(r, 'rmse_before_stop_C'))} | {_f(_m(r, 'bias_before_stop_C'))} "
-            f"| {_f(_m(r, 'max_err_C'))} | {_f(_m(r, 'coverage95'))} "
+            f"| {_f(_m(r, 'max_err_after_stop_C'))} | {_f(_m(r, 'coverage95'))} "
             f"| {_f(c['mean'], 2)} ({_pct(c['inside'])}{_unfactored(r['consistency']['nees'])}) "
             f"| {_f(r['consistency']['nis']['mean'], 2)} |"
         )
@@ -154,9 +154,11 @@ def _open_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     text += "."
     reference = next((r for r in records if _estimator(r, pairs) == BAYES), None)
     if reference is not None and _m(reference, key) > 0:
+        after = "max_err_after_stop_C"
         text += (
             f" The exact posterior (bayes) reaches {_f(_m(reference, key))} C: the best is "
-            f"{_f(_m(best, key) / _m(reference, key))}x that."
+            f"{_f(_m(best, key) / _m(reference, key))}x that; after the stop "
+            f"{_f(_m(best, after))} C against bayes's {_f(_m(reference, after))} C."
         )
     if base is not None:
         b = _m(base, key)

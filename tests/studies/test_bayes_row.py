@@ -75,3 +75,19 @@ def test_the_reference_takes_the_studys_prior_ranges() -> None:
     grid = BayesGrid.for_study(study)
     assert grid.d_alpha_range == (-0.2, 0.2) and grid.shift_range == (-0.6, 0.6)
     assert grid.d_R_range == (0.0, 0.0) and grid.d_R_count == 1 and grid.T_std_C == 0.3
+
+
+def test_the_report_shows_each_estimator_beside_bayes(tmp_path) -> None:
+    from studies.executors import make_executor
+    from studies.montecarlo import run_study
+
+    study = study_from_dict({**STUDY, "runs": 2, "estimators": ["openloop", "ekf"]})
+    res = run_study(study, tmp_path, executor=make_executor("local"))
+    report = (tmp_path / "report.md").read_text()
+    (rec,) = [r for r in res.summary if r["estimator"] == "ekf"]
+    (ref,) = [r for r in res.summary if r["estimator"] == "bayes"]
+    err, ref_err = (r["metrics"]["max_err_before_stop_C"]["mean"] for r in (rec, ref))
+    assert f"| ekf | {err:.2f} | {err / ref_err:.2f} |" in report
+    assert f"| bayes | {ref_err:.2f} | 1.00 |" in report
+    after = rec["metrics"]["max_err_after_stop_C"]["mean"]
+    assert f"after the stop {after:.2f} C against bayes's" in report
