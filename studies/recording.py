@@ -41,7 +41,7 @@ import rerun.blueprint as rrb
 from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.version import package_version
 from studies.figures import Z95, estimator_color, rgb255
-from studies.runs import PROFILE_DEPTHS_M
+from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER
 from studies.study_toml import study_toml
 
 __all__ = [
@@ -261,10 +261,6 @@ def _t_axis(run: Any, n: int) -> np.ndarray:
     return t if t.size == n else np.arange(n, dtype=np.float64)
 
 
-#: The truth a parameter state estimates (``RunResult.truth`` key), where names differ.
-_TRUE_PARAMETER = {"sensor_shift": "shift"}
-
-
 def _parameters(results: Any) -> tuple[str, ...]:
     """The parameter states of the study's assumed model, as its runs recorded them."""
     return results.runs[0].parameter_names if results.runs else ()
@@ -293,7 +289,7 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
     log.style(p("sensor", "y_CEM_min"), "sensed CEM", "#7f7f7f", points=True)
     log.series(p("sensor", "y_CEM_min"), t, ref["y_cem_min"])
     for name in _parameters(results):
-        true = run.truth.get(_TRUE_PARAMETER.get(name, name), float("nan"))
+        true = run.truth.get(TRUE_PARAMETER.get(name, name), float("nan"))
         log.style(p("plant", "param", name), f"true {name}", truth, 2.5)
         log.series(p("plant", "param", name), t, np.full(n, true))
 

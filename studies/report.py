@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from studies.config import BAYES
-from studies.runs import ORACLE
+from studies.runs import ORACLE, TRUE_PARAMETER
 
 __all__ = ["render_report"]
 
@@ -89,17 +89,13 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-#: The truth (``RunResult.truth`` key) of each parameter state, where the names differ.
-_TRUE_PARAMETER = {"sensor_shift": "shift"}
-
-
 def _parameter_table(
     records: list[dict[str, Any]], names: tuple[str, ...], runs: list[Any]
 ) -> list[str]:
     """Each row's parameter posterior at the stop (mean of the runs' means and sds)."""
     truths = {}
     for name in names:
-        values = [r.truth.get(_TRUE_PARAMETER.get(name, name), math.nan) for r in runs]
+        values = [r.truth.get(TRUE_PARAMETER.get(name, name), math.nan) for r in runs]
         truths[name] = float(np.mean(values)) if values else math.nan
     head = " | ".join(f"{n} at the stop: mean (sd)" for n in names)
     lines = [

@@ -40,6 +40,7 @@ __all__ = [
     "PROFILE_DEPTHS_M",
     "SENSOR_SHIFT",
     "STOP_REASONS",
+    "TRUE_PARAMETER",
     "TRUTH_KEYS",
     "RunResult",
     "RunSpec",
@@ -57,6 +58,9 @@ STOP_REASONS = ("none", "temperature", "necrosis")
 PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
 #: What a run's truth draws, as recorded in :attr:`RunResult.truth` (and runs.csv).
 TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift")
+#: The truth (a :data:`TRUTH_KEYS` key, and the field of :mod:`studies.bayes`'s
+#: posterior) that each known parameter state estimates.
+TRUE_PARAMETER = {"d_alpha": "d_alpha", "d_R": "d_R", "sensor_shift": "shift"}
 #: Prior variance of the latent states: a model's latent states start at rest, known well.
 _LATENT_PRIOR_VAR = 1e-6
 
@@ -292,10 +296,6 @@ def _bayes_arrays(
     return arrays
 
 
-#: The model's parameter state each of the exact posterior's parameters is.
-_BAYES_PARAMETERS = {"d_alpha": "d_alpha", "d_R": "d_R", "sensor_shift": "shift"}
-
-
 def _bayes_parameter_metrics(
     posterior: BayesPosterior, layout: StateLayout, stop_index: int | None
 ) -> dict[str, float]:
@@ -304,7 +304,7 @@ def _bayes_parameter_metrics(
     end = posterior.T_mean_C.size - 1
     at = {"stop": end if stop_index is None else stop_index, "end": end}
     for name in layout.group(PARAMETERS):
-        field_ = _BAYES_PARAMETERS.get(name)
+        field_ = TRUE_PARAMETER.get(name)
         if field_ is None:
             continue
         mean, std = getattr(posterior, f"{field_}_mean"), getattr(posterior, f"{field_}_std")
