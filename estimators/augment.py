@@ -15,7 +15,7 @@ import numpy as np
 
 from estimators.errors import EstimatorConfigError
 from estimators.interfaces import FloatArray, linearize_dynamics
-from estimators.layout import PARAMETERS, StateLayout
+from estimators.layout import StateLayout
 
 __all__ = ["ConstantStates"]
 
@@ -42,17 +42,7 @@ class ConstantStates:
         walk = float(walk_std)
         if not np.isfinite(walk) or walk < 0:
             raise EstimatorConfigError(f"walk_std must be finite and >= 0, got {walk_std!r}")
-        base_layout = StateLayout.of(base)
-        groups = [(g, tuple(n)) for g, n in base_layout.groups]
-        if groups and groups[-1][0] == PARAMETERS:
-            groups[-1] = (PARAMETERS, groups[-1][1] + tuple(names))
-        elif PARAMETERS in dict(groups):
-            raise EstimatorConfigError(
-                "the base model's parameters group is not last: appended states would not be in it"
-            )
-        else:
-            groups.append((PARAMETERS, tuple(names)))
-        self.layout = StateLayout.from_groups(dict(groups))
+        self.layout = StateLayout.of(base).with_parameters(names)
         self.state_groups = dict(self.layout.groups)
         self.state_names = self.layout.names
         self.dt_s = getattr(base, "dt_s", None)

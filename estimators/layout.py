@@ -80,6 +80,19 @@ class StateLayout:
             )
         return layout
 
+    def with_parameters(self, names: Sequence[str]) -> StateLayout:
+        """This layout with the states ``names`` appended to its (last) ``parameters`` group."""
+        groups = [(g, tuple(n)) for g, n in self.groups]
+        if groups and groups[-1][0] == PARAMETERS:
+            groups[-1] = (PARAMETERS, groups[-1][1] + tuple(names))
+        elif PARAMETERS in dict(groups):
+            raise EstimatorConfigError(
+                "the parameters group is not last: appended states would not be in it"
+            )
+        else:
+            groups.append((PARAMETERS, tuple(names)))
+        return StateLayout(tuple(groups))
+
     @property
     def names(self) -> tuple[str, ...]:
         """Every state's name, in state order."""

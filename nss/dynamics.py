@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nss import kernels
 from nss.architecture import NSSArchitecture
+from nss.body import DoseLaw
 from nss.layout import slices
 from nss.noise import ProcessNoise
 from nss.normalization import Normalizer
@@ -275,6 +276,13 @@ class NSSDynamics:
         """State dimension ``n = 2 + n_latent + len(parameters)``."""
         return self.arch.n_state
 
+    @property
+    def dose_law(self) -> DoseLaw | None:
+        """The Sapareto-Dewey law of the dose part (``None`` for a fully learned dose rate)."""
+        if self._log_R is None:
+            return None
+        return DoseLaw(float(self._log_R[0]), float(self._log_R[1]), self.arch.dose_breakpoint_C)
+
     def rest_state(self, T_C: float = BRAIN.T_blood_C) -> FloatArray:
         """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent and parameter states."""
         x = np.zeros(self.dim)
@@ -328,6 +336,27 @@ class NSSDynamics:
         Q = self._noise_batch(xn[:, _CEM] - X[:, _CEM])
         F = J[:, :, :n]
         return xn.reshape(*lead, n), F.reshape(*lead, n, n), Q.reshape(*lead, n, n)
+
+    def packed(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
+        """``f``, ``F``, ``G`` and ``Q`` stacked as rows, ``(..., 2 n + 2, n)``.
+
+        Rows ``[f, F (n rows), G^T, Q (n rows)]``: what a wrapper that needs all
+        four gets in one compiled call for one state (as the kernels compute them).
+        """
+        one = self._as_one(x, u)
+        if one is not None:
+            return self._one_packed(one[0], one[1])
+        n = self.dim
+        X, U, lead = self._flat(x, u)
+        xn, J = self._batch(X, U, jac=True)
+        assert J is not None
+        Q = self._noise_batch(xn[:, _CEM] - X[:, _CEM])
+        out = np.empty((X.shape[0], 2 * n + 2, n))
+        out[:, 0] = xn
+        out[:, 1 : n + 1] = J[:, :, :n]
+        out[:, n + 1] = J[:, :, n]
+        out[:, n + 2 :] = Q
+        return out.reshape(*lead, 2 * n + 2, n)
 
     def process_noise(self, x: ArrayLike, u: ArrayLike) -> FloatArray:
         """Process-noise covariance ``Q (..., n, n)`` (see :class:`nss.noise.ProcessNoise`)."""

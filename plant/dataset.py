@@ -77,8 +77,13 @@ def simulate_at_depth(
     plant: PlantConfig = PlantConfig(),
     *,
     method: str = "superposition",
+    body_offset_C: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Temperature and CEM43 at one depth on the mid-line for a batch of inputs.
+
+    A body at ``T_blood + body_offset_C`` at rest is, by linearity, the nominal
+    body driven by ``u - body_offset_C`` with every temperature shifted by the
+    offset; the dose is that of the shifted temperature.
 
     Parameters
     ----------
@@ -90,13 +95,15 @@ def simulate_at_depth(
         Plant definition (tissue with any modelling error already applied).
     method
         ``"superposition"`` (exact, fast) or ``"direct"``.
+    body_offset_C
+        The body's temperature at rest less the tissue's blood temperature (C).
 
     Returns
     -------
     T_C, cem_min : numpy.ndarray
         Shape (episodes, steps + 1) each (or (steps + 1,) for 1-D input).
     """
-    u = np.asarray(u_C, dtype=float)
+    u = np.asarray(u_C, dtype=float) - body_offset_C
     op = plant.operator()
     if method == "superposition":
         T = simulate_superposition(u, op, (depth_m,))[..., 0]
@@ -104,6 +111,7 @@ def simulate_at_depth(
         T = simulate(u, op, (depth_m,))[..., 0]
     else:
         raise DataError(f"method must be 'superposition' or 'direct', got {method!r}")
+    T = T + body_offset_C
     cem = cumulative_cem43(T, plant.scheme.dt_s, plant.cem)
     if u.ndim == 1:
         return T[0], cem[0]

@@ -16,8 +16,10 @@ import numbers
 from plant.errors import ConfigError
 
 __all__ = [
+    "BODY_TEMPERATURE_RANGE_C",
     "GAUSSIAN_SENSOR_SIGMAS",
     "MAX_STD",
+    "check_body_temperature",
     "check_count",
     "check_finite",
     "check_fraction",
@@ -59,6 +61,19 @@ def check_finite(name: str, value: object) -> float:
     v = _number(name, value)
     if not math.isfinite(v):
         raise ConfigError(f"{name} must be a finite number, got {v}")
+    return v
+
+
+#: Body temperatures a living patient may have (C): deep hypothermia to high fever.
+BODY_TEMPERATURE_RANGE_C = (30.0, 42.0)
+
+
+def check_body_temperature(name: str, value: object) -> float:
+    """A body temperature (C) within :data:`BODY_TEMPERATURE_RANGE_C`."""
+    v = check_finite(name, value)
+    lo, hi = BODY_TEMPERATURE_RANGE_C
+    if not lo <= v <= hi:
+        raise ConfigError(f"{name} must lie in [{lo:g}, {hi:g}] C, got {v:g}")
     return v
 
 

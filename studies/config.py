@@ -123,7 +123,14 @@ def _given(v: float | Spread) -> bool:
 #: Fields added to a section since its first version, left out of the fingerprint at
 #: their defaults (their defaults give the numbers of before).
 _ADDED_DEFAULTS = {
-    "prior": ("parameter_std", "d_alpha_halfwidth", "d_R_halfwidth", "sensor_shift_halfwidth"),
+    "prior": (
+        "parameter_std",
+        "d_alpha_halfwidth",
+        "d_R_halfwidth",
+        "sensor_shift_halfwidth",
+        "estimate_body_offset",
+        "body_walk_std_C",
+    ),
     "measurement": ("estimate_shift", "shift_walk_std"),
 }
 
@@ -466,6 +473,12 @@ class PriorSpec:
     temperature from this prior, ``N(T_blood, T_std_C^2)``, so the estimators'
     prior is the truth's distribution and their consistency can be judged from
     the first step; false starts every run at the blood temperature.
+
+    With ``estimate_body_offset`` the estimators carry the body temperature's
+    offset from 37 C as the state ``body_offset_C`` (:class:`nss.body.BodyOffset`:
+    the learned model assumes a body at 37 C), with this same prior, fully
+    correlated with the initial T (a body at rest), and a random walk of
+    ``body_walk_std_C`` per step.
     """
 
     T_std_C: float = 0.5
@@ -475,9 +488,17 @@ class PriorSpec:
     d_alpha_halfwidth: float = 0.3
     d_R_halfwidth: float = 0.3
     sensor_shift_halfwidth: float = 0.6
+    estimate_body_offset: bool = False
+    body_walk_std_C: float = 1e-4
 
     def __post_init__(self) -> None:
         check_std("[prior] T_std_C", self.T_std_C)
+        check_std("[prior] body_walk_std_C", self.body_walk_std_C)
+        if not isinstance(self.estimate_body_offset, bool):
+            raise ConfigError(
+                "[prior] estimate_body_offset must be true or false, "
+                f"got {self.estimate_body_offset!r}"
+            )
         check_std("[prior] cem_std_min", self.cem_std_min)
         check_std("[prior] parameter_std", self.parameter_std)
         for name in ("d_alpha_halfwidth", "d_R_halfwidth", "sensor_shift_halfwidth"):

@@ -57,10 +57,21 @@ STOP_REASONS = ("none", "temperature", "necrosis")
 #: Depths of the temperature profile kept for the representative runs (0-20 mm).
 PROFILE_DEPTHS_M = tuple(np.linspace(0.0, 0.020, 41))
 #: What a run's truth draws, as recorded in :attr:`RunResult.truth` (and runs.csv).
-TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift")
-#: The truth (a :data:`TRUTH_KEYS` key, and the field of :mod:`studies.bayes`'s
-#: posterior) that each known parameter state estimates.
-TRUE_PARAMETER = {"d_alpha": "d_alpha", "d_R": "d_R", "sensor_shift": "shift"}
+TRUTH_KEYS = ("T0_C", "d_alpha", "d_R", "shift", "body_offset_C")
+#: The truth (a :data:`TRUTH_KEYS` key) that each known parameter state estimates.
+TRUE_PARAMETER = {
+    "d_alpha": "d_alpha",
+    "d_R": "d_R",
+    "sensor_shift": "shift",
+    "body_offset_C": "body_offset_C",
+}
+#: Where :mod:`studies.bayes`'s posterior holds each known parameter's mean and sd.
+_BAYES_MOMENTS = {
+    "d_alpha": ("d_alpha_mean", "d_alpha_std"),
+    "d_R": ("d_R_mean", "d_R_std"),
+    "sensor_shift": ("shift_mean", "shift_std"),
+    "body_offset_C": ("delta_mean_C", "delta_std_C"),
+}
 #: Prior variance of the latent states: a model's latent states start at rest, known well.
 _LATENT_PRIOR_VAR = 1e-6
 
@@ -179,8 +190,11 @@ def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
 
 def run_dynamics(study: StudyConfig) -> Any:
     """The dynamics the study's estimators assume: the tuned learned model, with the
-    ``sensor_shift`` state appended when ``[measurement] estimate_shift`` asks for it."""
-    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std)
+    body offset when ``[prior] estimate_body_offset`` asks for it and the
+    ``sensor_shift`` state when ``[measurement] estimate_shift`` does."""
+    p = study.prior
+    body_walk = p.body_walk_std_C if p.estimate_body_offset else None
+    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std, body_walk)
     m = study.measurement
     return with_sensor_shift(dynamics, m.shift_walk_std) if m.estimate_shift else dynamics
 
@@ -304,10 +318,10 @@ def _bayes_parameter_metrics(
     end = posterior.T_mean_C.size - 1
     at = {"stop": end if stop_index is None else stop_index, "end": end}
     for name in layout.group(PARAMETERS):
-        field_ = TRUE_PARAMETER.get(name)
-        if field_ is None:
+        moments = _BAYES_MOMENTS.get(name)
+        if moments is None:
             continue
-        mean, std = getattr(posterior, f"{field_}_mean"), getattr(posterior, f"{field_}_std")
+        mean, std = (getattr(posterior, m) for m in moments)
         for when, k in at.items():
             out[f"{name}_mean_{when}"] = float(mean[k])
             out[f"{name}_std_{when}"] = float(std[k])
@@ -383,6 +397,7 @@ def _applied_truth(config: PlantConfig, law: CemSensor, offset_C: float) -> dict
     """The run's truth as the plant and sensor apply it, whichever error models set it."""
     return {
         "T0_C": config.tissue.T_blood_C + offset_C,
+        "body_offset_C": offset_C,
         "d_alpha": config.tissue.k_W_per_m_C / BRAIN.k_W_per_m_C - 1.0,
         "d_R": config.cem.R_high / CemParameters().R_high - 1.0,
         "shift": law.shift,

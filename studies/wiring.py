@@ -16,6 +16,8 @@ from estimators.augment import ConstantStates
 from estimators.gaussian import Gaussian
 from estimators.interfaces import linearize_dynamics
 from estimators.layout import LATENT, PARAMETERS, StateLayout
+from plant.errors import ConfigError
+from plant.tissue import BRAIN
 
 __all__ = [
     "SENSOR_SHIFT",
@@ -79,11 +81,25 @@ class InflatedNoise:
         return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra
 
 
-def build_dynamics(model: str, q_scale: float = 1.0, latent_std: float = 0.0) -> Any:
-    """The NSS model ``model`` (name or path) with tuned process noise."""
+def build_dynamics(
+    model: str,
+    q_scale: float = 1.0,
+    latent_std: float = 0.0,
+    body_walk_std_C: float | None = None,
+) -> Any:
+    """The NSS model ``model`` (name or path) with tuned process noise; with
+    ``body_walk_std_C``, the body temperature's offset as the state ``body_offset_C``
+    (:class:`nss.body.BodyOffset`, that random walk per step, inside the tuning)."""
     from nss import load_dynamics
+    from nss.body import BodyOffset
 
-    base = load_dynamics(model)
+    base: Any = load_dynamics(model)
+    if body_walk_std_C is not None:
+        if base.dose_law is None:
+            raise ConfigError(
+                f"model {model!r} learns its dose rate outright: it cannot carry a body offset"
+            )
+        base = BodyOffset(base, base.dose_law, body_walk_std_C)
     if q_scale == 1.0 and latent_std == 0.0:
         return base
     return InflatedNoise(base, q_scale, latent_std)
@@ -116,7 +132,11 @@ def prior_belief(
     ``T_C ~ N(T_mean_C, T_std_C^2)``, ``CEM_min ~ N(0, cem_std_min^2)``, latent
     states at rest with variance ``latent_var``, parameter states at their
     nominal 0 with the standard deviation ``parameter_stds`` gives by name, or
-    ``parameter_std``; independent.
+    ``parameter_std``; independent, but for the body offset ``body_offset_C``
+    (from the model's rest temperature, 37 C): a body at rest is at its own
+    temperature, so ``T_C = 37 + offset``, the offset ``N(T_mean_C - 37,
+    T_std_C^2)`` (``T_C`` keeps a variance of ``(0.01 T_std_C)^2`` of its own, so
+    the covariance stays positive definite).
     """
     mean = np.zeros(layout.dim)
     mean[layout.index("T_C")] = T_mean_C
@@ -126,4 +146,12 @@ def prior_belief(
     for name, std in parameter_stds.items():
         if name in layout.group(PARAMETERS):
             var[layout.index(name)] = std**2
-    return Gaussian(mean, np.diag(var))
+    from nss.body import BODY_OFFSET  # (nss loads its kernels: only when needed)
+
+    cov = np.diag(var)
+    if BODY_OFFSET in layout.names:
+        iT, iB = layout.index("T_C"), layout.index(BODY_OFFSET)
+        mean[iB] = T_mean_C - BRAIN.T_blood_C
+        cov[iB, iB] = cov[iT, iB] = cov[iB, iT] = T_std_C**2
+        cov[iT, iT] = T_std_C**2 * (1.0 + 1e-4)
+    return Gaussian(mean, cov)

@@ -8,7 +8,8 @@ prior (``--prior-T``, ``--prior-T-std``, CEM 0 with ``--prior-CEM-std``), and ro
 and ``u`` on the last row is not used.
 
 A model with parameter states (its layout's ``parameters`` group: ``d_alpha``,
-``d_R`` of a parametric model; ``sensor_shift`` with ``--estimate-shift``) adds
+``d_R`` of a parametric model; ``sensor_shift`` with ``--estimate-shift``;
+``body_offset_C``, the body temperature less 37 C, with ``--estimate-body-offset``) adds
 ``NAME_mean`` and ``NAME_std`` per parameter, with priors from ``--prior-*-halfwidth``
 as in a study's ``[prior]`` table.
 """
@@ -108,6 +109,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1e-4,
         metavar="S",
         help="random walk of sensor_shift per step (default 1e-4)",
+    )
+    parser.add_argument(
+        "--estimate-body-offset",
+        action="store_true",
+        help="make the body temperature's offset from 37 C a state body_offset_C (prior: "
+        "--prior-T less 37 +- --prior-T-std, the initial T being the body's)",
+    )
+    parser.add_argument(
+        "--body-walk-std",
+        type=std,
+        default=1e-4,
+        metavar="C",
+        help="random walk of body_offset_C per step (C, default 1e-4)",
     )
     parser.add_argument(
         "--q-scale",
@@ -219,13 +233,13 @@ def _check_inputs(cols: dict, path: str, dt_s: float, *, allow_raw_doses: bool =
     return t, u, y
 
 
-def _load_model(name: str, q_scale: float, latent_std: float):
+def _load_model(name: str, q_scale: float, latent_std: float, body_walk_std_C: float | None):
     from plant.errors import ConfigError
     from studies.wiring import build_dynamics
 
     if not q_scale > 0 or latent_std < 0:
         raise ConfigError("--q-scale must be > 0 and --latent-std >= 0")
-    return build_dynamics(name, q_scale, latent_std)
+    return build_dynamics(name, q_scale, latent_std, body_walk_std_C)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -251,7 +265,8 @@ def run(args: argparse.Namespace) -> int:
         )
     out = check_output(args.out, allow_stdout=True, make_parents=True)
     cols = read_csv_columns(args.csv, INPUT_COLUMNS)
-    dynamics = _load_model(args.model, args.q_scale, args.latent_std)
+    body_walk = args.body_walk_std if args.estimate_body_offset else None
+    dynamics = _load_model(args.model, args.q_scale, args.latent_std, body_walk)
     if args.estimate_shift:
         dynamics = with_sensor_shift(dynamics, args.shift_walk_std)
     names = tuple(dynamics.state_names)

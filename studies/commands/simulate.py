@@ -77,6 +77,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="probability of a missing measurement, in [0, 1)",
     )
     parser.add_argument("--seed", type=seed, default=0, help="seed of the sensor noise (>= 0)")
+    parser.add_argument(
+        "--body-temperature",
+        type=finite_number,
+        default=37.0,
+        metavar="C",
+        help="the body's temperature at rest, in [30, 42] C (default 37: the blood's)",
+    )
     add_plant_arguments(parser)
     parser.add_argument(
         "--out", required=True, help="output CSV file ('-': standard output, summary on stderr)"
@@ -93,9 +100,11 @@ def run(args: argparse.Namespace) -> int:
     from plant.io import write_csv_columns
     from plant.output_paths import check_output
     from plant.protocols import validate_inputs
+    from plant.validation import check_body_temperature
     from studies.commands._common import check_sensor_options, plant_from_args
 
     check_sensor_options(args.random, args.shift, args.noise)
+    body_C = check_body_temperature("--body-temperature", args.body_temperature)
     plant = plant_from_args(args, d_alpha=args.alpha_error, d_R=args.r_error)
     sensor = CemSensor(
         random_halfwidth=args.random, shift=args.shift, noise=args.noise, dropout_prob=args.dropout
@@ -104,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         parse_protocol(args.protocol).values(args.steps + 1, plant.scheme.dt_s)
     )
     out = check_output(args.out, allow_stdout=True, make_parents=True)
-    T, cem = simulate_at_depth(u_rows[:-1], args.depth_mm / 1000.0, plant)
+    offset_C = body_C - plant.tissue.T_blood_C
+    T, cem = simulate_at_depth(u_rows[:-1], args.depth_mm / 1000.0, plant, body_offset_C=offset_C)
     y = sensor.sample(cem, np.random.default_rng(args.seed))
     t = np.arange(args.steps + 1) * plant.scheme.dt_s
     write_csv_columns(out, {"t_s": t, "u_C": u_rows, "T_C": T, "CEM_min": cem, "y_CEM_min": y})

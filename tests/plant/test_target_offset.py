@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from plant.bioheat import BioheatStepper
+from plant.dataset import simulate_at_depth
 from plant.dose import cem43_increment_scalar
 from plant.error_models import build_plant
 from plant.errors import ConfigError
@@ -51,6 +52,10 @@ def test_offset_body_equals_fem_of_a_warmer_body(offset_C: float, perfusion: flo
     )
     assert truths[-1].CEM_min == pytest.approx(cem, rel=1e-9)
     assert cem > 0.01
+    # ``simulate_at_depth`` (``necrotherm simulate --body-temperature``) agrees
+    T_sim, cem_sim = simulate_at_depth(_inputs(), DEPTH_M, nominal, body_offset_C=offset_C)
+    np.testing.assert_allclose(T_sim, T_direct, atol=1e-9)
+    assert cem_sim[-1] == pytest.approx(cem, rel=1e-9)
 
 
 def test_forecast_of_an_offset_body_is_its_future() -> None:

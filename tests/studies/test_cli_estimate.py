@@ -194,3 +194,30 @@ def test_estimate_shift_adds_the_parameter_columns_and_finds_the_shift(tmp_path,
     assert main(["estimate", str(sim), "--prior-d-R-halfwidth", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "--prior-d-R-halfwidth must be < 1" in err and len(err.splitlines()) == 1
+
+
+def test_estimate_body_offset_learns_a_warm_body(tmp_path, capsys) -> None:
+    """A body at 37.8 C: the offset is a state; the model of a body at 37 C alone ends colder."""
+    sim = tmp_path / "sim.csv"
+    argv = ["simulate", "--dim", "1", "--cells-x", "60", "--random", "0.2", "--seed", "2"]
+    assert main([*argv, "--body-temperature", "37.8", "--out", str(sim)]) == 0
+    truth = read_csv_columns(sim, ("T_C",))["T_C"]
+    assert truth[0] == pytest.approx(37.8, abs=1e-9)
+    out, plain = tmp_path / "est.csv", tmp_path / "plain.csv"
+    model = ["--model", "parametric"]
+    assert main(["estimate", str(sim), *model, "--estimate-body-offset", "--out", str(out)]) == 0
+    assert main(["estimate", str(sim), *model, "--out", str(plain)]) == 0
+    header = out.read_text().splitlines()[0]
+    assert header.endswith(",body_offset_C_mean,body_offset_C_std")
+    est = read_csv_columns(out, ("T_mean_C", "body_offset_C_mean", "body_offset_C_std"))
+    assert est["body_offset_C_mean"][0] == 0.0 and est["body_offset_C_std"][0] == 0.5
+    assert abs(est["body_offset_C_mean"][-1] - 0.8) < 2 * est["body_offset_C_std"][-1]
+    T_plain = read_csv_columns(plain, ("T_mean_C",))["T_mean_C"]
+    after = slice(200, None)  # the coast after the switch-off at 100 s
+    err = np.abs(est["T_mean_C"][after] - truth[after]).mean()
+    assert err < 0.7 * np.abs(T_plain[after] - truth[after]).mean()
+    capsys.readouterr()
+    assert main(["simulate", "--body-temperature", "45", "--out", str(sim)]) == 2
+    err_line = capsys.readouterr().err.strip()
+    assert "--body-temperature must lie in [30, 42] C" in err_line
+    assert len(err_line.splitlines()) == 1

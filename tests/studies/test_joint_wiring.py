@@ -71,6 +71,8 @@ def test_runs_report_the_parameter_posterior_at_the_stop_and_the_end() -> None:
         ("prior", {"sensor_shift_halfwidth": -0.1}, "sensor_shift_halfwidth"),
         ("measurement", {"estimate_shift": "yes"}, "estimate_shift must be true or false"),
         ("measurement", {"shift_walk_std": -1.0}, "shift_walk_std"),
+        ("prior", {"estimate_body_offset": 1}, "estimate_body_offset must be true or false"),
+        ("prior", {"body_walk_std_C": float("nan")}, "body_walk_std_C"),
     ],
 )
 def test_bad_joint_settings_are_one_error(section, values, message) -> None:
@@ -85,4 +87,32 @@ def test_new_settings_change_the_fingerprint_only_once_used() -> None:
     defaults = {"estimate_shift": False, "shift_walk_std": 1e-4}
     assert study_from_dict({**base, "measurement": defaults}).fingerprint() == plain
     assert study_from_dict({**base, "prior": {"d_R_halfwidth": 0.3}}).fingerprint() == plain
+    body_defaults = {"estimate_body_offset": False, "body_walk_std_C": 1e-4}
+    assert study_from_dict({**base, "prior": body_defaults}).fingerprint() == plain
+    body = study_from_dict({**base, "prior": {"estimate_body_offset": True}})
+    assert body.fingerprint() != plain
     assert study_from_dict(STUDY).fingerprint() != plain
+
+
+def test_the_body_offset_is_a_state_whose_prior_is_the_initial_temperatures() -> None:
+    study = study_from_dict(
+        {**STUDY, "prior": {"estimate_body_offset": True, "T_std_C": 0.4, "body_walk_std_C": 2e-3}}
+    )
+    layout = StateLayout.of(run_dynamics(study))
+    assert layout.group("parameters") == ("body_offset_C", "sensor_shift")
+    prior = _prior(study, layout)
+    iT, iB = layout.index("T_C"), layout.index("body_offset_C")
+    assert prior.mean[iB] == 0.0 and prior.mean[iT] == 37.0
+    assert prior.cov[iB, iB] == pytest.approx(0.16) and prior.cov[iT, iB] == pytest.approx(0.16)
+    # T and the offset move together: corr 1 up to the small own variance of T
+    assert prior.cov[iT, iB] / math.sqrt(prior.cov[iT, iT] * prior.cov[iB, iB]) > 0.9999
+    np.linalg.cholesky(prior.cov)
+    Q = run_dynamics(study).process_noise(prior.mean, 50.0)
+    assert Q[iB, iB] == pytest.approx(4e-6, rel=1e-12)
+
+    res = execute_run(RunSpec(study, 0, 0))
+    m = res.metrics["ekf/paper"]
+    assert res.truth["body_offset_C"] == pytest.approx(res.truth["T0_C"] - 37.0, abs=1e-12)
+    assert m["body_offset_C_std_end"] < 0.4
+    header = runs_csv([res]).splitlines()[0].split(",")
+    assert {"body_offset_C_mean_end", "true_body_offset_C"} <= set(header)
