@@ -109,6 +109,11 @@ class MMConfig:
     weight_floor : float
         Smallest weight a member keeps after each update (before renormalising);
         0 disables the floor. Must stay below ``1 / members``.
+    grid_states : tuple of str, optional
+        The parameter states to grid, by name; the model's other states, other
+        parameter states included (a body-temperature offset, say), are each
+        member's EKF states, estimated continuously. Default: every parameter state.
+        States a :class:`~estimators.augment.ConstantStates` appended must be gridded.
     initial_weights : {"prior", "uniform"}
         The members' weights at reset: the prior's density at the grid points
         (normalised), or equal. ``"prior"`` is the Bayes weighting under the
@@ -131,9 +136,17 @@ class MMConfig:
     points: int = 5
     span: float = math.sqrt(3.0)
     weight_floor: float = 1e-8
+    grid_states: tuple[str, ...] | None = None
     initial_weights: Literal["prior", "uniform"] = "prior"
 
     def __post_init__(self) -> None:
+        if self.grid_states is not None:
+            names = self.grid_states
+            if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+                raise EstimatorConfigError(
+                    f"grid_states must be a list of state names, got {self.grid_states!r}"
+                )
+            object.__setattr__(self, "grid_states", tuple(names))
         if isinstance(self.points, bool) or int(self.points) != self.points:
             raise EstimatorConfigError(f"points must be an integer, got {self.points!r}")
         points = int(self.points)
@@ -378,7 +391,15 @@ class MultipleModelEstimator(Estimator):
         cfg: MMConfig = self.config
         layout = StateLayout.of(dynamics)
         self.layout = layout
-        p_idx = np.array(sorted(layout.indices(layout.group(PARAMETERS))), dtype=np.intp)
+        parameters = layout.group(PARAMETERS)
+        gridded = parameters if cfg.grid_states is None else cfg.grid_states
+        for name in gridded:
+            if name not in parameters:
+                raise EstimatorConfigError(
+                    f"mm: grid_states names {name!r}, not a parameter state of the model "
+                    f"({', '.join(parameters) or 'none'})"
+                )
+        p_idx = np.array(sorted(layout.indices(gridded)), dtype=np.intp)
         r_idx = np.setdiff1d(np.arange(self._n), p_idx).astype(np.intp)
         self._p_idx, self._r_idx = p_idx, r_idx
         self._ps, self._rs = _as_slice(p_idx), _as_slice(r_idx)
@@ -387,8 +408,8 @@ class MultipleModelEstimator(Estimator):
         if members > MAX_MEMBERS:
             raise EstimatorConfigError(
                 f"mm: {cfg.points} points on each of {p_idx.size} parameter states "
-                f"({', '.join(layout.group(PARAMETERS))}) make {members} members, more than "
-                f"{MAX_MEMBERS}; use fewer points"
+                f"({', '.join(gridded)}) make {members} members, more than "
+                f"{MAX_MEMBERS}; use fewer points or grid_states"
             )
         if cfg.weight_floor * members >= 1.0:
             raise EstimatorConfigError(
@@ -405,6 +426,12 @@ class MultipleModelEstimator(Estimator):
             core = core.base
         self._core = core
         self._n_core = int(core.dim)
+        if r_idx.size and r_idx.max() >= self._n_core:
+            raise EstimatorConfigError(
+                "mm: grid_states must include every appended constant state ("
+                + ", ".join(layout.names[self._n_core :])
+                + ")"
+            )
         # the non-parameter states, all among the core's (every appended state is one)
         self._core_full = bool(np.array_equal(r_idx, np.arange(self._n_core)))
         self._all = np.arange(self._p, dtype=np.intp)

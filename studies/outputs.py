@@ -8,7 +8,7 @@ Every file is written atomically through :mod:`plant.output_paths`.
 ``estimator_label`` (``""`` for the oracle) and ``controller`` (``protocol`` in open
 loop, the stop rule or ``oracle`` in closed loop), then one column per metric,
 then what the run drew for its truth (``true_T0_C``, ``true_d_alpha``, ``true_d_R``,
-``true_shift``; :data:`studies.runs.TRUTH_KEYS`).
+``true_shift``, ``true_body_offset_C``; :data:`studies.runs.TRUTH_KEYS`).
 """
 
 from __future__ import annotations

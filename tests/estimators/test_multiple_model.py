@@ -21,7 +21,7 @@ from estimators import create
 from estimators.augment import ConstantStates
 from estimators.errors import EstimatorConfigError
 from estimators.gaussian import Gaussian
-from estimators.linear import LinearMeasurement
+from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.multiple_model import (
     MAX_MEMBERS,
     MMConfig,
@@ -395,6 +395,56 @@ def test_the_bank_size_is_capped() -> None:
         create("mm", many, meas, {"points": 11})
     with pytest.raises(EstimatorConfigError, match="weight_floor"):
         MultipleModelEstimator(dyn, problem.measurement, MMConfig(weight_floor=0.4))
+
+
+def _with_inner_parameter() -> tuple[Any, LinearMeasurement, Gaussian, np.ndarray, np.ndarray]:
+    """A model whose own parameter state ``drift`` (a constant input to x0) is a state of
+    the core, and a measurement bias appended: ``y = x0 + 0.5 x1 + bias``."""
+    A = [[0.9, 0.1, 1.0], [0.0, 0.8, 0.0], [0.0, 0.0, 1.0]]
+    core = LinearDynamics(
+        A, [[0.1], [0.2], [0.0]], np.diag([1e-3, 1e-3, 1e-6]), state_names=("x0", "x1", "drift")
+    )
+    core.state_groups = {"physical": ("x0", "x1"), "parameters": ("drift",)}
+    dyn = ConstantStates(core, ("bias",), 0.0)
+    meas = LinearMeasurement([[1.0, 0.5, 0.0, 1.0]], [[0.01]])
+    prior = Gaussian([0.0, 0.0, 0.0, 0.0], np.diag([0.1, 0.1, 0.04, 0.25]))
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-1.0, 1.0, 30)
+    x = np.array([0.2, -0.1, 0.05, 0.3])
+    ys = []
+    for uk in u:
+        x = dyn.f(x, uk)
+        ys.append([x[0] + 0.5 * x[1] + x[3] + rng.normal(0.0, 0.1)])
+    return dyn, meas, prior, u, np.array(ys)
+
+
+def test_grid_states_leave_the_other_parameters_to_each_members_filter() -> None:
+    dyn, meas, prior, u, y = _with_inner_parameter()
+    mm = create("mm", dyn, meas, {"points": 1, "grid_states": ["bias"]})
+    assert mm.members == 1 and mm.parameter_names == ("bias",)
+    pinned = prior.cov.copy()
+    pinned[3, :] = pinned[:, 3] = 0.0
+    ekf = create("ekf", PinnedParameters(dyn, (3,)), meas)
+    ekf.reset(Gaussian(prior.mean, pinned))
+    mm.reset(prior)
+    for k in range(len(u)):
+        ga, gb = ekf.step(u[k], y[k]), mm.step(u[k], y[k])
+        np.testing.assert_allclose(gb.mean, ga.mean, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(gb.cov, ga.cov, rtol=1e-12, atol=1e-12)
+    assert gb.cov[3, 3] == 0.0  # the gridded bias is pinned ...
+    assert 0.0 < gb.cov[2, 2] < 0.5 * prior.cov[2, 2]  # ... the drift is estimated
+    assert create("mm", dyn, meas, {"points": 3, "grid_states": ["bias"]}).members == 3
+    assert create("mm", dyn, meas, {"points": 3}).members == 9
+
+
+def test_bad_grid_states_are_one_error() -> None:
+    dyn, meas, *_ = _with_inner_parameter()
+    with pytest.raises(EstimatorConfigError, match="not a parameter state"):
+        create("mm", dyn, meas, {"grid_states": ["x0"]})
+    with pytest.raises(EstimatorConfigError, match="appended constant state"):
+        create("mm", dyn, meas, {"grid_states": ["drift"]})
+    with pytest.raises(EstimatorConfigError, match="list of state names"):
+        MMConfig(grid_states="bias")
 
 
 # ------------------------------------------------------ the shipped NSS model
