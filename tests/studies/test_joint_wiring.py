@@ -116,3 +116,33 @@ def test_the_body_offset_is_a_state_whose_prior_is_the_initial_temperatures() ->
     assert m["body_offset_C_std_end"] < 0.4
     header = runs_csv([res]).splitlines()[0].split(",")
     assert {"body_offset_C_mean_end", "true_body_offset_C"} <= set(header)
+
+
+def test_every_estimator_runs_over_the_body_offset_and_the_shift() -> None:
+    """The five filters over parametric + body offset + shift: finite, the offset learned."""
+    study = study_from_dict(
+        {
+            **STUDY,
+            "kind": "open_loop",
+            "bayes": False,
+            "model": "parametric",
+            "steps": 150,
+            "stop": {},
+            "prior": {"estimate_body_offset": True},
+            "conditions": [{"d_alpha": 0.1, "random_halfwidth": 0.2}],
+            "estimators": [
+                "ekf",
+                "ukf",
+                {"name": "pf", "settings": {"n_particles": 300}},
+                {"name": "fls", "settings": {"lag_steps": 5}},
+                {"name": "mm", "settings": {"points": 3, "grid_states": ["d_R", "sensor_shift"]}},
+            ],
+        }
+    )
+    res = execute_run(RunSpec(study, 0, 1))
+    for label in ("ekf", "ukf", "pf", "fls", "mm"):
+        x_mean = res.series[label]["x_mean"]
+        assert x_mean.shape[1] == 9 and np.isfinite(x_mean).all(), label
+        m = res.metrics[label]
+        assert m["body_offset_C_std_end"] < 0.5, label  # the prior's sd, narrowed
+        assert m["max_err_after_stop_C"] < 1.0, label
