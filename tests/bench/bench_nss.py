@@ -103,25 +103,33 @@ def test_bench_dynamics_timing() -> None:
 
 
 def test_bench_parametric_vs_default() -> None:
-    """What one EKF step costs with the parameter states (n = 7) and without (n = 5)."""
+    """What one EKF step costs with the parameter states (n = 7), without (n = 5) and with
+    the body offset too (n = 8, :class:`nss.body.BodyOffset`)."""
     from estimators import Gaussian, create
+    from nss.body import BodyOffset
     from plant.sensors import CemMeasurement
 
     meas = CemMeasurement.for_sensor(0.2)
     steps = 300
     u = np.where(np.arange(steps) < 100, 70.0, 37.0)
     cases: dict = {}
-    for name in ("default", "parametric"):
-        dyn = load_dynamics(name)
-        x1 = dyn.rest_state(45.0)
-        x1[dyn.arch.slices.parameters] = (0.1, -0.1)[: len(dyn.arch.parameters)]
-        u1 = np.array([60.0])
-        xs = [dyn.rest_state()]
+    names = ("default", "parametric", "parametric+body")
+    for name in names:
+        nss = load_dynamics(name.split("+")[0])
+        n_par = len(nss.arch.parameters)
+        x1 = nss.rest_state(45.0)
+        x1[nss.arch.slices.parameters] = (0.1, -0.1)[:n_par]
+        xs = [nss.rest_state()]
         for k in range(steps):
-            xs.append(dyn.f(xs[-1], u[k]))
+            xs.append(nss.f(xs[-1], u[k]))
         y = np.array(xs)[1:, 1] * 1.05
-        P0 = np.diag([0.25, 1e-6] + [1e-4] * dyn.arch.n_latent + [0.04] * len(dyn.arch.parameters))
-        prior = Gaussian(dyn.rest_state(), P0)
+        P0 = [0.25, 1e-6] + [1e-4] * nss.arch.n_latent + [0.04] * n_par
+        x0 = nss.rest_state()
+        dyn = nss
+        if name.endswith("+body"):
+            dyn = BodyOffset(nss, nss.dose_law, 1e-4)
+            x1, x0, P0 = np.r_[x1, 0.2], np.r_[x0, 0.0], [*P0, 0.25]
+        prior = Gaussian(x0, np.diag(P0))
         ekf = create("ekf", dyn, meas)
 
         def run(ekf=ekf, prior=prior, y=y) -> None:
@@ -129,14 +137,16 @@ def test_bench_parametric_vs_default() -> None:
             for k in range(steps):
                 ekf.step(u[k], y[k])
 
+        u1 = np.array([60.0])
         cases[f"{name}/lin"] = ((lambda d=dyn, x=x1, v=u1: d.linearize(x, v)), 500)
         cases[f"{name}/fj"] = ((lambda d=dyn, x=x1, v=u1: d.f_and_jacobian(x, v)), 500)
         cases[f"{name}/ekf"] = (run, 1)
     t = _median_times(cases)
-    print("\nOne EKF-style step, default (n=5) vs parametric (n=7), median of interleaved rounds:")
-    for name in ("default", "parametric"):
+    print("\nOne EKF-style step, default (n=5), parametric (n=7) and with the body offset (n=8),")
+    print("median of interleaved rounds:")
+    for name in names:
         print(
-            f"  {name:10s}: linearize {t[f'{name}/lin'] * 1e6:.1f} us, "
+            f"  {name:16s}: linearize {t[f'{name}/lin'] * 1e6:.1f} us, "
             f"f_and_jacobian {t[f'{name}/fj'] * 1e6:.1f} us, "
             f"EKF step {t[f'{name}/ekf'] / steps * 1e6:.1f} us (target 25 us)"
         )
