@@ -331,7 +331,8 @@ def test_open_loop_truth_is_the_plant_under_the_protocol(open_study, open_result
     for arrays in open_result.series.values():
         assert arrays["T_true_C"][0] == pytest.approx(T0, abs=1e-12)  # the drawn initial state
     assert open_result.truth == pytest.approx(
-        {"T0_C": T0, "d_alpha": 0.1, "d_R": 0.2, "shift": 0.05}, abs=1e-12
+        {"T0_C": T0, "d_alpha": 0.1, "d_R": 0.2, "shift": 0.05, "body_offset_C": T0 - 37.0},
+        abs=1e-12,
     )
 
 

@@ -113,7 +113,13 @@ def test_each_run_draws_its_truth_on_its_own_streams() -> None:
         offset = np.random.default_rng(spec.seed(3, 0)).normal(0.0, study.prior.T_std_C)
         d_alpha = Spread(0.1, 0.05).draw(np.random.default_rng(spec.seed(3, 1)))
         assert truth == pytest.approx(
-            {"T0_C": BRAIN.T_blood_C + offset, "d_alpha": d_alpha, "d_R": 0.2, "shift": 0.0},
+            {
+                "T0_C": BRAIN.T_blood_C + offset,
+                "d_alpha": d_alpha,
+                "d_R": 0.2,
+                "shift": 0.0,
+                "body_offset_C": offset,
+            },
             abs=1e-12,
         )
         assert run_truth(spec) == (
