@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numba
@@ -45,7 +46,7 @@ from nss.normalization import Normalizer
 from plant.errors import DataError
 from plant.tissue import BRAIN
 
-__all__ = ["BLOCK", "PARALLEL_MIN_STATES", "NSSDynamics"]
+__all__ = ["BLOCK", "PARALLEL_MIN_STATES", "FoldedMap", "NSSDynamics"]
 
 FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
@@ -67,6 +68,47 @@ _MEMO_MIN = 256
 #: The dose's index: the physical states lead every NSS state, whatever its latent
 #: size (a global, cheaper than an attribute on the one-state paths).
 _CEM = slices(0).CEM
+
+
+@dataclass(frozen=True, slots=True)
+class FoldedMap:
+    """The map ``f`` as the kernels evaluate it (see the module notes), for other backends.
+
+    With ``y = [1, x_0, ..., x_{n-1}, u]`` and ``y_2`` (the dose's entry) replaced by
+    ``log(CEM + cem_eps_min)`` (``dose_input``) or 0::
+
+        h = tanh(y @ A1);  h = tanh([h, 1] @ W) for W in hidden
+        v = [h, 1, y_1, ..., y_{n+1}] @ W_last
+
+    then, with ``i_ts`` (time scaled by ``1 + d_alpha``), ``v_j = x_j + (1 + d_alpha)
+    v_j`` for the temperature (``j = 0``) and the latent states (``2 <= j < n_core``);
+    with ``log_R``, ``v_1 += (breakpoint_C - Tm) log R(Tm)`` at ``Tm = (x_0 + v_0) / 2``
+    (``log R = log_R[1] + log(1 + x[i_dR])`` at or above the breakpoint, ``log_R[0]``
+    below); and the dose ``v_1 = x_1 + dt_min exp(v_1)``.
+
+    Attributes
+    ----------
+    A1
+        ``(n + 2, h1)``: the first layer on ``y`` (normalisation and bias folded in).
+    hidden
+        Hidden-to-hidden layers ``(in + 1, out)``, the bias as the last row.
+    W_last
+        ``(h_last + n + 2, n)``: the output layer on ``[h, 1, y_1, ..., y_{n+1}]``.
+    cem_eps_min, dose_input, log_R, breakpoint_C, dt_min, i_dR, i_ts, n_core
+        As above (``i_dR``, ``i_ts``: -1 when the model has no such state).
+    """
+
+    A1: FloatArray
+    hidden: tuple[FloatArray, ...]
+    W_last: FloatArray
+    cem_eps_min: float
+    dose_input: bool
+    log_R: tuple[float, float] | None
+    breakpoint_C: float
+    dt_min: float
+    i_dR: int
+    i_ts: int
+    n_core: int
 
 
 class NSSDynamics:
@@ -282,6 +324,23 @@ class NSSDynamics:
         if self._log_R is None:
             return None
         return DoseLaw(float(self._log_R[0]), float(self._log_R[1]), self.arch.dose_breakpoint_C)
+
+    def folded(self) -> FoldedMap:
+        """The folded weights and scalars of ``f`` (copies), to rebuild it elsewhere."""
+        s = self._slices
+        return FoldedMap(
+            A1=self._A1.copy(),
+            hidden=tuple(W.copy() for W in self._Wa),
+            W_last=self._Wlast.copy(),
+            cem_eps_min=float(self.norm.cem_eps_min),
+            dose_input=bool(self.arch.dose_input),
+            log_R=None if self._log_R is None else (float(self._log_R[0]), float(self._log_R[1])),
+            breakpoint_C=float(self.arch.dose_breakpoint_C),
+            dt_min=self._dt_min,
+            i_dR=-1 if s.d_R is None else int(s.d_R),
+            i_ts=int(s.d_alpha) if (self.arch.time_scaled and s.d_alpha is not None) else -1,
+            n_core=int(s.parameters.start),
+        )
 
     def rest_state(self, T_C: float = BRAIN.T_blood_C) -> FloatArray:
         """State ``(n,)`` at rest: ``T_C``, zero dose, zero latent and parameter states."""

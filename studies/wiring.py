@@ -43,6 +43,9 @@ class InflatedNoise:
     0.2 C for the EKF and 1 C for a particle filter under Table II, measured).
     """
 
+    #: ``f`` is the wrapped model's (what :mod:`nss.symbolic` reads).
+    noise_only = True
+
     def __init__(self, base: Any, scale: float = 1.0, latent_std: float = 0.0) -> None:
         self._base = base
         self.scale = float(scale)
@@ -51,6 +54,11 @@ class InflatedNoise:
         self.layout = StateLayout.of(base)
         self.state_groups = dict(self.layout.groups)
         self._extra = np.diag(self.layout.per_group({LATENT: latent_std**2}))
+
+    @property
+    def base(self) -> Any:
+        """The wrapped model."""
+        return self._base
 
     @property
     def dim(self) -> int:
