@@ -23,8 +23,8 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from estimators.errors import EstimatorConfigError
-from estimators.layout import StateLayout
+from nss.layout import PARAMETERS, PHYSICAL
+from plant.errors import ConfigError
 
 __all__ = ["BODY_OFFSET", "BodyOffset", "DoseLaw"]
 
@@ -63,6 +63,19 @@ class DoseLaw:
         return (self.breakpoint_C - Tm_C) * self.log_R(Tm_C, d_R)
 
 
+def _with_parameter(base: Any, name: str) -> dict[str, tuple[str, ...]]:
+    """``base``'s state groups (plain data) with ``name`` appended to its last group,
+    ``parameters`` (created when the model has none)."""
+    groups = getattr(base, "state_groups", None)
+    if groups is None:
+        groups = {PHYSICAL: tuple(base.state_names)}
+    out = {g: tuple(n) for g, n in dict(groups).items()}
+    if PARAMETERS in out and list(out)[-1] != PARAMETERS:
+        raise ConfigError("the parameters group is not last: the offset would not be in it")
+    out[PARAMETERS] = (*out.get(PARAMETERS, ()), name)
+    return out
+
+
 class BodyOffset:
     """``base`` (a learned model of a body at rest at its nominal temperature) with the
     state ``body_offset_C`` appended: the body's temperature offset ``delta`` (C).
@@ -94,21 +107,20 @@ class BodyOffset:
     def __init__(self, base: Any, dose: DoseLaw, walk_std: float = 0.0) -> None:
         walk = float(walk_std)
         if not np.isfinite(walk) or walk < 0:
-            raise EstimatorConfigError(f"walk_std must be finite and >= 0, got {walk_std!r}")
-        base_layout = StateLayout.of(base)
-        if BODY_OFFSET in base_layout.names:
-            raise EstimatorConfigError(f"the model already has the state {BODY_OFFSET!r}")
-        self.layout = base_layout.with_parameters((BODY_OFFSET,))
-        self.state_groups = dict(self.layout.groups)
-        self.state_names = self.layout.names
+            raise ConfigError(f"walk_std must be finite and >= 0, got {walk_std!r}")
+        names = tuple(base.state_names)
+        if BODY_OFFSET in names:
+            raise ConfigError(f"the model already has the state {BODY_OFFSET!r}")
+        self.state_groups = _with_parameter(base, BODY_OFFSET)
+        self.state_names = (*names, BODY_OFFSET)
         self.dt_s = getattr(base, "dt_s", None)
         self.walk_std = walk
         self.dose = dose
         self._base = base
         self._n = int(base.dim)
-        self._iT = base_layout.index("T_C")
-        self._iC = base_layout.index("CEM_min")
-        self._idR_or_minus1 = base_layout.index("d_R") if "d_R" in base_layout.names else -1
+        self._iT = names.index("T_C")
+        self._iC = names.index("CEM_min")
+        self._idR_or_minus1 = names.index("d_R") if "d_R" in names else -1
         # (iT, iC, i_dR or -1, log R low, log R high, breakpoint, walk variance): one
         # argument, because each argument of a compiled call costs (measured ~0.3 us).
         indices = [self._iT, self._iC, self._idR_or_minus1]

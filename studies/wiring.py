@@ -43,7 +43,7 @@ class InflatedNoise:
     0.2 C for the EKF and 1 C for a particle filter under Table II, measured).
     """
 
-    #: ``f`` is the wrapped model's (what :mod:`nss.symbolic` reads).
+    #: ``f`` is the wrapped model's (what :mod:`control.symbolic` reads).
     noise_only = True
 
     def __init__(self, base: Any, scale: float = 1.0, latent_std: float = 0.0) -> None:

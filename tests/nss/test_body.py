@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from estimators import StateLayout
-from estimators.errors import EstimatorConfigError
 from nss import load_dynamics
 from nss.body import BODY_OFFSET, BodyOffset, DoseLaw
+from plant.errors import ConfigError
 
 LAW = DoseLaw(log_R_low=np.log(0.25), log_R_high=np.log(0.5), breakpoint_C=43.0)
 DT_MIN = 1.0 / 60.0
@@ -122,7 +122,7 @@ def test_the_state_is_named_among_the_parameters_and_bad_settings_are_one_error(
     body = BodyOffset(nss, nss.dose_law)
     layout = StateLayout.of(body)
     assert layout.group("parameters") == ("d_alpha", "d_R", BODY_OFFSET)
-    with pytest.raises(EstimatorConfigError, match="walk_std"):
+    with pytest.raises(ConfigError, match="walk_std"):
         BodyOffset(nss, nss.dose_law, walk_std=-1.0)
-    with pytest.raises(EstimatorConfigError, match="already has"):
+    with pytest.raises(ConfigError, match="already has"):
         BodyOffset(body, nss.dose_law)

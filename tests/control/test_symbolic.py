@@ -8,9 +8,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from control.symbolic import as_array, casadi_step
 from estimators.errors import EstimatorConfigError
 from nss import load_dynamics
-from nss.symbolic import as_array, casadi_step
 from studies.config import load_study
 from studies.runs import run_dynamics
 
