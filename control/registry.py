@@ -18,6 +18,7 @@ from typing import Any
 
 from control import oracle
 from control.interfaces import ControlContext, Controller
+from control.mpc import MPCController, MPCParams
 from control.oracle import OracleParams, OracleStop
 from control.playback import PlaybackParams, ProtocolPlayback
 from control.stop import (
@@ -49,6 +50,12 @@ PREDICTIVE = Registration(
 NECROSIS = Registration(
     "necrosis", NecrosisStop, StopParams, "stop when the measured dose reaches the target"
 )
+MPC = Registration(
+    "mpc",
+    MPCController,
+    MPCParams,
+    "model-predictive control: the most dose with predicted T + z sd under the limit, coast too",
+)
 ORACLE = Registration(
     oracle.ORACLE,
     OracleStop,
@@ -63,7 +70,7 @@ CONTROLLERS = Registry(
     "controller",
     {
         name: f"control.registry:{name.upper()}"
-        for name in ("protocol", "paper", "predictive", "necrosis", oracle.ORACLE)
+        for name in ("protocol", "paper", "predictive", "necrosis", "mpc", oracle.ORACLE)
     },
 )
 

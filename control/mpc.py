@@ -1,0 +1,406 @@
+"""Model-predictive control of the ablation over the learned dynamics.
+
+Every ``resolve_s`` the controller plans the surface temperature for the next
+``plan_s``, in blocks of ``block_s`` held constant (move blocking), followed by a
+switch-off and a coast of ``coast_s``, and applies the plan until the next solve:
+
+- **model**: the estimators' own dynamics, rolled out from the belief's mean
+  (single shooting), with the sensitivities of every state to the block inputs
+  from the model's analytic Jacobians (the compiled kernels);
+- **objective**: the most dose at the target by the end of the plan (the log of
+  the dose it adds, about linear in temperature): reach the target dose as fast
+  as the constraint allows. (The dose of the coast is left out: counting it makes
+  heating late in the plan pay, which a receding horizon never carries out.);
+- **constraint**: at every step of the plan and of the coast after it, the
+  predicted temperature at the target plus ``z`` standard deviations stays at or
+  below ``T_limit_C - margin_C``. The coast is the terminal condition the tissue's
+  inertia demands: switching off at the end of the plan must keep the peak below
+  the limit. The standard deviation is the belief's covariance propagated along
+  the warm-start plan (linearised, with the model's process noise), so a more
+  uncertain estimator is more careful;
+- **inputs** within ``[u_min_C, u_max_C]``.
+
+The solver is sequential linear programming with a trust region (SLP): each
+iteration linearises the objective and the constraint (the constraint taken as
+its maximum over each block and over each third of the coast, at the step where
+it is largest, with one slack so that a plan that starts above the limit is
+first brought back under it), solves the small LP (HiGHS, through scipy), and
+accepts the step if it keeps the plan feasible and adds dose (else it halves the
+trust region). The optimum rides the constraint, a vertex of the LP, so a few
+iterations reach it; warm-started from the previous plan, one to three. It is
+checked against IPOPT on the exact symbolic model (:mod:`control.symbolic`) in
+the tests, which is far slower (measured: about 1.4 s per plan with the exact
+Hessian on a loaded two-core machine, against milliseconds here).
+
+The device is switched off for good when the measured dose reaches
+``cem_target_min`` (necrosis feedback) or when the belief is confident that the
+estimated dose has (``mean - dose_z sd``). A solve that fails or finds no feasible
+plan (an infeasible start: the target too hot to allow any heating) gives the safe
+input, off, for that step; it is counted, and the next step solves again.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.optimize import linprog
+
+from control.interfaces import NO_STOP, OFF_C, ControlContext
+from control.stop import NECROSIS, StopParams, check_horizon
+from estimators import Gaussian, StateLayout
+from estimators.interfaces import linearize_dynamics
+from plant.errors import ConfigError
+from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
+from plant.validation import check_nonnegative, check_positive
+
+__all__ = ["DOSE", "INFEASIBLE", "OK", "MPCController", "MPCParams"]
+
+#: ``stop_reason`` when the belief is confident the target dose was delivered.
+DOSE = "dose"
+#: Status of a solve that gave a feasible plan, and of one that did not (off instead).
+OK, INFEASIBLE = "ok", "infeasible"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MPCParams(StopParams):
+    """Settings of :class:`MPCController`.
+
+    Parameters
+    ----------
+    margin_C, z
+        The constraint: predicted T + ``z`` sd <= ``T_limit_C - margin_C``.
+    plan_s, block_s
+        The plan's length and the length of each block of constant input.
+    coast_s
+        The coast after the plan over which the constraint also holds (the
+        terminal condition).
+    resolve_s
+        Time between solves; the plan is applied in between.
+    u_min_C, u_max_C
+        The input's range.
+    dose_z
+        Stop when the estimated dose less ``dose_z`` sd reaches ``cem_target_min``.
+    max_iter
+        The SLP's iteration limit per solve.
+    """
+
+    margin_C: float = 0.1
+    z: float = 2.0
+    plan_s: float = 30.0
+    block_s: float = 5.0
+    coast_s: float = 90.0
+    resolve_s: float = 5.0
+    u_min_C: float = DEVICE_MIN_C
+    u_max_C: float = DEVICE_MAX_C
+    dose_z: float = 2.0
+    max_iter: int = 20
+
+    def __post_init__(self) -> None:
+        super(MPCParams, self).__post_init__()
+        check_nonnegative("margin_C", self.margin_C)
+        check_nonnegative("z", self.z)
+        check_nonnegative("dose_z", self.dose_z)
+        check_horizon(self.plan_s)
+        check_horizon(self.coast_s)
+        check_positive("block_s", self.block_s)
+        check_positive("resolve_s", self.resolve_s)
+        if not DEVICE_MIN_C <= self.u_min_C < self.u_max_C <= DEVICE_MAX_C:
+            raise ConfigError(
+                f"the input range must lie within [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C "
+                f"with u_min_C < u_max_C, got [{self.u_min_C:g}, {self.u_max_C:g}]"
+            )
+        if isinstance(self.max_iter, bool) or int(self.max_iter) != self.max_iter:
+            raise ConfigError(f"max_iter must be an integer, got {self.max_iter!r}")
+        if self.max_iter < 1:
+            raise ConfigError(f"max_iter must be >= 1, got {self.max_iter}")
+
+
+def _steps(seconds: float, dt_s: float, name: str) -> int:
+    steps = round(seconds / dt_s)
+    if steps < 1:
+        raise ConfigError(f"{name} must be at least one step ({dt_s:g} s), got {seconds:g}")
+    return int(steps)
+
+
+#: Coast segments whose maximum is one constraint of the LP.
+_COAST_SEGMENTS = 3
+
+
+@dataclass(frozen=True, slots=True)
+class _Rollout:
+    """The plan's predicted temperatures and dose, with their sensitivities to ``v``."""
+
+    T_C: np.ndarray  # (total,) after each step
+    dose_gain_min: float  # the dose the plan adds
+    dT_dv: np.ndarray  # (total, B)
+    dgain_dv: np.ndarray  # (B,)
+
+
+class _Problem:
+    """The plan's structure and its rollout (see the module notes)."""
+
+    def __init__(self, dynamics: Any, params: MPCParams, dt_s: float) -> None:
+        layout = StateLayout.of(dynamics)
+        self.dynamics = dynamics
+        self.i_T = layout.index("T_C")
+        self.i_C = layout.index("CEM_min")
+        self.n = int(dynamics.dim)
+        self.block = _steps(params.block_s, dt_s, "block_s")
+        self.blocks = max(1, round(_steps(params.plan_s, dt_s, "plan_s") / self.block))
+        self.plan_steps = self.blocks * self.block
+        self.coast_steps = _steps(params.coast_s, dt_s, "coast_s")
+        self.total = self.plan_steps + self.coast_steps
+        #: block of each step (-1: the coast)
+        self.block_of = np.full(self.total, -1)
+        self.block_of[: self.plan_steps] = np.repeat(np.arange(self.blocks), self.block)
+        edges = np.linspace(self.plan_steps, self.total, _COAST_SEGMENTS + 1).round().astype(int)
+        self.segments = [(b * self.block, (b + 1) * self.block) for b in range(self.blocks)] + [
+            (int(lo), int(hi)) for lo, hi in itertools.pairwise(edges) if hi > lo
+        ]
+        #: What a plan must keep to (``accept_C``) and what the solver aims for, a little
+        #: lower: a plan that rides the constraint exactly would leave the next solve,
+        #: from a state a rounding or a re-linearised sd away, without a feasible plan.
+        self.accept_C = params.T_limit_C - params.margin_C
+        self.limit_C = self.accept_C - _BACKOFF_C
+        self.lo = np.full(self.blocks, params.u_min_C)
+        self.hi = np.full(self.blocks, params.u_max_C)
+
+    def inputs(self, v: np.ndarray) -> np.ndarray:
+        """The per-step inputs of the block inputs ``v``, coast included."""
+        return np.concatenate([np.repeat(v, self.block), np.full(self.coast_steps, OFF_C)])
+
+    def rollout(self, x0: np.ndarray, v: np.ndarray) -> _Rollout:
+        """States from ``x0`` under ``v``, and their sensitivities (forward, with F and G)."""
+        dyn = self.dynamics
+        x = np.array(x0, dtype=float)
+        cem0 = float(x[self.i_C])
+        S = np.zeros((self.n, self.blocks))
+        T = np.empty(self.total)
+        dT = np.empty((self.total, self.blocks))
+        u = np.empty(1)
+        for k, u_k in enumerate(self.inputs(v)):
+            u[0] = u_k
+            x_next, F, G = _f_and_jacobian(dyn, x, u)
+            S = F @ S
+            b = self.block_of[k]
+            if b >= 0:
+                S[:, b] += G[:, 0]
+            x = x_next
+            T[k] = x[self.i_T]
+            dT[k] = S[self.i_T]
+            if k == self.plan_steps - 1:
+                gain, dgain = float(x[self.i_C]) - cem0, S[self.i_C].copy()
+        return _Rollout(T, gain, dT, dgain)
+
+    def lp_step(
+        self, r: _Rollout, v: np.ndarray, sd: np.ndarray, z: float, radius: float
+    ) -> np.ndarray | None:
+        """The LP's step ``d`` from ``v`` (None when the LP solver fails)."""
+        c = r.T_C + z * sd - self.limit_C
+        rows = [lo + int(np.argmax(c[lo:hi])) for lo, hi in self.segments]
+        gain = r.dose_gain_min if r.dose_gain_min > 0 else 1e-300
+        g = -r.dgain_dv / gain
+        g_scale = max(float(np.max(np.abs(g))), 1e-300)
+        # the LP in (d, slack): min g.d + cost slack, c + A d <= slack, within the box
+        A = np.hstack([r.dT_dv[rows], -np.ones((len(rows), 1))])
+        bounds = [
+            (max(lo, -radius), min(hi, radius))
+            for lo, hi in zip(self.lo - v, self.hi - v, strict=True)
+        ] + [(0.0, None)]
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(c)) and np.isfinite(g_scale)):
+            return None  # a model that left its range: no step
+        sol = linprog(
+            np.append(g / g_scale, _SLACK_COST),
+            A_ub=A,
+            b_ub=-c[rows],
+            bounds=bounds,
+            method="highs",
+        )
+        if sol.status != 0:
+            return None
+        return np.asarray(sol.x[: self.blocks], dtype=float)
+
+
+#: Cost of the constraint's slack (per C of violation, far above any dose gradient).
+_SLACK_COST = 1e4
+#: Trust region at the first iteration (C) and the step below which a solve has converged.
+_RADIUS_C, _CONVERGED_C = 10.0, 0.1
+#: Relative gain in dose, promised by the LP, below which a feasible plan is final.
+_CONVERGED_GAIN = 1e-3
+#: Constraint violation (C) a plan may keep (rounding in the rollout).
+_FEASIBLE_C = 1e-6
+#: How far below the constraint the solver aims (C; see ``_Problem.limit_C``).
+_BACKOFF_C = 0.02
+#: Violation of the solver's limit a step may make (C): half the backoff absorbs the
+#: linearisation error of a step that lands on the limit.
+_STEP_TOLERANCE_C = 0.5 * _BACKOFF_C
+
+
+def _f_and_jacobian(dyn: Any, x: np.ndarray, u: np.ndarray) -> tuple[Any, Any, Any]:
+    if hasattr(dyn, "f_and_jacobian"):
+        return dyn.f_and_jacobian(x, u)
+    F, G = dyn.jacobian(x, u)
+    return dyn.f(x, u), F, G
+
+
+class MPCController:
+    """Nonlinear MPC of the surface temperature (see the module notes).
+
+    Attributes
+    ----------
+    stop_reason
+        :data:`~control.interfaces.NO_STOP`, ``"necrosis"`` (the measured dose) or
+        ``"dose"`` (the estimated dose, with confidence).
+    decision
+        Diagnostics, updated at every solve: ``solves``, ``failures``,
+        ``median_solve_ms``, ``worst_solve_ms``, and the last plan's first input
+        ``planned_u_C``, predicted peak ``planned_peak_C`` and its sd.
+    plans
+        Per solve: ``(t_s, inputs (B,), predicted T (total,), sd (total,), status,
+        solve_s)``.
+    """
+
+    def __init__(self, context: ControlContext, params: MPCParams) -> None:
+        self.context = context
+        self.params = params
+        self.stop_reason = NO_STOP
+        self.decision: dict[str, float] = {}
+        self.plans: list[tuple[float, np.ndarray, np.ndarray, np.ndarray, str, float]] = []
+        self.failures = 0
+        #: LP solves that failed inside a solve (the solve keeps its plan so far)
+        self.lp_failures = 0
+        self._problem = _Problem(context.dynamics, params, context.dt_s)
+        self._resolve = _steps(params.resolve_s, context.dt_s, "resolve_s")
+        self._plan: np.ndarray | None = None  # per-step inputs of the last good plan
+        self._plan_start = 0
+        self._v_guess = self._problem.lo.copy()  # off: feasible whenever anything is
+        self._solve_s: list[float] = []
+
+    # -- the controller protocol ---------------------------------------------------
+    def act(self, t_s: float, belief: Gaussian | None, y: np.ndarray) -> float:
+        """Off once stopped; else the plan's input, re-planned every ``resolve_s``."""
+        if self.stop_reason != NO_STOP:
+            return OFF_C
+        if belief is None:
+            raise ConfigError("the mpc controller needs an estimator's belief")
+        target = self.params.cem_target_min
+        if target > 0 and y[0] >= target:
+            self.stop_reason = NECROSIS
+            return OFF_C
+        i_C = self._problem.i_C
+        cem_sd = math.sqrt(max(float(belief.cov[i_C, i_C]), 0.0))
+        if target > 0 and float(belief.mean[i_C]) - self.params.dose_z * cem_sd >= target:
+            self.stop_reason = DOSE
+            return OFF_C
+        k = round(t_s / self.context.dt_s)
+        age = k - self._plan_start
+        if self._plan is None or age >= self._resolve or age >= self._problem.plan_steps:
+            self._solve(t_s, k, belief)
+            age = 0
+        if self._plan is None:
+            return OFF_C
+        return float(self._plan[age])
+
+    # -- planning -----------------------------------------------------------------
+    def _sd_along(self, belief: Gaussian, inputs: np.ndarray) -> np.ndarray:
+        """sd of T after each step of ``inputs``: the covariance linearised along the mean."""
+        dyn = self.context.dynamics
+        x = np.asarray(belief.mean, dtype=float)
+        P = np.asarray(belief.cov, dtype=float)
+        i_T = self._problem.i_T
+        out = np.empty(inputs.size)
+        for j, u in enumerate(inputs):
+            x, F, Q = linearize_dynamics(dyn, x, np.array([u]))
+            P = F @ P @ F.T + Q
+            out[j] = math.sqrt(max(float(P[i_T, i_T]), 0.0))
+        return out
+
+    def _solve(self, t_s: float, k: int, belief: Gaussian) -> None:
+        pb = self._problem
+        x0 = np.asarray(belief.mean, dtype=float)
+        start = time.perf_counter()
+        sd = self._sd_along(belief, pb.inputs(self._v_guess))
+        v, r, status = self._slp(x0, np.clip(self._v_guess, pb.lo, pb.hi), sd)
+        elapsed = time.perf_counter() - start
+        self._solve_s.append(elapsed)
+        if status == OK:
+            self._plan = pb.inputs(v)
+            self._plan_start = k
+            # warm start: the plan shifted by the time to the next solve
+            shift = min(self._resolve // pb.block, pb.blocks - 1)
+            self._v_guess = np.concatenate([v[shift:], np.full(shift, v[-1])])
+        else:
+            self.failures += 1
+            self._plan = None
+            self._v_guess = pb.lo.copy()
+        self.plans.append((t_s, v, r.T_C, sd, status, elapsed))
+        ms = 1e3 * np.asarray(self._solve_s)
+        self.decision = {
+            "solves": float(ms.size),
+            "failures": float(self.failures),
+            "median_solve_ms": float(np.median(ms)),
+            "worst_solve_ms": float(ms.max()),
+            "planned_u_C": float(self._plan[0]) if self._plan is not None else OFF_C,
+            "planned_peak_C": float(r.T_C.max()) if status == OK else math.nan,
+        }
+
+    def _slp(
+        self, x0: np.ndarray, v: np.ndarray, sd: np.ndarray
+    ) -> tuple[np.ndarray, _Rollout, str]:
+        """The plan from the guess ``v``: ``(v, its rollout, status)`` (see the module notes)."""
+        pb, z = self._problem, self.params.z
+        r = pb.rollout(x0, v)
+        radius = _RADIUS_C
+        for _ in range(self.params.max_iter):
+            d = pb.lp_step(r, v, sd, z, radius)
+            if d is None:  # the LP solver failed: keep the plan so far, if it is feasible
+                self.lp_failures += 1
+                break
+            # converged: a small step, or a feasible plan whose LP promises almost no dose
+            # (near the optimum the dose hardly depends on how the inputs share the heat,
+            # and the LP swings them from vertex to vertex)
+            promised = float(r.dgain_dv @ d) / max(r.dose_gain_min, 1e-300)
+            if float(np.max(np.abs(d))) < _CONVERGED_C or (
+                self._violation(r, sd) <= _STEP_TOLERANCE_C and promised < _CONVERGED_GAIN
+            ):
+                break
+            while True:
+                trial = np.clip(v + d, pb.lo, pb.hi)
+                r_trial = pb.rollout(x0, trial)
+                if self._better(r_trial, r, sd):
+                    v, r = trial, r_trial
+                    radius = min(2.0 * radius, _RADIUS_C)
+                    break
+                radius = 0.5 * float(np.max(np.abs(d)))
+                if radius < _CONVERGED_C:
+                    break
+                d = pb.lp_step(r, v, sd, z, radius)
+                if d is None:
+                    self.lp_failures += 1
+                    radius = 0.0
+                    break
+            if radius < _CONVERGED_C:
+                break
+        ok = self._violation(r, sd, self._problem.accept_C) <= _FEASIBLE_C
+        return v, r, OK if ok else INFEASIBLE
+
+    def _violation(self, r: _Rollout, sd: np.ndarray, limit_C: float | None = None) -> float:
+        """How far (C) the plan's predicted T + z sd exceeds the solver's limit (0: feasible)."""
+        limit = self._problem.limit_C if limit_C is None else limit_C
+        worst = float(np.max(r.T_C + self.params.z * sd))
+        if not math.isfinite(worst):  # NaN or inf in the rollout: never feasible
+            return math.inf
+        return max(0.0, worst - limit)
+
+    def _better(self, new: _Rollout, old: _Rollout, sd: np.ndarray) -> bool:
+        """A feasible plan adding more dose, or a less infeasible one."""
+        tol = _STEP_TOLERANCE_C
+        v_new, v_old = self._violation(new, sd), self._violation(old, sd)
+        if v_new > tol or v_old > tol:
+            return v_new < v_old
+        return new.dose_gain_min > old.dose_gain_min

@@ -1,0 +1,56 @@
+"""Solve time of the model-predictive controller, per decision, in a closed loop.
+
+Run with ``make bench`` (or ``pytest -s -m bench tests/bench/bench_mpc.py``). The
+shipped ``default`` NSS is both the truth and the model (no error, exact belief, no
+noise), from rest until the target dose, with the default settings (a 30 s plan in
+blocks of 5 s, a 90 s coast, a solve every 5 s). Prints the median and the worst
+solve, the solves per second of treatment, the time to the target dose and the
+peak; the first solve of the process (the kernels' first call) is excluded. The
+issue's targets: median <= 10 ms, worst <= 100 ms.
+
+For comparison, IPOPT on the same plan over the exact symbolic model
+(:mod:`control.symbolic`, single shooting, exact Hessian) took 1.4 s per plan on the
+same machine under load; with a limited-memory Hessian it did not converge in 100
+iterations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control.interfaces import NO_STOP, ControlContext
+from control.mpc import MPCController, MPCParams
+from estimators import Gaussian
+from nss import load_dynamics
+
+pytestmark = pytest.mark.bench
+
+
+def _closed_loop(dyn, params: MPCParams) -> tuple[MPCController, int, float]:
+    c = MPCController(ControlContext(dt_s=1.0, steps=1500, dynamics=dyn), params)
+    x = dyn.rest_state()
+    P = np.zeros((dyn.dim, dyn.dim))
+    peak = -np.inf
+    for k in range(1500):
+        u = c.act(float(k), Gaussian(x, P), np.array([x[1]]))
+        x = dyn.f(x, u)
+        peak = max(peak, float(x[0]))
+        if c.stop_reason != NO_STOP:
+            break
+    return c, k, peak
+
+
+def test_mpc_solve_time() -> None:
+    dyn = load_dynamics("default")
+    _closed_loop(dyn, MPCParams(plan_s=5.0, coast_s=5.0))  # first calls of the kernels
+    c, k, peak = _closed_loop(dyn, MPCParams())
+    ms = 1e3 * np.array([p[5] for p in c.plans])
+    print(
+        f"\nMPC (default model, no error): {ms.size} solves in {k + 1} s of treatment, "
+        f"median {np.median(ms):.1f} ms, 90th percentile {np.percentile(ms, 90):.1f} ms, "
+        f"worst {ms.max():.1f} ms; failures {c.failures}; target dose at {k + 1} s, "
+        f"peak {peak:.2f} C"
+    )
+    assert c.failures == 0
+    assert peak <= 45.9
