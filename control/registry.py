@@ -17,6 +17,8 @@ from collections.abc import Mapping
 from typing import Any
 
 from control import oracle
+from control.governor import GOVERNOR as GOVERNOR_NAME
+from control.governor import GovernorParams, OracleGovernor
 from control.interfaces import ControlContext, Controller
 from control.mpc import MPCController, MPCParams
 from control.oracle import OracleParams, OracleStop
@@ -64,13 +66,29 @@ ORACLE = Registration(
     {"needs_estimator": False},
 )
 
+GOVERNOR = Registration(
+    GOVERNOR_NAME,
+    OracleGovernor,
+    GovernorParams,
+    "each step the largest input whose switch-off keeps the true peak safe (the control bound)",
+    {"needs_estimator": False},
+)
+
 #: Every controller by name.
 CONTROLLERS = Registry(
     ENTRY_POINT_GROUP,
     "controller",
     {
         name: f"control.registry:{name.upper()}"
-        for name in ("protocol", "paper", "predictive", "necrosis", "mpc", oracle.ORACLE)
+        for name in (
+            "protocol",
+            "paper",
+            "predictive",
+            "necrosis",
+            "mpc",
+            oracle.ORACLE,
+            GOVERNOR_NAME,
+        )
     },
 )
 
