@@ -25,7 +25,7 @@ from control import ControlContext, SimulationRecord, make_controller, simulate
 from control.oracle import ORACLE
 from estimators import PARAMETERS, Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
-from plant.dose import CemParameters
+from plant.dose import ABLATION_THRESHOLD_MIN, CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
 from plant.protocols import parse as parse_protocol
 from plant.sensors import SampledSensor
@@ -271,6 +271,27 @@ def _metrics(
 FORECAST_BAND_Z = 2.0
 
 
+def _control_metrics(
+    arrays: dict, dt_s: float, cem_target_min: float, decision: dict[str, float]
+) -> dict[str, float]:
+    """Closed loop: whether the run ablated the target and when, and the solver's times.
+
+    ``ablated`` is 1 when the true dose at the target reached ``cem_target_min`` (the
+    study's ``[stop] cem_target_min``; 0 there, which turns the necrosis feedback off,
+    means the ablation threshold of 70 min) by the end of the run,
+    ``time_to_ablation_s`` the first time it did (NaN if never); ``median_solve_ms`` and
+    ``worst_solve_ms`` are a planning controller's (``mpc``; NaN for the others).
+    """
+    target = cem_target_min if cem_target_min > 0 else ABLATION_THRESHOLD_MIN
+    reached = np.flatnonzero(np.asarray(arrays["cem_true_min"], dtype=float) >= target)
+    return {
+        "ablated": float(reached.size > 0),
+        "time_to_ablation_s": float(reached[0] * dt_s) if reached.size else math.nan,
+        "median_solve_ms": float(decision.get("median_solve_ms", math.nan)),
+        "worst_solve_ms": float(decision.get("worst_solve_ms", math.nan)),
+    }
+
+
 def _forecast_metrics(decision: dict[str, float], m: dict[str, Any]) -> dict[str, float]:
     """A stop's forecast of the post-stop peak and whether its band held the true peak.
 
@@ -445,6 +466,10 @@ def execute_run(spec: RunSpec) -> RunResult:
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
         metrics[row.label].update(_parameter_metrics(arrays, layout, stop_index))
         metrics[row.label].update(_forecast_metrics(rec.decision, metrics[row.label]))
+        if not open_loop:
+            metrics[row.label].update(
+                _control_metrics(arrays, dt, study.stop.cem_target_min, rec.decision)
+            )
         pairs[row.label] = (
             "" if row.estimator is None else row.estimator.label,
             row.controller.label,

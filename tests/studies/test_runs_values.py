@@ -158,6 +158,18 @@ def _metrics_by_hand(t, arrays, stop_index, limit) -> dict:
 _FORECAST = {"forecast_peak_C", "forecast_peak_std_C", "forecast_band_holds"}
 
 
+def _control_by_hand(arrays, target_min: float, dt_s: float = 1.0) -> dict:
+    """Closed loop: ablated and when, step by step; no solver times without a planner."""
+    target_min = target_min or 70.0  # no necrosis feedback: the ablation threshold
+    first = next((k for k, c in enumerate(arrays["cem_true_min"]) if c >= target_min), None)
+    return {
+        "ablated": 0.0 if first is None else 1.0,
+        "time_to_ablation_s": math.nan if first is None else first * dt_s,
+        "median_solve_ms": math.nan,
+        "worst_solve_ms": math.nan,
+    }
+
+
 def _assert_metrics(got: dict, expected: dict) -> None:
     assert set(got) == {*expected, "stop_reason", *_FORECAST}
     for k, v in expected.items():
@@ -428,7 +440,14 @@ def test_closed_loop_oracle_stops_on_the_true_forecast(closed_study, closed_resu
     np.testing.assert_array_equal(arrays["cem_std_min"], np.zeros(91))
     np.testing.assert_array_equal(arrays["cov"], np.tile(np.diag([1e-12, 1e-12]), (91, 1, 1)))
     assert np.isnan(arrays["nis"]).all() and arrays["nis"].shape == (91,)
-    _assert_metrics(m, _metrics_by_hand(closed_result.t_s, arrays, s, 46.0))
+    target = closed_study.stop.cem_target_min
+    _assert_metrics(
+        m,
+        {
+            **_metrics_by_hand(closed_result.t_s, arrays, s, 46.0),
+            **_control_by_hand(arrays, target),
+        },
+    )
 
 
 def test_closed_loop_controllers_stop_by_their_rule(closed_study, closed_result) -> None:
@@ -468,7 +487,8 @@ def test_closed_loop_controllers_stop_by_their_rule(closed_study, closed_result)
                     )[0]
                 )
         assert decisions.index(True) + 1 == s, rule
-        _assert_metrics(m, _metrics_by_hand(closed_result.t_s, arrays, s, stop.T_limit_C))
+        expected = _metrics_by_hand(closed_result.t_s, arrays, s, stop.T_limit_C)
+        _assert_metrics(m, {**expected, **_control_by_hand(arrays, stop.cem_target_min)})
 
 
 def test_closed_loop_stop_reasons_tell_temperature_from_necrosis(closed_study, closed_result):
