@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from control.interfaces import NO_STOP, OFF_C, ControlContext
-from control.stop import NECROSIS, StopParams, check_horizon
+from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
@@ -59,11 +59,7 @@ class GovernorParams(StopParams):
         super(GovernorParams, self).__post_init__()
         check_nonnegative("margin_C", self.margin_C)
         check_horizon(self.horizon_s)
-        if not DEVICE_MIN_C <= self.u_min_C < self.u_max_C <= DEVICE_MAX_C:
-            raise ConfigError(
-                f"the input range must lie within [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C "
-                f"with u_min_C < u_max_C, got [{self.u_min_C:g}, {self.u_max_C:g}]"
-            )
+        check_input_range(self.u_min_C, self.u_max_C)
 
 
 def largest_safe_input(

@@ -51,7 +51,7 @@ import numpy as np
 from scipy.optimize import linprog
 
 from control.interfaces import NO_STOP, OFF_C, ControlContext
-from control.stop import NECROSIS, StopParams, check_horizon
+from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian, StateLayout
 from estimators.interfaces import linearize_dynamics
 from plant.errors import ConfigError
@@ -109,11 +109,7 @@ class MPCParams(StopParams):
         check_horizon(self.coast_s)
         check_positive("block_s", self.block_s)
         check_positive("resolve_s", self.resolve_s)
-        if not DEVICE_MIN_C <= self.u_min_C < self.u_max_C <= DEVICE_MAX_C:
-            raise ConfigError(
-                f"the input range must lie within [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C "
-                f"with u_min_C < u_max_C, got [{self.u_min_C:g}, {self.u_max_C:g}]"
-            )
+        check_input_range(self.u_min_C, self.u_max_C)
         if isinstance(self.max_iter, bool) or int(self.max_iter) != self.max_iter:
             raise ConfigError(f"max_iter must be an integer, got {self.max_iter!r}")
         if self.max_iter < 1:

@@ -23,7 +23,7 @@ from control.interfaces import NO_STOP, OFF_C, T_LIMIT_C, ControlContext
 from estimators import Gaussian
 from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.errors import ConfigError
-from plant.protocols import DEVICE_MAX_C, check_device_level
+from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C, check_device_level
 from plant.validation import check_finite, check_nonnegative, check_positive
 
 __all__ = [
@@ -93,6 +93,15 @@ class PredictiveParams(StopParams):
         check_nonnegative("margin_C", self.margin_C)
         check_nonnegative("z", self.z)
         check_horizon(self.horizon_s)
+
+
+def check_input_range(u_min_C: float, u_max_C: float) -> None:
+    """A controller's input range: within the device's, and not empty."""
+    if not DEVICE_MIN_C <= u_min_C < u_max_C <= DEVICE_MAX_C:
+        raise ConfigError(
+            f"the input range must lie within [{DEVICE_MIN_C:g}, {DEVICE_MAX_C:g}] C "
+            f"with u_min_C < u_max_C, got [{u_min_C:g}, {u_max_C:g}]"
+        )
 
 
 def check_horizon(horizon_s: float) -> float:
