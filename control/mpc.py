@@ -255,7 +255,7 @@ class MPCController:
     decision
         Diagnostics, updated at every solve: ``solves``, ``failures``,
         ``median_solve_ms``, ``worst_solve_ms``, and the last plan's first input
-        ``planned_u_C``, predicted peak ``planned_peak_C`` and its sd.
+        ``planned_u_C`` and predicted peak ``planned_peak_C``.
     plans
         Per solve: ``(t_s, inputs (B,), predicted T (total,), sd (total,), status,
         solve_s)``.
