@@ -32,11 +32,15 @@ checked against IPOPT on the exact symbolic model (:mod:`control.symbolic`) in
 the tests, which is far slower (measured: about 1.4 s per plan with the exact
 Hessian on a loaded two-core machine, against milliseconds here).
 
-The device is switched off for good when the measured dose reaches
-``cem_target_min`` (necrosis feedback) or when the belief is confident that the
-estimated dose has (``mean - dose_z sd``). A solve that fails or finds no feasible
-plan (an infeasible start: the target too hot to allow any heating) gives the safe
-input, off, for that step; it is counted, and the next step solves again.
+The device is switched off for good when the belief is confident that the
+estimated dose has reached ``cem_target_min`` (``mean - dose_z sd``), or, with
+``measured_stop``, when a measured dose does (the necrosis feedback of the stop
+rules; off by default: with the paper's +-20 % sensor error a reading reaches 70
+min while the true dose is still 58-70 min, measured: 5 of 5 runs stopped short).
+
+A solve that fails or finds no feasible plan (an infeasible start: the target too
+hot to allow any heating) gives the safe input, off, for that step; it is counted,
+and the next step solves again.
 """
 
 from __future__ import annotations
@@ -85,6 +89,8 @@ class MPCParams(StopParams):
         The input's range.
     dose_z
         Stop when the estimated dose less ``dose_z`` sd reaches ``cem_target_min``.
+    measured_stop
+        Also stop when a measured dose reaches ``cem_target_min``.
     max_iter
         The SLP's iteration limit per solve.
     """
@@ -98,6 +104,7 @@ class MPCParams(StopParams):
     u_min_C: float = DEVICE_MIN_C
     u_max_C: float = DEVICE_MAX_C
     dose_z: float = 2.0
+    measured_stop: bool = False
     max_iter: int = 20
 
     def __post_init__(self) -> None:
@@ -105,6 +112,8 @@ class MPCParams(StopParams):
         check_nonnegative("margin_C", self.margin_C)
         check_nonnegative("z", self.z)
         check_nonnegative("dose_z", self.dose_z)
+        if not isinstance(self.measured_stop, bool):
+            raise ConfigError(f"measured_stop must be true or false, got {self.measured_stop!r}")
         check_horizon(self.plan_s)
         check_horizon(self.coast_s)
         check_positive("block_s", self.block_s)
@@ -250,8 +259,8 @@ class MPCController:
     Attributes
     ----------
     stop_reason
-        :data:`~control.interfaces.NO_STOP`, ``"necrosis"`` (the measured dose) or
-        ``"dose"`` (the estimated dose, with confidence).
+        :data:`~control.interfaces.NO_STOP`, ``"dose"`` (the estimated dose, with
+        confidence) or ``"necrosis"`` (a measured dose, with ``measured_stop``).
     decision
         Diagnostics, updated at every solve: ``solves``, ``failures``,
         ``median_solve_ms``, ``worst_solve_ms``, and the last plan's first input
@@ -274,7 +283,8 @@ class MPCController:
         self._resolve = _steps(params.resolve_s, context.dt_s, "resolve_s")
         self._plan: np.ndarray | None = None  # per-step inputs of the last good plan
         self._plan_start = 0
-        self._v_guess = self._problem.lo.copy()  # off: feasible whenever anything is
+        # full power: at rest a plan of it is safe, and the first solve only trims it
+        self._v_guess = self._problem.hi.copy()
         self._solve_s: list[float] = []
 
     # -- the controller protocol ---------------------------------------------------
@@ -285,7 +295,7 @@ class MPCController:
         if belief is None:
             raise ConfigError("the mpc controller needs an estimator's belief")
         target = self.params.cem_target_min
-        if target > 0 and y[0] >= target:
+        if self.params.measured_stop and target > 0 and y[0] >= target:
             self.stop_reason = NECROSIS
             return OFF_C
         i_C = self._problem.i_C

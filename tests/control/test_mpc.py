@@ -123,8 +123,8 @@ def test_the_closed_loop_on_the_learned_model_ablates_without_passing_the_limit(
         peak = max(peak, float(plant.step(u)[0]))
         if c.stop_reason != NO_STOP:
             break
-    assert c.stop_reason in ("necrosis", DOSE)
-    assert plant.x[1] >= 70.0 - 1.0  # the measured dose is one step behind
+    assert c.stop_reason == DOSE  # the belief is exact: its dose is the truth's
+    assert plant.x[1] >= 70.0
     assert peak <= 46.0 - 0.1
     assert k < 900  # the oracle governor: 670 s on the nominal FEM tissue
     assert c.failures == 0
@@ -152,10 +152,10 @@ def test_an_infeasible_start_falls_back_to_off_and_recovers() -> None:
 
 def test_a_failing_lp_solver_keeps_a_safe_plan_and_is_counted(monkeypatch) -> None:
     body = FirstOrderBody()
-    c = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0)
+    c = _controller(body, plan_s=2.0, block_s=1.0, coast_s=2.0)
     monkeypatch.setattr(c._problem, "lp_step", lambda *a, **k: None)
-    # the first guess, off, is feasible: the solve keeps it
-    assert c.act(0.0, _exact(np.array([44.0, 0.0])), np.array([0.0])) == OFF_C
+    # the first guess, full power, is safe at rest: the solve keeps it
+    assert c.act(0.0, _exact(np.array([37.0, 0.0])), np.array([0.0])) == 70.0
     assert c.lp_failures == 1 and c.failures == 0
     # from above the limit nothing is feasible: off, and a failed solve
     c2 = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0)
@@ -214,12 +214,29 @@ def test_the_slp_plan_matches_ipopt_on_the_symbolic_model() -> None:
     assert np.max(pb.rollout(x0, v_slp).T_C + 2.0 * sd) <= pb.accept_C + 1e-9
 
 
+@pytest.mark.parametrize("measured_stop", [False, True])
+def test_a_measured_dose_stops_only_with_measured_stop(measured_stop: bool) -> None:
+    body = FirstOrderBody()
+    c = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0, measured_stop=measured_stop)
+    # the reading says 71 min, the belief 50 +- 1
+    belief = Gaussian(np.array([45.0, 50.0]), np.diag([0.0, 1.0]))
+    u = c.act(0.0, belief, np.array([71.0]))
+    assert (u == OFF_C and c.stop_reason == "necrosis") if measured_stop else u > OFF_C
+    # the belief confident of 70 min (72 - 2 sd) stops either way
+    c2 = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0, measured_stop=measured_stop)
+    assert (
+        c2.act(0.0, Gaussian(np.array([45.0, 72.0]), np.diag([0.0, 1.0])), np.array([0.0])) == OFF_C
+    )
+    assert c2.stop_reason == DOSE
+
+
 def test_registered_with_validated_settings() -> None:
     dyn = FirstOrderBody()
     ctx = ControlContext(dt_s=1.0, steps=100, dynamics=dyn)
     assert isinstance(make_controller("mpc", ctx, {"plan_s": 10.0}), MPCController)
     assert "mpc" in CONTROLLERS.available()
     for bad, match in (
+        ({"measured_stop": 1}, "measured_stop"),
         ({"u_min_C": 60.0, "u_max_C": 50.0}, "input range"),
         ({"block_s": 0.0}, "block_s"),
         ({"max_iter": 0}, "max_iter"),
