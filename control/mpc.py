@@ -124,6 +124,14 @@ class MPCParams(StopParams):
         if self.max_iter < 1:
             raise ConfigError(f"max_iter must be >= 1, got {self.max_iter}")
 
+    def check_time_step(self, dt_s: float) -> None:
+        """Raise ConfigError unless every duration is at least one step of ``dt_s``.
+
+        A study calls it when it is configured, before anything is written.
+        """
+        for name in ("plan_s", "block_s", "coast_s", "resolve_s"):
+            _steps(getattr(self, name), dt_s, name)
+
 
 def _steps(seconds: float, dt_s: float, name: str) -> int:
     steps = round(seconds / dt_s)

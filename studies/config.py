@@ -53,6 +53,7 @@ import numpy as np
 from control.interfaces import T_LIMIT_C
 from control.oracle import ORACLE
 from control.registry import CONTROLLERS, needs_estimator
+from plant.bioheat import TimeScheme
 from plant.dataset import PlantConfig
 from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.error_models import (
@@ -188,6 +189,8 @@ class Condition:
     errors
         More error models by registry name (:data:`plant.error_models.ERROR_MODELS`),
         each ``(name, ((setting, value), ...))``; applied after the fields above.
+    runs
+        Monte Carlo runs of this condition; 0: the study's ``runs``.
     """
 
     name: str = ""
@@ -199,9 +202,11 @@ class Condition:
     dropout_prob: float = 0.0
     protocol: str = ""
     errors: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+    runs: int = 0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "errors", _error_specs(self.errors, "condition"))
+        check_count("condition runs", self.runs, minimum=0, maximum=_MAX_RUNS)
         for name in _SPREAD_FIELDS:
             object.__setattr__(self, name, as_spread_or_value(name, getattr(self, name)))
         # The error models' own checks, and the combined sensor law's: one place per
@@ -613,8 +618,12 @@ class StudyConfig:
         check_nonnegative("eval_until_s", self.eval_until_s)
         if not self.conditions or not self.estimators:
             raise ConfigError("a study needs at least one condition and one estimator")
+        dt_s = TimeScheme().dt_s  # a study's plant steps at the scheme's default
         for c in self.controllers:
-            CONTROLLERS.params(c.name, c.settings_with(self.stop))
+            params = CONTROLLERS.params(c.name, c.settings_with(self.stop))
+            check_time_step = getattr(params, "check_time_step", None)
+            if check_time_step is not None:
+                check_time_step(dt_s)
         for what, items in (
             ("condition", [c.name for c in self.conditions]),
             ("estimator label", [e.label for e in self.estimators]),
@@ -634,8 +643,27 @@ class StudyConfig:
         return self.bayes and self.kind == "open_loop"
 
     def with_runs(self, runs: int) -> StudyConfig:
-        """Copy with another number of runs."""
-        return dataclasses.replace(self, runs=runs)
+        """Copy with ``runs`` runs of every condition (a condition's own count included)."""
+        conditions = tuple(dataclasses.replace(c, runs=0) for c in self.conditions)
+        return dataclasses.replace(self, runs=runs, conditions=conditions)
+
+    def runs_of(self, condition: Condition) -> int:
+        """Monte Carlo runs of ``condition``: its own count, else the study's."""
+        return condition.runs or self.runs
+
+    @property
+    def total_runs(self) -> int:
+        """Monte Carlo runs over every condition."""
+        return sum(self.runs_of(c) for c in self.conditions)
+
+    def runs_text(self) -> str:
+        """``20 runs per condition``, or the counts of conditions that differ."""
+        counts = [self.runs_of(c) for c in self.conditions]
+        if len(set(counts)) == 1:
+            return f"{counts[0]} runs per condition"
+        return "runs per condition: " + ", ".join(
+            f"{c.name} {n}" for c, n in zip(self.conditions, counts, strict=True)
+        )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data record (JSON-compatible)."""
@@ -670,6 +698,7 @@ class StudyConfig:
         # ``truth_from_prior`` stays in at its default: runs that draw their truth
         # differ from those of the versions before it, which must not be resumed.
         for c in d["conditions"]:
+            c.pop("runs")
             if not c["errors"]:
                 c.pop("errors")
             if not c["protocol"] and self.kind == "open_loop":
@@ -778,7 +807,7 @@ def _conditions(raw: Mapping[str, Any]) -> tuple[Condition, ...]:
     if grid is not None:
         if not isinstance(grid, Mapping) or not grid:
             raise ConfigError("[grid] must map condition fields to lists of values")
-        fields_ = {f.name for f in dataclasses.fields(Condition)} - {"name"}
+        fields_ = {f.name for f in dataclasses.fields(Condition)} - {"name", "runs"}
         unknown = _unknown(grid, fields_)
         if unknown:
             raise ConfigError(

@@ -266,7 +266,7 @@ def _overview(results: Any, path: Path) -> Path:
         axes[1, 1].set_title("Safety: runs whose true T exceeded the limit")
     handles, names = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, names, loc="outside right upper", fontsize=8)
-    fig.suptitle(f"Study {study.name}: estimators across {study.runs} Monte Carlo runs")
+    fig.suptitle(f"Study {study.name}: estimators across {study.total_runs} Monte Carlo runs")
     return _save(fig, path)
 
 

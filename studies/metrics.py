@@ -149,7 +149,7 @@ def run_metrics(s: RunSeries) -> dict[str, float]:
 
 
 def aggregate(values: Sequence[Mapping[str, float | str]]) -> dict[str, dict[str, Any]]:
-    """Mean, std, min, max, worst and count of each metric over runs (NaNs ignored).
+    """Mean, std, median, min, max, worst and count of each metric over runs (NaNs ignored).
 
     A categorical metric (its values are names, such as ``stop_reason``) is
     counted instead: ``{"counts": {name: runs, ...}, "n": runs}``, names sorted.
@@ -172,6 +172,7 @@ def aggregate(values: Sequence[Mapping[str, float | str]]) -> dict[str, dict[str
             out[key] = {
                 "mean": math.nan,
                 "std": math.nan,
+                "median": math.nan,
                 "min": math.nan,
                 "max": math.nan,
                 "worst": math.nan,
@@ -182,6 +183,7 @@ def aggregate(values: Sequence[Mapping[str, float | str]]) -> dict[str, dict[str
         out[key] = {
             "mean": float(finite.mean()),
             "std": float(finite.std(ddof=1)) if finite.size > 1 else 0.0,
+            "median": float(np.median(finite)),
             "min": float(finite.min()),
             "max": float(finite.max()),
             "worst": float(worst),

@@ -17,6 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from control.governor import GOVERNOR
+from control.registry import CONTROLLERS
+from control.stop import SafetyStop
 from studies.config import BAYES
 from studies.runs import ORACLE, TRUE_PARAMETER
 
@@ -86,6 +89,44 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
             f"| {_f(_m(r, 'time_above_limit_s'), 1)} | {_f(_m(r, 'cem_delivered_min'), 1)} "
             f"| {_f(_m(r, 'max_err_before_stop_C'))} | {_pct(_m(r, 'forecast_band_holds'))} |"
         )
+    return lines
+
+
+def _control_table(records: list[dict[str, Any]], bound_label: str | None) -> list[str]:
+    """Closed loop: which controllers ablated the target, how fast, and how safely.
+
+    The median time to ablation is over the runs that ablated; each controller's is
+    also shown against that of the row ``bound_label`` (the oracle ``governor``, the
+    bound), when the study has one.
+    """
+    if not any("ablated" in r["metrics"] for r in records):
+        return []
+
+    by_label = {r["estimator"]: r for r in records}
+    bound_rec = by_label.get(bound_label) if bound_label else None
+    bound = _m(bound_rec, "time_to_ablation_s", "median") if bound_rec else math.nan
+    lines = [
+        "| controller | ablated (true CEM43 >= target) | time to ablation (s), median "
+        "| vs governor | runs above limit | peak T (C), worst | solve (ms), median / worst |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        label = r["estimator"]
+        ablated = _m(r, "ablated") * r["n_runs"]
+        exceeded = _m(r, "exceeded_limit") * r["n_runs"]
+        t = _m(r, "time_to_ablation_s", "median")
+        ratio = f"{t / bound:.2f}x" if math.isfinite(t) and math.isfinite(bound) else "-"
+        solve = "-"
+        if math.isfinite(_m(r, "median_solve_ms")):
+            solve = f"{_f(_m(r, 'median_solve_ms'), 1)} / {_f(_m(r, 'worst_solve_ms', 'max'), 1)}"
+        lines.append(
+            f"| {label} | {round(ablated)} / {r['n_runs']} | {_f(t, 0)} | {ratio} "
+            f"| {round(exceeded) if math.isfinite(exceeded) else '-'} / {r['n_runs']} "
+            f"| {_f(_m(r, 'peak_T_C', 'max'))} | {solve} |"
+        )
+    never = [r["estimator"] for r in records if _m(r, "ablated", "max") == 0]
+    if never:
+        lines += ["", f"Ablated in none of the runs: {', '.join(never)}."]
     return lines
 
 
@@ -163,7 +204,9 @@ def _open_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     return text
 
 
-def _closed_loop_best(records: list[dict[str, Any]], rule: str, pairs: Pairs) -> str:
+def _closed_loop_best(
+    records: list[dict[str, Any]], rule: str, pairs: Pairs, stop_labels: set[str]
+) -> str:
     """Best estimator under one stop rule, against the open-loop baseline under it."""
 
     def key(r: dict[str, Any]) -> tuple[float, float, float]:
@@ -190,14 +233,15 @@ def _closed_loop_best(records: list[dict[str, Any]], rule: str, pairs: Pairs) ->
             f"{_f(_m(r, 'cem_delivered_min'), 1)} min delivered"
         )
 
-    text = f"With the **{rule}** stop rule, **{best['estimator']}** did best: {describe(best)}."
+    kind = "stop rule" if rule in stop_labels else "controller"
+    text = f"With the **{rule}** {kind}, **{best['estimator']}** did best: {describe(best)}."
     if base is not None:
         verdict = "beats" if key(best) < key(base) else "does not beat"
         text += f" It {verdict} the open-loop baseline {base['estimator']} ({describe(base)})."
     return text
 
 
-def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
+def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs, stop_labels: set[str]) -> str:
     safe = [r for r in records if _m(r, "exceeded_limit", "max") == 0]
     unsafe = [r for r in records if _m(r, "exceeded_limit", "max") > 0]
     parts = []
@@ -221,10 +265,20 @@ def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs) -> str:
     # The stop rules the estimators ran under (the oracle has no estimator).
     rules = sorted({_controller(r, pairs) for r in records if _estimator(r, pairs)})
     for rule in rules:
-        best = _closed_loop_best(records, rule, pairs)
+        best = _closed_loop_best(records, rule, pairs, stop_labels)
         if best:
             text += "\n\n" + best
     return text
+
+
+def _stop_labels(study: Any) -> set[str]:
+    """Labels of the study's controllers that are stop rules (they only switch off)."""
+    labels = set()
+    for c in study.controller_specs():
+        factory = CONTROLLERS.get(c.name).factory
+        if isinstance(factory, type) and issubclass(factory, SafetyStop):
+            labels.add(c.label)
+    return labels
 
 
 def _figures(figures_dir: Path, names: list[str]) -> list[str]:
@@ -240,9 +294,10 @@ def render_report(results: Any) -> str:
     study = results.study
     pairs = results.pairs()
     figures_dir = results.out_dir / "figures"
+    governor = next((c.label for c in study.controllers if c.name == GOVERNOR), None)
     lines = [f"# Study `{study.name}`", ""]
     lines.append(
-        f"{study.kind.replace('_', ' ')}; {study.runs} runs per condition, seed {study.seed}, "
+        f"{study.kind.replace('_', ' ')}; {study.runs_text()}, seed {study.seed}, "
         f"{study.steps} steps of 1 s, NSS model `{study.model}`, plant {study.plant.dim}D FEM at "
         f"{study.plant.depth_m * 1000:g} mm."
     )
@@ -268,11 +323,14 @@ def render_report(results: Any) -> str:
         verdict = (
             _open_loop_verdict(recs, pairs)
             if study.kind == "open_loop"
-            else _closed_loop_verdict(recs, pairs)
+            else _closed_loop_verdict(recs, pairs, _stop_labels(study))
         )
         if verdict:
             lines += [verdict, ""]
         runs = results.runs_of(cond.name)
+        control = _control_table(recs, governor) if study.kind == "closed_loop" else []
+        if control:
+            lines += ["Ablation control:", "", *control, ""]
         names = runs[0].parameter_names if runs else ()
         if names:
             lines += ["Parameter estimates:", ""]

@@ -146,7 +146,11 @@ class RunResult:
 
 def make_specs(study: StudyConfig) -> list[RunSpec]:
     """All runs of a study, condition-major."""
-    return [RunSpec(study, c, r) for c in range(len(study.conditions)) for r in range(study.runs)]
+    return [
+        RunSpec(study, c, r)
+        for c, cond in enumerate(study.conditions)
+        for r in range(study.runs_of(cond))
+    ]
 
 
 def study_truth(study: StudyConfig, cond: Condition) -> tuple[PlantConfig, CemSensor]:

@@ -44,17 +44,20 @@ def summary_table(results: Any) -> str:
     cw, rw = _widths(records, "controller")
     head = (
         f"{'condition':<{cw}} {'controller':<{rw}} {'stop_s':>7} {'peak_C':>7} {'worst':>7} "
-        f"{'>limit':>7} {'CEM_min':>8} {'maxerr':>7}"
+        f"{'>limit':>7} {'CEM_min':>8} {'maxerr':>7} {'ablated':>7} {'t_abl_s':>7}"
     )
     rows = [head, "-" * len(head)]
     for r in records:
         n_over = r["metrics"]["exceeded_limit"]["mean"] * r["n_runs"]
+        rate = r["metrics"].get("ablated", {}).get("mean", math.nan)
+        ablated = f"{round(rate * r['n_runs'])}/{r['n_runs']}" if math.isfinite(rate) else "-"
         rows.append(
             f"{r['condition']:<{cw}} {r['estimator']:<{rw}} "
             f"{_cell(r, 'stop_time_s', digits=1):>7} "
             f"{_cell(r, 'peak_T_after_stop_C'):>7} "
             f"{_cell(r, 'peak_T_after_stop_C', 'worst'):>7} "
             f"{round(n_over):>3}/{r['n_runs']:<3} {_cell(r, 'cem_delivered_min', digits=1):>8} "
-            f"{_cell(r, 'max_err_before_stop_C'):>7}"
+            f"{_cell(r, 'max_err_before_stop_C'):>7} {ablated:>7} "
+            f"{_cell(r, 'time_to_ablation_s', 'median', digits=0):>7}"
         )
     return "\n".join(rows)

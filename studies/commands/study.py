@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         studies = [dataclasses.replace(s, bayes=False) for s in studies]
     check_estimators(studies)
     out = check_output_directory(args.out)
-    counts = _RunCounts(sum(s.runs * len(s.conditions) for s in studies))
+    counts = _RunCounts(sum(s.total_runs for s in studies))
     try:
         index = _run_studies(args, studies, out, counts)
     except (KeyboardInterrupt, Terminated) as exc:
@@ -100,7 +100,7 @@ def _run_studies(args, studies, out, counts: _RunCounts) -> list[str]:
     for study in studies:
         target = out / study.name if len(studies) > 1 else out
         with tqdm(
-            total=study.runs * len(study.conditions),
+            total=study.total_runs,
             desc=study.name,
             unit="run",
             dynamic_ncols=True,
@@ -116,13 +116,13 @@ def _run_studies(args, studies, out, counts: _RunCounts) -> list[str]:
             results = run_study(
                 study, target, executor=executor, resume=args.resume, on_run=progress
             )
-        counts.study_finished(study.runs * len(study.conditions))
+        counts.study_finished(study.total_runs)
         finish_study(results, recording=not args.no_recording)
         print(summary_table(results))
         print(f"wrote {target}/summary.json, runs.csv, report.md")
         index.append(
             f"- [{study.name}]({study.name}/report.md): {len(study.conditions)} "
-            f"condition(s), {study.runs} run(s), {study.kind.replace('_', ' ')}"
+            f"condition(s), {study.total_runs} run(s), {study.kind.replace('_', ' ')}"
         )
     return index
 

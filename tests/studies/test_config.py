@@ -213,3 +213,55 @@ def test_the_joint_presets_estimate_the_parameters_of_the_papers_errors() -> Non
     for s in (fig9, safety):
         assert s.model == "parametric" and s.measurement.estimate_shift and s.stop.margin_C == 0.0
         assert [e.label for e in s.estimators] == ["openloop", "ekf", "ukf", "pf", "fls", "mm"]
+
+
+def test_a_condition_may_set_its_own_number_of_runs() -> None:
+    from studies.runs import make_specs
+
+    raw = {"name": "s", "runs": 2, "conditions": [{"name": "a", "runs": 5}, {"name": "b"}]}
+    s = study_from_dict(raw)
+    assert [s.runs_of(c) for c in s.conditions] == [5, 2] and s.total_runs == 7
+    assert [(x.condition_index, x.run_index) for x in make_specs(s)][4:6] == [(0, 4), (1, 0)]
+    assert s.runs_text() == "runs per condition: a 5, b 2"
+    # the command line's --runs gives every condition the same count
+    assert s.with_runs(3).total_runs == 6 and s.with_runs(3).runs_text() == "3 runs per condition"
+    # a count is not a result: resuming with more runs stays possible
+    same = study_from_dict({**raw, "conditions": [{"name": "a"}, {"name": "b"}]})
+    assert s.fingerprint() == same.fingerprint()
+    with pytest.raises(ConfigError, match=r"condition runs must be an integer in \[0, "):
+        study_from_dict({"conditions": [{"runs": -1}]})
+    with pytest.raises(ConfigError, match="unknown key 'runs' in \\[grid\\]"):
+        study_from_dict({"grid": {"runs": [1, 2]}})
+
+
+def test_a_controller_duration_shorter_than_a_step_is_rejected_when_configured() -> None:
+    base = {"name": "s", "kind": "closed_loop", "estimators": ["ekf"]}
+    for setting in ("block_s", "resolve_s", "plan_s", "coast_s"):
+        controllers = [{"name": "mpc", "settings": {setting: 0.3}}]
+        with pytest.raises(ConfigError, match=f"{setting} must be at least one step \\(1 s\\)"):
+            study_from_dict({**base, "controllers": controllers})
+
+
+def test_the_mpc_preset_runs_table2_longer_over_both_models() -> None:
+    studies = load_study("mpc")
+    assert [s.name for s in studies] == ["mpc-parametric", "mpc-default"]
+    for s in studies:
+        assert s.kind == "closed_loop" and s.steps == 1500
+        assert [c.name for c in s.conditions] == [
+            "table2",
+            "random20pct",
+            "alpha-20pct_random20pct",
+            "alpha+20pct_random20pct",
+            "R-20pct_random20pct",
+            "R+20pct_random20pct",
+        ]
+        assert [s.runs_of(c) for c in s.conditions] == [100, 20, 20, 20, 20, 20]
+        assert {c.random_halfwidth for c in s.conditions} == {0.2}
+        labels = [r.label for r in s.rows()]
+        assert labels[:2] == ["oracle", "governor"]
+        assert {f"{e}/mpc" for e in ("ekf", "ukf", "pf")} <= set(labels)
+        assert {"ekf/paper", "ekf/predictive"} <= set(labels)
+    parametric, default = studies
+    assert (parametric.model, default.model) == ("parametric", "default")
+    assert parametric.measurement.estimate_shift and not default.measurement.estimate_shift
+    assert parametric.seed == default.seed  # the same truths under both models

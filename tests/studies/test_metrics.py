@@ -79,6 +79,7 @@ def test_aggregate_mean_std_worst() -> None:
     assert agg["max_err_C"] == {
         "mean": 2.0,
         "std": pytest.approx(math.sqrt(2)),
+        "median": 2.0,
         "min": 1.0,
         "max": 3.0,
         "worst": 3.0,

@@ -176,7 +176,15 @@ def test_coverage_scales_the_interval_with_the_std() -> None:
 
 def test_aggregate_of_one_run_has_zero_spread() -> None:
     agg = aggregate([{"rmse_C": 0.4, "coverage95": 0.9}])
-    assert agg["rmse_C"] == {"mean": 0.4, "std": 0.0, "min": 0.4, "max": 0.4, "worst": 0.4, "n": 1}
+    assert agg["rmse_C"] == {
+        "mean": 0.4,
+        "std": 0.0,
+        "median": 0.4,
+        "min": 0.4,
+        "max": 0.4,
+        "worst": 0.4,
+        "n": 1,
+    }
     assert agg["coverage95"]["worst"] == 0.9
 
 
@@ -189,9 +197,9 @@ def test_aggregate_of_a_metric_nan_in_every_run() -> None:
     )
     assert list(agg) == ["stop_time_s", "rmse_C"]
     empty = agg["stop_time_s"]
-    assert set(empty) == {"mean", "std", "min", "max", "worst", "n"}
+    assert set(empty) == {"mean", "std", "median", "min", "max", "worst", "n"}
     assert empty["n"] == 0
-    assert all(math.isnan(empty[k]) for k in ("mean", "std", "min", "max", "worst"))
+    assert all(math.isnan(empty[k]) for k in ("mean", "std", "median", "min", "max", "worst"))
     assert agg["rmse_C"]["mean"] == 1.5 and agg["rmse_C"]["n"] == 2
 
 

@@ -97,6 +97,7 @@ def test_readme_study_with_controllers_and_errors_loads() -> None:
     assert spread.has_spreads and spread.d_alpha.sd == 0.05
     sparse = study.conditions[2]
     assert [type(e).__name__ for e in sparse.error_models()] == ["SensorShift", "Dropout"]
+    assert study.runs_of(sparse) == 50 and study.runs_of(spread) == 20
     assert study.rows()[2].controller.settings_with(study.stop)["z"] == 3.0
 
 
