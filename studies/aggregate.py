@@ -8,17 +8,21 @@ their chi-square bands. :func:`load_results` reads a study directory's run files
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from studies.config import StudyConfig
+from studies.frames import runs_frame, series_frame, summary_frame
 from studies.metrics import aggregate, nees, nees_T, per_step_consistency
 from studies.runs import RunResult, make_specs
 from studies.storage import finished_specs, load_run, pairs_of, run_path
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pandas as pd
 
 __all__ = ["StudyResults", "consistency", "load_results", "summarise"]
 
@@ -50,6 +54,41 @@ class StudyResults:
     def runs_of(self, condition: str) -> list[RunResult]:
         """Runs of one condition, by run index."""
         return sorted((r for r in self.runs if r.condition == condition), key=lambda r: r.run)
+
+    def runs_frame(self) -> pd.DataFrame:
+        """One row per (condition, run, row label): every metric and the run's truth.
+
+        The columns of ``runs.csv`` (:func:`studies.frames.runs_frame`).
+
+        Examples
+        --------
+        >>> runs = results.runs_frame()
+        >>> runs.groupby(["condition", "estimator"])["max_err_after_stop_C"].mean()
+        """
+        return runs_frame(self.runs)
+
+    def series_frame(
+        self, *, labels: Iterable[str] | None = None, states: bool = False
+    ) -> pd.DataFrame:
+        """One row per (condition, run, row label, step) (:func:`studies.frames.series_frame`).
+
+        Examples
+        --------
+        >>> s = results.series_frame(labels=["ekf"])
+        >>> s[s.run == 0].plot(x="t_s", y=["T_true_C", "T_mean_C"])
+        """
+        return series_frame(self.runs, labels=labels, states=states)
+
+    def summary_frame(self) -> pd.DataFrame:
+        """One row per (condition, row label, metric) (:func:`studies.frames.summary_frame`).
+
+        Examples
+        --------
+        >>> s = results.summary_frame()
+        >>> cover = s[s.metric == "coverage95"]
+        >>> cover.pivot(index="estimator", columns="condition", values="mean")
+        """
+        return summary_frame(self.summary, self.pairs())
 
 
 def consistency(runs: list[RunResult], label: str) -> dict[str, dict[str, float]]:

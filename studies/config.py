@@ -299,6 +299,23 @@ def _is_number(v: object) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
+def settings_tuple(settings: Any, what: str) -> tuple[tuple[str, Any], ...]:
+    """A spec's settings as ``((name, value), ...)``, sorted by name, from a mapping too.
+
+    So ``EstimatorSpec(name="pf", settings={"n_particles": 500})`` reads as it would
+    in TOML, and equal settings give equal specs (and fingerprints) whatever their order.
+    """
+    if isinstance(settings, Mapping):
+        items = list(settings.items())
+    elif isinstance(settings, list | tuple) and all(
+        isinstance(kv, list | tuple) and len(kv) == 2 for kv in settings
+    ):
+        items = [tuple(kv) for kv in settings]
+    else:
+        raise ConfigError(f"{what} must be a table of name = value, got {settings!r}")
+    return tuple(sorted(items, key=lambda kv: repr(kv[0])))
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class EstimatorSpec:
     """An estimator by registry name, with settings for its config dataclass.
@@ -311,6 +328,7 @@ class EstimatorSpec:
     label: str = ""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "settings", settings_tuple(self.settings, "estimator settings"))
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"estimator name must be a registered name, got {self.name!r}")
         if not isinstance(self.label, str):
@@ -397,6 +415,7 @@ class ControllerSpec:
     label: str = ""
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "settings", settings_tuple(self.settings, "controller settings"))
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"controller name must be a registered name, got {self.name!r}")
         CONTROLLERS.get(self.name)
@@ -431,6 +450,20 @@ class Row:
     label: str
     estimator: EstimatorSpec | None
     controller: ControllerSpec
+
+
+def _spec_items(items: Any, what: str, spec_type: type) -> tuple[Any, ...]:
+    """``items`` as a tuple of ``spec_type``; a name stands for a spec of that name."""
+    if not isinstance(items, list | tuple):
+        raise ConfigError(f"{what} must be a list, got {type(items).__name__}")
+    out = []
+    for item in items:
+        if isinstance(item, str) and spec_type is not Condition:
+            item = spec_type(name=item)
+        if not isinstance(item, spec_type):
+            raise ConfigError(f"{what} must hold {spec_type.__name__}s, got {item!r}")
+        out.append(item)
+    return tuple(out)
 
 
 #: The input an open-loop condition plays unless it names another.
@@ -601,6 +634,13 @@ class StudyConfig:
     bayes: bool = True
 
     def __post_init__(self) -> None:
+        # From a script: lists for the tuples, and estimators and controllers by name.
+        for name, spec_type in (
+            ("conditions", Condition),
+            ("estimators", EstimatorSpec),
+            ("controllers", ControllerSpec),
+        ):
+            object.__setattr__(self, name, _spec_items(getattr(self, name), name, spec_type))
         if not isinstance(self.bayes, bool):
             raise ConfigError(f"bayes must be true or false, got {self.bayes!r}")
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
@@ -851,7 +891,7 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
             spec_type(
                 name=e["name"],
                 label=e.get("label", ""),
-                settings=tuple(sorted(settings.items(), key=lambda kv: repr(kv[0]))),
+                settings=settings,
             )
         )
     return tuple(specs)

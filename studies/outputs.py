@@ -25,8 +25,8 @@ from plant.errors import ConfigError
 from plant.output_paths import write_output_text
 from plant.version import package_version
 from studies.config import StudyConfig
-from studies.runs import TRUTH_KEYS, RunResult
-from studies.storage import pairs_of
+from studies.frames import run_rows
+from studies.runs import RunResult
 
 __all__ = [
     "csv_field",
@@ -65,31 +65,10 @@ def runs_csv(runs: Sequence[RunResult]) -> str:
     """The text of runs.csv: rows sorted by condition and run, labels in run order."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    keys: list[str] = []
-    for r in runs:
-        for m in r.metrics.values():
-            keys = list(m)
-            break
-        if keys:
-            break
-    truth = [f"true_{k}" for k in TRUTH_KEYS]
-    writer.writerow(
-        ["condition", "run", "estimator", "estimator_label", "controller", *keys, *truth]
-    )
-    for r in sorted(runs, key=lambda r: (r.condition, r.run)):
-        pairs = pairs_of(r)
-        drawn = [csv_field(r.truth.get(k, math.nan)) for k in TRUTH_KEYS]
-        for label, m in r.metrics.items():
-            writer.writerow(
-                [
-                    r.condition,
-                    r.run,
-                    label,
-                    *pairs[label],
-                    *(csv_field(m[k]) for k in keys),
-                    *drawn,
-                ]
-            )
+    columns, rows = run_rows(runs)
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([*row[:2], *(csv_field(v) for v in row[2:])])
     return buf.getvalue()
 
 
