@@ -58,3 +58,13 @@ def test_no_reference_to_material_outside_the_repository(doc: Path) -> None:
     text = doc.read_text(encoding="utf-8")
     for phrase in _OUTSIDE:
         assert phrase not in text, f"{doc.name} mentions {phrase!r}"
+
+
+def test_scripting_guide_builds_its_study() -> None:
+    text = (ROOT / "docs" / "scripting.md").read_text()
+    (block,) = re.findall(r"^```python runnable\n(.*?)^```", text, re.S | re.M)
+    names: dict[str, object] = {}
+    exec(compile(block, "docs/scripting.md", "exec"), names)
+    study = names["study"]
+    assert [r.label for r in study.rows()][-1] == "pf/mpc"
+    assert study.estimators[1].settings_dict == {"n_particles": 1000}

@@ -127,3 +127,27 @@ def test_readme_plugin_snippets_are_valid() -> None:
 )
 def test_shorten(line: str, expected: str) -> None:
     assert shorten(line) == expected + "\n"
+
+
+def test_readme_script_runs_as_written(tmp_path) -> None:
+    (script,) = blocks("python runnable")
+    assert len(script.strip().splitlines()) <= 12  # a short script, as the README promises
+    (tmp_path / "script.py").write_text(script)
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run(
+        [sys.executable, "script.py"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=HANG_TIMEOUT_S,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    head, _, *rows = proc.stdout.splitlines()
+    assert head.split() == ["estimator", "bayes", "ekf", "ukf"]
+    assert [r.split()[0] for r in rows] == [
+        "alpha+20pct_random20pct",
+        "alpha-20pct_random20pct",
+        "random20pct",
+    ]
+    assert (tmp_path / "results" / "alpha-sweep" / "recording.rrd").is_file()
