@@ -5,10 +5,20 @@ measurement at ``k``; the plant advances to ``k + 1``; the sensor observes the
 new truth; the estimator takes ``u[k]`` and ``y[k + 1]``. Open loop is the same
 loop with a controller that plays a protocol; the oracle is a controller handed
 the true plant and no estimator.
+
+A sensor that delivers late (``latency_steps > 0`` and ``acquires(k)``, as
+:class:`plant.sensor_timing.TimedSensor`) hands over at step ``a`` the reading it
+took at ``c = a - latency_steps``. With ``late="own_time"`` and a replayable
+estimator the loop applies it at ``c``: it keeps a copy of the estimator from just
+before each acquisition and, when the reading arrives, steps the copy through ``c``
+with it and on to ``a`` with the inputs applied since (exact: the same filter as if
+the reading had come on time, known only from ``a`` on). Otherwise, and with
+``late="on_arrival"``, the estimator takes it at ``a`` as a reading of the present.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,7 +27,10 @@ from control.interfaces import NO_STOP, Controller, Plant
 from estimators import Estimator, Gaussian
 from plant.sensors import Sensor
 
-__all__ = ["SimulationRecord", "simulate"]
+__all__ = ["LATE_MODES", "SimulationRecord", "simulate"]
+
+#: How a late reading reaches the estimator: at the step it was taken, or on arrival.
+LATE_MODES = ("own_time", "on_arrival")
 
 
 @dataclass(frozen=True)
@@ -72,6 +85,7 @@ def simulate(
     steps: int,
     rng: np.random.Generator,
     prior: Gaussian | None = None,
+    late: str = "own_time",
 ) -> SimulationRecord:
     """Run ``steps`` steps of the loop from the plant's start.
 
@@ -92,7 +106,12 @@ def simulate(
         Generator handed to the sensor each step.
     prior
         The estimator's initial belief (required with an estimator).
+    late
+        ``"own_time"``: a late reading is applied at the step it was taken (where
+        the estimator is ``replayable``); ``"on_arrival"``: when it arrives.
     """
+    if late not in LATE_MODES:
+        raise ValueError(f"late must be one of {', '.join(LATE_MODES)}, got {late!r}")
     truth = plant.reset()
     dt = float(plant.dt_s)
     t = np.arange(steps + 1) * dt
@@ -120,6 +139,10 @@ def simulate(
         mean = np.empty((steps + 1, belief.mean.size))
         cov = np.empty((steps + 1, belief.mean.size, belief.mean.size))
         mean[0], cov[0] = belief.mean, belief.cov
+    latency = int(getattr(sensor, "latency_steps", 0))
+    replay = latency > 0 and estimator is not None and late == "own_time" and estimator.replayable
+    # Per acquisition step: the estimator as it was just before it, to replay from.
+    before: dict[int, Estimator] = {}
     stop_index = None
     for k in range(steps + 1):
         u[k] = controller.act(float(t[k]), belief, y[k])
@@ -133,9 +156,14 @@ def simulate(
             profile[k + 1] = truth.profile_C
         y[k + 1] = sensor.observe(truth, k + 1, rng)
         if estimator is not None:
-            belief = estimator.step(u[k : k + 1], y[k + 1])
+            if replay:
+                estimator, step_nis = _step_replaying(estimator, sensor, before, u, y, k, latency)
+            else:
+                estimator.step(u[k : k + 1], y[k + 1])
+                step_nis = estimator.last_step.nis
+            belief = estimator.estimate
             mean[k + 1], cov[k + 1] = belief.mean, belief.cov
-            nis[k + 1] = estimator.last_step.nis
+            nis[k + 1] = step_nis
     return SimulationRecord(
         t,
         u,
@@ -151,3 +179,39 @@ def simulate(
         profile,
         dict(getattr(controller, "decision", {})),
     )
+
+
+def _step_replaying(
+    estimator: Estimator,
+    sensor: Sensor,
+    before: dict[int, Estimator],
+    u: np.ndarray,
+    y: np.ndarray,
+    k: int,
+    latency: int,
+) -> tuple[Estimator, float]:
+    """Step ``k -> k + 1`` applying a late reading at the step it was taken.
+
+    Returns the estimator to carry on with (a replayed copy when a reading arrived)
+    and the NIS of the reading's update (NaN when none arrived).
+    """
+    a = k + 1
+    if sensor.acquires(a):  # type: ignore[attr-defined]
+        # Copy before the step that a reading taken now belongs to; the models are shared.
+        memo = {id(estimator.dynamics): estimator.dynamics}
+        memo[id(estimator.measurement)] = estimator.measurement
+        before[a] = copy.deepcopy(estimator, memo)
+    nothing = np.full(y.shape[1], np.nan)
+    c = a - latency
+    replayed = before.pop(c, None) if np.all(np.isfinite(y[a])) else None
+    for stale in [j for j in before if j <= c]:  # frames that delivered nothing
+        del before[stale]
+    # A frame taken at step 0 has no copy: like y[0] without latency, no estimator sees it.
+    if replayed is None:  # nothing arrived: a step without a measurement
+        estimator.step(u[k : k + 1], nothing)
+        return estimator, float("nan")
+    replayed.step(u[c - 1 : c], y[a])
+    step_nis = replayed.last_step.nis
+    for j in range(c + 1, a + 1):
+        replayed.step(u[j - 1 : j], nothing)
+    return replayed, step_nis

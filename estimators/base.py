@@ -171,12 +171,18 @@ class Estimator(ABC):
         Whether the estimator draws random numbers (class attribute).
     uses_measurements : bool
         False for estimators that ignore measurements (the open-loop baseline).
+    replayable : bool
+        Whether a copy (``copy.deepcopy``) continues exactly as the original would,
+        so that a late measurement can be applied at its own time by replaying the
+        steps since then from a copy (``control.simulation``); False for an
+        estimator holding state that cannot be copied (the gtsam smoother).
     """
 
     name: ClassVar[str] = "estimator"
     config_type: ClassVar[type] = type(None)
     stochastic: ClassVar[bool] = False
     uses_measurements: ClassVar[bool] = True
+    replayable: ClassVar[bool] = True
 
     def __init__(
         self,

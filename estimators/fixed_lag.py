@@ -165,6 +165,8 @@ class FixedLagSmoother(Estimator):
 
     name: ClassVar[str] = "fls"
     config_type: ClassVar[type] = FLSConfig
+    #: gtsam's smoother cannot be copied: a late measurement is taken on arrival.
+    replayable: ClassVar[bool] = False
 
     def _params(self) -> gtsam.ISAM2Params:
         cfg: FLSConfig = self.config

@@ -13,7 +13,9 @@ assumed model. It has three hooks, each the identity unless the model needs it:
 Each model is a frozen dataclass of its validated parameters, registered by name
 (:data:`ERROR_MODELS`, entry-point group ``necrotherm.errors``), so a study names
 it in TOML (``errors = [{ model = "shift", shift = 0.5 }]``) and a plug-in adds one
-in one file. The paper's errors are the built-ins below.
+in one file. The paper's errors are the built-ins below; the errors of real monitoring
+are built-ins with a file each: ``perfusion`` (:mod:`plant.perfusion`), ``timing``
+(:mod:`plant.sensor_timing`) and ``detection_floor`` (:mod:`plant.detection_floor`).
 """
 
 from __future__ import annotations
@@ -166,6 +168,11 @@ ERROR_MODELS = Registry(
             ("shift", "SHIFT"),
             ("dropout", "DROPOUT"),
         )
+    }
+    | {
+        "perfusion": "plant.perfusion:PERFUSION",
+        "timing": "plant.sensor_timing:TIMING",
+        "detection_floor": "plant.detection_floor:DETECTION_FLOOR",
     },
 )
 

@@ -53,6 +53,7 @@ import numpy as np
 from control.interfaces import T_LIMIT_C
 from control.oracle import ORACLE
 from control.registry import CONTROLLERS, needs_estimator
+from control.simulation import LATE_MODES
 from plant.bioheat import TimeScheme
 from plant.dataset import PlantConfig
 from plant.dose import ABLATION_THRESHOLD_MIN
@@ -132,7 +133,7 @@ _ADDED_DEFAULTS = {
         "estimate_body_offset",
         "body_walk_std_C",
     ),
-    "measurement": ("estimate_shift", "shift_walk_std"),
+    "measurement": ("estimate_shift", "shift_walk_std", "late"),
 }
 
 #: Label of the exact Bayesian reference's row (:mod:`studies.bayes`).
@@ -480,14 +481,24 @@ class MeasurementModel:
     after the model's own (``h = CEM (1 + sensor_shift)``), estimated jointly with
     the rest from the prior ``[prior] sensor_shift_halfwidth``, with a random walk
     of ``shift_walk_std`` per step.
+
+    ``late`` says how a reading that arrives late (the ``timing`` error model)
+    reaches the estimators: ``"own_time"`` at the step it was taken, where the
+    estimator can replay (every built-in but ``fls``, which takes it on arrival);
+    ``"on_arrival"`` as a reading of the present.
     """
 
     rel_std: float = 0.2 / 3**0.5
     floor_min: float = 0.005
     estimate_shift: bool = False
     shift_walk_std: float = 1e-4
+    late: str = "own_time"
 
     def __post_init__(self) -> None:
+        if self.late not in LATE_MODES:
+            raise ConfigError(
+                f"[measurement] late must be one of {', '.join(LATE_MODES)}, got {self.late!r}"
+            )
         check_positive("[measurement] rel_std", self.rel_std)
         check_positive("[measurement] floor_min", self.floor_min)
         if not isinstance(self.estimate_shift, bool):

@@ -28,6 +28,7 @@ from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
 from plant.dose import ABLATION_THRESHOLD_MIN, CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
 from plant.protocols import parse as parse_protocol
+from plant.sensor_timing import at_capture_time, latency_steps
 from plant.sensors import SampledSensor
 from plant.target import TargetPlant
 from studies.bayes import BayesPosterior, condition_posterior
@@ -415,6 +416,7 @@ def _run_row(
         study.steps,
         np.random.default_rng(spec.seed(2)),
         prior=_prior(study, layout) if estimator is not None else None,
+        late=study.measurement.late,
     )
 
 
@@ -480,7 +482,9 @@ def execute_run(spec: RunSpec) -> RunResult:
         )
     if study.has_bayes:
         first = series[study.rows()[0].label]
-        posterior = condition_posterior(study, cond, first["u_C"], first["y_cem_min"])
+        # The exact posterior takes every reading at the step it was taken.
+        y_taken = at_capture_time(first["y_cem_min"], latency_steps(cond.error_models()))
+        posterior = condition_posterior(study, cond, first["u_C"], y_taken)
         arrays = _bayes_arrays(posterior, first)
         series[BAYES] = arrays
         metrics[BAYES] = _metrics(t, arrays, eval_index, study.stop.T_limit_C, "none")
