@@ -265,3 +265,25 @@ def test_the_mpc_preset_runs_table2_longer_over_both_models() -> None:
     assert (parametric.model, default.model) == ("parametric", "default")
     assert parametric.measurement.estimate_shift and not default.measurement.estimate_shift
     assert parametric.seed == default.seed  # the same truths under both models
+
+
+def test_late_readings_setting_is_checked_and_keeps_old_fingerprints() -> None:
+    with pytest.raises(
+        ConfigError, match=r"\[measurement\] late must be one of own_time, on_arrival"
+    ):
+        study_from_dict({"measurement": {"late": "never"}})
+    plain = study_from_dict({"name": "s"}).fingerprint()
+    assert (
+        study_from_dict({"name": "s", "measurement": {"late": "own_time"}}).fingerprint() == plain
+    )
+    assert (
+        study_from_dict({"name": "s", "measurement": {"late": "on_arrival"}}).fingerprint() != plain
+    )
+
+
+def test_the_realistic_preset_applies_each_monitoring_error() -> None:
+    (study,) = load_study("realistic")
+    assert study.runs == 100 and not study.has_bayes and study.model == "parametric"
+    used = {name for c in study.conditions for name, _ in c.errors}
+    assert used == {"perfusion", "timing", "detection_floor"}
+    assert {c.random_halfwidth for c in study.conditions} == {0.2}
