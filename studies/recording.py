@@ -11,6 +11,8 @@ Layout (entity paths come from :func:`entity_path`)::
 
     /cond/{cond}/run/{run:04d}/plant/{T_C,CEM_min,u_C}      truth (closed loop: the oracle's)
     /cond/{cond}/run/{run:04d}/plant/depth/{profile,heatmap} T along the mid-line, 0-20 mm
+                                                            (heatmap: depth x step)
+    /cond/{cond}/run/{run:04d}/limit/T_limit_C              closed loop: the safety limit
     /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
     /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
     /cond/{cond}/run/{run:04d}/est/{label}/{T_true_C,u_C}   closed loop: its own plant
@@ -40,8 +42,9 @@ import rerun.blueprint as rrb
 
 from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.version import package_version
-from studies.figures import Z95, estimator_color, rgb255
+from studies.figures import Z95, pair_color, rgb255
 from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER
+from studies.storage import pairs_of
 from studies.study_toml import study_toml
 
 __all__ = [
@@ -68,6 +71,7 @@ _CLOSED_METRICS = (
     "max_err_before_stop_C",
 )
 _PROFILE_FRAMES = 200
+_LIMIT_COLOR = "#d62728"
 
 
 def entity_path(condition: str, *parts: str, run: int | None = None) -> str:
@@ -120,86 +124,163 @@ def _git_describe() -> str:
 
 
 # ------------------------------------------------------------------ blueprint
+#: Widest grid of estimator panels (columns) in a condition's tab.
+_PANEL_COLUMNS = 4
+#: Title of the panel of the rows that need no estimator (the oracle, the governor).
+_REFERENCES = "references (true plant)"
+
+
 def _series_contents(origin: str, paths: Sequence[str]) -> list[str]:
     return [f"+ {p}" for p in paths] if paths else [f"+ {origin}/**"]
 
 
-def default_blueprint(results: Any) -> rrb.Blueprint:
-    """The layout the recording opens with.
+def _row_groups(results: Any) -> list[tuple[str, list[str]]]:
+    """Row labels grouped by estimator (its stop rules or controllers as variants).
 
-    One tab per condition (temperature with truth, estimates and 95 % bands for the
-    first representative run; the error envelope across runs; CEM true vs sensed;
-    NIS; the depth profile; events), then a summary tab (the table and every run's
-    metrics as bar charts per condition).
+    Rows without an estimator (the oracle, the governor) form one group of their own,
+    last; ``bayes`` is a group like the estimators'.
     """
+    groups: dict[str, list[str]] = {}
+    references: list[str] = []
+    for label, (estimator, _) in results.pairs().items():
+        if estimator:
+            groups.setdefault(estimator, []).append(label)
+        else:
+            references.append(label)
+    out = list(groups.items())
+    if references:
+        out.append((_REFERENCES, references))
+    return out
+
+
+def _whole_run(t_end_s: float) -> rrb.TimeAxis:
+    """An x axis fixed on the whole run (the default follows the time cursor)."""
+    return rrb.TimeAxis(
+        view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+            end=rrb.TimeRangeBoundary.absolute(seconds=float(t_end_s)),
+        )
+    )
+
+
+def _plot(
+    origin: str,
+    paths: Sequence[str],
+    name: str,
+    t_end_s: float,
+    legend: bool = True,
+) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        origin=origin,
+        contents=_series_contents(origin, paths),
+        name=name,
+        axis_x=_whole_run(t_end_s),
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=legend),
+    )
+
+
+def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
+    """One condition: a panel per estimator, a comparison row, the sensor and the depth."""
     study = results.study
-    labels = results.labels()
     closed = study.kind == "closed_loop"
-    tabs: list[rrb.Container] = []
-    for cond in study.conditions:
-        reps = representative_runs(results, cond.name)
-        if not reps:
-            continue
-        r0 = reps[0]
+    runs = results.runs_of(cond.name)
+    t_end = float(runs[0].t_s[-1]) if runs and runs[0].t_s.size else float(study.steps)
+    depth = f"{study.plant.depth_m * 1000:g} mm"
 
-        def p(*parts: str, _c: str = cond.name, _r: int = r0) -> str:
-            return entity_path(_c, *parts, run=_r)
+    def p(*parts: str) -> str:
+        return entity_path(cond.name, *parts, run=r0)
 
-        T_paths = [p("plant", "T_C")]
-        cem_paths = [p("plant", "CEM_min"), p("sensor", "y_CEM_min")]
-        for label in labels:
-            T_paths += [p("est", label, k) for k in ("T_mean_C", "T_lo_C", "T_hi_C")]
+    pairs = results.pairs()
+    panels = []
+    for title, group in _row_groups(results):
+        paths = [] if closed else [p("plant", "T_C")]
+        for label in group:
             if closed:
-                T_paths.append(p("est", label, "T_true_C"))
-            cem_paths.append(p("est", label, "CEM_mean_min"))
-        env = entity_path(cond.name, "envelope")
-        views = [
-            rrb.TimeSeriesView(
-                origin=p(),
-                contents=_series_contents(p(), T_paths),
-                name=f"Temperature at {study.plant.depth_m * 1000:g} mm, run {r0}",
-            ),
-            rrb.TimeSeriesView(origin=env, name="T error across runs (5/50/95 %)"),
-            rrb.TimeSeriesView(
-                origin=p(), contents=_series_contents(p(), cem_paths), name="CEM true vs sensed"
-            ),
-            rrb.TimeSeriesView(
-                origin=p(),
-                contents=_series_contents(p(), [p("est", label, "nis") for label in labels]),
-                name="NIS",
-            ),
-        ]
-        for name in _parameters(results):
+                paths.append(p("est", label, "T_true_C"))
+            keys = ("T_mean_C",) if title == _REFERENCES else ("T_mean_C", "T_lo_C", "T_hi_C")
+            paths += [p("est", label, k) for k in keys]
+        if closed:
+            paths.append(p("limit", "T_limit_C"))
+        # The legend would cover the data: the name says what is drawn, hovering names it.
+        if title == _REFERENCES:
+            what = ", ".join(group)
+        elif closed:
+            controllers = [pairs[label][1] for label in group]
+            what = " and ".join(controllers)
+            if "predictive" in controllers and len(controllers) > 1:
+                what += " (predictive darker)"
+        else:
+            what = "mean and 95 % band, truth in black"
+        name = f"{title}: {what} · T at {depth}, run {r0}"
+        panels.append(_plot(p(), paths, name, t_end, legend=title == _REFERENCES))
+    labels = results.labels()
+    means = [p("plant", "T_C")] if not closed else []
+    means += [p("est", label, "T_mean_C") for label in labels]
+    comparison = [
+        _plot(p(), means, "every estimate (means; colours as above)", t_end, legend=False),
+        rrb.TimeSeriesView(
+            origin=entity_path(cond.name, "envelope"),
+            name="T error across runs (5 / 50 / 95 %)",
+            axis_x=_whole_run(t_end),
+            plot_legend=rrb.PlotLegend(visible=False),
+        ),
+        _plot(p(), [p("est", label, "nis") for label in labels], "NIS", t_end, legend=False),
+    ]
+    cem = [p("plant", "CEM_min"), p("sensor", "y_CEM_min")]
+    cem += [p("est", label, "CEM_mean_min") for label in labels]
+    sensing = [
+        _plot(p(), cem, "CEM43: true, sensed, estimated", t_end, legend=False),
+        rrb.TensorView(
+            origin=p("plant", "depth", "heatmap"),
+            name="T (C) over depth (rows, 0-20 mm) and time",
+            scalar_mapping=rrb.TensorScalarMapping(colormap="turbo"),
+            view_fit="Fill",
+        ),
+        rrb.BarChartView(origin=p("plant", "depth", "profile"), name="T along depth (C), now"),
+        rrb.TextLogView(origin=p("events"), name="Events"),
+    ]
+    rows: list[rrb.Container] = [
+        rrb.Grid(*panels, grid_columns=min(_PANEL_COLUMNS, len(panels))),
+        rrb.Horizontal(*comparison),
+        rrb.Horizontal(*sensing, column_shares=[2, 3, 1.5, 1.5]),
+    ]
+    shares = [5 if len(panels) > _PANEL_COLUMNS else 3, 2, 2]
+    names = _parameters(results)
+    if names:
+        params = []
+        for name in names:
             paths = [p("plant", "param", name)] + [
                 p("est", label, "param", name, k)
                 for label, pair in results.pairs().items()
                 if pair[0]
                 for k in ("mean", "lo", "hi")
             ]
-            views.append(
-                rrb.TimeSeriesView(
-                    origin=p(), contents=_series_contents(p(), paths), name=f"{name}: estimates"
-                )
-            )
-        grid = len(views)
-        views += [
-            rrb.BarChartView(origin=p("plant", "depth", "profile"), name="T along depth (C)"),
-            rrb.TensorView(
-                origin=p("plant", "depth", "heatmap"),
-                name="T(time, depth)",
-                scalar_mapping=rrb.TensorScalarMapping(colormap="turbo"),
-            ),
-            rrb.TextLogView(origin=p("events"), name="Events"),
-        ]
-        tabs.append(
-            rrb.Vertical(
-                rrb.Grid(*views[:grid], grid_columns=2),
-                rrb.Horizontal(*views[grid:]),
-                row_shares=[3, 1],
-                name=cond.name,
-            )
-        )
-    metrics = _CLOSED_METRICS if closed else _OPEN_METRICS
+            params.append(_plot(p(), paths, f"{name}: estimates and truth", t_end, legend=False))
+        rows.append(rrb.Horizontal(*params))
+        shares.append(2)
+    return rrb.Vertical(*rows, row_shares=shares, name=cond.name)
+
+
+def default_blueprint(results: Any) -> rrb.Blueprint:
+    """The layout the recording opens with.
+
+    One tab per condition, for its first representative run: a panel per estimator
+    (the truth, its mean and 95 % band; in closed loop each of its stop rules or
+    controllers as a variant with its own plant's true T, and the limit), then the
+    means of all side by side, the error envelope across runs and the NIS; the
+    dose true, sensed and estimated, the temperature over depth and time, the depth
+    profile now, and the events; the parameter estimates when the model has
+    parameter states. Every plot shows the whole run. A last tab holds the summary
+    table and every run's metrics as bar charts. The blueprint and selection
+    panels open collapsed, to leave the plots the room.
+    """
+    study = results.study
+    tabs: list[rrb.Container] = []
+    for cond in study.conditions:
+        reps = representative_runs(results, cond.name)
+        if reps:
+            tabs.append(_condition_tab(results, cond, reps[0]))
+    metrics = _CLOSED_METRICS if study.kind == "closed_loop" else _OPEN_METRICS
     bars = [
         rrb.BarChartView(origin=entity_path(c.name, "summary", m), name=f"{c.name}: {m}")
         for c in study.conditions
@@ -213,8 +294,9 @@ def default_blueprint(results: Any) -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Tabs(*tabs, summary, active_tab=0),
-        rrb.TimePanel(timeline="t_s"),
-        collapse_panels=False,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline="t_s", state="collapsed"),
     )
 
 
@@ -293,15 +375,20 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         log.style(p("plant", "param", name), f"true {name}", truth, 2.5)
         log.series(p("plant", "param", name), t, np.full(n, true))
 
+    if closed:
+        limit = study.stop.T_limit_C
+        log.style(p("limit", "T_limit_C"), f"T_limit {limit:g} C", _LIMIT_COLOR, 1.5)
+        log.series(p("limit", "T_limit_C"), t, np.full(n, limit))
+    pairs = pairs_of(run)
     events: list[tuple[int, str, str]] = []
     for label in labels:
         s = run.series[label]
-        color = estimator_color(label)
+        color = pair_color(*pairs[label])
         mean, std = s["T_mean_C"], s["T_std_C"]
         for key, name, val, width in (
             ("T_mean_C", f"{label} T", mean, 2.0),
-            ("T_lo_C", f"{label} T 2.5 %", mean - Z95 * std, 0.75),
-            ("T_hi_C", f"{label} T 97.5 %", mean + Z95 * std, 0.75),
+            ("T_lo_C", f"{label} 95 % band", mean - Z95 * std, 0.75),
+            ("T_hi_C", f"{label} 95 % band", mean + Z95 * std, 0.75),
             ("CEM_mean_min", f"{label} CEM", s["cem_mean_min"], 1.5),
             ("nis", f"{label} NIS", s["nis"], 1.0),
         ):
@@ -352,9 +439,14 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
 
 def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray) -> None:
     """Depth profile: a bar chart over depth per step (the moving front) and a heatmap."""
+    # Depth down the rows, time along the columns: the heating front as it moves in.
     rec.log(
         f"{path}/heatmap",
-        rr.Tensor(T.astype(np.float32), dim_names=["step", "depth_index"]),
+        rr.Tensor(
+            T.T.astype(np.float32),
+            dim_names=["depth_index", "step"],
+            value_range=(float(np.nanmin(T)), float(np.nanmax(T))),
+        ),
         static=True,
     )
     color = rgb255("#d62728")
@@ -385,6 +477,7 @@ def _depth_profiles(results: Any) -> dict[tuple[str, int], np.ndarray]:
 
 
 def _log_envelopes(log: _Logger, results: Any) -> None:
+    pairs = results.pairs()
     for cond in results.study.conditions:
         runs = results.runs_of(cond.name)
         if not runs:
@@ -401,7 +494,7 @@ def _log_envelopes(log: _Logger, results: Any) -> None:
                 log.style(
                     path,
                     f"{label} error p{pct:02d}",
-                    estimator_color(label),
+                    pair_color(*pairs[label]),
                     2.0 if pct == 50 else 0.75,
                 )
                 log.series(path, t, row)
@@ -409,6 +502,7 @@ def _log_envelopes(log: _Logger, results: Any) -> None:
 
 def _log_summaries(rec: rr.RecordingStream, results: Any) -> None:
     study = results.study
+    pairs = results.pairs()
     metrics = _CLOSED_METRICS if study.kind == "closed_loop" else _OPEN_METRICS
     for cond in study.conditions:
         runs = results.runs_of(cond.name)
@@ -426,7 +520,7 @@ def _log_summaries(rec: rr.RecordingStream, results: Any) -> None:
                         np.nan_to_num(vals, nan=0.0),
                         abscissa=idx - 0.4 + (i + 0.5) * width,
                         widths=[width],
-                        color=rgb255(estimator_color(label)),
+                        color=rgb255(pair_color(*pairs[label])),
                     ),
                     static=True,
                 )

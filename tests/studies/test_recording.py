@@ -244,3 +244,30 @@ def test_parameter_states_are_logged_with_their_truth(tmp_path) -> None:
     _, hi = _scalars(data[entity_path(cond, "est", "ekf", "param", "sensor_shift", "hi", run=0)])
     np.testing.assert_allclose(mean, s["x_mean"][:, i], rtol=1e-12)
     np.testing.assert_allclose(hi, s["x_mean"][:, i] + 1.959963984540054 * s["x_std"][:, i])
+
+
+def test_each_estimator_has_its_panel_and_every_plot_shows_the_whole_run(results) -> None:
+    """A condition's tab: a panel per estimator (its variants inside), then the comparisons."""
+    bp = default_blueprint(results)
+    tab = bp.root_container.contents[0]
+    panels, comparison, sensing = tab.contents[:3]
+    pairs = results.pairs()
+    estimators = list(dict.fromkeys(e for e, _ in pairs.values() if e))
+    closed = results.study.kind == "closed_loop"
+    titles = [v.name.split(":")[0] for v in panels.contents]
+    references = ["references (true plant)"] if closed else []
+    assert titles == [*estimators, *references]
+    first = panels.contents[0]
+    run = results.runs_of(results.study.conditions[0].name)[0]
+    # the panel holds every variant of its estimator, with its band, and nothing else
+    mine = [label for label, (e, _) in pairs.items() if e == estimators[0]]
+    shown = {c.split("/est/")[1].rsplit("/", 1)[0] for c in first.contents if "/est/" in c}
+    assert shown == set(mine)
+    assert any(c.endswith("/T_lo_C") for c in first.contents)
+    assert any(c.endswith("/limit/T_limit_C") for c in first.contents) == closed
+    end_ns = round(float(run.t_s[-1]) * 1e9)
+    for view in [*panels.contents, comparison.contents[0], comparison.contents[2]]:
+        assert repr(view.properties["TimeAxis"]).count(f"'end': {end_ns}") == 1, view.name
+    heatmap = sensing.contents[1]
+    assert heatmap.origin.endswith("/plant/depth/heatmap")
+    assert sensing.column_shares[1] == max(sensing.column_shares)  # the room it needs
