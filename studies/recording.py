@@ -11,7 +11,8 @@ Layout (entity paths come from :func:`entity_path`)::
 
     /cond/{cond}/run/{run:04d}/plant/{T_C,CEM_min,u_C}      truth (closed loop: the oracle's)
     /cond/{cond}/run/{run:04d}/plant/depth/{profile,heatmap} T along the mid-line, 0-20 mm
-                                                            (heatmap: depth x step)
+                                                            (profile: T - 37 C; heatmap: T,
+                                                            depth x step)
     /cond/{cond}/run/{run:04d}/limit/T_limit_C              closed loop: the safety limit
     /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
     /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
@@ -41,6 +42,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant.dose import ABLATION_THRESHOLD_MIN
+from plant.tissue import BRAIN
 from plant.version import package_version
 from studies.figures import Z95, pair_color, rgb255
 from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER
@@ -206,12 +208,12 @@ def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
             what = ", ".join(group)
         elif closed:
             controllers = [pairs[label][1] for label in group]
-            what = " and ".join(controllers)
+            what = ", ".join(controllers)
             if "predictive" in controllers and len(controllers) > 1:
-                what += " (predictive darker)"
+                what += " (darker)"
         else:
-            what = "mean and 95 % band, truth in black"
-        name = f"{title}: {what} · T at {depth}, run {r0}"
+            what = "mean, 95 % band, truth"
+        name = f"{title} · {what} · T at {depth}, run {r0}"
         panels.append(_plot(p(), paths, name, t_end, legend=title == _REFERENCES))
     labels = results.labels()
     means = [p("plant", "T_C")] if not closed else []
@@ -236,15 +238,18 @@ def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
             scalar_mapping=rrb.TensorScalarMapping(colormap="turbo"),
             view_fit="Fill",
         ),
-        rrb.BarChartView(origin=p("plant", "depth", "profile"), name="T along depth (C), now"),
+        rrb.BarChartView(
+            origin=p("plant", "depth", "profile"), name="T - 37 C along depth (0-20 mm), now"
+        ),
         rrb.TextLogView(origin=p("events"), name="Events"),
     ]
+    panel_rows = -(-len(panels) // _PANEL_COLUMNS)
     rows: list[rrb.Container] = [
-        rrb.Grid(*panels, grid_columns=min(_PANEL_COLUMNS, len(panels))),
+        rrb.Grid(*panels, grid_columns=-(-len(panels) // panel_rows)),
         rrb.Horizontal(*comparison),
         rrb.Horizontal(*sensing, column_shares=[2, 3, 1.5, 1.5]),
     ]
-    shares = [5 if len(panels) > _PANEL_COLUMNS else 3, 2, 2]
+    shares = [5 if panel_rows > 1 else 3, 2, 2]
     names = _parameters(results)
     if names:
         params = []
@@ -454,7 +459,8 @@ def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray)
     for k in range(0, T.shape[0], max(1, -(-T.shape[0] // _PROFILE_FRAMES))):
         rec.set_time("step", sequence=k)
         rec.set_time("t_s", duration=float(t[k]))
-        rec.log(f"{path}/profile", rr.BarChart(T[k], abscissa=DEPTHS_MM, color=color))
+        rise = T[k] - BRAIN.T_blood_C
+        rec.log(f"{path}/profile", rr.BarChart(rise, abscissa=DEPTHS_MM, color=color))
     rec.reset_time()
 
 

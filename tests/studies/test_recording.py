@@ -254,7 +254,7 @@ def test_each_estimator_has_its_panel_and_every_plot_shows_the_whole_run(results
     pairs = results.pairs()
     estimators = list(dict.fromkeys(e for e, _ in pairs.values() if e))
     closed = results.study.kind == "closed_loop"
-    titles = [v.name.split(":")[0] for v in panels.contents]
+    titles = [v.name.split(" · ")[0] for v in panels.contents]
     references = ["references (true plant)"] if closed else []
     assert titles == [*estimators, *references]
     first = panels.contents[0]
