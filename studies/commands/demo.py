@@ -6,6 +6,10 @@ few Monte Carlo runs, shortened so it finishes in well under a minute. It writes
 the usual study directory (summary, report, figures, recording) and prints how to
 open it. An earlier demo directory at ``--out`` is replaced only once the new one
 is complete.
+
+``--control`` runs the control demonstration instead (the ``mpc-default`` preset's
+Table II, shortened): the EKF's model-predictive control beside the oracle governor
+and the paper's and the predictive stop rules, long enough to ablate the target.
 """
 
 from __future__ import annotations
@@ -16,6 +20,10 @@ HELP = "run the safety demonstration (Table II) on the shipped model and write i
 
 DEFAULT_OUT = "necrotherm-demo"
 DEMO_NAME = "demo"
+CONTROL_OUT = "necrotherm-demo-control"
+CONTROL_NAME = "demo-control"
+#: Steps of the control demo: the governor ablates Table II's target near 390 s, mpc later.
+CONTROL_STEPS = 1000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,16 +31,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from studies.commands._common import add_executor_arguments, count
 
     parser.add_argument(
-        "--out", default=DEFAULT_OUT, help=f"output directory (default: ./{DEFAULT_OUT})"
+        "--out",
+        default=None,
+        help=f"output directory (default: ./{DEFAULT_OUT}, with --control ./{CONTROL_OUT})",
     )
     parser.add_argument(
-        "--runs", type=count(1, 1_000_000), default=5, help="Monte Carlo runs (default 5)"
+        "--runs", type=count(1, 1_000_000), default=None, help="Monte Carlo runs (default 5, 3)"
     )
     parser.add_argument(
         "--steps",
         type=count(2, 1_000_000),
-        default=150,
-        help="steps of 1 s per run (default 150: the stop comes near 60 s, the peak ~15 s later)",
+        default=None,
+        help="steps of 1 s per run (default 150: the stop comes near 60 s, the peak ~15 s "
+        f"later; with --control {CONTROL_STEPS})",
+    )
+    parser.add_argument(
+        "--control",
+        action="store_true",
+        help="the control demo: mpc over the EKF beside the governor and the stop rules",
     )
     parser.add_argument(
         "--particles",
@@ -88,6 +104,28 @@ def demo_study(
     )
 
 
+def control_study(runs: int = 3, steps: int = CONTROL_STEPS, model: str | None = None):
+    """The control demo's study: ``mpc-default``'s Table II, the EKF only, shortened."""
+    import dataclasses
+
+    from plant.errors import ConfigError
+    from studies.config import EstimatorSpec, load_study
+
+    if runs < 1 or steps < 2:
+        raise ConfigError("--runs must be >= 1 and --steps >= 2")
+    (base,) = load_study("mpc-default")
+    return dataclasses.replace(
+        base,
+        name=CONTROL_NAME,
+        runs=runs,
+        steps=steps,
+        conditions=tuple(dataclasses.replace(c, runs=0) for c in base.conditions[:1]),
+        estimators=(EstimatorSpec(name="ekf"),),
+        representative_runs=min(runs, 3),
+        model=model or base.model,
+    )
+
+
 def _check_replaceable(out) -> None:
     """An existing --out may be replaced only if an earlier demo wrote it."""
     import json
@@ -104,7 +142,7 @@ def _check_replaceable(out) -> None:
         name = json.loads(marker.read_text())["config"]["name"]
     except (OSError, ValueError, KeyError, TypeError):
         name = None
-    if not out.is_dir() or name != DEMO_NAME:
+    if not out.is_dir() or name not in (DEMO_NAME, CONTROL_NAME):
         raise ConfigError(
             f"{out} exists and is not an earlier demo's directory; choose another --out"
         )
@@ -127,9 +165,16 @@ def run(args: argparse.Namespace) -> int:
     from studies.tables import summary_table
 
     wanted = [s.strip() for s in args.estimators.split(",")] if args.estimators else None
-    study = demo_study(args.runs, args.steps, args.particles, wanted, args.model)
+    if args.control:
+        if wanted is not None:
+            from plant.errors import ConfigError
+
+            raise ConfigError("--estimators does not apply to --control (it runs the EKF)")
+        study = control_study(args.runs or 3, args.steps or CONTROL_STEPS, args.model)
+    else:
+        study = demo_study(args.runs or 5, args.steps or 150, args.particles, wanted, args.model)
     check_estimators([study])
-    out = Path(args.out)
+    out = Path(args.out or (CONTROL_OUT if args.control else DEFAULT_OUT))
     _check_replaceable(out)
     check_output_directory(out.parent)
     tag = uuid.uuid4().hex[:8]
@@ -137,12 +182,21 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     executor = make_executor(args.executor, args.workers, args.address)
     labels = ", ".join(e.label for e in study.estimators)
-    print(
-        f"Safety demo (Table II: alpha +20 %, R -20 %, random +-20 %, T_limit "
-        f"{study.stop.T_limit_C:g} C, buffer {study.stop.buffer_C:g} C): {labels} x "
-        f"stop rules {', '.join(study.stop.rules)} + oracle, {study.runs} runs of "
-        f"{study.steps} s"
-    )
+    if args.control:
+        print(
+            f"Control demo (Table II: alpha +20 %, R -20 %, random +-20 %, T_limit "
+            f"{study.stop.T_limit_C:g} C, margin {study.stop.margin_C:g} C, target CEM43 "
+            f"{study.stop.cem_target_min:g} min): {labels} x "
+            f"{', '.join(c.label for c in study.controller_specs())} + governor and oracle, "
+            f"{study.runs} runs of {study.steps} s"
+        )
+    else:
+        print(
+            f"Safety demo (Table II: alpha +20 %, R -20 %, random +-20 %, T_limit "
+            f"{study.stop.T_limit_C:g} C, buffer {study.stop.buffer_C:g} C): {labels} x "
+            f"stop rules {', '.join(study.stop.rules)} + oracle, {study.runs} runs of "
+            f"{study.steps} s"
+        )
     try:
         with tqdm(total=study.runs, desc="demo", unit="run", dynamic_ncols=True) as bar:
 

@@ -120,3 +120,32 @@ def test_has_display() -> None:
     assert view.has_display({"DISPLAY": ":0"}, "linux")
     assert view.has_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
     assert view.has_display({}, "darwin")
+
+
+def test_control_demo_runs_mpc_beside_the_governor_and_the_stop_rules(tmp_path, capsys) -> None:
+    out = tmp_path / "control"
+    short = ["--runs", "1", "--steps", "60", "--executor", "local"]
+    assert main(["demo", "--control", "--out", str(out), *short]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("Control demo (Table II")
+    head = next(line for line in text.splitlines() if line.startswith("condition"))
+    assert head.split()[-2:] == ["ablated", "t_abl_s"]
+    study = json.loads((out / "study.json").read_text())["config"]
+    assert study["name"] == "demo-control" and study["kind"] == "closed_loop"
+    assert [c["name"] for c in study["controllers"]] == ["governor", "mpc", "paper", "predictive"]
+    assert [e["name"] for e in study["estimators"]] == ["ekf"]
+    labels = {r["estimator"] for r in json.loads((out / "summary.json").read_text())["records"]}
+    assert labels == {"oracle", "governor", "ekf/mpc", "ekf/paper", "ekf/predictive"}
+    assert "Ablation control:" in (out / "report.md").read_text()
+    assert main(["demo", "--control", "--estimators", "ekf", "--out", str(out)]) == 2
+    assert "--estimators does not apply to --control" in capsys.readouterr().err
+
+
+def test_control_demo_defaults() -> None:
+    from studies.commands.demo import CONTROL_STEPS, control_study
+
+    study = control_study()
+    assert (study.runs, study.steps) == (3, CONTROL_STEPS)
+    (table2,) = study.conditions
+    assert (table2.d_alpha, table2.d_R, table2.random_halfwidth) == (0.2, -0.2, 0.2)
+    assert study.total_runs == 3  # the preset's 100 runs of Table II do not carry over
