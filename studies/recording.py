@@ -14,6 +14,8 @@ Layout (entity paths come from :func:`entity_path`)::
                                                             (profile: T - 37 C; heatmap: T,
                                                             depth x step)
     /cond/{cond}/run/{run:04d}/limit/T_limit_C              closed loop: the safety limit
+    /cond/{cond}/run/{run:04d}/est/{label}/plan/{plan,truth,ticks}  a planner's plan per
+                                                            solve (2D: x min, y T_limit - T)
     /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
     /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
     /cond/{cond}/run/{run:04d}/est/{label}/{T_true_C,u_C}   closed loop: its own plant
@@ -31,6 +33,7 @@ one ``send_columns`` call; every run's metrics go into the summary bar charts.
 
 from __future__ import annotations
 
+import math
 import subprocess
 import uuid
 from collections.abc import Sequence
@@ -250,6 +253,21 @@ def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
         rrb.Horizontal(*sensing, column_shares=[2, 3, 1.5, 1.5]),
     ]
     shares = [5 if panel_rows > 1 else 3, 2, 2]
+    planners = [
+        label
+        for label in labels
+        if runs and "plan_T_C" in next((r for r in runs if r.run == r0), runs[0]).series[label]
+    ]
+    if planners:
+        plans = [
+            rrb.Spatial2DView(
+                origin=p("est", label, "plan"),
+                name=f"{label} · the plan at the time cursor (x min, up: hotter)",
+            )
+            for label in planners
+        ]
+        rows.append(rrb.Horizontal(*plans))
+        shares.append(2)
     names = _parameters(results)
     if names:
         params = []
@@ -438,8 +456,76 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
             ],
             columns=rr.TextLog.columns(text=[e[2] for e in events], level=[e[1] for e in events]),
         )
+    for label in labels:
+        if "plan_T_C" in run.series[label]:
+            _log_plans(log.rec, results, run, label, p("est", label, "plan"))
     if depth_T is not None:
         _log_depth(log.rec, p("plant", "depth"), t, depth_T)
+
+
+def _log_plans(rec: rr.RecordingStream, results: Any, run: Any, label: str, path: str) -> None:
+    """A planner's plan at each solve, as lines in a 2D view, latest at the time cursor.
+
+    x is minutes from the start, y the temperature below the limit (C), so hotter is
+    up and the limit is the top edge: the plan (mean and its z-sd band) drawn from
+    the solve on, over the row's own true T and the limit, labelled at the left.
+    """
+    s = run.series[label]
+    study = results.study
+    limit = study.stop.T_limit_C
+    pair = results.pairs().get(label, (label, ""))
+    color = rgb255(pair_color(*pair))
+    t = _t_axis(run, s["T_true_C"].size)
+    dt = float(t[1] - t[0]) if t.size > 1 else 1.0
+    z = float(dict(_controller_settings(study, pair[1])).get("z", study.stop.z))
+
+    def xy(t_s: np.ndarray, T_C: np.ndarray) -> np.ndarray:
+        return np.column_stack([np.asarray(t_s) / 60.0, limit - np.asarray(T_C)])
+
+    floor_C = float(np.floor(np.nanmin(s["T_true_C"])))
+    ticks = np.arange(math.ceil(limit) - 1, floor_C - 1, -2.0)
+    rec.log(
+        f"{path}/truth",
+        rr.LineStrips2D(
+            [xy(t, s["T_true_C"]), xy([0.0, t[-1]], [limit, limit])],
+            colors=[(0, 0, 0), rgb255(_LIMIT_COLOR)],
+            radii=[0.02, 0.03],
+            labels=["true T (own plant)", f"T_limit {limit:g} C"],
+        ),
+        static=True,
+    )
+    rec.log(
+        f"{path}/ticks",
+        rr.Points2D(
+            np.column_stack([np.zeros(ticks.size), limit - ticks]),
+            labels=[f"{v:g} C" for v in ticks],
+            radii=0.04,
+            colors=(90, 90, 90),
+        ),
+        static=True,
+    )
+    for j, t0 in enumerate(s["plan_t_s"]):
+        mean, sd = s["plan_T_C"][j].astype(np.float64), s["plan_T_std_C"][j].astype(np.float64)
+        tt = t0 + dt * np.arange(1, mean.size + 1)
+        ok = bool(s["plan_ok"][j])
+        rec.set_time("step", sequence=round(t0 / dt))
+        rec.set_time("t_s", duration=float(t0))
+        rec.log(
+            f"{path}/plan",
+            rr.LineStrips2D(
+                [xy(tt, mean), xy(tt, mean + z * sd), xy(tt, mean - z * sd)],
+                colors=[color] * 3 if ok else [(160, 160, 160)] * 3,
+                radii=[0.04, 0.015, 0.015],
+                labels=[f"plan at {t0:g} s" + ("" if ok else " (failed: off)"), "", ""],
+            ),
+        )
+    rec.reset_time()
+
+
+def _controller_settings(study: Any, controller_label: str) -> dict[str, Any]:
+    """The settings a study's controller of this label runs with."""
+    spec = next((c for c in study.controllers if c.label == controller_label), None)
+    return spec.settings_with(study.stop) if spec is not None else {}
 
 
 def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray) -> None:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from control import ControlContext, SimulationRecord, make_controller, simulate
+from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
 from estimators import PARAMETERS, Gaussian, StateLayout, create
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
@@ -115,7 +116,8 @@ class RunResult:
         ``cov`` (K+1, 2, 2) of (T, CEM), ``nis`` (K+1,), and ``x_mean``, ``x_std``
         (K+1, n) of every state of the model (n = 0 for a row without an
         estimator). The first row of a representative run also has
-        ``profile_C`` (K+1, len(PROFILE_DEPTHS_M)).
+        ``profile_C`` (K+1, len(PROFILE_DEPTHS_M)), and a planning controller's
+        row of a representative run its plans (:func:`plan_arrays`).
     metrics
         Per row label: :func:`studies.metrics.run_metrics` plus
         ``stop_reason``, one of :data:`STOP_REASONS`.
@@ -386,8 +388,11 @@ def _run_row(
     plan_C: np.ndarray | None,
     dynamics: Any,
     layout: StateLayout,
-) -> SimulationRecord:
-    """Simulate one row on its own rollout of the plant, over the assumed ``dynamics``."""
+) -> tuple[SimulationRecord, Any]:
+    """Simulate one row on its own rollout of the plant, over the assumed ``dynamics``.
+
+    Returns the record and the controller (whose ``plans``, for a planning one, the
+    representative runs keep)."""
     study = spec.study
     context = ControlContext(
         dt_s=plant.dt_s,
@@ -408,7 +413,7 @@ def _run_row(
     # Drawn once per run from stream 0: every row sees the same sensor errors.
     sampled = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
     sensor = wrap_sensor(cond.error_models(), sampled)
-    return simulate(
+    record = simulate(
         plant,
         sensor,
         estimator,
@@ -418,6 +423,25 @@ def _run_row(
         prior=_prior(study, layout) if estimator is not None else None,
         late=study.measurement.late,
     )
+    return record, controller
+
+
+def plan_arrays(controller: Any) -> dict[str, np.ndarray]:
+    """A planning controller's plans as arrays (none for another controller).
+
+    ``plan_t_s (S,)`` the time of each solve, ``plan_T_C (S, H)`` and
+    ``plan_T_std_C (S, H)`` the predicted target temperature over the plan and the
+    coast after it and its sd, ``plan_ok (S,)`` 1 where the solve found a safe plan.
+    """
+    plans = getattr(controller, "plans", None)
+    if not plans:
+        return {}
+    return {
+        "plan_t_s": np.array([p[0] for p in plans], dtype=np.float64),
+        "plan_T_C": np.stack([p[2] for p in plans]).astype(np.float32),
+        "plan_T_std_C": np.stack([p[3] for p in plans]).astype(np.float32),
+        "plan_ok": np.array([p[4] == PLAN_OK for p in plans], dtype=np.float64),
+    }
 
 
 def _applied_truth(config: PlantConfig, law: CemSensor, offset_C: float) -> dict[str, float]:
@@ -465,8 +489,10 @@ def execute_run(spec: RunSpec) -> RunResult:
     for i, row in enumerate(study.rows()):
         profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
         plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
-        rec = _run_row(spec, cond, row, plant, law, plan, dynamics, layout)
+        rec, controller = _run_row(spec, cond, row, plant, law, plan, dynamics, layout)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
+        if spec.run_index < study.representative_runs:
+            arrays.update(plan_arrays(controller))
         stop_index = eval_index if open_loop else rec.stop_index
         series[row.label] = arrays
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)

@@ -271,3 +271,34 @@ def test_each_estimator_has_its_panel_and_every_plot_shows_the_whole_run(results
     heatmap = sensing.contents[1]
     assert heatmap.origin.endswith("/plant/depth/heatmap")
     assert sensing.column_shares[1] == max(sensing.column_shares)  # the room it needs
+
+
+def test_a_planners_plans_are_kept_and_shown_moving_with_the_time_cursor(tmp_path) -> None:
+    from studies.config import ControllerSpec
+    from studies.storage import load_run, run_path
+
+    study = dataclasses.replace(
+        tiny_study("closed_loop"),
+        name="plans",
+        runs=1,
+        steps=40,
+        estimators=(EstimatorSpec(name="ekf"),),
+        controllers=(ControllerSpec(name="mpc", settings=(("resolve_s", 10.0),)),),
+        stop=StopRule(rules=("paper",), margin_C=0.1),
+    )
+    results = run_study(study, tmp_path / "plans", executor=make_executor("local", 1))
+    cond = study.conditions[0].name
+    stored = load_run(run_path(results.out_dir, cond, 0)).series["ekf/mpc"]
+    # a solve every 10 s: at 0, 10, 20, 30, 40 s; each plan covers plan_s + coast_s = 120 s
+    np.testing.assert_array_equal(stored["plan_t_s"], [0.0, 10.0, 20.0, 30.0, 40.0])
+    assert stored["plan_T_C"].shape == stored["plan_T_std_C"].shape == (5, 120)
+    assert np.all(stored["plan_T_std_C"] > 0) and stored["plan_ok"].tolist() == [1.0] * 5
+    assert "plan_t_s" not in results.runs[0].series["oracle"]  # the oracle plans nothing
+    data = _read(write_recording(results))
+    plan = entity_path(cond, "est", "ekf/mpc", "plan", "plan", run=0)
+    steps = sorted(
+        s for b in data[plan] if "step" in b.schema.names for s in b.column("step").to_pylist()
+    )
+    assert steps == [0, 10, 20, 30, 40]
+    views = default_blueprint(results).root_container.contents[0].contents[3].contents
+    assert [v.origin for v in views] == [entity_path(cond, "est", "ekf/mpc", "plan", run=0)]
