@@ -50,6 +50,7 @@ FIGSIZE_IN: dict[str, tuple[float, float]] = {
     "overview": (12.0, 7.0),
     "estimates": (12.0, 7.0),
     "errors": (12.0, 4.5),
+    "control": (12.0, 8.0),
 }
 
 _BASE_COLORS = {
@@ -109,11 +110,37 @@ def _linestyle(pair: tuple[str, str]) -> str:
 
 
 def figure_names(study: Any) -> list[str]:
-    """File names (in ``figures/``) that :func:`write_figures` writes for a study."""
+    """File names (in ``figures/``) that :func:`write_figures` writes for a study.
+
+    A closed-loop study with a controller that does more than stop (``mpc``,
+    ``governor``) also gets ``{condition}_control.png``.
+    """
     names = ["overview.png"]
+    control = bool(_control_labels(study))
     for c in study.conditions:
         names += [f"{c.name}_estimates.png", f"{c.name}_errors.png"]
+        if control:
+            names.append(f"{c.name}_control.png")
     return names
+
+
+def _control_labels(study: Any) -> list[str]:
+    """Closed loop: the labels of the study's controllers, when one of them does more
+    than stop (the figure compares them); empty otherwise."""
+    from control.registry import CONTROLLERS
+    from control.stop import SafetyStop
+
+    if study.kind != "closed_loop":
+        return []
+
+    def stops_only(name: str) -> bool:
+        factory = CONTROLLERS.get(name).factory
+        return isinstance(factory, type) and issubclass(factory, SafetyStop)
+
+    specs = list(study.controllers) or []
+    if not any(not stops_only(c.name) for c in specs):
+        return []
+    return [c.label for c in specs]
 
 
 # ----------------------------------------------------------------- helpers
@@ -400,6 +427,50 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
     return _save(fig, path)
 
 
+def _control(results: Any, cond: Any, path: Path) -> Path | None:
+    """Fig. 9 style, a column per controller: each estimator's own plant under it.
+
+    Rows: the true T at the target with the limit, the input, the true dose with the
+    ablation target; the first run of the condition.
+    """
+    controllers = _control_labels(results.study)
+    runs = results.runs_of(cond.name)
+    if not controllers or not runs:
+        return None
+    run, pairs, study = runs[0], results.pairs(), results.study
+    depth = f"{study.plant.depth_m * 1000:g} mm"
+    target = study.stop.cem_target_min or 70.0
+    fig, axes = _new_figure("control", 3, len(controllers), sharex=True, sharey="row")
+    for col, ctrl in enumerate(controllers):
+        axT, axU, axC = axes[0, col], axes[1, col], axes[2, col]
+        for label, s in run.series.items():
+            if pairs[label][1] != ctrl:
+                continue
+            t = _time(run, s["T_true_C"].size)
+            color = pair_color(*pairs[label])
+            name = pairs[label][0] or label
+            m = run.metrics.get(label, {})
+            when = m.get("time_to_ablation_s", math.nan)
+            tag = f"ablated at {when:.0f} s" if math.isfinite(when) else "not ablated"
+            axT.plot(t, s["T_true_C"], color=color, lw=1.4, label=f"{name} ({tag})")
+            axU.plot(t, s["u_C"], color=color, lw=1.0)
+            axC.plot(t, s["cem_true_min"], color=color, lw=1.4)
+        axT.axhline(study.stop.T_limit_C, color=_LIMIT, lw=1.2, label="T_limit")
+        axC.axhline(target, color="black", lw=0.8, ls=":", label=f"target {target:g} min")
+        axT.set_title(f"{cond.name}, run {run.run}: {ctrl}", fontsize=10)
+        axT.legend(fontsize=7, loc="lower right")
+        axC.legend(fontsize=7, loc="upper left")
+        axC.set_xlabel("t (s)")
+        for ax in (axT, axU, axC):
+            ax.grid(True, alpha=0.3)
+    axes[0, 0].set_ylabel(f"true T at {depth} (C)")
+    axes[1, 0].set_ylabel("surface input u (C)")
+    axes[2, 0].set_ylabel(f"true CEM43 at {depth} (min)")
+    for ax in axes[2]:
+        ax.set_ylim(0, 2.0 * target)
+    return _save(fig, path)
+
+
 def write_figures(results: Any) -> list[Path]:
     """Write the study's PNG figures into ``results.out_dir / "figures"``.
 
@@ -422,7 +493,11 @@ def write_figures(results: Any) -> list[Path]:
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN steps (e.g. no update yet)
         written.append(_overview(results, out / "overview.png"))
         for cond in results.study.conditions:
-            for kind, draw in (("estimates", _estimates), ("errors", _errors)):
+            for kind, draw in (
+                ("estimates", _estimates),
+                ("errors", _errors),
+                ("control", _control),
+            ):
                 p = draw(results, cond, out / f"{cond.name}_{kind}.png")
                 if p is not None:
                     written.append(p)

@@ -335,5 +335,8 @@ def render_report(results: Any) -> str:
         if names:
             lines += ["Parameter estimates:", ""]
             lines += [*_parameter_table(recs, names, runs), ""]
-        lines += _figures(figures_dir, [f"{cond.name}_estimates.png", f"{cond.name}_errors.png"])
+        lines += _figures(
+            figures_dir,
+            [f"{cond.name}_estimates.png", f"{cond.name}_errors.png", f"{cond.name}_control.png"],
+        )
     return "\n".join(lines)

@@ -53,3 +53,17 @@ def test_palette_is_stable_and_distinct() -> None:
     assert estimator_color("ekf/paper") == estimator_color("ekf")
     assert estimator_color("ekf/predictive") != estimator_color("ekf")
     assert estimator_color("myfilter") == estimator_color("myfilter")  # plug-ins: stable hash
+
+
+def test_a_control_figure_only_where_a_controller_does_more_than_stop() -> None:
+    from studies.config import study_from_dict
+
+    base = {"name": "s", "kind": "closed_loop", "estimators": ["ekf"]}
+    assert figure_names(study_from_dict(base)) == [
+        "overview.png",
+        "nominal_estimates.png",
+        "nominal_errors.png",
+    ]
+    control = study_from_dict({**base, "controllers": ["governor", "mpc", "paper"]})
+    assert figure_names(control)[-1] == "nominal_control.png"
+    assert "nominal_control.png" not in figure_names(study_from_dict({"name": "open"}))
