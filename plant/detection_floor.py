@@ -53,13 +53,25 @@ class FlooredSensor:
     """``sensor`` with a detection floor and additive noise (a ``Sensor``).
 
     One normal draw per step when ``noise_std_min > 0``, whether or not the reading
-    is seen, so every controller of a run sees the same noise at the same step.
+    is seen, so every controller of a run sees the same noise at the same step. A
+    ``timing`` error applied before this one stays visible to the simulation loop:
+    ``latency_steps`` and ``acquires`` are the inner sensor's.
     """
 
     def __init__(self, sensor: Sensor, floor_min: float, noise_std_min: float) -> None:
         self.inner = sensor
         self.floor_min = float(floor_min)
         self.noise_std_min = float(noise_std_min)
+
+    @property
+    def latency_steps(self) -> int:
+        """The inner sensor's delay (a ``timing`` error inside this one), else 0."""
+        return int(getattr(self.inner, "latency_steps", 0))
+
+    def acquires(self, k: int) -> bool:
+        """Whether the inner sensor takes a frame at step ``k`` (every step without timing)."""
+        inner = getattr(self.inner, "acquires", None)
+        return True if inner is None else bool(inner(k))
 
     def observe(self, truth: Truth, k: int, rng: np.random.Generator) -> np.ndarray:
         """The inner reading plus noise; NaN where the inner one is below the floor."""

@@ -121,3 +121,15 @@ def test_sensor_timing_wraps_the_sensor_and_says_its_latency() -> None:
 def test_sensor_timing_settings_are_checked(settings, message) -> None:
     with pytest.raises(ConfigError, match=message):
         error_model("timing", settings)
+
+
+def test_a_floor_over_a_late_sensor_keeps_its_timing_visible() -> None:
+    """The loop replays late frames only if it sees the latency, whatever the order."""
+    timed = SensorTiming(frame_interval_s=2.0, latency_s=3.0)
+    floored = wrap_sensor([timed, DetectionFloor(0.1)], _Fixed([1.0] * 12))
+    assert isinstance(floored, FlooredSensor) and floored.latency_steps == 3
+    assert [floored.acquires(k) for k in range(4)] == [True, False, True, False]
+    got = [floored.observe(Truth(0.0, 0.0), k, None)[0] for k in range(8)]
+    assert [k for k, v in enumerate(got) if not math.isnan(v)] == [3, 5, 7]
+    plain = DetectionFloor(0.1).sensor(_Fixed([1.0]))
+    assert plain.latency_steps == 0 and plain.acquires(5)
