@@ -36,7 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"output directory (default: ./{DEFAULT_OUT}, with --control ./{CONTROL_OUT})",
     )
     parser.add_argument(
-        "--runs", type=count(1, 1_000_000), default=None, help="Monte Carlo runs (default 5, 3)"
+        "--runs",
+        type=count(1, 1_000_000),
+        default=None,
+        help="Monte Carlo runs (default 5; with --control 3)",
     )
     parser.add_argument(
         "--steps",
