@@ -29,11 +29,12 @@ from control.stop import (
     PaperStop,
     PredictiveParams,
     PredictiveStop,
+    SafetyStop,
     StopParams,
 )
 from plant.registry import Registration, Registry
 
-__all__ = ["CONTROLLERS", "ENTRY_POINT_GROUP", "make_controller", "needs_estimator"]
+__all__ = ["CONTROLLERS", "ENTRY_POINT_GROUP", "make_controller", "needs_estimator", "only_stops"]
 
 ENTRY_POINT_GROUP = "necrotherm.controllers"
 
@@ -96,6 +97,17 @@ CONTROLLERS = Registry(
 def needs_estimator(name: str) -> bool:
     """Whether the controller ``name`` acts on an estimator's belief."""
     return bool(CONTROLLERS.get(name).traits.get("needs_estimator", True))
+
+
+def only_stops(name: str) -> bool:
+    """Whether the controller ``name`` only ever switches the device off (a stop rule).
+
+    True for the :class:`~control.stop.SafetyStop` family (``paper``, ``predictive``,
+    ``necrosis``, the ``oracle``), False for controllers that set the input (``mpc``,
+    ``governor``, ``protocol``) and for plug-ins whose factory is not such a class.
+    """
+    factory = CONTROLLERS.get(name).factory
+    return isinstance(factory, type) and issubclass(factory, SafetyStop)
 
 
 def make_controller(

@@ -127,20 +127,11 @@ def figure_names(study: Any) -> list[str]:
 def _control_labels(study: Any) -> list[str]:
     """Closed loop: the labels of the study's controllers, when one of them does more
     than stop (the figure compares them); empty otherwise."""
-    from control.registry import CONTROLLERS
-    from control.stop import SafetyStop
+    from control.registry import only_stops
 
-    if study.kind != "closed_loop":
+    if study.kind != "closed_loop" or all(only_stops(c.name) for c in study.controllers):
         return []
-
-    def stops_only(name: str) -> bool:
-        factory = CONTROLLERS.get(name).factory
-        return isinstance(factory, type) and issubclass(factory, SafetyStop)
-
-    specs = list(study.controllers) or []
-    if not any(not stops_only(c.name) for c in specs):
-        return []
-    return [c.label for c in specs]
+    return [c.label for c in study.controllers]
 
 
 # ----------------------------------------------------------------- helpers

@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 
 from control.governor import GOVERNOR
-from control.registry import CONTROLLERS
-from control.stop import SafetyStop
+from control.registry import only_stops
 from studies.config import BAYES
 from studies.runs import ORACLE, TRUE_PARAMETER
 
@@ -273,12 +272,7 @@ def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs, stop_label
 
 def _stop_labels(study: Any) -> set[str]:
     """Labels of the study's controllers that are stop rules (they only switch off)."""
-    labels = set()
-    for c in study.controller_specs():
-        factory = CONTROLLERS.get(c.name).factory
-        if isinstance(factory, type) and issubclass(factory, SafetyStop):
-            labels.add(c.label)
-    return labels
+    return {c.label for c in study.controller_specs() if only_stops(c.name)}
 
 
 def _figures(figures_dir: Path, names: list[str]) -> list[str]:

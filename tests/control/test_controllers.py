@@ -224,3 +224,10 @@ def test_every_setting_is_checked_by_name(name, settings, message) -> None:
     with pytest.raises(ConfigError, match=message) as info:
         CONTROLLERS.params(name, settings)
     assert "\n" not in str(info.value)
+
+
+def test_only_stop_rules_are_said_to_only_stop() -> None:
+    from control.registry import only_stops
+
+    assert [only_stops(n) for n in ("paper", "predictive", "necrosis", "oracle")] == [True] * 4
+    assert [only_stops(n) for n in ("mpc", "governor", "protocol")] == [False] * 3
