@@ -322,11 +322,17 @@ class EstimatorSpec:
     """An estimator by registry name, with settings for its config dataclass.
 
     ``label`` tells two specs of one estimator apart (default: the name).
+    ``latent_std``, when given, replaces the study's ``latent_std`` for this
+    estimator only: the process noise on the model's latent states is a tuning of
+    the filter as much as of the model, and approximations differ in what they
+    need (a particle filter or a bank of pinned-parameter filters needs more
+    than a Gaussian filter over the joint state; see the ``joint`` preset).
     """
 
     name: str
     settings: tuple[tuple[str, Any], ...] = ()
     label: str = ""
+    latent_std: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", settings_tuple(self.settings, "estimator settings"))
@@ -336,6 +342,9 @@ class EstimatorSpec:
             raise ConfigError(f"estimator label must be a string, got {self.label!r}")
         if not self.label:
             object.__setattr__(self, "label", self.name)
+        if self.latent_std is not None:
+            what = f"estimator {self.label!r} latent_std"
+            object.__setattr__(self, "latent_std", check_std(what, self.latent_std))
 
     @property
     def settings_dict(self) -> dict[str, Any]:
@@ -719,8 +728,11 @@ class StudyConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain-data record (JSON-compatible)."""
         d = dataclasses.asdict(self)
+        # An estimator's own latent_std only where it has one: the records (and
+        # fingerprints) of studies without it are those of before.
         d["estimators"] = [
             {"name": e.name, "label": e.label, "settings": dict(e.settings)}
+            | ({} if e.latent_std is None else {"latent_std": e.latent_std})
             for e in self.estimators
         ]
         d["controllers"] = [
@@ -888,22 +900,22 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         where = f"{what}[{i}]"
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
-        unknown = _unknown(e, {"name", "settings", "label"})
+        allowed = {"name", "settings", "label"} | (
+            {"latent_std"} if spec_type is EstimatorSpec else set()
+        )
+        unknown = _unknown(e, allowed)
         if unknown:
             raise ConfigError(
-                f"unknown key {unknown[0]!r} in {where}; allowed: label, name, settings"
+                f"unknown key {unknown[0]!r} in {where}; allowed: {', '.join(sorted(allowed))}"
             )
         if "name" not in e:
             raise ConfigError(f"{where} needs a name")
         settings = e.get("settings", {})
         if not isinstance(settings, Mapping):
             raise ConfigError(f"{where}.settings must be a table")
+        extra = {"latent_std": e["latent_std"]} if "latent_std" in e else {}
         specs.append(
-            spec_type(
-                name=e["name"],
-                label=e.get("label", ""),
-                settings=settings,
-            )
+            spec_type(name=e["name"], label=e.get("label", ""), settings=settings, **extra)
         )
     return tuple(specs)
 

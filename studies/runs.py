@@ -195,13 +195,18 @@ def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
     )
 
 
-def run_dynamics(study: StudyConfig) -> Any:
+def run_dynamics(study: StudyConfig, latent_std: float | None = None) -> Any:
     """The dynamics the study's estimators assume: the tuned learned model, with the
     body offset when ``[prior] estimate_body_offset`` asks for it and the
-    ``sensor_shift`` state when ``[measurement] estimate_shift`` does."""
+    ``sensor_shift`` state when ``[measurement] estimate_shift`` does.
+
+    ``latent_std`` replaces the study's (an estimator's own, see
+    :class:`studies.config.EstimatorSpec`); the state layout is the same either way.
+    """
     p = study.prior
     body_walk = p.body_walk_std_C if p.estimate_body_offset else None
-    dynamics = assumed_dynamics(study.model, study.q_scale, study.latent_std, body_walk)
+    latent = study.latent_std if latent_std is None else latent_std
+    dynamics = assumed_dynamics(study.model, study.q_scale, latent, body_walk)
     m = study.measurement
     return with_sensor_shift(dynamics, m.shift_walk_std) if m.estimate_shift else dynamics
 
@@ -489,7 +494,10 @@ def execute_run(spec: RunSpec) -> RunResult:
     for i, row in enumerate(study.rows()):
         profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
         plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
-        rec, controller = _run_row(spec, cond, row, plant, law, plan, dynamics, layout)
+        row_dynamics = dynamics
+        if row.estimator is not None and row.estimator.latent_std is not None:
+            row_dynamics = run_dynamics(study, row.estimator.latent_std)
+        rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
         if spec.run_index < study.representative_runs:
             arrays.update(plan_arrays(controller))
