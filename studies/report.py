@@ -283,6 +283,18 @@ def _figures(figures_dir: Path, names: list[str]) -> list[str]:
     return lines
 
 
+def _latent_noise_text(study: Any) -> str:
+    """The latent process noise the estimators assume: the study's, and any row's own."""
+    own = {}
+    for e in study.estimators:
+        if e.latent_std is not None and e.latent_std != study.latent_std:
+            own.setdefault(e.latent_std, []).append(e.label)
+    text = f"Latent process noise (sd per step): {study.latent_std:g}"
+    if own:
+        text += " (" + "; ".join(f"{', '.join(ls)}: {v:g}" for v, ls in own.items()) + ")"
+    return text + "."
+
+
 def render_report(results: Any) -> str:
     """Markdown report of a :class:`studies.montecarlo.StudyResults`."""
     study = results.study
@@ -295,6 +307,7 @@ def render_report(results: Any) -> str:
         f"{study.steps} steps of 1 s, NSS model `{study.model}`, plant {study.plant.dim}D FEM at "
         f"{study.plant.depth_m * 1000:g} mm."
     )
+    lines.append(_latent_noise_text(study))
     if study.kind == "open_loop":
         lines.append(f'"Before the stop" is t <= {study.eval_until_s:g} s.')
     else:

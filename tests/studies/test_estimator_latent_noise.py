@@ -104,3 +104,13 @@ def test_a_script_may_give_it_too() -> None:
     assert EstimatorSpec(name="pf", latent_std=0.01).latent_std == 0.01
     with pytest.raises(ConfigError, match="latent_std"):
         EstimatorSpec(name="pf", latent_std=-1.0)
+
+
+def test_the_report_says_which_rows_assume_another_latent_noise() -> None:
+    from studies.report import _latent_noise_text
+
+    assert _latent_noise_text(study_from_dict(STUDY)) == (
+        "Latent process noise (sd per step): 0.004 (ekf-wide: 0.03)."
+    )
+    plain = study_from_dict({**STUDY, "estimators": ["ekf"]})
+    assert _latent_noise_text(plain) == "Latent process noise (sd per step): 0.004."
