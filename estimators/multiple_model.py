@@ -29,6 +29,12 @@ Members
     reduced state (no jitter is needed, and every member covariance stays
     positive definite for the compiled kernels). Parameter states are constant by
     the layout's definition; their rows of ``f`` are not used.
+Estimate
+    The mixture's moments, with each gridded state's variance raised by its grid
+    cell's own, ``spacing^2 / 12``: a grid point stands for the parameter values
+    around it (Sheppard's correction), so a bank settled on one point knows the
+    parameter to the grid's resolution, not exactly. (Measured without it, `joint`
+    preset, 100 runs: the shift's sd at the end 0.009 against an rms error of 0.16.)
 Each step
     All members predict and update together: one batched call of each model
     function over the bank and the EKF's own kernels
@@ -496,6 +502,8 @@ class MultipleModelEstimator(Estimator):
         sd = np.sqrt(np.maximum(np.diag(P_pp), 0.0))
         offsets = np.linspace(-1.0, 1.0, cfg.points) if cfg.points > 1 else np.zeros(1)
         axes = [m_p[j] + cfg.span * sd[j] * offsets for j in range(p.size)]
+        spacing = np.array([a[1] - a[0] if a.size > 1 else 0.0 for a in axes])
+        self._cell_var = spacing**2 / 12.0
         theta = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, p.size)
         # Gaussian conditioning on theta: the pseudo-inverse for a degenerate P_pp
         P_pp_inv = np.linalg.pinv(P_pp, hermitian=True)
@@ -625,6 +633,8 @@ class MultipleModelEstimator(Estimator):
             cov[r[:, None], r] = self._P
             return Gaussian.handed_over(self._X, cov)
         mean, cov = _mixture(self._w, self._X, self._P, self._r_idx)
+        p = self._p_idx
+        cov[p, p] += self._cell_var
         return Gaussian.handed_over(mean, cov)
 
 

@@ -249,6 +249,8 @@ def test_the_estimate_is_the_mixtures_moments() -> None:
         mean = w @ m
         d = m - mean
         cov = np.einsum("i,ijk->jk", w, P) + (d * w[:, None]).T @ d
+        spacing = mm.grid[1, 0] - mm.grid[0, 0]
+        cov[2, 2] += spacing**2 / 12.0  # the grid cell's own variance (Sheppard)
         np.testing.assert_allclose(g.mean, mean, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(g.cov, cov, rtol=1e-12, atol=1e-15)
         np.testing.assert_array_equal(g.cov, g.cov.T)
@@ -270,7 +272,9 @@ def test_the_true_member_wins_and_the_estimate_becomes_its_kalman_filter() -> No
     np.testing.assert_allclose(traj.means[-1, :2], means[-1], rtol=0, atol=1e-6)
     np.testing.assert_allclose(traj.covs[-1, :2, :2], covs[-1], rtol=0, atol=1e-6)
     assert traj.means[-1, 2] == pytest.approx(BIAS, abs=1e-6)
-    assert traj.covs[-1, 2, 2] < 1e-6  # the bank is sure of the bias
+    # the bank is sure of its grid point: what is left is the cell's width (spacing^2 / 12)
+    spacing = mm.grid[1, 0] - mm.grid[0, 0]
+    assert traj.covs[-1, 2, 2] == pytest.approx(spacing**2 / 12.0, rel=1e-5)
 
 
 def test_the_weight_floor_lets_a_member_recover() -> None:
@@ -474,3 +478,19 @@ def test_the_bank_runs_on_the_shipped_nss_with_a_sensor_shift() -> None:
     ref = ekf.run(u, y)
     np.testing.assert_allclose(mm.member_means[3], ref.means[-1], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(mm.member_covs[3], ref.covs[-1], rtol=1e-8, atol=1e-14)
+
+
+def test_each_gridded_state_reports_its_own_cells_variance() -> None:
+    # two parameters of different prior spread: each gets (its spacing)^2 / 12
+    dyn = ConstantStates(LinearDynamics([[0.9]], [[0.0]], [[0.01]]), ("a", "b"))
+    meas = LinearMeasurement([[1.0, 1.0, 0.5]], [[0.01]])
+    mm = create("mm", dyn, meas, {"points": 3, "initial_weights": "uniform"})
+    prior = Gaussian([0.0, 0.0, 0.0], np.diag([1.0, 0.04, 0.25]))
+    mm.reset(prior)
+    g = mm.estimate
+    grid = mm.grid
+    for j, sd in enumerate((0.2, 0.5)):
+        spacing = math.sqrt(3.0) * sd  # 3 points over +- sqrt(3) sd
+        discrete = float(np.mean((grid[:, j] - grid[:, j].mean()) ** 2))
+        assert g.cov[1 + j, 1 + j] == pytest.approx(discrete + spacing**2 / 12.0, rel=1e-12)
+    assert g.cov[1, 2] == pytest.approx(0.0, abs=1e-15)  # the grid is a product: no coupling
