@@ -72,6 +72,21 @@ class ConstantStates:
         F_b, G_b = self._base.jacobian(x[..., : self._n], u)
         return self._block(F_b), self._pad_rows(G_b)
 
+    def f_and_jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f``, ``F`` and ``G`` in one pass of the base model, when it has one."""
+        x = np.asarray(x, dtype=float)
+        xb = x[..., : self._n]
+        both = getattr(self._base, "f_and_jacobian", None)
+        if both is not None:
+            fx, F_b, G_b = both(xb, u)
+        else:
+            F_b, G_b = self._base.jacobian(xb, u)
+            fx = self._base.f(xb, u)
+        out = np.empty(x.shape)
+        out[..., : self._n] = fx
+        out[..., self._n :] = x[..., self._n :]
+        return out, self._block(F_b), self._pad_rows(G_b)
+
     def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``Q`` in one pass (see ``Dynamics.linearize``)."""
         x = np.asarray(x, dtype=float)

@@ -123,3 +123,28 @@ def test_the_shifted_sensor_model_and_its_jacobian() -> None:
         CemMeasurement(rel_std=0.1, dose_index=1, shift_index=1)
     with pytest.raises(ConfigError, match="shift_index must be >= 0"):
         CemMeasurement(rel_std=0.1, shift_index=-2)
+
+
+@pytest.mark.parametrize("model", ["linear", "nss"])
+def test_constant_states_f_and_jacobian_is_f_and_the_jacobian_in_one_pass(model) -> None:
+    # one pass of the base (the MPC's rollout calls it every step), same values as
+    # f and jacobian: the linear base has no f_and_jacobian, the NSS has one
+    if model == "linear":
+        base = LinearDynamics([[0.9, 0.1], [0.0, 0.8]], [[0.5], [0.2]], np.eye(2) * 0.01)
+    else:
+        import nss
+
+        base = nss.load_dynamics("parametric")
+    dyn = ConstantStates(base, ("gain", "offset"), 1e-3)
+    rng = np.random.default_rng(4)
+    x = np.zeros((6, dyn.dim))
+    x[:, 0] = 37.0 + 8.0 * rng.random(6)  # a temperature for the NSS, a state for both
+    x[:, -2:] = rng.normal(0.0, 0.2, (6, 2))
+    u = np.array([55.0])
+    for xi in (x[0], x):
+        fx, F, G = dyn.f_and_jacobian(xi, u)
+        F_ref, G_ref = dyn.jacobian(xi, u)
+        np.testing.assert_array_equal(fx, dyn.f(xi, u))
+        np.testing.assert_array_equal(F, F_ref)
+        np.testing.assert_array_equal(G, G_ref)
+        assert F.shape[-2:] == (dyn.dim, dyn.dim) and G.shape[-2:] == (dyn.dim, 1)
