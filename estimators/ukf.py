@@ -51,6 +51,18 @@ class UKFConfig:
         Prior-knowledge weight (2 is optimal for Gaussians).
     kappa : float
         Secondary scaling; ``n + kappa`` must be positive.
+
+    Notes
+    -----
+    The sigma points lie ``sqrt(alpha^2 (n + kappa))`` standard deviations from
+    the mean: 3 sd for the joint model's ``n = 9`` states at the defaults, which
+    puts a shift of prior sd 0.35 at -1.04 (a sensor reading negative doses) and
+    d_alpha beyond the range the parametric model was trained on. ``kappa = 3 - n``
+    (Julier's choice, ``sqrt 3`` sd, the centre weight then negative for the mean
+    and 0 for the covariance at ``alpha = 1, beta = 2``) keeps them inside. Measured
+    on the ``joint`` preset (20 runs per condition): the NIS rose from 0.1-0.5 to
+    0.2-0.8 and the coverage under a -50 % shift from 0.78 to 0.85, but the NEES
+    of T fell further below its band elsewhere, so the default is unchanged.
     """
 
     alpha: float = 1.0
