@@ -62,8 +62,9 @@ class UKFConfig:
     and 0 for the covariance at ``alpha = 1, beta = 2``) keeps them inside. Measured
     on the ``joint`` preset (20 runs per condition): the NIS rose from 0.1-0.5 to
     0.2-0.8 (latent noise 0.01), and at the preset's 0.002 the coverage under a
-    -50 % shift rose from 0.78 to 0.85 while the NEES of T fell further below its
-    band in 13 of the other 14 conditions, so the default is unchanged.
+    -50 % shift rose from 0.78 to 0.85 while the mean NEES of T fell in 11 of the
+    other 14 conditions, most of them already below its band (wider, not better
+    calibrated), so the default is unchanged.
     """
 
     alpha: float = 1.0
