@@ -285,7 +285,7 @@ def _figures(figures_dir: Path, names: list[str]) -> list[str]:
 
 def _latent_noise_text(study: Any) -> str:
     """The latent process noise the estimators assume: the study's, and any row's own."""
-    own = {}
+    own: dict[float, list[str]] = {}
     for e in study.estimators:
         if e.latent_std is not None and e.latent_std != study.latent_std:
             own.setdefault(e.latent_std, []).append(e.label)
