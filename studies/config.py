@@ -325,8 +325,8 @@ class EstimatorSpec:
     ``latent_std``, when given, replaces the study's ``latent_std`` for this
     estimator only: the process noise on the model's latent states is a tuning of
     the filter as much as of the model, and approximations differ in what they
-    need (a particle filter or a bank of pinned-parameter filters needs more
-    than a Gaussian filter over the joint state; see the ``joint`` preset).
+    need (the ``joint`` preset's particle filter needs five times what its
+    Gaussian filters need).
     """
 
     name: str
