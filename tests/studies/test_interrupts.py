@@ -141,7 +141,7 @@ def test_a_real_signal_stops_the_study_cleanly(tmp_path, config, whole, sig) -> 
     _wait_for_a_run_file(proc, out)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=HANG_TIMEOUT_S)
-    assert proc.returncode == 128 + sig
+    assert proc.returncode == 128 + sig, err  # the traceback, should it ever differ
     last = err.strip().splitlines()[-1]
     match = re.fullmatch(
         r"necrotherm study: interrupted after (\d+) of 10000 runs; --resume continues", last
