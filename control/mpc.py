@@ -57,7 +57,7 @@ from scipy.optimize import linprog
 from control.interfaces import NO_STOP, OFF_C, ControlContext
 from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian, StateLayout
-from estimators.interfaces import linearize_dynamics
+from estimators.interfaces import f_and_jacobians, linearize_dynamics
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.validation import check_nonnegative, check_positive
@@ -198,7 +198,7 @@ class _Problem:
         u = np.empty(1)
         for k, u_k in enumerate(self.inputs(v)):
             u[0] = u_k
-            x_next, F, G = _f_and_jacobian(dyn, x, u)
+            x_next, F, G = f_and_jacobians(dyn, x, u)
             S = F @ S
             b = self.block_of[k]
             if b >= 0:
@@ -252,13 +252,6 @@ _BACKOFF_C = 0.02
 #: Violation of the solver's limit a step may make (C): half the backoff absorbs the
 #: linearisation error of a step that lands on the limit.
 _STEP_TOLERANCE_C = 0.5 * _BACKOFF_C
-
-
-def _f_and_jacobian(dyn: Any, x: np.ndarray, u: np.ndarray) -> tuple[Any, Any, Any]:
-    if hasattr(dyn, "f_and_jacobian"):
-        return dyn.f_and_jacobian(x, u)
-    F, G = dyn.jacobian(x, u)
-    return dyn.f(x, u), F, G
 
 
 class MPCController:

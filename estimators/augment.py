@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from estimators.errors import EstimatorConfigError
-from estimators.interfaces import FloatArray, linearize_dynamics
+from estimators.interfaces import FloatArray, f_and_jacobians, linearize_dynamics
 from estimators.layout import StateLayout
 
 __all__ = ["ConstantStates"]
@@ -75,31 +75,26 @@ class ConstantStates:
     def f_and_jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``G`` in one pass of the base model, when it has one."""
         x = np.asarray(x, dtype=float)
-        xb = x[..., : self._n]
-        both = getattr(self._base, "f_and_jacobian", None)
-        if both is not None:
-            fx, F_b, G_b = both(xb, u)
-        else:
-            F_b, G_b = self._base.jacobian(xb, u)
-            fx = self._base.f(xb, u)
-        out = np.empty(x.shape)
-        out[..., : self._n] = fx
-        out[..., self._n :] = x[..., self._n :]
-        return out, self._block(F_b), self._pad_rows(G_b)
+        fx, F_b, G_b = f_and_jacobians(self._base, x[..., : self._n], u)
+        return self._with_constants(fx, x), self._block(F_b), self._pad_rows(G_b)
 
     def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``Q`` in one pass (see ``Dynamics.linearize``)."""
         x = np.asarray(x, dtype=float)
         fx, F, Q = linearize_dynamics(self._base, x[..., : self._n], u)
-        out = np.empty(x.shape)
-        out[..., : self._n] = fx
-        out[..., self._n :] = x[..., self._n :]
-        return out, self._block(F), self._noise_block(np.asarray(Q))
+        return self._with_constants(fx, x), self._block(F), self._noise_block(np.asarray(Q))
 
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""
         x = np.asarray(x, dtype=float)
         return self._noise_block(np.asarray(self._base.process_noise(x[..., : self._n], u)))
+
+    def _with_constants(self, fx_b: FloatArray, x: FloatArray) -> FloatArray:
+        """The base's next state with the appended states of ``x`` after it, unchanged."""
+        out = np.empty(x.shape)
+        out[..., : self._n] = fx_b
+        out[..., self._n :] = x[..., self._n :]
+        return out
 
     def _block(self, F_b: FloatArray) -> FloatArray:
         F_b = np.asarray(F_b, dtype=float)

@@ -42,6 +42,7 @@ __all__ = [
     "FloatArray",
     "Measurement",
     "f_and_jacobian",
+    "f_and_jacobians",
     "linearize_dynamics",
     "linearize_measurement",
 ]
@@ -120,6 +121,16 @@ def f_and_jacobian(dynamics: Dynamics, x: FloatArray, u: Any) -> tuple[FloatArra
         return np.asarray(fx, dtype=np.float64), np.asarray(F, dtype=np.float64)
     F, _ = dynamics.jacobian(x, u)
     return np.asarray(dynamics.f(x, u), dtype=np.float64), np.asarray(F, dtype=np.float64)
+
+
+def f_and_jacobians(dynamics: Dynamics, x: FloatArray, u: Any) -> tuple[Any, Any, Any]:
+    """``(f(x, u), df/dx, df/du)``, in one model pass when the dynamics offer
+    ``f_and_jacobian`` (the arrays as the model returns them)."""
+    both = getattr(dynamics, "f_and_jacobian", None)
+    if both is not None:
+        return both(x, u)  # type: ignore[no-any-return]
+    F, G = dynamics.jacobian(x, u)
+    return dynamics.f(x, u), F, G
 
 
 def linearize_dynamics(

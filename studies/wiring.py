@@ -14,7 +14,7 @@ import numpy as np
 
 from estimators.augment import ConstantStates
 from estimators.gaussian import Gaussian
-from estimators.interfaces import linearize_dynamics
+from estimators.interfaces import f_and_jacobians, linearize_dynamics
 from estimators.layout import LATENT, PARAMETERS, StateLayout
 from plant.errors import ConfigError
 from plant.tissue import BRAIN
@@ -75,9 +75,7 @@ class InflatedNoise:
 
     def f_and_jacobian(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Next state and Jacobians in one pass, when the wrapped model has it."""
-        if hasattr(self._base, "f_and_jacobian"):
-            return self._base.f_and_jacobian(x, u)
-        return (self._base.f(x, u), *self._base.jacobian(x, u))
+        return f_and_jacobians(self._base, x, u)  # type: ignore[no-any-return]
 
     def linearize(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f``, ``F`` and this model's ``Q`` in one pass (see ``Dynamics.linearize``)."""
