@@ -24,7 +24,7 @@ The solver is sequential linear programming with a trust region (SLP): each
 iteration linearises the objective and the constraint (the constraint taken as
 its maximum over each block and over each third of the coast, at the step where
 it is largest, with one slack so that a plan that starts above the limit is
-first brought back under it), solves the small LP (HiGHS, through scipy), and
+first brought back under it), solves the small LP (HiGHS, :mod:`control.lp`), and
 accepts the step if it keeps the plan feasible and adds dose (else it halves the
 trust region). The optimum rides the constraint, a vertex of the LP, so a few
 iterations reach it; warm-started from the previous plan, one to three. It is
@@ -52,12 +52,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linprog
 
 from control.interfaces import NO_STOP, OFF_C, ControlContext
+from control.lp import DenseLP
+from control.paths import block_sensitivities, variance_along
 from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian, StateLayout
-from estimators.interfaces import f_and_jacobians, linearize_dynamics
+from estimators.interfaces import LinearizedRollout, linearized_rollout
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.validation import check_nonnegative, check_positive
@@ -152,6 +153,7 @@ class _Rollout:
     dose_gain_min: float  # the dose the plan adds
     dT_dv: np.ndarray  # (total, B)
     dgain_dv: np.ndarray  # (B,)
+    path: LinearizedRollout  # the model linearised along the plan
 
 
 class _Problem:
@@ -182,6 +184,7 @@ class _Problem:
         self.limit_C = self.accept_C - _BACKOFF_C
         self.lo = np.full(self.blocks, params.u_min_C)
         self.hi = np.full(self.blocks, params.u_max_C)
+        self._lp = DenseLP()
 
     def inputs(self, v: np.ndarray) -> np.ndarray:
         """The per-step inputs of the block inputs ``v``, coast included."""
@@ -189,26 +192,11 @@ class _Problem:
 
     def rollout(self, x0: np.ndarray, v: np.ndarray) -> _Rollout:
         """States from ``x0`` under ``v``, and their sensitivities (forward, with F and G)."""
-        dyn = self.dynamics
-        x = np.array(x0, dtype=float)
-        cem0 = float(x[self.i_C])
-        S = np.zeros((self.n, self.blocks))
-        T = np.empty(self.total)
-        dT = np.empty((self.total, self.blocks))
-        u = np.empty(1)
-        for k, u_k in enumerate(self.inputs(v)):
-            u[0] = u_k
-            x_next, F, G = f_and_jacobians(dyn, x, u)
-            S = F @ S
-            b = self.block_of[k]
-            if b >= 0:
-                S[:, b] += G[:, 0]
-            x = x_next
-            T[k] = x[self.i_T]
-            dT[k] = S[self.i_T]
-            if k == self.plan_steps - 1:
-                gain, dgain = float(x[self.i_C]) - cem0, S[self.i_C].copy()
-        return _Rollout(T, gain, dT, dgain)
+        path = linearized_rollout(self.dynamics, x0, self.inputs(v))
+        S = block_sensitivities(path.F, path.G, self.block_of, self.blocks)
+        end = self.plan_steps
+        gain = float(path.X[end, self.i_C]) - float(path.X[0, self.i_C])
+        return _Rollout(path.X[1:, self.i_T], gain, S[:, self.i_T], S[end - 1, self.i_C], path)
 
     def lp_step(
         self, r: _Rollout, v: np.ndarray, sd: np.ndarray, z: float, radius: float
@@ -221,30 +209,25 @@ class _Problem:
         g_scale = max(float(np.max(np.abs(g))), 1e-300)
         # the LP in (d, slack): min g.d + cost slack, c + A d <= slack, within the box
         A = np.hstack([r.dT_dv[rows], -np.ones((len(rows), 1))])
-        bounds = [
-            (max(lo, -radius), min(hi, radius))
-            for lo, hi in zip(self.lo - v, self.hi - v, strict=True)
-        ] + [(0.0, None)]
+        lo = np.append(np.maximum(self.lo - v, -radius), 0.0)
+        hi = np.append(np.minimum(self.hi - v, radius), np.inf)
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(c)) and np.isfinite(g_scale)):
             return None  # a model that left its range: no step
-        sol = linprog(
-            np.append(g / g_scale, _SLACK_COST),
-            A_ub=A,
-            b_ub=-c[rows],
-            bounds=bounds,
-            method="highs",
-        )
-        if sol.status != 0:
-            return None
-        return np.asarray(sol.x[: self.blocks], dtype=float)
+        x = self._lp.solve(np.append(g / g_scale, _SLACK_COST), A, -c[rows], lo, hi)
+        return None if x is None else x[: self.blocks]
 
 
 #: Cost of the constraint's slack (per C of violation, far above any dose gradient).
 _SLACK_COST = 1e4
 #: Trust region at the first iteration (C) and the step below which a solve has converged.
 _RADIUS_C, _CONVERGED_C = 10.0, 0.1
-#: Relative gain in dose, promised by the LP, below which a feasible plan is final.
-_CONVERGED_GAIN = 1e-3
+#: Relative gain in dose, promised by the LP, below which a feasible plan is final (and
+#: with a change in violation below ``_CONVERGED_VIOLATION_C``, C, a rejected step ends
+#: the solve).
+_CONVERGED_GAIN, _CONVERGED_VIOLATION_C = 1e-3, 1e-3
+#: The next solve's first trust region: this factor times the last one's final region,
+#: at least the minimum (C).
+_WARM_RADIUS_FACTOR, _WARM_RADIUS_MIN_C = 4.0, 0.4
 #: Constraint violation (C) a plan may keep (rounding in the rollout).
 _FEASIBLE_C = 1e-6
 #: How far below the constraint the solver aims (C; see ``_Problem.limit_C``).
@@ -287,6 +270,7 @@ class MPCController:
         # full power: at rest a plan of it is safe, and the first solve only trims it
         self._v_guess = self._problem.hi.copy()
         self._solve_s: list[float] = []
+        self._radius = _RADIUS_C
 
     # -- the controller protocol ---------------------------------------------------
     def act(self, t_s: float, belief: Gaussian | None, y: np.ndarray) -> float:
@@ -314,25 +298,26 @@ class MPCController:
         return float(self._plan[age])
 
     # -- planning -----------------------------------------------------------------
-    def _sd_along(self, belief: Gaussian, inputs: np.ndarray) -> np.ndarray:
-        """sd of T after each step of ``inputs``: the covariance linearised along the mean."""
-        dyn = self.context.dynamics
-        x = np.asarray(belief.mean, dtype=float)
-        P = np.asarray(belief.cov, dtype=float)
-        i_T = self._problem.i_T
-        out = np.empty(inputs.size)
-        for j, u in enumerate(inputs):
-            x, F, Q = linearize_dynamics(dyn, x, np.array([u]))
-            P = F @ P @ F.T + Q
-            out[j] = math.sqrt(max(float(P[i_T, i_T]), 0.0))
-        return out
+    def _sd_along(self, belief: Gaussian, path: LinearizedRollout) -> np.ndarray:
+        """sd of T after each step of a plan: the belief's covariance propagated along the
+        model linearised along the plan from the belief's mean (``path``)."""
+        P = np.asarray(belief.cov, dtype=np.float64)
+        var = variance_along(P, path.F, path.Q, self._problem.i_T)
+        return np.sqrt(np.maximum(var, 0.0))
 
     def _solve(self, t_s: float, k: int, belief: Gaussian) -> None:
         pb = self._problem
         x0 = np.asarray(belief.mean, dtype=float)
+        guess = np.clip(self._v_guess, pb.lo, pb.hi)
+        if not self._solve_s:
+            # Untimed: the compiled kernels and the LP solver load at their first call in
+            # a process (about 0.2 s), a cost of starting up, not of a decision.
+            warm = pb.rollout(x0, guess)
+            pb.lp_step(warm, guess, self._sd_along(belief, warm.path), self.params.z, 1.0)
         start = time.perf_counter()
-        sd = self._sd_along(belief, pb.inputs(self._v_guess))
-        v, r, status = self._slp(x0, np.clip(self._v_guess, pb.lo, pb.hi), sd)
+        first = pb.rollout(x0, guess)
+        sd = self._sd_along(belief, first.path)
+        v, r, status = self._slp(x0, guess, first, sd)
         elapsed = time.perf_counter() - start
         self._solve_s.append(elapsed)
         if status == OK:
@@ -357,12 +342,16 @@ class MPCController:
         }
 
     def _slp(
-        self, x0: np.ndarray, v: np.ndarray, sd: np.ndarray
+        self, x0: np.ndarray, v: np.ndarray, r: _Rollout, sd: np.ndarray
     ) -> tuple[np.ndarray, _Rollout, str]:
-        """The plan from the guess ``v``: ``(v, its rollout, status)`` (see the module notes)."""
+        """The plan from the guess ``v`` (rolled out: ``r``): ``(v, its rollout, status)``
+        (see the module notes)."""
         pb, z = self._problem, self.params.z
-        r = pb.rollout(x0, v)
-        radius = _RADIUS_C
+        radius = self._radius
+        if self._violation(r, sd) > _STEP_TOLERANCE_C and np.all(v <= pb.lo):
+            # off throughout and still above the limit: no input is lower, so no plan is
+            # feasible (the step the LP would try only heats where it does not count)
+            return v, r, INFEASIBLE
         for _ in range(self.params.max_iter):
             d = pb.lp_step(r, v, sd, z, radius)
             if d is None:  # the LP solver failed: keep the plan so far, if it is feasible
@@ -383,6 +372,9 @@ class MPCController:
                     v, r = trial, r_trial
                     radius = min(2.0 * radius, _RADIUS_C)
                     break
+                if self._negligible(r_trial, r, sd):
+                    radius = 0.0  # a smaller step would change less still: converged
+                    break
                 radius = 0.5 * float(np.max(np.abs(d)))
                 if radius < _CONVERGED_C:
                     break
@@ -393,6 +385,10 @@ class MPCController:
                     break
             if radius < _CONVERGED_C:
                 break
+        # the next solve starts from this one's trust region, a little wider: near the
+        # optimum the plan moves little from solve to solve, and a region that starts
+        # wide is only halved back, one rejected trial at a time
+        self._radius = min(max(_WARM_RADIUS_FACTOR * radius, _WARM_RADIUS_MIN_C), _RADIUS_C)
         ok = self._violation(r, sd, self._problem.accept_C) <= _FEASIBLE_C
         return v, r, OK if ok else INFEASIBLE
 
@@ -403,6 +399,14 @@ class MPCController:
         if not math.isfinite(worst):  # NaN or inf in the rollout: never feasible
             return math.inf
         return max(0.0, worst - limit)
+
+    def _negligible(self, new: _Rollout, old: _Rollout, sd: np.ndarray) -> bool:
+        """A rejected trial that changed the dose and the violation by almost nothing."""
+        if not math.isfinite(new.dose_gain_min) or old.dose_gain_min <= 0:
+            return False
+        gain = abs(new.dose_gain_min / old.dose_gain_min - 1.0)
+        worse = self._violation(new, sd) - self._violation(old, sd)
+        return gain < _CONVERGED_GAIN and abs(worse) < _CONVERGED_VIOLATION_C
 
     def _better(self, new: _Rollout, old: _Rollout, sd: np.ndarray) -> bool:
         """A feasible plan adding more dose, or a less infeasible one."""

@@ -14,7 +14,12 @@ from typing import Any
 import numpy as np
 
 from estimators.errors import EstimatorConfigError
-from estimators.interfaces import FloatArray, f_and_jacobians, linearize_dynamics
+from estimators.interfaces import (
+    FloatArray,
+    f_and_jacobians,
+    linearize_dynamics,
+    linearized_rollout,
+)
 from estimators.layout import StateLayout
 
 __all__ = ["ConstantStates"]
@@ -83,6 +88,18 @@ class ConstantStates:
         x = np.asarray(x, dtype=float)
         fx, F, Q = linearize_dynamics(self._base, x[..., : self._n], u)
         return self._with_constants(fx, x), self._block(F), self._noise_block(np.asarray(Q))
+
+    def linearized_rollout(
+        self, x0: FloatArray, u: Any
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The base's path (its own compiled one, when it has it) with the constants
+        appended (see :func:`estimators.interfaces.linearized_rollout`)."""
+        x0 = np.asarray(x0, dtype=float)
+        X_b, F_b, G_b, Q_b = linearized_rollout(self._base, x0[: self._n], u)
+        X = np.empty((X_b.shape[0], self.dim))
+        X[:, : self._n] = X_b
+        X[:, self._n :] = x0[self._n :]
+        return X, self._block(F_b), self._pad_rows(G_b), self._noise_block(np.asarray(Q_b))
 
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""

@@ -19,7 +19,10 @@ one call per quantity; the results must equal those of the plain methods):
   process noise, everything an EKF predict needs (see :func:`linearize_dynamics`);
 - ``Measurement.linearize(x) -> (h, H, R)``: the predicted measurement, ``dh/dx``
   and the noise covariance, everything an EKF update needs (see
-  :func:`linearize_measurement`).
+  :func:`linearize_measurement`);
+- ``Dynamics.linearized_rollout(x0, u) -> LinearizedRollout``: the mean's path
+  under a sequence of inputs with ``F``, ``G`` and ``Q`` at every step, what a
+  planner over the model needs (see :func:`linearized_rollout`).
 
 The extensions return float64 ndarrays (they are on the per-step path, so the
 filters do not convert them); :func:`estimators.testing.check_models` checks them
@@ -31,7 +34,7 @@ against the plain methods.
 
 from __future__ import annotations
 
-from typing import Any, Protocol, TypeAlias, runtime_checkable
+from typing import Any, NamedTuple, Protocol, TypeAlias, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -40,11 +43,14 @@ __all__ = [
     "ArrayLike",
     "Dynamics",
     "FloatArray",
+    "LinearizedRollout",
     "Measurement",
     "f_and_jacobian",
     "f_and_jacobians",
     "linearize_dynamics",
     "linearize_measurement",
+    "linearized_rollout",
+    "rollout_by_steps",
 ]
 
 FloatArray: TypeAlias = npt.NDArray[np.float64]
@@ -156,3 +162,54 @@ def linearize_measurement(
         np.asarray(measurement.jacobian(x), dtype=np.float64),
         np.asarray(measurement.noise(x), dtype=np.float64),
     )
+
+
+class LinearizedRollout(NamedTuple):
+    """The mean's path under a sequence of ``K`` inputs and the model linearised along it.
+
+    Attributes
+    ----------
+    X : (K + 1, n)
+        The start, then the state after each step.
+    F, G, Q : (K, n, n), (K, n, m), (K, n, n)
+        ``df/dx``, ``df/du`` and the process noise at ``(X[k], u[k])``.
+    """
+
+    X: FloatArray
+    F: FloatArray
+    G: FloatArray
+    Q: FloatArray
+
+
+def linearized_rollout(dynamics: Dynamics, x0: FloatArray, u: Any) -> LinearizedRollout:
+    """The path from ``x0 (n,)`` under ``u (K,)`` or ``(K, m)``, linearised at every step.
+
+    In one compiled call when the dynamics offer ``linearized_rollout(x0, u) ->
+    (X, F, G, Q)`` (the learned models and their wrappers do), else step by step
+    (:func:`rollout_by_steps`).
+    """
+    own = getattr(dynamics, "linearized_rollout", None)
+    if own is not None:
+        return LinearizedRollout(*own(x0, u))
+    return rollout_by_steps(dynamics, x0, u)
+
+
+def rollout_by_steps(dynamics: Dynamics, x0: FloatArray, u: Any) -> LinearizedRollout:
+    """:func:`linearized_rollout` from the model's one-step methods, one step at a time
+    (each input given to the model as an array ``(m,)``, as the estimators do)."""
+    x = np.array(x0, dtype=np.float64)
+    U = np.asarray(u, dtype=np.float64)
+    if U.ndim == 1:
+        U = U[:, None]
+    K, m = U.shape
+    n = x.size
+    X = np.empty((K + 1, n))
+    X[0] = x
+    F = np.empty((K, n, n))
+    G = np.empty((K, n, m))
+    Q = np.empty((K, n, n))
+    for k in range(K):
+        fx, F[k], G[k] = f_and_jacobians(dynamics, X[k], U[k])
+        Q[k] = dynamics.process_noise(X[k], U[k])
+        X[k + 1] = fx
+    return LinearizedRollout(X, F, G, Q)

@@ -47,6 +47,7 @@ from scipy import stats
 from estimators.base import Estimator
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
+from estimators.interfaces import linearized_rollout, rollout_by_steps
 from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.numeric import PSD_RTOL, TINY
 
@@ -187,6 +188,8 @@ def check_models(
     plain methods when a model has them, without converting what they return;
     this checks that each present one returns float64 arrays equal to what the
     plain methods give, for one state ``x (n,)`` and, with ``x (N, n)``, a batch.
+    For one state, ``Dynamics.linearized_rollout`` (what a planner calls) is checked
+    over four steps of ``u`` against the one-step methods.
 
     Parameters
     ----------
@@ -241,6 +244,18 @@ def check_models(
         for got, key in zip(measurement.linearize(x), "hHR", strict=True):
             same(got, key, "Measurement.linearize")
         checked.append("Measurement.linearize")
+    if hasattr(dynamics, "linearized_rollout") and np.ndim(x) == 1:
+        u_seq = np.repeat(np.atleast_1d(np.asarray(u, dtype=np.float64))[None], 4, axis=0)
+        got_path = linearized_rollout(dynamics, x, u_seq)
+        ref_path = rollout_by_steps(dynamics, x, u_seq)
+        for key, got, ref in zip("XFGQ", got_path, ref_path, strict=True):
+            what = f"Dynamics.linearized_rollout: {key}"
+            if not (isinstance(got, np.ndarray) and got.dtype == np.float64):
+                raise AssertionError(f"{what} is not a float64 ndarray ({type(got).__name__})")
+            if got.shape != ref.shape:
+                raise AssertionError(f"{what} has shape {got.shape}, step by step {ref.shape}")
+            _close(got, ref, rtol, what)
+        checked.append("Dynamics.linearized_rollout")
     return checked
 
 

@@ -23,6 +23,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from nss.kernels import fj_one
 from nss.layout import PARAMETERS, PHYSICAL
 from plant.errors import ConfigError
 
@@ -165,6 +166,23 @@ class BodyOffset:
         out, F, _, Q = self._linear(x, self._base_packed(xs, us, with_Q=True), with_Q=True)
         assert Q is not None
         return out, F, Q
+
+    def linearized_rollout(
+        self, x0: FloatArray, u: Any
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The mean's path from ``x0 (n + 1,)`` under ``u (K,)`` and the model linearised
+        along it: ``X (K + 1, n + 1)``, ``F``, ``G (K, n + 1, 1)``, ``Q`` (see
+        :func:`estimators.interfaces.linearized_rollout`); one compiled call over a
+        learned base (``NSSDynamics``), else step by step."""
+        path_args = getattr(self._base, "path_args", None)
+        if path_args is None:
+            return _by_steps(self, x0, u)
+        x = np.array(x0, dtype=np.float64)
+        if x.shape != (self._n + 1,):
+            raise ValueError(f"x0 must have shape ({self._n + 1},), got {x.shape}")
+        _, U = path_args(x[: self._n], u)
+        X, F, G, Q = _rollout(x, U, *self._base.kernel_args, self._params)
+        return X, F, G[:, :, None], Q
 
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base(x', u - delta), walk_std^2)`` (batches too)."""
@@ -322,6 +340,50 @@ def _linear(X, P, with_Q, p):  # type: ignore[no-untyped-def]  # pragma: no cove
         F[i, iT, n] += 1.0
         F[i, n, n] = 1.0
     return out, F, G, Q
+
+
+@numba.njit(cache=True)
+def _rollout(x0, U, w, layout, params, hsize, p):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """The path from ``x0`` under ``U``: at each step the base's :func:`nss.kernels.fj_one`
+    at the shifted state and input, then :func:`_linear` (what ``linearize`` and
+    ``f_and_jacobian`` compute for one state, step after step)."""
+    K, n1 = U.shape[0], x0.shape[0]
+    n = n1 - 1
+    iT = int(p[0])
+    X = np.empty((K + 1, n1))
+    F = np.empty((K, n1, n1))
+    G = np.empty((K, n1))
+    Q = np.empty((K, n1, n1))
+    X[0] = x0
+    xs = np.empty(n)
+    for k in range(K):
+        x = X[k : k + 1]
+        d = x[0, n]
+        for j in range(n):
+            xs[j] = x[0, j]
+        xs[iT] -= d
+        packed = fj_one(xs, U[k] - d, w, layout, params, hsize)
+        out, Fk, Gk, Qk = _linear(x, packed.reshape(1, 2 * n + 2, n), True, p)
+        X[k + 1] = out[0]
+        F[k] = Fk[0]
+        G[k] = Gk[0]
+        Q[k] = Qk[0]
+    return X, F, G, Q
+
+
+def _by_steps(dyn: Any, x0: FloatArray, u: Any) -> tuple[FloatArray, ...]:
+    """The path one step at a time (a base without the compiled path)."""
+    x = np.array(x0, dtype=np.float64)
+    U = np.asarray(u, dtype=np.float64).reshape(-1)
+    X = np.empty((U.size + 1, x.size))
+    X[0] = x
+    F = np.empty((U.size, x.size, x.size))
+    G = np.empty((U.size, x.size, 1))
+    Q = np.empty((U.size, x.size, x.size))
+    for k in range(U.size):
+        X[k + 1], F[k], G[k] = dyn.f_and_jacobian(X[k], U[k : k + 1])
+        Q[k] = dyn.process_noise(X[k], U[k : k + 1])
+    return X, F, G, Q
 
 
 @numba.njit(cache=True)

@@ -46,7 +46,7 @@ from nss.normalization import Normalizer
 from plant.errors import DataError
 from plant.tissue import BRAIN
 
-__all__ = ["BLOCK", "PARALLEL_MIN_STATES", "FoldedMap", "NSSDynamics"]
+__all__ = ["BLOCK", "PARALLEL_MIN_STATES", "FoldedMap", "NSSDynamics", "unpack_rollout"]
 
 FloatArray = NDArray[np.float64]
 _F64 = np.dtype(np.float64)
@@ -109,6 +109,18 @@ class FoldedMap:
     i_dR: int
     i_ts: int
     n_core: int
+
+
+def unpack_rollout(
+    x0: FloatArray, packed: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """``(X, F, G, Q)`` of a path from the rows ``(K, 2n + 2, n)`` of
+    :func:`nss.kernels.rollout_packed` (views of one array, but ``X``)."""
+    n = x0.shape[0]
+    X = np.empty((packed.shape[0] + 1, n))
+    X[0] = x0
+    X[1:] = packed[:, 0]
+    return X, packed[:, 1 : n + 1], packed[:, n + 1, :, None], packed[:, n + 2 :]
 
 
 class NSSDynamics:
@@ -461,6 +473,37 @@ class NSSDynamics:
         for k in range(u.shape[-1]):
             out[..., k + 1, :] = self.f(out[..., k, :], u[..., k])
         return out
+
+    def linearized_rollout(
+        self, x0: ArrayLike, u_C: ArrayLike
+    ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The mean's path from ``x0 (n,)`` under ``u_C (K,)`` (or ``(K, 1)``) and the
+        model linearised along it, in one compiled call: ``X (K + 1, n)`` (the start,
+        then the state after each step), ``F (K, n, n)``, ``G (K, n, 1)`` and
+        ``Q (K, n, n)`` at ``(X[k], u_C[k])`` (see
+        :func:`estimators.interfaces.linearized_rollout`)."""
+        x, U = self.path_args(x0, u_C)
+        return unpack_rollout(x, kernels.rollout_packed(x, U, *self._kernel_args))
+
+    @property
+    def kernel_args(self) -> tuple[FloatArray, NDArray[np.int64], FloatArray, int]:
+        """The folded weights, their layout, the scalar parameters and the hidden size:
+        the arguments the one-state kernels of :mod:`nss.kernels` take after ``(x, u)``
+        (for compiled wrappers of this package, :mod:`nss.body`)."""
+        return self._kernel_args
+
+    def path_args(self, x0: ArrayLike, u_C: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """``x0`` as a contiguous ``(n,)`` float64 array and ``u_C`` as ``(K,)``
+        (ValueError for other shapes): the arguments of the path kernels."""
+        x = np.array(x0, dtype=np.float64)  # a copy: the kernels' start, the caller's own
+        if x.shape != self._shape1:
+            raise ValueError(f"x0 must have shape ({self.dim},), got {x.shape}")
+        U = np.asarray(u_C, dtype=np.float64)
+        if U.ndim == 2 and U.shape[1] == 1:
+            U = U[:, 0]
+        if U.ndim != 1:
+            raise ValueError(f"u_C must have shape (K,) or (K, 1), got {U.shape}")
+        return x, np.ascontiguousarray(U)
 
     # -- argument handling -------------------------------------------------------
     def _as_one(self, x: Any, u: Any) -> tuple[FloatArray, float] | None:

@@ -48,6 +48,7 @@ __all__ = [
     "pack",
     "pack_params",
     "process_noise_batch",
+    "rollout_packed",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -464,6 +465,30 @@ def fj_one(
     d = xn[1] - x[1]
     q = params[_Q_REL] * d
     out[n + 3, 1] = q * q + params[_Q_ABS2]
+    return out
+
+
+@numba.njit(**_JIT)
+def rollout_packed(
+    x0: FloatArray,
+    U: FloatArray,
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    hsize: int,
+) -> FloatArray:
+    """:func:`fj_one` along the path from ``x0 (n,)`` under ``U (K,)``: ``(K, 2n + 2, n)``.
+
+    Step ``k``'s rows are those of ``fj_one`` at the state after ``k`` steps (its row 0,
+    the next state, is where step ``k + 1`` starts): what a planner asks of the model
+    for a whole plan, in one call instead of ``K``.
+    """
+    K, n = U.shape[0], x0.shape[0]
+    out = np.empty((K, 2 * n + 2, n))
+    x = x0.copy()
+    for k in range(K):
+        out[k] = fj_one(x, U[k], w, layout, params, hsize)
+        x = out[k, 0].copy()
     return out
 
 

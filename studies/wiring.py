@@ -14,7 +14,7 @@ import numpy as np
 
 from estimators.augment import ConstantStates
 from estimators.gaussian import Gaussian
-from estimators.interfaces import f_and_jacobians, linearize_dynamics
+from estimators.interfaces import f_and_jacobians, linearize_dynamics, linearized_rollout
 from estimators.layout import LATENT, PARAMETERS, StateLayout
 from plant.errors import ConfigError
 from plant.tissue import BRAIN
@@ -81,6 +81,14 @@ class InflatedNoise:
         """``f``, ``F`` and this model's ``Q`` in one pass (see ``Dynamics.linearize``)."""
         fx, F, Q = linearize_dynamics(self._base, x, u)
         return fx, F, self.scale * Q + self._extra
+
+    def linearized_rollout(
+        self, x0: np.ndarray, u: Any
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The wrapped model's path (see :func:`estimators.interfaces.linearized_rollout`),
+        with this model's ``Q``."""
+        X, F, G, Q = linearized_rollout(self._base, x0, u)
+        return X, F, G, self.scale * Q + self._extra
 
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""

@@ -150,6 +150,23 @@ def test_an_infeasible_start_falls_back_to_off_and_recovers() -> None:
     assert x[0] == pytest.approx(limit, abs=0.01)
 
 
+def test_a_plan_off_throughout_and_above_the_limit_is_infeasible_without_an_lp(
+    monkeypatch,
+) -> None:
+    """No input is lower than off: once off is infeasible, the solve says so at once."""
+    body = FirstOrderBody()
+    c = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0)
+    assert c.act(0.0, _exact(np.array([48.0, 0.0])), np.array([0.0])) == OFF_C
+    calls = []
+    lp_step = c._problem.lp_step
+    monkeypatch.setattr(c._problem, "lp_step", lambda *a, **k: calls.append(1) or lp_step(*a))
+    assert c.act(1.0, _exact(np.array([47.5, 0.0])), np.array([0.0])) == OFF_C
+    assert c.plans[-1][4] == INFEASIBLE and calls == []
+    # below the limit again, the solver runs and heats
+    assert c.act(2.0, _exact(np.array([40.0, 0.0])), np.array([0.0])) > OFF_C
+    assert calls
+
+
 def test_a_failing_lp_solver_keeps_a_safe_plan_and_is_counted(monkeypatch) -> None:
     body = FirstOrderBody()
     c = _controller(body, plan_s=2.0, block_s=1.0, coast_s=2.0)

@@ -399,6 +399,24 @@ def test_check_models_accepts_exact_extensions_and_names_a_wrong_one():
     with pytest.raises(AssertionError, match="H is not a float64 ndarray"):
         check_models(d, ListH(m.H, m.R), x, 1.0)
 
+    from estimators.interfaces import rollout_by_steps
+
+    class OwnPath(_LinearizedLinear):
+        def linearized_rollout(self, x0, u):
+            return tuple(rollout_by_steps(self, x0, u))
+
+    assert check_models(OwnPath(d.A, d.B, d.Q, d.c), m, x, 1.0)[-1] == (
+        "Dynamics.linearized_rollout"
+    )
+
+    class PathOffByAStep(OwnPath):
+        def linearized_rollout(self, x0, u):
+            X, F, G, Q = super().linearized_rollout(x0, u)
+            return np.vstack([X[:1], X[:-1]]), F, G, Q
+
+    with pytest.raises(AssertionError, match=r"Dynamics\.linearized_rollout: X"):
+        check_models(PathOffByAStep(d.A, d.B, d.Q, d.c), m, x, 1.0)
+
 
 @pytest.mark.parametrize("name", ["ekf", "ukf", "pf", "fls", "openloop"])
 def test_step_checks_its_inputs_before_predicting(name):

@@ -343,7 +343,8 @@ def test_batches_are_bitwise_the_same_on_any_number_of_threads() -> None:
 
 def test_one_pass_methods_equal_the_plain_methods() -> None:
     """f_and_jacobian / linearize (and CemMeasurement.linearize) pass check_models, for
-    every architecture, one state and a batch, and through the studies' noise wrapper."""
+    every architecture, one state and a batch, and through the studies' noise wrapper;
+    so does linearized_rollout, for one state."""
     from estimators.testing import check_models
     from plant.sensors import CemMeasurement
     from studies.wiring import InflatedNoise
@@ -356,10 +357,12 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
         for model in (dyn, InflatedNoise(dyn, 1.5, 0.01)):
             for x, u in ((X[0], U[0]), (X[1], float(U[1, 0])), (X, U)):
                 checked = check_models(model, meas, x, u)
+                path = ["Dynamics.linearized_rollout"] if np.ndim(x) == 1 else []
                 assert checked == [
                     "Dynamics.f_and_jacobian",
                     "Dynamics.linearize",
                     "Measurement.linearize",
+                    *path,
                 ]
         # one state through the packed kernel equals the same state in a batch
         fb, Fb, Qb = dyn.linearize(X, U)
