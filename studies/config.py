@@ -26,6 +26,7 @@ A study file looks like::
     [[controllers]]               # closed loop: or controllers listed by name
     name = "predictive"
     settings = { z = 3.0 }
+    estimators = ["ekf"]          # over these estimators only (default: all)
 
 A condition applies the paper's errors by field (``d_alpha``, ``d_R``, ``shift``,
 ``random_halfwidth``, ``noise``, ``dropout_prob``) and any registered error model
@@ -417,15 +418,27 @@ class ControllerSpec:
 
     Settings the controller has but does not give here come from the study's
     ``[stop]`` table (``T_limit_C``, ``level_C``, ``cem_target_min``, ...). ``label``
-    tells two specs of one controller apart (default: the name).
+    tells two specs of one controller apart (default: the name). ``estimators``
+    (labels) limits the rows of a controller that acts on a belief to those
+    estimators (empty: every estimator of the study), e.g. the stop rules over the
+    EKF alone beside an MPC over three filters.
     """
 
     name: str
     settings: tuple[tuple[str, Any], ...] = ()
     label: str = ""
+    estimators: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", settings_tuple(self.settings, "controller settings"))
+        labels = (self.estimators,) if isinstance(self.estimators, str) else self.estimators
+        if not isinstance(labels, list | tuple) or not all(
+            isinstance(x, str) and x for x in labels
+        ):
+            raise ConfigError(
+                f"controller estimators must be a list of estimator labels, got {labels!r}"
+            )
+        object.__setattr__(self, "estimators", tuple(labels))
         if not isinstance(self.name, str) or not self.name:
             raise ConfigError(f"controller name must be a registered name, got {self.name!r}")
         CONTROLLERS.get(self.name)
@@ -692,7 +705,19 @@ class StudyConfig:
             dup = {n for n in items if items.count(n) > 1}
             if dup:
                 raise ConfigError(f"duplicate {what} {sorted(dup)[0]!r}")
-        if self.has_bayes and BAYES in [e.label for e in self.estimators]:
+        labels = [e.label for e in self.estimators]
+        for c in self.controllers:
+            if c.estimators and not c.needs_estimator:
+                raise ConfigError(
+                    f"controller {c.label!r} acts on no estimator: estimators does not apply"
+                )
+            missing = [x for x in c.estimators if x not in labels]
+            if missing:
+                raise ConfigError(
+                    f"controller {c.label!r} names estimator {missing[0]!r}, which the study "
+                    f"does not have (its estimators: {', '.join(labels)})"
+                )
+        if self.has_bayes and BAYES in labels:
             raise ConfigError(
                 f"estimator label {BAYES!r} is the exact reference's row; label it otherwise"
             )
@@ -737,6 +762,7 @@ class StudyConfig:
         ]
         d["controllers"] = [
             {"name": c.name, "label": c.label, "settings": dict(c.settings)}
+            | ({"estimators": list(c.estimators)} if c.estimators else {})
             for c in self.controllers
         ]
         for c in d["conditions"]:
@@ -781,7 +807,8 @@ class StudyConfig:
 
         Open loop: one row per estimator, labelled by it. Closed loop: the
         controllers that need no estimator first (the oracle, labelled by the
-        controller), then each estimator with each controller (``ekf/paper``).
+        controller), then each estimator with each controller (``ekf/paper``), or
+        with those naming it in their ``estimators``.
         """
         if self.kind == "open_loop":
             return [Row(e.label, e, _PLAYBACK) for e in self.estimators]
@@ -793,6 +820,7 @@ class StudyConfig:
             Row(f"{e.label}/{c.label}", e, c)
             for e in self.estimators
             for c in self.controller_specs()
+            if not c.estimators or e.label in c.estimators
         ]
         return rows
 
@@ -901,7 +929,7 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
         allowed = {"name", "settings", "label"} | (
-            {"latent_std"} if spec_type is EstimatorSpec else set()
+            {"latent_std"} if spec_type is EstimatorSpec else {"estimators"}
         )
         unknown = _unknown(e, allowed)
         if unknown:
@@ -913,7 +941,7 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         settings = e.get("settings", {})
         if not isinstance(settings, Mapping):
             raise ConfigError(f"{where}.settings must be a table")
-        extra = {"latent_std": e["latent_std"]} if "latent_std" in e else {}
+        extra = {k: e[k] for k in ("latent_std", "estimators") if k in e}
         specs.append(
             spec_type(name=e["name"], label=e.get("label", ""), settings=settings, **extra)
         )

@@ -91,7 +91,6 @@ def test_readme_study_with_controllers_and_errors_loads() -> None:
         "ekf/paper",
         "ekf/predictive-z3",
         "pf/paper",
-        "pf/predictive-z3",
     ]
     spread = study.conditions[1]
     assert spread.has_spreads and spread.d_alpha.sd == 0.05
