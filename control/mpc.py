@@ -27,7 +27,14 @@ it is largest, with one slack so that a plan that starts above the limit is
 first brought back under it), solves the small LP (HiGHS, :mod:`control.lp`), and
 accepts the step if it keeps the plan feasible and adds dose (else it halves the
 trust region). The optimum rides the constraint, a vertex of the LP, so a few
-iterations reach it; warm-started from the previous plan, one to three. It is
+iterations reach it; warm-started from the previous plan, one to three. The trust
+region starts from the previous solve's (four times it, at least 0.4 C); a rejected
+step that changes the dose by less than 0.1 % and the violation by less than
+0.001 C ends the solve, and a plan that is off throughout and still above the limit
+ends it at once (no input is lower). The model's path and its Jacobians come in one
+compiled call per plan (``Dynamics.linearized_rollout``), the sensitivities from
+:mod:`control.paths`, the propagated sd from
+:func:`estimators.compiled.predict_variance_along`. It is
 checked against IPOPT on the exact symbolic model (:mod:`control.symbolic`) in
 the tests, which is far slower (measured: about 1.4 s per plan with the exact
 Hessian on a loaded two-core machine, against milliseconds here).
@@ -55,9 +62,10 @@ import numpy as np
 
 from control.interfaces import NO_STOP, OFF_C, ControlContext
 from control.lp import DenseLP
-from control.paths import block_sensitivities, variance_along
+from control.paths import block_sensitivities
 from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian, StateLayout
+from estimators.compiled import predict_variance_along
 from estimators.interfaces import LinearizedRollout, linearized_rollout
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
@@ -302,7 +310,7 @@ class MPCController:
         """sd of T after each step of a plan: the belief's covariance propagated along the
         model linearised along the plan from the belief's mean (``path``)."""
         P = np.asarray(belief.cov, dtype=np.float64)
-        var = variance_along(P, path.F, path.Q, self._problem.i_T)
+        var = predict_variance_along(P, path.F, path.Q, self._problem.i_T)
         return np.sqrt(np.maximum(var, 0.0))
 
     def _solve(self, t_s: float, k: int, belief: Gaussian) -> None:

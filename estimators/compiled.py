@@ -34,6 +34,7 @@ __all__ = [
     "predict_cov",
     "predict_cov_batch",
     "predict_cov_batch_parallel",
+    "predict_variance_along",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -209,6 +210,27 @@ def predict_cov(F: FloatArray, P: FloatArray, Q: FloatArray) -> tuple[FloatArray
     out = np.empty(P.shape)
     pd = _predict_cov_into(F, P, Q, out, np.empty(P.shape))
     return out, pd
+
+
+@numba.njit(cache=True, error_model="numpy")
+def predict_variance_along(P0: FloatArray, F: FloatArray, Q: FloatArray, i: int) -> FloatArray:
+    """The variance of state ``i`` after each of ``K`` predicts from ``P0 (n, n)``.
+
+    ``P_{k+1} = sym(F_k P_k F_k^T + Q_k)`` with ``F, Q (K, n, n)`` (a path's
+    linearisation, :func:`estimators.interfaces.linearized_rollout`): how a planner
+    sees the belief spread along a plan. Returns ``(K,)``.
+    """
+    K, n = F.shape[0], F.shape[1]
+    P = P0.copy()
+    nxt = np.empty((n, n))
+    FP = np.empty((n, n))
+    out = np.empty(K)
+    for k in range(K):
+        nxt[:, :] = Q[k]
+        _add_sandwich_sym(F[k], P, nxt, FP)
+        P, nxt = nxt, P
+        out[k] = P[i, i]
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -1,4 +1,5 @@
-"""The planner's compiled recursions (control.paths) and its LP solver (control.lp)."""
+"""The planner's compiled recursions (control.paths, the variance along a path) and its LP
+solver (control.lp)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ import numpy as np
 import pytest
 
 from control.lp import DenseLP
-from control.paths import block_sensitivities, variance_along
+from control.paths import block_sensitivities
+from estimators.compiled import predict_variance_along
 
 
 def _random_path(rng: np.random.Generator, K: int = 12, n: int = 4):
@@ -52,7 +54,7 @@ def test_variance_along_is_the_kalman_predict() -> None:
     for k in range(F.shape[0]):
         P = F[k] @ P @ F[k].T + Q[k]
         expected.append(P[2, 2])
-    np.testing.assert_allclose(variance_along(A @ A.T, F, Q, 2), expected, rtol=1e-12)
+    np.testing.assert_allclose(predict_variance_along(A @ A.T, F, Q, 2), expected, rtol=1e-12)
 
 
 def test_the_lp_finds_a_known_vertex() -> None:
