@@ -167,6 +167,32 @@ def test_a_plan_off_throughout_and_above_the_limit_is_infeasible_without_an_lp(
     assert calls
 
 
+@pytest.mark.parametrize("budget", [1, 3])
+def test_a_solve_makes_no_more_rollouts_than_its_budget(monkeypatch, budget: int) -> None:
+    """From rest the first guess (full power) is cut back over several trials; with a
+    budget the solve stops at it and keeps its best feasible plan so far, or is off."""
+    body = FirstOrderBody()
+    c = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0, resolve_s=1.0, max_rollouts=budget)
+    free = _controller(body, plan_s=10.0, block_s=1.0, coast_s=5.0, resolve_s=1.0)
+    x = np.array([37.0, 0.0])
+    free.act(0.0, _exact(x), np.array([0.0]))
+    c.act(0.0, _exact(x), np.array([0.0]))  # the first solve warms up untimed, uncounted
+    calls = []
+    for ctrl in (c, free):
+        rollout = ctrl._problem.rollout
+        monkeypatch.setattr(
+            ctrl._problem, "rollout", lambda *a, r=rollout, k=ctrl: calls.append(k) or r(*a)
+        )
+    c.act(1.0, _exact(np.array([44.0, 0.0])), np.array([0.0]))
+    free.act(1.0, _exact(np.array([44.0, 0.0])), np.array([0.0]))
+    assert calls.count(c) <= budget < calls.count(free)
+    status = c.plans[-1][4]
+    assert status in (OK, INFEASIBLE)
+    if status == OK:  # what it keeps is safe: its own prediction stays under the limit
+        T, sd = c.plans[-1][2], c.plans[-1][3]
+        assert np.all(T + 2.0 * sd <= 46.0 - 0.1 + 1e-9)
+
+
 def test_a_failing_lp_solver_keeps_a_safe_plan_and_is_counted(monkeypatch) -> None:
     body = FirstOrderBody()
     c = _controller(body, plan_s=2.0, block_s=1.0, coast_s=2.0)
@@ -257,6 +283,11 @@ def test_registered_with_validated_settings() -> None:
         ({"u_min_C": 60.0, "u_max_C": 50.0}, "input range"),
         ({"block_s": 0.0}, "block_s"),
         ({"max_iter": 0}, "max_iter"),
+        ({"max_iter": "many"}, "max_iter must be an integer"),
+        ({"max_rollouts": 0}, "max_rollouts must be >= 1"),
+        ({"max_rollouts": 2.5}, "max_rollouts must be an integer"),
+        ({"max_rollouts": float("nan")}, "max_rollouts must be an integer"),
+        ({"max_rollouts": True}, "max_rollouts must be an integer"),
         ({"z": -1.0}, "z"),
     ):
         with pytest.raises(ConfigError, match=match):
