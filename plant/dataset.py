@@ -21,7 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from plant.bioheat import BioheatOperator, Boundaries, TimeScheme, simulate, simulate_superposition
+from plant.bioheat import (
+    BioheatOperator,
+    Boundaries,
+    TimeScheme,
+    simulate,
+    simulate_superposition,
+    step_response,
+)
 from plant.dose import CemParameters, cumulative_cem43
 from plant.errors import ConfigError, DataError
 from plant.geometry import Domain
@@ -35,10 +42,13 @@ __all__ = [
     "GENERATOR_VERSION",
     "Dataset",
     "PlantConfig",
+    "governed_inputs",
     "load_dataset",
     "make_extended_dataset",
     "make_paper_dataset",
     "make_parametric_dataset",
+    "make_regulated_dataset",
+    "regulated_inputs",
     "save_dataset",
     "simulate_at_depth",
 ]
@@ -295,6 +305,114 @@ def make_extended_dataset(
     rng = np.random.default_rng(seed)
     u = _extended_inputs(n_episodes, steps, plant.scheme.dt_s, rng)
     return _build("extended", u, depth_m, plant, method, {"seed": seed})
+
+
+#: Steps after a switch-off over which :func:`regulated_inputs` bounds the peak.
+REGULATED_HORIZON_STEPS = 240
+
+
+def regulated_inputs(
+    plant: PlantConfig,
+    n_episodes: int,
+    steps: int,
+    rng: np.random.Generator,
+    *,
+    depth_m: float = 0.005,
+) -> np.ndarray:
+    """Inputs as a safety governor on the plant gives them: long holds at the target.
+
+    Each step the input is the largest in ``[37, u_max]`` such that switching off
+    after it keeps the temperature at ``depth_m`` at or below the episode's level
+    over the next :data:`REGULATED_HORIZON_STEPS` steps (the oracle governor of
+    the control studies, computed exactly from the plant's step responses: the
+    scheme is linear). Per episode, drawn from ``rng``: a level ``L`` in [42, 50] C,
+    a slow modulation of it (amplitude up to 1.5 C, period 120-900 s) or, in 40 %
+    of the episodes, a staircase of 2-4 levels; the device's cap ``u_max`` in
+    [50, 70] C; the end of the treatment between 40 % and all of ``steps`` (off
+    after it). Such inputs hold the target near a level for as long as a
+    controller does, which the step-off and random inputs never do.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(n_episodes, steps)`` inputs (C), within the device's range.
+    """
+    free, unit = step_response(plant.operator(), steps + REGULATED_HORIZON_STEPS, (depth_m,))
+    t = np.arange(steps) * plant.scheme.dt_s
+    E = int(n_episodes)
+    base = rng.uniform(42.0, 50.0, E)
+    amp = rng.uniform(0.0, 1.5, E)
+    period = rng.uniform(120.0, 900.0, E)
+    phase = rng.uniform(0.0, 2.0 * np.pi, E)
+    level = base[:, None] + amp[:, None] * np.sin(2 * np.pi * t / period[:, None] + phase[:, None])
+    for i in np.flatnonzero(rng.random(E) < 0.4):  # staircases
+        edges = np.sort(rng.uniform(0.0, t[-1], rng.integers(1, 4)))
+        values = rng.uniform(42.0, 50.0, edges.size + 1)
+        level[i] = values[np.searchsorted(edges, t, side="right")]
+    u_max = rng.uniform(50.0, DEVICE_MAX_C, E)
+    end = rng.integers(int(0.4 * steps), steps + 1, E)
+    return governed_inputs(free[:, 0], unit[:, 0], level, u_max, end)
+
+
+def governed_inputs(
+    free_C: np.ndarray,
+    unit_C: np.ndarray,
+    level_C: np.ndarray,
+    u_max_C: np.ndarray,
+    end_steps: np.ndarray,
+) -> np.ndarray:
+    """The governor of :func:`regulated_inputs` on a linear plant's step responses.
+
+    Parameters
+    ----------
+    free_C, unit_C
+        The free and the unit-step response at the depth (:func:`plant.bioheat.step_response`),
+        at least ``K + REGULATED_HORIZON_STEPS + 1`` steps.
+    level_C
+        ``(E, K)``: the level the temperature must stay at or below, per step.
+    u_max_C, end_steps
+        ``(E,)``: the largest input, and the step from which the input is off.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(E, K)``: each step the largest input in ``[37, u_max]`` such that switching
+        off after it keeps the temperature at or below the level over the horizon.
+    """
+    H = REGULATED_HORIZON_STEPS
+    E, K = level_C.shape
+    g = np.diff(unit_C)  # g[m - 1]: the response m steps after a one-step pulse of 1 C
+    g_h = g[:H]
+    usable = g_h > 1e-12 * g_h.max()
+    off = DEVICE_MIN_C
+    # B[e, k]: the temperature at step k if every input from now on were off
+    B = np.broadcast_to(free_C, (E, free_C.size)).copy()
+    u = np.full((E, K), off)
+    for k in range(K):
+        ahead = B[:, k + 1 : k + 1 + H][:, usable]
+        room = (level_C[:, k : k + 1] - ahead) / g_h[usable]
+        v = np.clip(off + room.min(axis=1), off, u_max_C)
+        v[k >= end_steps] = off
+        u[:, k] = v
+        B[:, k + 1 :] += (v - off)[:, None] * g[: free_C.size - k - 1]
+    return np.clip(u, DEVICE_MIN_C, DEVICE_MAX_C)
+
+
+def make_regulated_dataset(
+    plant: PlantConfig = PlantConfig(),
+    *,
+    n_episodes: int = 300,
+    steps: int = 1500,
+    seed: int = 0,
+    depth_m: float = 0.005,
+    method: str = "superposition",
+) -> Dataset:
+    """Long treatments under a safety governor (:func:`regulated_inputs`), ``seed``'s draws."""
+    if int(n_episodes) != n_episodes or n_episodes < 1:
+        raise ConfigError(f"n_episodes must be a positive integer, got {n_episodes}")
+    rng = np.random.default_rng([seed, 2])
+    u = regulated_inputs(plant, int(n_episodes), steps, rng, depth_m=depth_m)
+    return _build("regulated", u, depth_m, plant, method, {"seed": seed})
 
 
 def make_parametric_dataset(

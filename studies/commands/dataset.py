@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-HELP = "build the paper's 500-episode dataset (or the extended or parametric one) as .npz"
+HELP = "build the paper's 500-episode dataset (or an extended, parametric or regulated one), .npz"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -13,23 +13,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument(
         "--kind",
-        choices=("paper", "extended", "both", "parametric"),
+        choices=("paper", "extended", "both", "parametric", "regulated"),
         default="paper",
         help="paper: 70 C switched off at k_drop = 1..500; extended: random "
         "levels, ramps, pulses in [37, 70] C; both: concatenated; parametric: both, "
-        "each episode under its own diffusivity and R_high errors (d_alpha, d_R)",
+        "each episode under its own diffusivity and R_high errors (d_alpha, d_R); "
+        "regulated: long treatments under a safety governor holding the target at "
+        "42-50 C (use --steps 1500)",
     )
     parser.add_argument(
         "--episodes",
         type=count(1, 1_000_000),
         default=500,
-        help="episodes of the extended dataset, or of the parametric one's extended part "
-        "(default 500)",
+        help="episodes of the extended or regulated dataset, or of the parametric one's "
+        "extended part (default 500)",
     )
     parser.add_argument(
         "--steps", type=count(1, 1_000_000), default=500, help="steps per episode (default 500)"
     )
-    parser.add_argument("--seed", type=seed, default=0, help="seed of the extended dataset")
+    parser.add_argument(
+        "--seed", type=seed, default=0, help="seed of the extended or regulated dataset"
+    )
     parser.add_argument("--depth-mm", type=positive, default=5.0, help="target depth in mm")
     parser.add_argument(
         "--halfwidth",
@@ -58,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from plant import make_extended_dataset, make_paper_dataset, save_dataset
-    from plant.dataset import make_parametric_dataset
+    from plant.dataset import make_parametric_dataset, make_regulated_dataset
     from plant.errors import ConfigError
     from plant.output_paths import check_output
     from studies.commands._common import plant_from_args
@@ -85,8 +89,14 @@ def run(args: argparse.Namespace) -> int:
                 **common,
             )
         )
+    if args.kind == "regulated":
+        parts.append(
+            make_regulated_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
+        )
     if not parts:  # argparse lets `--kind=--` through with no value
-        raise ConfigError(f"--kind must be paper, extended, both or parametric, got {args.kind!r}")
+        raise ConfigError(
+            f"--kind must be paper, extended, both, parametric or regulated, got {args.kind!r}"
+        )
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
     save_dataset(out.path, ds)
     elapsed = time.perf_counter() - start

@@ -23,7 +23,7 @@ def short_dataset(tmp_path):
     [
         (["simulate", *TINY, "--perfusion", "1e308"], "the FEM system has no solution"),
         (["simulate", *TINY, "--conductivity", "1e308"], "the FEM system has no solution"),
-        (["dataset", *TINY, "--kind=--"], "--kind must be paper, extended, both or parametric"),
+        (["dataset", *TINY, "--kind=--"], "--kind must be paper, extended, both, parametric"),
         (["dataset", *TINY, "--depth-mm", "nan"], "argument --depth-mm: value must be a finite"),
         (["dataset", *TINY, "--kind", "extended", "--seed", "-1"], "argument --seed"),
         (["view", "a\nb"], "no recording at a\\nb"),
