@@ -717,6 +717,19 @@ class StudyConfig:
                     f"controller {c.label!r} names estimator {missing[0]!r}, which the study "
                     f"does not have (its estimators: {', '.join(labels)})"
                 )
+        if self.kind == "closed_loop" and self.controllers:
+            paired = {
+                e
+                for c in self.controllers
+                if c.needs_estimator
+                for e in (c.estimators or labels)
+            }
+            alone = [x for x in labels if x not in paired]
+            if alone and any(c.needs_estimator for c in self.controllers):
+                raise ConfigError(
+                    f"estimator {alone[0]!r} runs with no controller: every controller "
+                    "that acts on a belief names other estimators"
+                )
         if self.has_bayes and BAYES in labels:
             raise ConfigError(
                 f"estimator label {BAYES!r} is the exact reference's row; label it otherwise"

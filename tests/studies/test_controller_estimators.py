@@ -87,6 +87,12 @@ def test_a_bad_list_is_one_error(controller, message) -> None:
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
+def test_an_estimator_no_controller_runs_over_is_an_error() -> None:
+    only_ekf = [{"name": "paper", "estimators": ["ekf"]}, {"name": "governor"}]
+    with pytest.raises(ConfigError, match="estimator 'ukf' runs with no controller"):
+        study_from_dict({**STUDY, "controllers": only_ekf})
+
+
 def test_estimators_take_no_estimators_key() -> None:
     entry = {"name": "ekf", "estimators": ["ukf"]}
     with pytest.raises(ConfigError, match="unknown key 'estimators' in estimators"):
