@@ -719,10 +719,7 @@ class StudyConfig:
                 )
         if self.kind == "closed_loop" and self.controllers:
             paired = {
-                e
-                for c in self.controllers
-                if c.needs_estimator
-                for e in (c.estimators or labels)
+                e for c in self.controllers if c.needs_estimator for e in (c.estimators or labels)
             }
             alone = [x for x in labels if x not in paired]
             if alone and any(c.needs_estimator for c in self.controllers):
