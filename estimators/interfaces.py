@@ -20,9 +20,10 @@ one call per quantity; the results must equal those of the plain methods):
 - ``Measurement.linearize(x) -> (h, H, R)``: the predicted measurement, ``dh/dx``
   and the noise covariance, everything an EKF update needs (see
   :func:`linearize_measurement`);
-- ``Dynamics.linearized_rollout(x0, u) -> LinearizedRollout``: the mean's path
-  under a sequence of inputs with ``F``, ``G`` and ``Q`` at every step, what a
-  planner over the model needs (see :func:`linearized_rollout`).
+- ``Dynamics.linearized_rollout(x0, u) -> (X, F, G, Q)``: the mean's path under
+  a sequence of inputs with ``F``, ``G`` and ``Q`` at every step, what a planner
+  over the model needs (see :func:`linearized_rollout`, which returns them as a
+  :class:`LinearizedRollout`).
 
 The extensions return float64 ndarrays (they are on the per-step path, so the
 filters do not convert them); :func:`estimators.testing.check_models` checks them
