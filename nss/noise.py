@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING, Any
 
@@ -104,7 +105,9 @@ class ProcessNoise:
 
 
 def estimate_process_noise(
-    net: NSSNet, data: Trajectories, parameter_std: float = DEFAULT_PARAMETER_STD
+    net: NSSNet,
+    data: Trajectories | Sequence[Trajectories],
+    parameter_std: float = DEFAULT_PARAMETER_STD,
 ) -> ProcessNoise:
     """Fit :class:`ProcessNoise` to the one-step residuals of ``net`` on ``data``.
 
@@ -114,10 +117,33 @@ def estimate_process_noise(
         Trained model.
     data
         Validation episodes (each under its own parameter values for a model with
-        parameter states, which are set to them).
+        parameter states, which are set to them), or groups of them of different
+        lengths (the residuals of all are pooled).
     parameter_std
         Random walk of the parameter states (not estimated: constant in the data).
     """
+    groups = [data] if hasattr(data, "u_C") else list(data)
+    parts = [_residuals(net, g) for g in groups]
+    rT_all = np.concatenate([p[0] for p in parts])
+    rc_all = np.concatenate([p[1] for p in parts])
+    t_std = max(float(np.sqrt(np.mean(rT_all**2))), 1e-6)
+    rel = max(float(np.sqrt(np.mean(rc_all**2))), 1e-6)
+    # Floor of the dose noise: a thousandth of the smallest increment seen at rest.
+    smallest = min(float(np.min(np.diff(g.cem_min, axis=1))) for g in groups)
+    floor = max(smallest * 1e-3, 1e-12)
+    return ProcessNoise(
+        T_std_C=t_std,
+        cem_rel_std=rel,
+        cem_abs_std_min=floor,
+        latent_std=t_std / net.norm.T_std_C,
+        n_latent=net.arch.n_latent,
+        n_parameters=len(net.arch.parameters),
+        parameter_std=parameter_std,
+    )
+
+
+def _residuals(net: NSSNet, data: Trajectories) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One-step residuals of T and of the log dose increment on ``data``'s episodes."""
     import torch
 
     from nss.training import start_parameters
@@ -142,18 +168,4 @@ def estimate_process_noise(
             ok = (d_pred > 0) & (d_true > 0)
             rc.append(np.log(d_true[ok] / d_pred[ok]))
             x = x_next
-    rT_all = np.concatenate(rT)
-    rc_all = np.concatenate(rc)
-    t_std = max(float(np.sqrt(np.mean(rT_all**2))), 1e-6)
-    rel = max(float(np.sqrt(np.mean(rc_all**2))), 1e-6)
-    # Floor of the dose noise: a thousandth of the smallest increment seen at rest.
-    floor = max(float(np.min(np.diff(data.cem_min, axis=1))) * 1e-3, 1e-12)
-    return ProcessNoise(
-        T_std_C=t_std,
-        cem_rel_std=rel,
-        cem_abs_std_min=floor,
-        latent_std=t_std / net.norm.T_std_C,
-        n_latent=net.arch.n_latent,
-        n_parameters=len(net.arch.parameters),
-        parameter_std=parameter_std,
-    )
+    return np.concatenate(rT), np.concatenate(rc)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -65,9 +66,9 @@ class Normalizer:
     @classmethod
     def from_data(
         cls,
-        T_C: ArrayLike,
-        cem_min: ArrayLike,
-        u_C: ArrayLike,
+        T_C: ArrayLike | Sequence[ArrayLike],
+        cem_min: ArrayLike | Sequence[ArrayLike],
+        u_C: ArrayLike | Sequence[ArrayLike],
         dt_s: float,
         cem_eps_min: float = 0.1,
     ) -> Normalizer:
@@ -76,19 +77,23 @@ class Normalizer:
         Parameters
         ----------
         T_C, cem_min
-            ``(E, K+1)`` temperature [C] and thermal dose [min].
+            ``(E, K+1)`` temperature [C] and thermal dose [min], or a list of such
+            arrays, one per group of episodes of one length ``K`` (the statistics
+            are those of all their steps).
         u_C
-            ``(E, K)`` input [C].
+            ``(E, K)`` input [C], or a list of them (the groups of ``T_C``).
         dt_s
             Step [s].
         cem_eps_min
             Offset of the log-dose feature [min].
         """
-        T = np.asarray(T_C, float)
-        c = np.asarray(cem_min, float)
-        u = np.asarray(u_C, float)
-        dT = np.diff(T, axis=-1)
-        rate = np.maximum(np.diff(c, axis=-1), 0.0) / (dt_s / 60.0)
+        T_parts, c_parts, u_parts = (_groups(a) for a in (T_C, cem_min, u_C))
+        T = np.concatenate([a.ravel() for a in T_parts])
+        c = np.concatenate([a.ravel() for a in c_parts])
+        u = np.concatenate([a.ravel() for a in u_parts])
+        dT = np.concatenate([np.diff(a, axis=-1).ravel() for a in T_parts])
+        dc = np.concatenate([np.diff(a, axis=-1).ravel() for a in c_parts])
+        rate = np.maximum(dc, 0.0) / (dt_s / 60.0)
         lograte = np.log(np.maximum(rate, _TINY_RATE))
         logc = np.log(c + cem_eps_min)
         return cls(
@@ -118,3 +123,10 @@ class Normalizer:
                 f"unknown {sorted(set(d) - names)}"
             )
         return cls(**d)
+
+
+def _groups(a: ArrayLike | Sequence[ArrayLike]) -> list[np.ndarray]:
+    """``a`` as a list of float arrays: a list of numpy arrays (groups), or one array."""
+    if isinstance(a, (list, tuple)) and a and all(isinstance(x, np.ndarray) for x in a):
+        return [np.asarray(x, float) for x in a]
+    return [np.asarray(a, float)]

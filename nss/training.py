@@ -8,7 +8,7 @@ from __future__ import annotations
 import copy
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -304,11 +304,15 @@ def _unit_lograte(data: Trajectories, nm: Normalizer) -> NDArray[np.float64]:
     return (np.log(rate) - nm.lograte_mean) / nm.lograte_std
 
 
-@torch.no_grad()
 def evaluate(
-    net: NSSNet, data: Trajectories, cfg: TrainingConfig | None = None
+    net: NSSNet,
+    data: Trajectories | Sequence[Trajectories],
+    cfg: TrainingConfig | None = None,
 ) -> dict[str, float]:
     """Open-loop accuracy and perturbed-start robustness on ``data``.
+
+    ``data`` may be groups of episodes of different lengths: the largest errors and
+    growths are those over all groups, the rms error is over all their steps.
 
     Returns
     -------
@@ -321,6 +325,41 @@ def evaluate(
         ``score`` (the selection score; ``inf`` when the model diverges).
     """
     cfg = cfg or TrainingConfig()
+    parts = [_evaluate_group(net, g, cfg) for g in _as_groups(data)]
+    n = sum(p["n_values"] for p in parts)
+    out = {
+        k: max(p[k] for p in parts)
+        for k in (
+            "max_abs_T_err_C",
+            "max_abs_cem_err_min",
+            "max_abs_logcem_err",
+            "perturb_T_growth",
+            "perturb_T_final",
+        )
+    }
+    out["rms_T_err_C"] = math.sqrt(sum(p["sq_T_err"] for p in parts) / n)
+    finite = all(math.isfinite(v) for v in out.values())
+    grow, final = out["perturb_T_growth"], out["perturb_T_final"]
+    robust = finite and grow <= 1.0 + cfg.max_growth and final <= 1.0
+    out["score"] = out["max_abs_T_err_C"] + out["max_abs_logcem_err"] if robust else math.inf
+    return {k: out[k] for k in _METRICS}
+
+
+#: The keys of :func:`evaluate`'s record, in its order.
+_METRICS = (
+    "max_abs_T_err_C",
+    "rms_T_err_C",
+    "max_abs_cem_err_min",
+    "max_abs_logcem_err",
+    "perturb_T_growth",
+    "perturb_T_final",
+    "score",
+)
+
+
+@torch.no_grad()
+def _evaluate_group(net: NSSNet, data: Trajectories, cfg: TrainingConfig) -> dict[str, float]:
+    """:func:`evaluate`'s figures on one group, with the sum of squared T errors."""
     dtype = net.mlp[0].weight.dtype
     u = torch.as_tensor(data.u_C, dtype=dtype)
     E, K = u.shape
@@ -348,22 +387,67 @@ def evaluate(
             break
         grow = max(grow, float(dev.max()))
         final = max(final, float(dev[:, -1].max()))
-    out = {
+    return {
         "max_abs_T_err_C": float(T_err.max()),
-        "rms_T_err_C": float(np.sqrt((T_err**2).mean())),
+        "sq_T_err": float((T_err**2).sum()),
+        "n_values": T_err.size,
         "max_abs_cem_err_min": float(c_err.max()),
         "max_abs_logcem_err": float(logc_err.max()),
         "perturb_T_growth": grow,
         "perturb_T_final": final,
     }
-    finite = all(math.isfinite(v) for v in out.values())
-    robust = finite and grow <= 1.0 + cfg.max_growth and final <= 1.0
-    out["score"] = out["max_abs_T_err_C"] + out["max_abs_logcem_err"] if robust else math.inf
-    return out
+
+
+def _as_groups(data: Trajectories | Sequence[Trajectories]) -> list[Trajectories]:
+    """``data`` as a non-empty list of groups with one step and one set of parameters."""
+    groups = [data] if isinstance(data, Trajectories) else list(data)
+    if not groups or not all(isinstance(g, Trajectories) for g in groups):
+        raise DataError("need Trajectories or a non-empty sequence of them")
+    if len({g.dt_s for g in groups}) != 1:
+        raise DataError(f"groups differ in dt_s: {sorted({g.dt_s for g in groups})}")
+    if len({g.param_names for g in groups}) != 1:
+        raise DataError(
+            f"groups differ in their parameters: {sorted({g.param_names for g in groups})}"
+        )
+    return groups
+
+
+@dataclass(frozen=True, slots=True)
+class _Group:
+    """One group of training episodes as float32 tensors, with its share of the steps."""
+
+    u: torch.Tensor
+    T: torch.Tensor
+    c: torch.Tensor
+    p: torch.Tensor
+    r: torch.Tensor
+    weight: float
+
+    @classmethod
+    def of(cls, net: NSSNet, data: Trajectories, weight: float) -> _Group:
+        f32 = torch.float32
+        return cls(
+            u=torch.as_tensor(data.u_C, dtype=f32),
+            T=torch.as_tensor(data.T_C, dtype=f32),
+            c=torch.as_tensor(data.cem_min, dtype=f32),
+            p=start_parameters(net, data),
+            r=torch.as_tensor(_unit_lograte(data, net.norm), dtype=f32),
+            weight=weight,
+        )
+
+    def start(self, net: NSSNet, ib: torch.Tensor | slice, T0: float) -> torch.Tensor:
+        """The states at the episodes' first step (latents at rest)."""
+        st = net.arch.slices
+        T = self.T[ib, 0]
+        x = net.rest_state(T.shape[0], T0)
+        x[:, st.T] = T
+        x[:, st.CEM] = self.c[ib, 0]
+        x[:, st.parameters] = self.p[ib]
+        return x
 
 
 def train(
-    data: Trajectories,
+    data: Trajectories | Sequence[Trajectories],
     arch: NSSArchitecture | None = None,
     config: TrainingConfig | None = None,
     on_epoch: Callable[[EpochInfo], None] | None = None,
@@ -376,6 +460,11 @@ def train(
         Episodes starting at rest (``T_C[:, 0]`` the rest temperature, zero dose);
         each under its own parameter values when the architecture has parameter
         states (``data.param_names`` must be ``arch.parameters``, in any order).
+        Or groups of episodes of different lengths (the paper's 500 s step-offs
+        beside 1500 s regulated treatments, say): each group is split into
+        training and validation episodes on its own, every loss is the mean over
+        all the groups' steps, and the linear start is identified from the group
+        of the longest episodes (the slowest modes need the longest records).
     arch
         Architecture; default :class:`NSSArchitecture()`.
     config
@@ -387,6 +476,7 @@ def train(
     -------
     TrainResult
         The best validated model, its validation metrics and process noise.
+        ``train_idx`` and ``val_idx`` count the episodes of all groups in order.
 
     Notes
     -----
@@ -397,31 +487,38 @@ def train(
     arch = arch or NSSArchitecture()
     cfg = config or TrainingConfig()
     t_start = time.perf_counter()
-    if data.n_episodes < 2:
-        raise DataError(f"need at least 2 episodes (train and validation), got {data.n_episodes}")
-    if set(arch.parameters) != set(data.param_names):
+    groups = _as_groups(data)
+    if min(g.n_episodes for g in groups) < 2:
+        raise DataError(
+            f"need at least 2 episodes per group (train and validation), got "
+            f"{[g.n_episodes for g in groups]}"
+        )
+    names = groups[0].param_names
+    if set(arch.parameters) != set(names):
         raise DataError(
             f"the model's parameter states {list(arch.parameters)} are not those of the data "
-            f"{list(data.param_names)}"
+            f"{list(names)}"
         )
+    dt_s = groups[0].dt_s
     gen = torch.Generator().manual_seed(cfg.seed)
-    train_idx, val_idx = _split(data.n_episodes, cfg.val_fraction, gen)
-    tr, va = data.subset(train_idx), data.subset(val_idx)
-    nm = Normalizer.from_data(tr.T_C, tr.cem_min, tr.u_C, data.dt_s)
-    net = NSSNet(arch, nm, data.dt_s, generator=gen)
+    splits = [_split(g.n_episodes, cfg.val_fraction, gen) for g in groups]
+    offsets = np.cumsum([0] + [g.n_episodes for g in groups])
+    train_idx = np.concatenate([o + t for o, (t, _) in zip(offsets, splits, strict=False)])
+    val_idx = np.concatenate([o + v for o, (_, v) in zip(offsets, splits, strict=False)])
+    tr = [g.subset(t) for g, (t, _) in zip(groups, splits, strict=True)]
+    va = [g.subset(v) for g, (_, v) in zip(groups, splits, strict=True)]
+    nm = Normalizer.from_data(
+        [g.T_C for g in tr], [g.cem_min for g in tr], [g.u_C for g in tr], dt_s
+    )
+    net = NSSNet(arch, nm, dt_s, generator=gen)
     init_metrics: dict[str, float] = {}
     if cfg.linear_init and arch.linear_bypass:
-        lin = _nearest_nominal(tr) if arch.alpha_feature else tr
+        longest = max(tr, key=lambda g: g.u_C.shape[1])
+        lin = _nearest_nominal(longest) if arch.alpha_feature else longest
         init_metrics = init_from_linear(net, lin.T_C, lin.cem_min, lin.u_C, float(lin.T_C[0, 0]))
-    f32 = torch.float32
-    u_all = torch.as_tensor(tr.u_C, dtype=f32)
-    T_all = torch.as_tensor(tr.T_C, dtype=f32)
-    c_all = torch.as_tensor(tr.cem_min, dtype=f32)
-    p_all = start_parameters(net, tr)
-    r_all = torch.as_tensor(_unit_lograte(tr, nm), dtype=f32)
-    E, K = u_all.shape
-    T0 = float(np.median(tr.T_C[:, 0]))
-    st = arch.slices
+    n_steps = sum(g.u_C.size for g in tr)
+    tg = [_Group.of(net, g, g.u_C.size / n_steps) for g in tr]
+    T0 = float(np.median(np.concatenate([g.T_C[:, 0] for g in tr])))
 
     history: list[dict[str, float]] = []
     best: dict[str, Any] = {"score": math.inf, "state": None, "metrics": None}
@@ -455,28 +552,33 @@ def train(
                 EpochInfo(phase, epoch, n, loss, time.perf_counter() - t_start, val, best["score"])
             )
 
+    def batches() -> list[tuple[_Group, torch.Tensor]]:
+        out = []
+        for g in tg:
+            perm = torch.randperm(g.u.shape[0], generator=gen)
+            for b0 in range(0, len(perm), cfg.batch_episodes):
+                out.append((g, perm[b0 : b0 + cfg.batch_episodes]))
+        if len(tg) > 1:  # interleave the groups' batches
+            out = [out[i] for i in torch.randperm(len(out), generator=gen)]
+        return out
+
     validate("init", 0, math.nan)
     # Phase 1: truncated rollouts over mini-batches of episodes.
     opt = torch.optim.Adam(net.parameters(), lr=cfg.warmup_lr)
     for epoch in range(1, cfg.warmup_epochs + 1):
-        perm = torch.randperm(E, generator=gen)
         total, count = 0.0, 0
-        for b0 in range(0, E, cfg.batch_episodes):
-            ib = perm[b0 : b0 + cfg.batch_episodes]
-            x = net.rest_state(len(ib), T0)
-            x[:, st.T] = T_all[ib, 0]
-            x[:, st.CEM] = c_all[ib, 0]
-            x[:, st.parameters] = p_all[ib]
-            for k0, k1 in chunk_bounds(K, cfg.chunk_steps):
-                states, lograte = net.rollout(x.detach(), u_all[ib, k0:k1])
+        for g, ib in batches():
+            x = g.start(net, ib, T0)
+            for k0, k1 in chunk_bounds(g.u.shape[1], cfg.chunk_steps):
+                states, lograte = net.rollout(x.detach(), g.u[ib, k0:k1])
                 loss = _loss(
                     net,
                     cfg,
                     states[:, 1:],
                     lograte,
-                    T_all[ib, k0 + 1 : k1 + 1],
-                    c_all[ib, k0 + 1 : k1 + 1],
-                    r_all[ib, k0:k1],
+                    g.T[ib, k0 + 1 : k1 + 1],
+                    g.c[ib, k0 + 1 : k1 + 1],
+                    g.r[ib, k0:k1],
                 )
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
@@ -491,13 +593,11 @@ def train(
         if out_of_time():
             break
 
-    # Phase 2: full-episode rollouts over all training episodes.
+    # Phase 2: full-episode rollouts over all training episodes, one Adam step per epoch
+    # (the gradient of the mean over all groups' steps, accumulated group by group).
     rounds = list(cfg.restarts) if cfg.restarts else [cfg.epochs]
     n_total = sum(rounds)
-    x0 = net.rest_state(E, T0)
-    x0[:, st.T] = T_all[:, 0]
-    x0[:, st.CEM] = c_all[:, 0]
-    x0[:, st.parameters] = p_all
+    starts = [g.start(net, slice(None), T0) for g in tg]
     epoch = 0
     stop = out_of_time()
     for n_round in rounds:
@@ -507,16 +607,20 @@ def train(
         for i in range(n_round):
             frac = i / max(n_round - 1, 1) if not cfg.restarts else 0.0
             lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
-            for g in opt.param_groups:
-                g["lr"] = lr
-            states, lograte = net.rollout(x0, u_all)
-            loss = _loss(net, cfg, states[:, 1:], lograte, T_all[:, 1:], c_all[:, 1:], r_all)
+            for pg in opt.param_groups:
+                pg["lr"] = lr
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss_f = 0.0
+            for g, x0 in zip(tg, starts, strict=True):
+                states, lograte = net.rollout(x0, g.u)
+                loss = _loss(net, cfg, states[:, 1:], lograte, g.T[:, 1:], g.c[:, 1:], g.r)
+                if len(tg) > 1:
+                    loss = g.weight * loss
+                loss.backward()
+                loss_f += float(loss.detach())
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
             opt.step()
             epoch += 1
-            loss_f = float(loss.detach())
             val = validate("rollout", epoch, loss_f) if epoch % cfg.eval_every == 0 else None
             report("rollout", epoch, n_total, loss_f, val)
             if out_of_time() or (cfg.patience and evals_since_best >= cfg.patience):
@@ -538,5 +642,5 @@ def train(
         val_idx=val_idx,
         history=history,
         wall_time_s=time.perf_counter() - t_start,
-        dataset_hash=data.content_hash,
+        dataset_hash="+".join(g.content_hash for g in groups if g.content_hash),
     )

@@ -406,13 +406,25 @@ def make_regulated_dataset(
     seed: int = 0,
     depth_m: float = 0.005,
     method: str = "superposition",
+    halfwidth: float | None = None,
+    n_alpha: int = 11,
 ) -> Dataset:
-    """Long treatments under a safety governor (:func:`regulated_inputs`), ``seed``'s draws."""
+    """Long treatments under a safety governor (:func:`regulated_inputs`), ``seed``'s draws.
+
+    With ``halfwidth``, each episode is simulated under its own modelling errors
+    ``d_alpha`` and ``d_R`` drawn as in :func:`make_parametric_dataset` (the inputs
+    are those the governor gives on the nominal plant, so an episode's target holds
+    near, rather than at, its level); the dataset is then ``"parametric-regulated"``.
+    """
     if int(n_episodes) != n_episodes or n_episodes < 1:
         raise ConfigError(f"n_episodes must be a positive integer, got {n_episodes}")
     rng = np.random.default_rng([seed, 2])
     u = regulated_inputs(plant, int(n_episodes), steps, rng, depth_m=depth_m)
-    return _build("regulated", u, depth_m, plant, method, {"seed": seed})
+    if halfwidth is None:
+        return _build("regulated", u, depth_m, plant, method, {"seed": seed})
+    return _under_errors(
+        "parametric-regulated", u, plant, depth_m, method, seed, halfwidth, n_alpha, {}
+    )
 
 
 def make_parametric_dataset(
@@ -445,16 +457,35 @@ def make_parametric_dataset(
     Dataset
         ``name="parametric"``, ``parameters={"d_alpha": ..., "d_R": ...}``.
     """
+    k_drop = np.arange(1, steps + 1)
+    u_paper = np.where(np.arange(steps)[None, :] < k_drop[:, None], DEVICE_MAX_C, DEVICE_MIN_C)
+    u_ext = _extended_inputs(n_extended, steps, plant.scheme.dt_s, np.random.default_rng(seed))
+    extra = {"k_drop": [1, steps], "level_C": DEVICE_MAX_C, "n_extended": n_extended}
+    return _under_errors(
+        "parametric", np.vstack([u_paper, u_ext]), plant, depth_m, method, seed, halfwidth,
+        n_alpha, extra,
+    )  # fmt: skip
+
+
+def _under_errors(
+    name: str,
+    u: np.ndarray,
+    plant: PlantConfig,
+    depth_m: float,
+    method: str,
+    seed: int,
+    halfwidth: float,
+    n_alpha: int,
+    extra: dict[str, Any],
+) -> Dataset:
+    """Episodes of inputs ``u`` each under its own ``d_alpha`` and ``d_R`` (see
+    :func:`make_parametric_dataset`), drawn from ``numpy.random.default_rng([seed, 1])``."""
     if not 0.0 <= halfwidth < 1.0:
         raise ConfigError(f"halfwidth must lie in [0, 1), got {halfwidth}")
     plant.cem.with_errors(halfwidth)  # R_high (1 + halfwidth) must stay below 1
     if int(n_alpha) != n_alpha or n_alpha < 1:
         raise ConfigError(f"n_alpha must be a positive integer, got {n_alpha}")
-    k_drop = np.arange(1, steps + 1)
-    u_paper = np.where(np.arange(steps)[None, :] < k_drop[:, None], DEVICE_MAX_C, DEVICE_MIN_C)
-    u_ext = _extended_inputs(n_extended, steps, plant.scheme.dt_s, np.random.default_rng(seed))
-    u = np.vstack([u_paper, u_ext])
-    E = u.shape[0]
+    E, steps = u.shape
     rng = np.random.default_rng([seed, 1])
     grid = np.linspace(-halfwidth, halfwidth, int(n_alpha))
     d_alpha = rng.permutation(np.resize(grid, E))
@@ -471,22 +502,20 @@ def make_parametric_dataset(
         [cumulative_cem43(T[i], plant.scheme.dt_s, plant.cem.with_errors(d_R[i])) for i in range(E)]
     )
     meta = {
-        "name": "parametric",
+        "name": name,
         "generator_version": GENERATOR_VERSION,
         "method": method,
         "depth_m": depth_m,
         "dt_s": plant.scheme.dt_s,
         "n_nodes": plant.domain.n_nodes,
         "plant": plant.to_dict(),
-        "k_drop": [1, steps],
-        "level_C": DEVICE_MAX_C,
+        **extra,
         "seed": seed,
-        "n_extended": n_extended,
         "halfwidth": halfwidth,
         "alpha_values": grid.tolist(),
     }
     return Dataset(
-        name="parametric",
+        name=name,
         u_C=u,
         T_C=T,
         cem_min=cem,

@@ -13,13 +13,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument(
         "--kind",
-        choices=("paper", "extended", "both", "parametric", "regulated"),
+        choices=("paper", "extended", "both", "parametric", "regulated", "parametric-regulated"),
         default="paper",
         help="paper: 70 C switched off at k_drop = 1..500; extended: random "
         "levels, ramps, pulses in [37, 70] C; both: concatenated; parametric: both, "
         "each episode under its own diffusivity and R_high errors (d_alpha, d_R); "
         "regulated: long treatments under a safety governor holding the target at "
-        "42-50 C (use --steps 1500)",
+        "42-50 C (use --steps 1500); parametric-regulated: regulated, each episode under "
+        "its own d_alpha and d_R",
     )
     parser.add_argument(
         "--episodes",
@@ -39,13 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--halfwidth",
         type=fraction,
         default=0.35,
-        help="parametric: d_alpha and d_R within +-halfwidth (default 0.35)",
+        help="parametric kinds: d_alpha and d_R within +-halfwidth (default 0.35)",
     )
     parser.add_argument(
         "--alpha-values",
         type=count(1, 1000),
         default=11,
-        help="parametric: evenly spaced d_alpha values, one FEM solve each (default 11)",
+        help="parametric kinds: evenly spaced d_alpha values, one FEM solve each (default 11)",
     )
     parser.add_argument(
         "--method",
@@ -89,13 +90,21 @@ def run(args: argparse.Namespace) -> int:
                 **common,
             )
         )
-    if args.kind == "regulated":
+    if args.kind in ("regulated", "parametric-regulated"):
+        errors = (
+            {"halfwidth": args.halfwidth, "n_alpha": args.alpha_values}
+            if args.kind == "parametric-regulated"
+            else {}
+        )
         parts.append(
-            make_regulated_dataset(plant, n_episodes=args.episodes, seed=args.seed, **common)
+            make_regulated_dataset(
+                plant, n_episodes=args.episodes, seed=args.seed, **errors, **common
+            )
         )
     if not parts:  # argparse lets `--kind=--` through with no value
         raise ConfigError(
-            f"--kind must be paper, extended, both, parametric or regulated, got {args.kind!r}"
+            "--kind must be paper, extended, both, parametric, regulated or "
+            f"parametric-regulated, got {args.kind!r}"
         )
     ds = parts[0] if len(parts) == 1 else parts[0].concat(parts[1], name="paper+extended")
     save_dataset(out.path, ds)

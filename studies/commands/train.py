@@ -96,15 +96,26 @@ def run(args: argparse.Namespace) -> int:
     check_output(out, make_parents=True)
     check_output(metadata_path(out))
     datasets = [load_dataset(p) for p in args.data]
-    data = Trajectories.from_dataset(*datasets)
+    # Datasets of one episode length are concatenated; each length is a group of its own.
+    by_length: dict[int, list] = {}
+    for d in datasets:
+        by_length.setdefault(d.n_steps, []).append(d)
+    groups = [Trajectories.from_dataset(*ds) for ds in by_length.values()]
+    data = groups[0] if len(groups) == 1 else groups
+    if len({g.param_names for g in groups}) > 1:
+        raise ConfigError(
+            "the datasets differ in their per-episode parameters: "
+            f"{sorted({g.param_names for g in groups})}"
+        )
+    param_names = groups[0].param_names
     # Data under per-episode parameters make a model with those parameter states.
-    if args.parameter_std is not None and not data.param_names:
+    if args.parameter_std is not None and not param_names:
         raise ConfigError("--parameter-std is for data with per-episode parameters")
     arch = NSSArchitecture(
         hidden=hidden,
         n_latent=args.latent,
         dose_input=args.latent == 0,
-        parameters=data.param_names,
+        parameters=param_names,
     )
 
     torch.set_num_threads(args.threads)
@@ -141,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         {
             "train_command": command,
             "depth_m": float(datasets[0].depth_m),
-            "n_episodes": data.n_episodes,
+            "n_episodes": sum(g.n_episodes for g in groups),
         },
     )
     save(out, ckpt)

@@ -70,3 +70,25 @@ def test_the_dataset_records_its_seed_and_refuses_no_episodes() -> None:
     assert ds.u_C.shape == (3, 60) and ds.T_C.shape == (3, 61)
     with pytest.raises(ConfigError, match="n_episodes"):
         make_regulated_dataset(SMALL, n_episodes=0, steps=60)
+
+
+def test_parametric_regulated_episodes_are_under_their_own_errors() -> None:
+    from plant.dataset import simulate_at_depth
+    from plant.dose import cumulative_cem43
+
+    nominal = make_regulated_dataset(SMALL, n_episodes=6, steps=80, seed=5)
+    ds = make_regulated_dataset(SMALL, n_episodes=6, steps=80, seed=5, halfwidth=0.3, n_alpha=3)
+    assert ds.name == "parametric-regulated" and ds.meta["alpha_values"] == [-0.3, 0.0, 0.3]
+    np.testing.assert_array_equal(ds.u_C, nominal.u_C)  # the governor's nominal inputs
+    d_alpha, d_R = ds.parameters["d_alpha"], ds.parameters["d_R"]
+    assert set(d_alpha) <= {-0.3, 0.0, 0.3} and np.all(np.abs(d_R) <= 0.3)
+    for i in range(6):  # each episode is the plant with its own diffusivity and R_high
+        plant = SMALL.__class__(
+            domain=SMALL.domain, tissue=SMALL.tissue.with_errors(float(d_alpha[i]))
+        )
+        T = simulate_at_depth(ds.u_C[i : i + 1], 0.005, plant)[0][0]
+        np.testing.assert_allclose(ds.T_C[i], T, atol=1e-9)
+        cem = cumulative_cem43(T, 1.0, SMALL.cem.with_errors(float(d_R[i])))
+        np.testing.assert_allclose(ds.cem_min[i], cem, rtol=1e-12)
+    with pytest.raises(ConfigError, match="halfwidth"):
+        make_regulated_dataset(SMALL, n_episodes=2, steps=20, halfwidth=1.5)
