@@ -108,7 +108,7 @@ def test_without_parameter_states_it_is_the_ekf() -> None:
 def test_without_parameter_states_it_is_the_ekf_on_the_shipped_nss() -> None:
     dyn = nss.load_dynamics("default")
     meas = CemMeasurement(rel_std=0.115, floor_min=0.005, dose_index=1)
-    prior = Gaussian(dyn.rest_state(), np.diag([0.25, 1e-4, 1.0, 1.0, 1.0]))
+    prior = Gaussian(dyn.rest_state(), np.diag([0.25, 1e-4] + [1.0] * (dyn.dim - 2)))
     ekf, mm = create("ekf", dyn, meas), create("mm", dyn, meas)
     u = np.r_[np.full(60, 65.0), np.full(20, 37.0)]
     y = np.full((80, 1), np.nan)
@@ -457,8 +457,9 @@ def test_bad_grid_states_are_one_error() -> None:
 def test_the_bank_runs_on_the_shipped_nss_with_a_sensor_shift() -> None:
     base = nss.load_dynamics("default")
     dyn = ConstantStates(base, ("sensor_shift",), 1e-4)
-    meas = CemMeasurement(rel_std=0.115, floor_min=0.005, dose_index=1, shift_index=5)
-    prior = Gaussian([37.0, 0, 0, 0, 0, 0], np.diag([0.25, 1e-4, 1, 1, 1, 0.12]))
+    n = base.dim  # the shift's index
+    meas = CemMeasurement(rel_std=0.115, floor_min=0.005, dose_index=1, shift_index=n)
+    prior = Gaussian(np.r_[base.rest_state(), 0.0], np.diag([0.25, 1e-4] + [1] * (n - 2) + [0.12]))
     mm = create("mm", dyn, meas, {"points": 5})
     mm.reset(prior)
     u = np.r_[np.full(120, 65.0), np.full(30, 37.0)]
@@ -473,8 +474,8 @@ def test_the_bank_runs_on_the_shipped_nss_with_a_sensor_shift() -> None:
     # each member equals an EKF with its shift pinned, over the pinned model
     ekf = create("ekf", PinnedParameters(dyn), meas)
     member = np.diag(prior.cov).copy()
-    member[5] = 0.0
-    ekf.reset(Gaussian([*prior.mean[:5], mm.grid[3, 0]], np.diag(member)))
+    member[n] = 0.0
+    ekf.reset(Gaussian([*prior.mean[:n], mm.grid[3, 0]], np.diag(member)))
     ref = ekf.run(u, y)
     np.testing.assert_allclose(mm.member_means[3], ref.means[-1], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(mm.member_covs[3], ref.covs[-1], rtol=1e-8, atol=1e-14)

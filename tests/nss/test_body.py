@@ -77,11 +77,15 @@ def test_jacobians_of_the_parametric_model_with_an_offset_match_finite_differenc
     nss = load_dynamics("parametric")
     body = BodyOffset(nss, nss.dose_law, walk_std=1e-3)
     x = np.r_[nss.rest_state(), delta]
-    x[0], x[1], x[2:5], x[5], x[6] = T_C, 2.0, [0.05, -0.02, 0.01], 0.1, -0.15
+    lat, par = nss.arch.slices.latent, nss.arch.slices.parameters
+    x[0], x[1] = T_C, 2.0
+    x[lat] = np.linspace(0.05, -0.02, lat.stop - lat.start)
+    x[par] = 0.1, -0.15
+    n = body.dim
     f0, F, G = body.f_and_jacobian(x, u_C)
     eps = 1e-6
     F_fd = np.column_stack(
-        [(body.f(x + eps * e, u_C) - body.f(x - eps * e, u_C)) / (2 * eps) for e in np.eye(8)]
+        [(body.f(x + eps * e, u_C) - body.f(x - eps * e, u_C)) / (2 * eps) for e in np.eye(n)]
     )
     G_fd = (body.f(x, u_C + eps) - body.f(x, u_C - eps)) / (2 * eps)
     np.testing.assert_allclose(f0, body.f(x, u_C), rtol=0, atol=0)
@@ -91,7 +95,7 @@ def test_jacobians_of_the_parametric_model_with_an_offset_match_finite_differenc
     np.testing.assert_array_equal(fx, f0)
     np.testing.assert_array_equal(F2, F)
     np.testing.assert_allclose(Q, body.process_noise(x, u_C), rtol=1e-15, atol=0)
-    assert Q[7, 7] == pytest.approx(1e-6) and not Q[7, :7].any()
+    assert Q[n - 1, n - 1] == pytest.approx(1e-6) and not Q[n - 1, : n - 1].any()
 
 
 def test_batches_equal_single_states_and_delta_zero_is_the_base() -> None:
@@ -101,7 +105,8 @@ def test_batches_equal_single_states_and_delta_zero_is_the_base() -> None:
     X = np.tile(np.r_[nss.rest_state(), 0.0], (5, 1))
     X[:, 0] += rng.uniform(0.0, 9.0, 5)
     X[:, 1] = rng.uniform(0.0, 3.0, 5)
-    X[:, 7] = rng.normal(0.0, 0.5, 5)
+    n = body.dim
+    X[:, n - 1] = rng.normal(0.0, 0.5, 5)
     U = rng.uniform(37.0, 70.0, 5)
     fb, Fb, Gb = body.f_and_jacobian(X, U)
     fl, Fl, Ql = body.linearize(X, U[:, None])
@@ -113,8 +118,10 @@ def test_batches_equal_single_states_and_delta_zero_is_the_base() -> None:
         np.testing.assert_allclose(Gb[i], G1, rtol=1e-12, atol=1e-14)
         np.testing.assert_allclose(Ql[i], body.process_noise(X[i], U[i]), rtol=1e-12, atol=0)
     np.testing.assert_allclose(fl, fb, rtol=1e-14, atol=1e-15)
-    X[:, 7] = 0.0
-    np.testing.assert_allclose(body.f(X, U)[:, :7], nss.f(X[:, :7], U), rtol=1e-14, atol=1e-15)
+    X[:, n - 1] = 0.0
+    np.testing.assert_allclose(
+        body.f(X, U)[:, : n - 1], nss.f(X[:, : n - 1], U), rtol=1e-14, atol=1e-15
+    )
 
 
 def test_the_state_is_named_among_the_parameters_and_bad_settings_are_one_error() -> None:

@@ -24,21 +24,25 @@ PHYS = ("T_C", "CEM_min")
 def test_shipped_models_declare_their_groups(name: str) -> None:
     dyn = nss.load_dynamics(name)
     params = ("d_alpha", "d_R") if name == "parametric" else ()
+    # paper: three latent states; default and parametric: five (the slow modes of long
+    # treatments need them)
+    latent = ("z1", "z2", "z3") if name == "paper" else ("z1", "z2", "z3", "z4", "z5")
+    m = 2 + len(latent)
     assert dyn.state_groups == {
         "physical": PHYS,
-        "latent": ("z1", "z2", "z3"),
+        "latent": latent,
         "parameters": params,
     }
     # What the estimators read: the same names, the latent block after the physical states.
     layout = StateLayout.of(dyn)
     assert layout.names == dyn.state_names
-    assert layout.slice("latent") == slice(2, 5) == dyn.arch.slices.latent
+    assert layout.slice("latent") == slice(2, m) == dyn.arch.slices.latent
     assert layout.group("parameters") == params
-    assert layout.slice("parameters") == slice(5, 5 + len(params)) == dyn.arch.slices.parameters
+    assert layout.slice("parameters") == slice(m, m + len(params)) == dyn.arch.slices.parameters
     assert (layout.index("T_C"), layout.index("CEM_min")) == (0, 1)
     assert load(nss.pretrained_path(name)).meta["state_groups"] == [
         ["physical", list(PHYS)],
-        ["latent", ["z1", "z2", "z3"]],
+        ["latent", list(latent)],
         ["parameters", list(params)],
     ]
 

@@ -1,10 +1,11 @@
 """The shipped ``parametric`` model: its parameter states, and its accuracy against the FEM.
 
 Tolerances are about twice the errors measured when it was shipped (the paper
-protocol, 70 C off at 100 s, 500 s): at ``d_alpha = d_R = 0`` max ``|T err|``
-0.026 C and max ``|CEM err|`` 0.079 min (``default``: 0.028 C, 0.18 min); at
-``d_alpha = +0.2``, ``d_R = +-0.2`` 0.075 C and 0.2-0.6 % of the final dose
-(``default``, which assumes the nominal tissue: 1.47 C, 34-88 %).
+protocol, 70 C off at 100 s, 500 s; five latent states, trained with long regulated
+episodes): at ``d_alpha = d_R = 0`` max ``|T err|`` 0.005 C and max ``|CEM err|``
+0.013 min (``default``: 0.007 C, 0.10 min); at ``d_alpha = +0.2``, ``d_R = +-0.2``
+0.019 C and 0.13-0.73 % of the final dose (``default``, which assumes the nominal
+tissue: more than 1 C).
 """
 
 from __future__ import annotations
@@ -45,15 +46,19 @@ def _rollout(dyn: nss.NSSDynamics, u: np.ndarray, d_alpha: float, d_R: float) ->
 def test_layout_parameters_and_noise(dyn: nss.NSSDynamics) -> None:
     layout = StateLayout.of(dyn)
     assert layout.group("parameters") == ("d_alpha", "d_R")
-    assert layout.names == ("T_C", "CEM_min", "z1", "z2", "z3", "d_alpha", "d_R")
-    assert layout.slice("parameters") == slice(5, 7)
+    latent = ("z1", "z2", "z3", "z4", "z5")
+    assert layout.names == ("T_C", "CEM_min", *latent, "d_alpha", "d_R")
+    assert layout.slice("parameters") == slice(7, 9)
     assert dyn.arch.time_scaled and dyn.noise.parameter_std == 1e-4
     Q = dyn.process_noise(dyn.rest_state(), 37.0)
-    np.testing.assert_array_equal(np.diag(Q)[5:], 1e-8)
+    np.testing.assert_array_equal(np.diag(Q)[7:], 1e-8)
     meta = load(nss.pretrained_path("parametric")).meta
-    assert meta["train_command"].startswith("necrotherm train --data data/parametric.npz")
-    assert (
-        meta["dataset_command"] == "necrotherm dataset --kind parametric --out data/parametric.npz"
+    assert meta["train_command"].startswith(
+        "necrotherm train --data data/parametric.npz --data data/parametric-regulated.npz"
+    )
+    assert meta["dataset_command"].startswith(
+        "necrotherm dataset --kind parametric --out data/parametric.npz && "
+        "necrotherm dataset --kind parametric-regulated --steps 1500"
     )
     assert nss.load_dynamics("parametric", parameter_std=1e-3).noise.parameter_std == 1e-3
 
@@ -62,8 +67,8 @@ def test_nominal_accuracy_matches_default(dyn: nss.NSSDynamics) -> None:
     u = parse("step-off:100").values(STEPS)
     T, c = _truth(0.0, 0.0, u)
     x = _rollout(dyn, u, 0.0, 0.0)
-    assert np.abs(x[:, 0] - T).max() <= 0.05
-    assert np.abs(x[:, 1] - c).max() <= 0.2
+    assert np.abs(x[:, 0] - T).max() <= 0.01
+    assert np.abs(x[:, 1] - c).max() <= 0.03
 
 
 @pytest.mark.parametrize("d_R", [-0.2, 0.2])
@@ -73,7 +78,7 @@ def test_accuracy_under_a_diffusivity_and_a_dose_constant_error(
     u = parse("step-off:100").values(STEPS)
     T, c = _truth(0.2, d_R, u)
     x = _rollout(dyn, u, 0.2, d_R)
-    assert np.abs(x[:, 0] - T).max() <= 0.15
+    assert np.abs(x[:, 0] - T).max() <= 0.04
     assert abs(x[-1, 1] / c[-1] - 1.0) <= 0.015
     # The nominal model, facing the same plant, is off by more than a degree.
     nominal = nss.load_dynamics("default").rollout(nss.load_dynamics("default").rest_state(), u)

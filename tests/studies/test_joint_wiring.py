@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from estimators import StateLayout
+from nss import load_dynamics
 from plant.errors import ConfigError
 from studies.config import study_from_dict
 from studies.outputs import runs_csv
@@ -142,7 +143,9 @@ def test_every_estimator_runs_over_the_body_offset_and_the_shift() -> None:
     res = execute_run(RunSpec(study, 0, 1))
     for label in ("ekf", "ukf", "pf", "fls", "mm"):
         x_mean = res.series[label]["x_mean"]
-        assert x_mean.shape[1] == 9 and np.isfinite(x_mean).all(), label
+        # the parametric model's states, the shift and the body offset
+        assert x_mean.shape[1] == load_dynamics("parametric").dim + 2, label
+        assert np.isfinite(x_mean).all(), label
         m = res.metrics[label]
         assert m["body_offset_C_std_end"] < 0.5, label  # the prior's sd, narrowed
         assert m["max_err_after_stop_C"] < 1.0, label
