@@ -9,10 +9,10 @@ over its first 500 s (the length of the paper's episodes). Issue 14's target is
 0.2 C over the whole 1500 s. Nothing here asserts a value.
 
 Why the shipped ``default`` and ``parametric`` have five latent states: the temperature
-at the depth is a linear system of the surface temperature, and the best a state-space
-model of order ``n`` (the temperature and ``n - 1`` latent states) can do is bounded by
-its linear realisation. The second benchmark realises the FEM's exact impulse response
-at each order (Ho-Kalman) and prints the same errors.
+at the depth is a linear system of the surface temperature, so the order a linear
+state-space model needs (the temperature and ``n - 1`` latent states) shows how many
+states long treatments take. The second benchmark realises the FEM's exact impulse
+response at each order (Ho-Kalman truncation) and prints the same errors.
 """
 
 from __future__ import annotations
