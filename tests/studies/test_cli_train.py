@@ -123,3 +123,29 @@ def test_parameter_std_needs_parametric_data(tiny_data: Path, tmp_path: Path, ca
     argv = ["train", "--data", str(tiny_data), "--out", str(out), "--parameter-std", "1e-3"]
     assert main([*argv, "--quiet"]) == 2
     assert "per-episode parameters" in capsys.readouterr().err
+
+
+def test_datasets_of_two_lengths_train_as_two_groups(
+    tiny_data: Path, tmp_path: Path, capsys
+) -> None:
+    """The paper's short step-offs beside long regulated treatments: one model of both."""
+    long = tmp_path / "long.npz"
+    argv = ["dataset", "--kind", "regulated", "--episodes", "4", "--steps", "150", "--dim", "1"]
+    assert main([*argv, "--out", str(long)]) == 0
+    out = tmp_path / "m.safetensors"
+    argv = ["train", "--data", str(tiny_data), "--data", str(long), "--out", str(out)]
+    assert main([*argv, "--preset", "fast", "--hidden", "8,8", "--latent", "2", "--quiet"]) == 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["n_episodes"] == 10 and "+" in meta["dataset_hash"]
+    assert f"--data {tiny_data} --data {long}" in meta["train_command"]
+    assert load_dynamics(out).dim == 4
+    # per-episode parameters in one dataset and not in the other: one line, exit 2
+    par = tmp_path / "par.npz"
+    argv = ["dataset", "--kind", "parametric-regulated", "--episodes", "4", "--steps", "150"]
+    assert main([*argv, "--dim", "1", "--alpha-values", "3", "--out", str(par)]) == 0
+    capsys.readouterr()
+    argv = ["train", "--data", str(tiny_data), "--data", str(par), "--quiet", "--preset", "fast"]
+    assert main([*argv, "--out", str(tmp_path / "p.safetensors")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "differ in their per-episode parameters" in err and "\n" not in err
+    assert not (tmp_path / "p.safetensors").exists()
