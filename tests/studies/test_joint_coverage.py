@@ -1,5 +1,12 @@
 """A small Monte Carlo of joint estimation: under Table II's errors every filter's 95 % band
-covers the truth (slow: 20 runs of 300 steps on the 2D plant)."""
+covers the truth (slow: 20 runs of 300 steps on the 2D plant).
+
+``mm`` grids the sensor shift, as the ``joint`` preset's does (over all three parameters
+on its default grid it covered 0.80 with the five-latent ``parametric``, 0.87 with the
+earlier one: the grid is coarser than the model is accurate). The particle filter has
+1,000 particles: at 500 it covered 0.849 here (0.851 with the earlier model), at the
+threshold either way.
+"""
 
 from __future__ import annotations
 
@@ -26,9 +33,9 @@ def test_every_filter_covers_the_truth_under_alpha_and_R_errors() -> None:
             "estimators": [
                 "ekf",
                 "ukf",
-                {"name": "pf", "settings": {"n_particles": 500}},
+                {"name": "pf", "settings": {"n_particles": 1000}},
                 {"name": "fls", "settings": {"lag_steps": 20}},
-                "mm",
+                {"name": "mm", "settings": {"grid_states": ["sensor_shift"]}},
             ],
             "bayes": False,
         }
