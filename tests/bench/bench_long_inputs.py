@@ -28,7 +28,12 @@ pytestmark = pytest.mark.bench
 
 
 def test_open_loop_error_on_long_regulated_treatments() -> None:
-    ds = make_regulated_dataset(PlantConfig(), n_episodes=20, steps=1500, seed=1)
+    plant = PlantConfig()
+    ds = make_regulated_dataset(plant, n_episodes=20, steps=1500, seed=1)
+    under = make_regulated_dataset(
+        plant, n_episodes=40, steps=1500, seed=1, halfwidth=0.3, n_alpha=7
+    )  # the same kind of inputs, each episode under its own d_alpha and d_R in +-30 %
+    paper = make_paper_dataset(plant)
     print(
         f"\n{ds.n_episodes} regulated episodes of {ds.n_steps} s, T at 5 mm "
         f"{ds.T_C.min():.1f}-{ds.T_C.max():.1f} C, "
@@ -36,15 +41,29 @@ def test_open_loop_error_on_long_regulated_treatments() -> None:
     )
     for name in ("default", "parametric"):
         dyn = load_dynamics(name)  # the parametric model at its nominal parameters
-        x0 = np.broadcast_to(dyn.rest_state(), (ds.n_episodes, dyn.dim))
-        T = dyn.rollout(x0, ds.u_C)[..., 0]
-        err = np.abs(T - ds.T_C)
+        err = _errors(dyn, ds)
         whole, first = err.max(axis=1), err[:, :501].max(axis=1)
+        step_offs = _errors(dyn, paper).max()
         print(
-            f"  {name:10s}: max |T error| over 1500 s {whole.mean():.2f} C on average "
-            f"(worst {whole.max():.2f}; target 0.2), over the first 500 s "
-            f"{first.mean():.3f} C (worst {first.max():.3f})"
+            f"  {name:10s}: max |T error| over 1500 s {whole.mean():.3f} C on average "
+            f"(worst {whole.max():.3f}; target 0.2), over the first 500 s "
+            f"{first.mean():.3f} C (worst {first.max():.3f}); the paper's 500 step-offs "
+            f"{step_offs:.3f} C"
         )
+        if dyn.arch.parameters:
+            e = _errors(dyn, under).max(axis=1)
+            print(
+                f"  {name:10s}: {under.n_episodes} episodes under d_alpha, d_R in +-30 %: "
+                f"{e.mean():.3f} C on average (worst {e.max():.3f})"
+            )
+
+
+def _errors(dyn, ds) -> np.ndarray:
+    """``|T error| (E, K + 1)`` of ``dyn`` open loop on ``ds``, at each episode's parameters."""
+    x0 = np.tile(dyn.rest_state(), (ds.n_episodes, 1))
+    for name in dyn.arch.parameters:
+        x0[:, dyn.state_names.index(name)] = ds.parameters.get(name, 0.0)
+    return np.abs(dyn.rollout(x0, ds.u_C)[..., 0] - ds.T_C)
 
 
 def _realisation(g: np.ndarray, order: int, rows: int = 400) -> tuple[np.ndarray, ...]:
