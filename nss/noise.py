@@ -122,7 +122,9 @@ def estimate_process_noise(
     parameter_std
         Random walk of the parameter states (not estimated: constant in the data).
     """
-    groups = [data] if hasattr(data, "u_C") else list(data)
+    from nss.training import _as_groups  # not at the top: nss.training imports this module
+
+    groups = _as_groups(data)
     parts = [_residuals(net, g) for g in groups]
     rT_all = np.concatenate([p[0] for p in parts])
     rc_all = np.concatenate([p[1] for p in parts])

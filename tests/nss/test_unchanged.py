@@ -1,7 +1,9 @@
 """The shipped models without parameter states compute exactly what they did before them.
 
-``data/nonparametric_reference.npz`` holds outputs of ``paper`` and ``default`` written
-by :func:`outputs` at commit c83fc46, before the NSS had parameter states: a rollout
+``data/nonparametric_reference.npz`` holds outputs of ``paper`` written by
+:func:`outputs` at commit c83fc46, before the NSS had parameter states, and of
+``default`` written when it was retrained with five latent states (its ``paper``
+entries were checked unchanged then): a rollout
 on the paper protocol, one-state ``linearize`` and ``f_and_jacobian``, and a batch
 spanning several chunks. They must be reproduced to round-off: the kernels are
 compiled for the host CPU (fused multiply-adds where it has them), so another CPU may
