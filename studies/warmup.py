@@ -1,4 +1,4 @@
-"""Compile (and cache on disk) the numba kernels the estimators run on the shipped model.
+"""Compile (and cache on disk) the numba kernels the estimators and the presets run.
 
 numba compiles a kernel on its first call and caches the machine code next to the
 sources; without this step the first study or demo after an install spends about
@@ -7,7 +7,10 @@ twenty seconds compiling. ``make`` runs it once after installing:
     python -m studies.warmup
 
 Every call below runs the argument types the estimators pass (one state, a batch
-serially and over threads, the Kalman kernels with the NSS's Jacobian views).
+serially and over threads, the Kalman kernels with the NSS's Jacobian views), and one
+run of every preset's study, a few steps long, covers the models, stop rules and
+controllers the presets combine (``tests/studies/test_warmup.py`` checks that a run of
+another condition then calls nothing new).
 """
 
 from __future__ import annotations
@@ -73,7 +76,32 @@ def warm_up() -> float:
         batch.reset(prior, batch=size)
         for _ in range(2):  # the second step sees the first one's kernel outputs
             batch.step(np.full(size, DEVICE_MAX_C), np.full(size, 0.1))
+    _warm_up_presets()
     return time.perf_counter() - t0
+
+
+def _warm_up_presets() -> None:
+    """One run of every study of the presets, shortened to a few steps: each one's
+    estimators over its own dynamics (the parametric model with the sensor's shift and
+    the body offset, say), its stop rules' forecasts and its controllers' plans.
+    Without it the first run of a preset compiles them (measured: 20 s for ``mpc``)."""
+    import dataclasses
+
+    from studies.config import load_study, preset_names
+    from studies.runs import RunSpec, execute_run
+
+    seen: set[str] = set()
+    for preset in preset_names():
+        for study in load_study(preset):
+            if study.name in seen:
+                continue
+            seen.add(study.name)
+            short = dataclasses.replace(study.with_runs(1), steps=_PRESET_STEPS)
+            execute_run(RunSpec(short, 0, 0))
+
+
+#: Steps of each preset's warm-up run: past the first solve of a planning controller.
+_PRESET_STEPS = 12
 
 
 def main() -> None:
