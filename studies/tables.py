@@ -54,8 +54,8 @@ def summary_table(results: Any) -> str:
         rows.append(
             f"{r['condition']:<{cw}} {r['estimator']:<{rw}} "
             f"{_cell(r, 'stop_time_s', digits=1):>7} "
-            f"{_cell(r, 'peak_T_after_stop_C'):>7} "
-            f"{_cell(r, 'peak_T_after_stop_C', 'worst'):>7} "
+            f"{_cell(r, 'peak_T_C'):>7} "
+            f"{_cell(r, 'peak_T_C', 'worst'):>7} "
             f"{round(n_over):>3}/{r['n_runs']:<3} {_cell(r, 'cem_delivered_min', digits=1):>8} "
             f"{_cell(r, 'max_err_before_stop_C'):>7} {ablated:>7} "
             f"{_cell(r, 'time_to_ablation_s', 'median', digits=0):>7}"
