@@ -90,14 +90,13 @@ def _warm_up_presets() -> None:
     from studies.config import load_study, preset_names
     from studies.runs import RunSpec, execute_run
 
-    seen: set[str] = set()
+    seen: set[str] = set()  # a study included by several presets runs once
     for preset in preset_names():
         for study in load_study(preset):
-            if study.name in seen:
-                continue
-            seen.add(study.name)
             short = dataclasses.replace(study.with_runs(1), steps=_PRESET_STEPS)
-            execute_run(RunSpec(short, 0, 0))
+            if short.fingerprint() not in seen:
+                seen.add(short.fingerprint())
+                execute_run(RunSpec(short, 0, 0))
 
 
 #: Steps of each preset's warm-up run: past the first solve of a planning controller.
