@@ -49,8 +49,6 @@ __all__ = [
     "execute_run",
     "make_specs",
     "run_dynamics",
-    "run_measurement",
-    "run_prior",
     "study_plant",
     "study_truth",
 ]
@@ -171,10 +169,9 @@ def study_plant(study: StudyConfig, cond: Condition) -> PlantConfig:
     return study_truth(study, cond)[0]
 
 
-def run_prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
-    """The estimators' prior: the body temperature and no dose; latent states at rest;
-    parameters at their nominal 0, with the spread ``[prior]`` gives each by name
-    (``parameter_std`` for the others)."""
+def _prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
+    """Body temperature and no dose; latent states at rest; parameters at their nominal 0,
+    with the spread ``[prior]`` gives each by name (``parameter_std`` for the others)."""
     p = study.prior
     return prior_belief(
         layout,
@@ -187,9 +184,8 @@ def run_prior(study: StudyConfig, layout: StateLayout) -> Gaussian:
     )
 
 
-def run_measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
-    """The sensor the estimators assume; shifted by the ``sensor_shift`` state when the
-    model has one."""
+def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
+    """The assumed sensor; shifted by the ``sensor_shift`` state when the model has one."""
     m = study.measurement
     return CemMeasurement(
         rel_std=m.rel_std,
@@ -418,7 +414,7 @@ def _run_row(
         # The stream depends on the label, so adding a row changes no other numbers.
         rng = np.random.default_rng(spec.seed(1, zlib.crc32(row.label.encode())))
         e = row.estimator
-        estimator = create(e.name, dynamics, run_measurement(study, layout), e.settings_dict, rng)
+        estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
     # Drawn once per run from stream 0: every row sees the same sensor errors.
     sampled = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
     sensor = wrap_sensor(cond.error_models(), sampled)
@@ -429,7 +425,7 @@ def _run_row(
         controller,
         study.steps,
         np.random.default_rng(spec.seed(2)),
-        prior=run_prior(study, layout) if estimator is not None else None,
+        prior=_prior(study, layout) if estimator is not None else None,
         late=study.measurement.late,
     )
     return record, controller

@@ -12,7 +12,7 @@ from nss import load_dynamics
 from plant.errors import ConfigError
 from studies.config import study_from_dict
 from studies.outputs import runs_csv
-from studies.runs import RunSpec, execute_run, run_dynamics, run_measurement, run_prior
+from studies.runs import RunSpec, _measurement, _prior, execute_run, run_dynamics
 
 STUDY = {
     "name": "joint",
@@ -35,15 +35,15 @@ def test_the_shift_is_a_state_with_the_priors_spread_and_the_sensor_uses_it() ->
     dyn = run_dynamics(study)
     layout = StateLayout.of(dyn)
     assert layout.names[-1] == "sensor_shift" and layout.group("parameters") == ("sensor_shift",)
-    prior = run_prior(study, layout)
+    prior = _prior(study, layout)
     i = layout.index("sensor_shift")
     assert prior.mean[i] == 0.0 and prior.cov[i, i] == pytest.approx(0.45**2 / 3, rel=1e-15)
-    assert run_measurement(study, layout).shift_index == i
+    assert _measurement(study, layout).shift_index == i
     Q = dyn.process_noise(prior.mean, 50.0)
     assert Q[i, i] == pytest.approx(1e-6, rel=1e-12) and not Q[i, :i].any()
     plain = study_from_dict({**STUDY, "measurement": {}})
     assert "sensor_shift" not in StateLayout.of(run_dynamics(plain)).names
-    assert run_measurement(plain, StateLayout.of(run_dynamics(plain))).shift_index is None
+    assert _measurement(plain, StateLayout.of(run_dynamics(plain))).shift_index is None
 
 
 def test_runs_report_the_parameter_posterior_at_the_stop_and_the_end() -> None:
@@ -101,7 +101,7 @@ def test_the_body_offset_is_a_state_whose_prior_is_the_initial_temperatures() ->
     )
     layout = StateLayout.of(run_dynamics(study))
     assert layout.group("parameters") == ("body_offset_C", "sensor_shift")
-    prior = run_prior(study, layout)
+    prior = _prior(study, layout)
     iT, iB = layout.index("T_C"), layout.index("body_offset_C")
     assert prior.mean[iB] == 0.0 and prior.mean[iT] == 37.0
     assert prior.cov[iB, iB] == pytest.approx(0.16) and prior.cov[iT, iB] == pytest.approx(0.16)

@@ -29,10 +29,10 @@ from studies.runs import (
     PROFILE_DEPTHS_M,
     RunSpec,
     _arrays,
+    _measurement,
+    _prior,
     execute_run,
     make_specs,
-    run_measurement,
-    run_prior,
     study_plant,
     study_truth,
 )
@@ -224,7 +224,7 @@ _LAYOUT = StateLayout.from_groups({"physical": ("T_C", "CEM_min"), "latent": ("z
 
 def test_prior_is_body_temperature_and_no_dose() -> None:
     study = _study(OPEN, prior={"T_std_C": 0.3, "cem_std_min": 0.02})
-    g = run_prior(study, _LAYOUT)
+    g = _prior(study, _LAYOUT)
     np.testing.assert_array_equal(g.mean, [BRAIN.T_blood_C, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(g.cov, np.diag([0.09, 0.0004, 1e-6, 1e-6]), rtol=1e-15)
     assert study.prior == PriorSpec(T_std_C=0.3, cem_std_min=0.02)
@@ -236,7 +236,7 @@ def test_prior_is_found_by_name_and_parameters_get_their_own_spread() -> None:
     layout = StateLayout.from_groups(
         {"latent": ("z_1",), "physical": ("CEM_min", "T_C"), "parameters": ("d_alpha", "k", "d_R")}
     )
-    g = run_prior(study, layout)
+    g = _prior(study, layout)
     np.testing.assert_array_equal(g.mean, [0.0, 0.0, BRAIN.T_blood_C, 0.0, 0.0, 0.0])
     # d_alpha and d_R by name (uniform within +- halfwidth: variance h^2 / 3), k by the default
     expected = [1e-6, 0.0004, 0.09, 0.36 / 3, 0.0625, 0.09 / 3]
@@ -244,9 +244,9 @@ def test_prior_is_found_by_name_and_parameters_get_their_own_spread() -> None:
 
 
 def test_measurement_model_comes_from_the_study(open_study) -> None:
-    assert run_measurement(open_study, _LAYOUT) == CemMeasurement(rel_std=0.1, floor_min=0.01)
+    assert _measurement(open_study, _LAYOUT) == CemMeasurement(rel_std=0.1, floor_min=0.01)
     moved = StateLayout.from_groups({"physical": ("T_C", "z", "CEM_min")})
-    assert run_measurement(open_study, moved).dose_index == 2
+    assert _measurement(open_study, moved).dose_index == 2
 
 
 def test_sensor_factors_are_the_conditions_sensor_on_stream_zero(open_study) -> None:
