@@ -44,6 +44,9 @@ class DenseLP:
         if self._highs is None:
             self._highs = highspy.Highs()
             self._highs.setOptionValue("output_flag", False)
+            # a few variables and rows: presolve costs more than it saves (0.22 against
+            # 0.16 ms per LP of 7 variables and 9 rows, measured, same solutions)
+            self._highs.setOptionValue("presolve", "off")
         h = self._highs
         rows, cols = A.shape
         inf = highspy.kHighsInf

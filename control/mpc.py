@@ -26,13 +26,19 @@ its maximum over each block and over each third of the coast, at the step where
 it is largest, with one slack so that a plan that starts above the limit is
 first brought back under it), solves the small LP (HiGHS, :mod:`control.lp`), and
 accepts the step if it keeps the plan feasible and adds dose (else it halves the
-trust region). The optimum rides the constraint, a vertex of the LP, so a few
+trust region). The sensitivities are those of the solve's first rollout, from the
+belief's mean under the warm start (a chord method): each trial plan is rolled out
+for its values alone (``Dynamics.rollout``, about a fifth of the cost of a
+linearised rollout), and the LP of the next iteration takes the trial's values with
+the first sensitivities. The plans the solver accepts are the same (measured on the
+``make bench`` closed loops: the same time to the target dose, peaks within 0.006 C),
+and a solve costs about half as much. The optimum rides the constraint, a vertex of the LP, so a few
 iterations reach it; warm-started from the previous plan, one to three. The trust
 region starts from the previous solve's (four times it, at least 0.4 C); a rejected
 step that changes the dose by less than 0.1 % and the violation by less than
 0.001 C ends the solve, and a plan that is off throughout and still above the limit
 ends it at once (no input is lower). The model's path and its Jacobians come in one
-compiled call per plan (``Dynamics.linearized_rollout``), the sensitivities from
+compiled call per solve (``Dynamics.linearized_rollout``), the sensitivities from
 :mod:`control.paths`, the propagated sd from
 :func:`estimators.compiled.predict_variance_along`. It is
 checked against IPOPT on the exact symbolic model (:mod:`control.symbolic`) in
@@ -66,7 +72,7 @@ from control.paths import block_sensitivities
 from control.stop import NECROSIS, StopParams, check_horizon, check_input_range
 from estimators import Gaussian, StateLayout
 from estimators.compiled import predict_variance_along
-from estimators.interfaces import LinearizedRollout, linearized_rollout
+from estimators.interfaces import LinearizedRollout, linearized_rollout, rollout
 from plant.errors import ConfigError
 from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.validation import check_nonnegative, check_positive
@@ -219,6 +225,13 @@ class _Problem:
         gain = float(path.X[end, self.i_C]) - float(path.X[0, self.i_C])
         return _Rollout(path.X[1:, self.i_T], gain, S[:, self.i_T], S[end - 1, self.i_C], path)
 
+    def values(self, x0: np.ndarray, v: np.ndarray, lin: _Rollout) -> _Rollout:
+        """The plan ``v``'s temperatures and dose (the states alone), with ``lin``'s
+        sensitivities and linearisation (the chord method of the module notes)."""
+        X = rollout(self.dynamics, x0, self.inputs(v))
+        gain = float(X[self.plan_steps, self.i_C]) - float(X[0, self.i_C])
+        return _Rollout(X[1:, self.i_T], gain, lin.dT_dv, lin.dgain_dv, lin.path)
+
     def lp_step(
         self, r: _Rollout, v: np.ndarray, sd: np.ndarray, z: float, radius: float
     ) -> np.ndarray | None:
@@ -333,7 +346,7 @@ class MPCController:
         if not self._solve_s:
             # Untimed: the compiled kernels and the LP solver load at their first call in
             # a process (about 0.2 s), a cost of starting up, not of a decision.
-            warm = pb.rollout(x0, guess)
+            warm = pb.values(x0, guess, pb.rollout(x0, guess))
             pb.lp_step(warm, guess, self._sd_along(belief, warm.path), self.params.z, 1.0)
         start = time.perf_counter()
         first = pb.rollout(x0, guess)
@@ -391,7 +404,7 @@ class MPCController:
                 break
             while trials > 0:
                 trial = np.clip(v + d, pb.lo, pb.hi)
-                r_trial = pb.rollout(x0, trial)
+                r_trial = pb.values(x0, trial, r)
                 trials -= 1
                 if self._better(r_trial, r, sd):
                     v, r = trial, r_trial

@@ -19,6 +19,7 @@ from estimators.interfaces import (
     f_and_jacobians,
     linearize_dynamics,
     linearized_rollout,
+    rollout,
 )
 from estimators.layout import StateLayout
 
@@ -100,6 +101,16 @@ class ConstantStates:
         X[:, : self._n] = X_b
         X[:, self._n :] = x0[self._n :]
         return X, self._block(F_b), self._pad_rows(G_b), self._noise_block(np.asarray(Q_b))
+
+    def rollout(self, x0: FloatArray, u: Any) -> FloatArray:
+        """The base's path (see :func:`estimators.interfaces.rollout`) with the constants
+        appended."""
+        x0 = np.asarray(x0, dtype=float)
+        X_b = rollout(self._base, x0[: self._n], u)
+        X = np.empty((X_b.shape[0], self.dim))
+        X[:, : self._n] = X_b
+        X[:, self._n :] = x0[self._n :]
+        return X
 
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""

@@ -23,7 +23,9 @@ one call per quantity; the results must equal those of the plain methods):
 - ``Dynamics.linearized_rollout(x0, u) -> (X, F, G, Q)``: the mean's path under
   a sequence of inputs with ``F``, ``G`` and ``Q`` at every step, what a planner
   over the model needs (see :func:`linearized_rollout`, which returns them as a
-  :class:`LinearizedRollout`).
+  :class:`LinearizedRollout`);
+- ``Dynamics.rollout(x0, u) -> X``: that path's states alone under one input
+  ``u (K,)``, without the linearisation (a planner's trial plans; see :func:`rollout`).
 
 The extensions return float64 ndarrays (they are on the per-step path, so the
 filters do not convert them); :func:`estimators.testing.check_models` checks them
@@ -51,6 +53,7 @@ __all__ = [
     "linearize_dynamics",
     "linearize_measurement",
     "linearized_rollout",
+    "rollout",
     "rollout_by_steps",
 ]
 
@@ -214,3 +217,25 @@ def rollout_by_steps(dynamics: Dynamics, x0: FloatArray, u: Any) -> LinearizedRo
         Q[k] = dynamics.process_noise(X[k], U[k])
         X[k + 1] = fx
     return LinearizedRollout(X, F, G, Q)
+
+
+def rollout(dynamics: Dynamics, x0: FloatArray, u: Any) -> FloatArray:
+    """The states ``X (K + 1, n)`` from ``x0 (n,)`` under ``u (K,)`` or ``(K, m)``: the
+    start, then the state after each step (the ``X`` of :func:`linearized_rollout`).
+
+    In one compiled call when the dynamics offer ``rollout(x0, u) -> X`` (the learned
+    models and their wrappers do; one input, given to it as ``(K,)``), else step by
+    step with ``f``.
+    """
+    U = np.asarray(u, dtype=np.float64)
+    own = getattr(dynamics, "rollout", None)
+    if own is not None and (U.ndim == 1 or (U.ndim == 2 and U.shape[1] == 1)):
+        return np.asarray(own(x0, U.reshape(-1)), dtype=np.float64)
+    x = np.array(x0, dtype=np.float64)
+    if U.ndim == 1:
+        U = U[:, None]
+    X = np.empty((U.shape[0] + 1, x.size))
+    X[0] = x
+    for k in range(U.shape[0]):
+        X[k + 1] = dynamics.f(X[k], U[k])
+    return X

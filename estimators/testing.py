@@ -48,6 +48,7 @@ from estimators.base import Estimator
 from estimators.errors import EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import linearized_rollout, rollout_by_steps
+from estimators.interfaces import rollout as estimator_rollout
 from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.numeric import PSD_RTOL, TINY
 
@@ -188,8 +189,8 @@ def check_models(
     plain methods when a model has them, without converting what they return;
     this checks that each present one returns float64 arrays equal to what the
     plain methods give, for one state ``x (n,)`` and, with ``x (N, n)``, a batch.
-    For one state, ``Dynamics.linearized_rollout`` (what a planner calls) is checked
-    over four steps of ``u`` against the one-step methods.
+    For one state, ``Dynamics.linearized_rollout`` and ``Dynamics.rollout`` (what a
+    planner calls) are checked over four steps of ``u`` against the one-step methods.
 
     Parameters
     ----------
@@ -256,6 +257,15 @@ def check_models(
                 raise AssertionError(f"{what} has shape {got.shape}, step by step {ref.shape}")
             _close(got, ref, rtol, what)
         checked.append("Dynamics.linearized_rollout")
+    if hasattr(dynamics, "rollout") and np.ndim(x) == 1:
+        u_seq = np.repeat(np.atleast_1d(np.asarray(u, dtype=np.float64))[None], 4, axis=0)
+        got = estimator_rollout(dynamics, x, u_seq)
+        ref = rollout_by_steps(dynamics, x, u_seq).X
+        what = "Dynamics.rollout"
+        if got.shape != ref.shape:
+            raise AssertionError(f"{what} has shape {got.shape}, step by step {ref.shape}")
+        _close(got, ref, rtol, what)
+        checked.append(what)
     return checked
 
 

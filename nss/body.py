@@ -23,7 +23,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-from nss.kernels import fj_one
+from nss.kernels import fj_one, forward_into
 from nss.layout import PARAMETERS, PHYSICAL
 from plant.errors import ConfigError
 
@@ -184,6 +184,19 @@ class BodyOffset:
         X, F, G, Q = _rollout(x, U, *self._base.kernel_args, self._params)
         return X, F, G[:, :, None], Q
 
+    def rollout(self, x0: FloatArray, u: Any) -> FloatArray:
+        """The mean's path from ``x0 (n + 1,)`` under ``u (K,)``: ``X (K + 1, n + 1)``
+        (the values of :meth:`linearized_rollout`; one compiled call over a learned
+        base, else step by step)."""
+        path_args = getattr(self._base, "path_args", None)
+        if path_args is None:
+            return _by_steps(self, x0, u)[0]
+        x = np.array(x0, dtype=np.float64)
+        if x.shape != (self._n + 1,):
+            raise ValueError(f"x0 must have shape ({self._n + 1},), got {x.shape}")
+        _, U = path_args(x[: self._n], u)
+        return _path(x, U, *self._base.kernel_args, self._params)  # type: ignore[no-any-return]
+
     def process_noise(self, x: FloatArray, u: Any) -> FloatArray:
         """``blockdiag(Q_base(x', u - delta), walk_std^2)`` (batches too)."""
         xs, us = self._shifted(np.asarray(x, dtype=float), u)
@@ -259,28 +272,33 @@ def _log_R(Tm: float, d_R: float, low: float, high: float, bp: float) -> float:
     return high + np.log1p(d_R) if Tm >= bp else low
 
 
-@numba.njit(cache=True)
-def _assemble(X, Y, p):  # type: ignore[no-untyped-def]  # pragma: no cover
+@numba.njit(cache=True, inline="always")
+def _assemble_one(x, y, out, p):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """``out (n + 1,)``, the next state of ``x`` from the base's ``y (n,)`` at the shifted
+    state; returns the log of the dose rate's ratio (the offset's effect on it)."""
     iT, iC, idR = int(p[0]), int(p[1]), int(p[2])
     low, high, bp = p[3], p[4], p[5]
+    n = y.shape[0]
+    d = x[n]
+    dR = x[idR] if idR >= 0 else 0.0
+    Tm_s = 0.5 * (x[iT] - d + y[iT])
+    Tm = Tm_s + d
+    g = (bp - Tm) * _log_R(Tm, dR, low, high, bp) - (bp - Tm_s) * _log_R(Tm_s, dR, low, high, bp)
+    for j in range(n):
+        out[j] = y[j]
+    out[iT] = y[iT] + d
+    out[iC] = x[iC] + (y[iC] - x[iC]) * np.exp(g)
+    out[n] = d
+    return g
+
+
+@numba.njit(cache=True)
+def _assemble(X, Y, p):  # type: ignore[no-untyped-def]  # pragma: no cover
     B, n1 = X.shape
-    n = n1 - 1
     out = np.empty((B, n1))
     g = np.empty(B)
     for i in range(B):
-        d = X[i, n]
-        dR = X[i, idR] if idR >= 0 else 0.0
-        Tm_s = 0.5 * (X[i, iT] - d + Y[i, iT])
-        Tm = Tm_s + d
-        gi = (bp - Tm) * _log_R(Tm, dR, low, high, bp) - (bp - Tm_s) * _log_R(
-            Tm_s, dR, low, high, bp
-        )
-        g[i] = gi
-        for j in range(n):
-            out[i, j] = Y[i, j]
-        out[i, iT] = Y[i, iT] + d
-        out[i, iC] = X[i, iC] + (Y[i, iC] - X[i, iC]) * np.exp(gi)
-        out[i, n] = d
+        g[i] = _assemble_one(X[i], Y[i], out[i], p)
     return out, g
 
 
@@ -369,6 +387,28 @@ def _rollout(x0, U, w, layout, params, hsize, p):  # type: ignore[no-untyped-def
         G[k] = Gk[0]
         Q[k] = Qk[0]
     return X, F, G, Q
+
+
+@numba.njit(cache=True)
+def _path(x0, U, w, layout, params, hsize, p):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """The states of :func:`_rollout`'s path alone: the base's next state at each shifted
+    state and input (:func:`nss.kernels.forward_into`), then :func:`_assemble_one`."""
+    K, n1 = U.shape[0], x0.shape[0]
+    n = n1 - 1
+    iT = int(p[0])
+    X = np.empty((K + 1, n1))
+    X[0] = x0
+    xs = np.empty(n)
+    y = np.empty(n)
+    hbuf = np.empty(hsize + n)
+    for k in range(K):
+        d = X[k, n]
+        for j in range(n):
+            xs[j] = X[k, j]
+        xs[iT] -= d
+        forward_into(xs, U[k] - d, w, layout, params, hbuf, y)
+        _assemble_one(X[k], y, X[k + 1], p)
+    return X
 
 
 def _by_steps(dyn: Any, x0: FloatArray, u: Any) -> tuple[FloatArray, ...]:

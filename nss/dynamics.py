@@ -464,9 +464,12 @@ class NSSDynamics:
         )
 
     def rollout(self, x0: ArrayLike, u_C: ArrayLike) -> FloatArray:
-        """States ``(..., K+1, n)`` from ``x0 (..., n)`` under ``u_C (..., K)``."""
+        """States ``(..., K+1, n)`` from ``x0 (..., n)`` under ``u_C (..., K)`` (one state
+        under ``(K,)``: one compiled call)."""
         x = np.asarray(x0, dtype=np.float64)
         u = np.asarray(u_C, dtype=np.float64)
+        if x.shape == self._shape1 and u.ndim == 1:
+            return kernels.rollout_states(*self.path_args(x, u), *self._kernel_args)
         lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
         out = np.empty((*lead, u.shape[-1] + 1, self.dim))
         out[..., 0, :] = x

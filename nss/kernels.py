@@ -45,10 +45,12 @@ __all__ = [
     "batch_serial",
     "f_one",
     "fj_one",
+    "forward_into",
     "pack",
     "pack_params",
     "process_noise_batch",
     "rollout_packed",
+    "rollout_states",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -490,6 +492,42 @@ def rollout_packed(
         out[k] = fj_one(x, U[k], w, layout, params, hsize)
         x = out[k, 0].copy()
     return out
+
+
+@numba.njit(**_JIT)
+def forward_into(
+    x: FloatArray,
+    u: float,
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    hbuf: FloatArray,
+    xn: FloatArray,
+) -> None:
+    """:func:`f_one` into ``xn (n,)``, with a scratch ``hbuf (hsize + n,)`` (a path
+    kernel's step, without allocating)."""
+    _forward(x, u, w, layout, params, hbuf, xn)
+
+
+@numba.njit(**_JIT)
+def rollout_states(
+    x0: FloatArray,
+    U: FloatArray,
+    w: FloatArray,
+    layout: NDArray[np.int64],
+    params: FloatArray,
+    hsize: int,
+) -> FloatArray:
+    """:func:`f_one` along the path from ``x0 (n,)`` under ``U (K,)``: ``X (K + 1, n)``,
+    the start and the state after each step (the values of :func:`rollout_packed`
+    without its Jacobians, about a fifth of its cost)."""
+    K, n = U.shape[0], x0.shape[0]
+    X = np.empty((K + 1, n))
+    X[0] = x0
+    hbuf = np.empty(hsize + n)
+    for k in range(K):
+        forward_into(X[k], U[k], w, layout, params, hbuf, X[k + 1])
+    return X
 
 
 #: States per chunk of the batched kernels. The Jacobian's products have

@@ -14,7 +14,12 @@ import numpy as np
 
 from estimators.augment import ConstantStates
 from estimators.gaussian import Gaussian
-from estimators.interfaces import f_and_jacobians, linearize_dynamics, linearized_rollout
+from estimators.interfaces import (
+    f_and_jacobians,
+    linearize_dynamics,
+    linearized_rollout,
+    rollout,
+)
 from estimators.layout import LATENT, PARAMETERS, StateLayout
 from plant.errors import ConfigError
 from plant.tissue import BRAIN
@@ -89,6 +94,10 @@ class InflatedNoise:
         with this model's ``Q``."""
         X, F, G, Q = linearized_rollout(self._base, x0, u)
         return X, F, G, self.scale * Q + self._extra
+
+    def rollout(self, x0: np.ndarray, u: Any) -> np.ndarray:
+        """The wrapped model's path (see :func:`estimators.interfaces.rollout`)."""
+        return rollout(self._base, x0, u)
 
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""

@@ -178,11 +178,12 @@ def test_a_solve_makes_no_more_rollouts_than_its_budget(monkeypatch, budget: int
     free.act(0.0, _exact(x), np.array([0.0]))
     c.act(0.0, _exact(x), np.array([0.0]))  # the first solve warms up untimed, uncounted
     calls = []
-    for ctrl in (c, free):
-        rollout = ctrl._problem.rollout
-        monkeypatch.setattr(
-            ctrl._problem, "rollout", lambda *a, r=rollout, k=ctrl: calls.append(k) or r(*a)
-        )
+    for ctrl in (c, free):  # a rollout with the sensitivities, or a trial's values alone
+        for method in ("rollout", "values"):
+            own = getattr(ctrl._problem, method)
+            monkeypatch.setattr(
+                ctrl._problem, method, lambda *a, r=own, k=ctrl: calls.append(k) or r(*a)
+            )
     c.act(1.0, _exact(np.array([44.0, 0.0])), np.array([0.0]))
     free.act(1.0, _exact(np.array([44.0, 0.0])), np.array([0.0]))
     assert calls.count(c) <= budget < calls.count(free)

@@ -417,6 +417,20 @@ def test_check_models_accepts_exact_extensions_and_names_a_wrong_one():
     with pytest.raises(AssertionError, match=r"Dynamics\.linearized_rollout: X"):
         check_models(PathOffByAStep(d.A, d.B, d.Q, d.c), m, x, 1.0)
 
+    class OwnStates(_LinearizedLinear):
+        def rollout(self, x0, u):
+            return rollout_by_steps(self, x0, u).X
+
+    assert check_models(OwnStates(d.A, d.B, d.Q, d.c), m, x, 1.0)[-1] == "Dynamics.rollout"
+
+    class StatesOffByAStep(OwnStates):
+        def rollout(self, x0, u):
+            X = super().rollout(x0, u)
+            return np.vstack([X[:1], X[:-1]])
+
+    with pytest.raises(AssertionError, match=r"Dynamics\.rollout"):
+        check_models(StatesOffByAStep(d.A, d.B, d.Q, d.c), m, x, 1.0)
+
 
 @pytest.mark.parametrize("name", ["ekf", "ukf", "pf", "fls", "openloop"])
 def test_step_checks_its_inputs_before_predicting(name):

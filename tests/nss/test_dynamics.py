@@ -357,7 +357,9 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
         for model in (dyn, InflatedNoise(dyn, 1.5, 0.01)):
             for x, u in ((X[0], U[0]), (X[1], float(U[1, 0])), (X, U)):
                 checked = check_models(model, meas, x, u)
-                path = ["Dynamics.linearized_rollout"] if np.ndim(x) == 1 else []
+                path = (
+                    ["Dynamics.linearized_rollout", "Dynamics.rollout"] if np.ndim(x) == 1 else []
+                )
                 assert checked == [
                     "Dynamics.f_and_jacobian",
                     "Dynamics.linearize",

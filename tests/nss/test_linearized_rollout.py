@@ -8,7 +8,12 @@ import pytest
 
 import nss
 from estimators.augment import ConstantStates
-from estimators.interfaces import LinearizedRollout, linearized_rollout, rollout_by_steps
+from estimators.interfaces import (
+    LinearizedRollout,
+    linearized_rollout,
+    rollout,
+    rollout_by_steps,
+)
 from nss.body import BODY_OFFSET, BodyOffset
 from studies.wiring import InflatedNoise, with_sensor_shift
 
@@ -70,6 +75,30 @@ def test_the_compiled_path_equals_the_steps(build) -> None:
     np.testing.assert_array_equal(x0, _start(dyn))
 
 
+@pytest.mark.parametrize(
+    "build",
+    [
+        pytest.param(lambda: nss.load_dynamics("default"), id="default"),
+        pytest.param(lambda: _chain("parametric"), id="studies-chain"),
+        pytest.param(lambda: _chain("default"), id="studies-chain-default"),
+        pytest.param(
+            lambda: ConstantStates(nss.load_dynamics("default"), ("g1", "g2"), 0.01),
+            id="constants",
+        ),
+        pytest.param(lambda: _body_over_plain("parametric"), id="body-over-plain"),
+        pytest.param(lambda: _PlainModel(nss.load_dynamics("parametric")), id="plain"),
+    ],
+)
+def test_the_states_alone_are_the_paths_states(build) -> None:
+    """``rollout`` (a planner's trial plans) is the ``X`` of ``linearized_rollout``, bit for bit."""
+    dyn = build()
+    x0 = _start(dyn)
+    X = rollout(dyn, x0, U_PLAN)
+    assert X.dtype == np.float64
+    np.testing.assert_array_equal(X, linearized_rollout(dyn, x0, U_PLAN).X)
+    np.testing.assert_array_equal(x0, _start(dyn))
+
+
 def test_the_inputs_as_a_column_are_the_same_plan() -> None:
     dyn = _chain("parametric")
     x0 = _start(dyn)
@@ -121,6 +150,11 @@ class _PlainModel:
 
     def process_noise(self, x, u):
         return self._base.process_noise(x, u)
+
+
+def _body_over_plain(name: str) -> BodyOffset:
+    base = nss.load_dynamics(name)
+    return BodyOffset(_PlainModel(base), base.dose_law, 1e-4)
 
 
 def test_a_body_over_a_model_without_the_compiled_path_steps() -> None:
