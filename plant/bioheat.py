@@ -354,6 +354,8 @@ class ResponseStepper:
         self._T_b = T_b
         self._free = free  # (K+1, D)
         self._unit_reversed = unit[::-1].copy()  # unit[k - j] for j = 0..k as a slice
+        # unit[K] .. unit[1], then zeros as long again: the windows of a forecast
+        self._unit_padded = np.concatenate([self._unit_reversed[:-1], np.zeros_like(unit)])
         self.reset()
 
     def reset(self) -> None:
@@ -377,11 +379,17 @@ class ResponseStepper:
         """
         u = np.asarray(u_future_C, dtype=float)
         u = np.broadcast_to(u if u.ndim == 2 else u[None, :], (self.n_runs, u.shape[-1]))
-        saved = (self._du.copy(), self._last_u.copy(), self.k)
-        try:
-            return np.stack([self.step(u[:, i]) for i in range(u.shape[1])], axis=1)
-        finally:
-            self._du, self._last_u, self.k = saved
+        k, H, K = self.k, u.shape[1], self.max_steps
+        if k + H > K:
+            raise ConfigError(f"response stepper horizon of {K} steps exhausted")
+        # The steps' convolutions at once: T[t] = free[t] + sum_{j<t} du[j] unit[t - j] for
+        # t = k+1 .. k+H, over the history's increments and the plan's. The window of
+        # the zero-padded reversed response that starts at K - t holds unit[t - j] at j
+        # (zeros for j >= t); the H windows are views, one product gives every step.
+        du = np.concatenate([self._du[:, :k], np.diff(u, axis=1, prepend=self._last_u[:, None])], 1)
+        windows = np.lib.stride_tricks.sliding_window_view(self._unit_padded, k + H, axis=0)
+        W = windows[K - k - H : K - k][::-1]  # (H, D, k + H): step t = k + 1 + i at i
+        return self._free[k + 1 : k + H + 1][None] + np.einsum("bj,hdj->bhd", du, W)
 
     def step(self, u_C: np.ndarray | float) -> np.ndarray:
         """Advance every run one step with its own input; returns (B, D) temperatures."""

@@ -223,6 +223,26 @@ def test_response_stepper_equals_field_stepper() -> None:
     np.testing.assert_array_equal(response.readout(), 37.0)
 
 
+def test_response_stepper_forecast_equals_stepping_on() -> None:
+    """The forecast's convolutions at once equal the steps they stand for, for several
+    runs and depths, from the start, mid-way and up to the horizon."""
+    op = BioheatOperator(Domain(dim=1))
+    rng = np.random.default_rng(3)
+    history = rng.uniform(37.0, 70.0, size=(35, 3))
+    for k in (0, 17, 35):
+        a = ResponseStepper(op, n_runs=3, max_steps=50, depths_m=(0.004, 0.005))
+        b = ResponseStepper(op, n_runs=3, max_steps=50, depths_m=(0.004, 0.005))
+        for u in history[:k]:
+            a.step(u)
+            b.step(u)
+        plan = rng.uniform(37.0, 70.0, size=(3, 50 - k))
+        got = a.forecast(plan)
+        want = np.stack([b.step(plan[:, i]) for i in range(plan.shape[1])], axis=1)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+        with pytest.raises(ConfigError, match="horizon"):
+            a.forecast(np.full(50 - k + 1, 50.0))
+
+
 def test_response_stepper_forecast_leaves_state_unchanged() -> None:
     op = BioheatOperator(Domain(dim=1))
     a = ResponseStepper(op, n_runs=1, max_steps=80)
