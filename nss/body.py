@@ -150,6 +150,10 @@ class BodyOffset:
     def f_and_jacobian(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F = df/dx (..., n, n)`` and ``G = df/du (..., n, 1)`` in one pass."""
         x = np.asarray(x, dtype=float)
+        one = self._one_step(x, u)
+        if one is not None:
+            X, F, G, _ = one
+            return X[1], F[0], G[0, :, None]
         xs, us = self._shifted(x, u)
         out, F, G, _ = self._linear(x, self._base_packed(xs, us, with_Q=False), with_Q=False)
         return out, F, G
@@ -162,6 +166,10 @@ class BodyOffset:
     def linearize(self, x: FloatArray, u: Any) -> tuple[FloatArray, FloatArray, FloatArray]:
         """``f``, ``F`` and ``Q`` in one pass (see ``Dynamics.linearize``)."""
         x = np.asarray(x, dtype=float)
+        one = self._one_step(x, u)
+        if one is not None:
+            X, F, _, Q = one
+            return X[1], F[0], Q[0]
         xs, us = self._shifted(x, u)
         out, F, _, Q = self._linear(x, self._base_packed(xs, us, with_Q=True), with_Q=True)
         assert Q is not None
@@ -201,6 +209,18 @@ class BodyOffset:
         """``blockdiag(Q_base(x', u - delta), walk_std^2)`` (batches too)."""
         xs, us = self._shifted(np.asarray(x, dtype=float), u)
         return self._noise(np.asarray(self._base.process_noise(xs, us), dtype=float))
+
+    def _one_step(self, x: FloatArray, u: Any) -> tuple[FloatArray, ...] | None:
+        """One state's step as a path of one step (:func:`_rollout`, the same arithmetic
+        as the shift, the base's kernel and :func:`_linear` apart, in one compiled call:
+        an EKF step's linearisation); None for a batch or a base without the kernels."""
+        kernel_args = getattr(self._base, "kernel_args", None)
+        if x.shape != (self._n + 1,) or kernel_args is None:
+            return None
+        u1 = np.asarray(u, dtype=np.float64).reshape(1)
+        # a writable copy: a read-only start (an estimate's mean) is another type to numba
+        x0 = np.array(x, dtype=np.float64)
+        return _rollout(x0, u1, *kernel_args, self._params)  # type: ignore[no-any-return]
 
     # -- the shift and its chain rule (compiled: numpy's per-call cost is most of a step)
     def _shifted(self, x: FloatArray, u: Any) -> tuple[FloatArray, Any]:

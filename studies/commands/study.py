@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from pathlib import Path
 
-HELP = "run a Monte Carlo study: a preset (fig5..fig9, paper, sweep) or a TOML file"
+HELP = "run a Monte Carlo study: a preset (paper, joint, safety, mpc, ...) or a TOML file"
+
+
+def _preset_names() -> str:
+    """The shipped presets, from their directory (``studies.config.preset_names`` without
+    importing the studies, which the help of every command would wait for)."""
+    presets = Path(__file__).resolve().parent.parent / "presets"
+    return ", ".join(sorted(p.stem for p in presets.glob("*.toml")))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "study",
         metavar="NAME|FILE.toml",
-        help="preset name (fig5, fig6, fig7, fig8, fig9, paper, sweep) or a file",
+        help=f"preset name ({_preset_names()}) or a file",
     )
     parser.add_argument(
         "--runs", type=count(1, 1_000_000), default=None, help="runs per condition (override)"

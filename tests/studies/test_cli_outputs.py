@@ -178,3 +178,11 @@ def test_dev_stdout_into_a_pipe_and_binary_outputs_to_dev_null(tmp_path) -> None
     done = _necrotherm(*args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     assert done.returncode == 0, done.stderr
     assert stat.S_ISCHR(os.lstat("/dev/null").st_mode)
+
+
+def test_the_study_help_names_every_shipped_preset(capsys) -> None:
+    from studies.config import preset_names
+
+    assert main(["study", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    assert f"preset name ({', '.join(preset_names())}) or a file" in text
