@@ -106,7 +106,8 @@ def _control_table(records: list[dict[str, Any]], bound_label: str | None) -> li
     bound = _m(bound_rec, "time_to_ablation_s", "median") if bound_rec else math.nan
     lines = [
         "| controller | ablated (true CEM43 >= target) | time to ablation (s), median "
-        "| vs governor | runs above limit | peak T (C), worst | solve (ms), median / worst |",
+        "| vs governor | runs above limit | peak T (C), worst "
+        "| solve (ms): a run's median, mean / worst |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in records:

@@ -3,11 +3,16 @@
 Run with ``make bench`` (or ``pytest -s -m bench tests/bench/bench_mpc.py``). The
 model is both the truth and the controller's (no error, exact belief, no noise):
 the shipped ``default`` NSS, and the joint model the ``mpc-parametric`` preset plans
-over (n = 9). From rest until the target dose, with the default settings (a 30 s plan in
+over (n = 11). From rest until the target dose, with the default settings (a 30 s plan in
 blocks of 5 s, a 90 s coast, a solve every 5 s). Prints the median and the worst
 solve, the solves per second of treatment, the time to the target dose and the
 peak; the first solve of the process (the kernels' first call) is excluded. The
 issue's targets: median <= 10 ms, worst <= 100 ms.
+
+Measured (idle, this project's 2-core machine, three runs): median 5.0-6.7 ms (default
+model) and 4.3-6.7 ms (joint model), worst 8.4-13.3 and 10.7-13.9 ms; before the trial
+plans were rolled out for their values alone (the chord method of :mod:`control.mpc`),
+10.3 and 10.5 ms.
 
 For comparison, IPOPT on the same plan over the exact symbolic model
 (:mod:`control.symbolic`, single shooting, exact Hessian) took 1.4 s per plan on the
@@ -44,7 +49,7 @@ def _closed_loop(dyn, params: MPCParams, x0: np.ndarray) -> tuple[MPCController,
 
 def _joint_model():
     """What the ``mpc-parametric`` preset's estimators assume: the parametric model with
-    the body offset, the sensor's shift and the preset's latent noise (n = 9)."""
+    the body offset, the sensor's shift and the preset's latent noise (n = 11)."""
     from studies.config import load_study
     from studies.runs import run_dynamics
 
