@@ -32,18 +32,18 @@ for its values alone (``Dynamics.rollout``, about a fifth of the cost of a
 linearised rollout), and the LP of the next iteration takes the trial's values with
 the first sensitivities. The plans the solver accepts are the same (measured on the
 ``make bench`` closed loops: the same time to the target dose, peaks within 0.006 C),
-and a solve costs about half as much. The optimum rides the constraint, a vertex of the LP, so a few
-iterations reach it; warm-started from the previous plan, one to three. The trust
-region starts from the previous solve's (four times it, at least 0.4 C); a rejected
-step that changes the dose by less than 0.1 % and the violation by less than
-0.001 C ends the solve, and a plan that is off throughout and still above the limit
-ends it at once (no input is lower). The model's path and its Jacobians come in one
-compiled call per solve (``Dynamics.linearized_rollout``), the sensitivities from
-:mod:`control.paths`, the propagated sd from
-:func:`estimators.compiled.predict_variance_along`. It is
-checked against IPOPT on the exact symbolic model (:mod:`control.symbolic`) in
-the tests, which is far slower (measured: about 1.4 s per plan with the exact
-Hessian on a loaded two-core machine, against milliseconds here).
+and a solve costs about half as much. The optimum rides the constraint, a vertex of
+the LP, so a few iterations reach it; warm-started from the previous plan, one to
+three. The trust region starts from the previous solve's (four times it, at least
+0.4 C); a rejected step that changes the dose by less than 0.1 % and the violation
+by less than 0.001 C ends the solve, and a plan that is off throughout and still
+above the limit ends it at once (no input is lower). The model's path and its
+Jacobians come in one compiled call per solve (``Dynamics.linearized_rollout``), the
+sensitivities from :mod:`control.paths`, the propagated sd from
+:func:`estimators.compiled.predict_variance_along`. It is checked against IPOPT on
+the exact symbolic model (:mod:`control.symbolic`) in the tests, which is far slower
+(measured: about 1.4 s per plan with the exact Hessian on a loaded two-core machine,
+against milliseconds here).
 
 The device is switched off for good when the belief is confident that the
 estimated dose has reached ``cem_target_min`` (``mean - dose_z sd``), or, with
