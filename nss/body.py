@@ -217,8 +217,8 @@ class BodyOffset:
         kernel_args = getattr(self._base, "kernel_args", None)
         if x.shape != (self._n + 1,) or kernel_args is None:
             return None
-        u1 = np.asarray(u, dtype=np.float64).reshape(1)
-        # a writable copy: a read-only start (an estimate's mean) is another type to numba
+        u1 = np.array(u, dtype=np.float64).reshape(1)
+        # writable copies: a read-only array (an estimate's mean) is another type to numba
         x0 = np.array(x, dtype=np.float64)
         return _rollout(x0, u1, *kernel_args, self._params)  # type: ignore[no-any-return]
 
