@@ -159,8 +159,8 @@ def run(args: argparse.Namespace) -> int:
     m = result.metrics
     print(
         f"trained in {result.wall_time_s:.1f} s: validation max |T err| "
-        f"{m['val_max_abs_T_err_C']:.3f} C, max |CEM err| {m['val_max_abs_cem_err_min']:.3g} min; "
-        f"wrote {out}"
+        f"{m['val_max_abs_T_err_C']:.3f} C, max |CEM err| {m['val_max_abs_cem_err_min']:.3g} min "
+        f"(log(CEM + 1 min) within {m['val_max_abs_logcem_err']:.3f}); wrote {out}"
     )
     return 0
 

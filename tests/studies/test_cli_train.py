@@ -48,7 +48,11 @@ def test_train_writes_a_loadable_checkpoint(tiny_data: Path, tmp_path: Path, cap
     assert meta["dataset_hash"] and meta["training"]["epochs"] == 2
     dyn = load_dynamics(out)
     assert dyn.dim == 4
-    assert "wrote" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrote" in printed
+    # the dose error in minutes and, as doses span decades, relative (its validation metric)
+    logcem = meta["validation"]["val_max_abs_logcem_err"]
+    assert f"log(CEM + 1 min) within {logcem:.3f}" in printed
 
 
 @pytest.mark.parametrize(
