@@ -222,15 +222,19 @@ class _Problem:
         path = linearized_rollout(self.dynamics, x0, self.inputs(v))
         S = block_sensitivities(path.F, path.G, self.block_of, self.blocks)
         end = self.plan_steps
-        gain = float(path.X[end, self.i_C]) - float(path.X[0, self.i_C])
-        return _Rollout(path.X[1:, self.i_T], gain, S[:, self.i_T], S[end - 1, self.i_C], path)
+        T, gain = self._values(path.X)
+        return _Rollout(T, gain, S[:, self.i_T], S[end - 1, self.i_C], path)
 
     def values(self, x0: np.ndarray, v: np.ndarray, lin: _Rollout) -> _Rollout:
         """The plan ``v``'s temperatures and dose (the states alone), with ``lin``'s
         sensitivities and linearisation (the chord method of the module notes)."""
-        X = rollout(self.dynamics, x0, self.inputs(v))
+        T, gain = self._values(rollout(self.dynamics, x0, self.inputs(v)))
+        return _Rollout(T, gain, lin.dT_dv, lin.dgain_dv, lin.path)
+
+    def _values(self, X: np.ndarray) -> tuple[np.ndarray, float]:
+        """The temperature after each step of the path ``X`` and the dose its plan adds."""
         gain = float(X[self.plan_steps, self.i_C]) - float(X[0, self.i_C])
-        return _Rollout(X[1:, self.i_T], gain, lin.dT_dv, lin.dgain_dv, lin.path)
+        return X[1:, self.i_T], gain
 
     def lp_step(
         self, r: _Rollout, v: np.ndarray, sd: np.ndarray, z: float, radius: float
