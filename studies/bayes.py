@@ -176,6 +176,7 @@ from plant.sensors import NOISE_LAWS, CemSensor
 from plant.target import plant_responses
 from plant.tissue import BRAIN
 from plant.validation import check_count, check_finite, check_positive, check_std
+from studies import bayes_kernels
 from studies.config import Condition, StudyConfig
 
 __all__ = [
@@ -606,12 +607,8 @@ def _uniform_terms(
     obs: np.ndarray,
     sigma: float,
     floor: float,
-    positive: bool = False,
 ) -> _Stats:
-    """Uniform law, each reading's terms: ``log L(s) = base`` for ``lo <= s <= hi``.
-
-    ``positive`` promises no dose of 0 (the checks for one are skipped).
-    """
+    """Uniform law, each reading's terms: ``log L(s) = base`` for ``lo <= s <= hi``."""
     half = cem * cem
     half += floor * floor
     np.sqrt(half, out=half)
@@ -622,8 +619,7 @@ def _uniform_terms(
     base[..., ~obs] = 0.0  # a dropout contributes nothing
     with np.errstate(divide="ignore"):
         inv = np.reciprocal(cem)
-    if not positive:
-        inv[cem == 0.0] = 0.0  # handled below
+    inv[cem == 0.0] = 0.0  # handled below
     ratio = y * inv
     ratio -= 1.0
     half *= inv
@@ -631,8 +627,8 @@ def _uniform_terms(
     hi = ratio
     hi += half
     # No dose: the reading is consistent with every shift, or with none.
-    zero = () if positive else np.nonzero(cem == 0.0)
-    if zero and zero[0].size:
+    zero = np.nonzero(cem == 0.0)
+    if zero[0].size:
         inside = np.abs(y[zero[-1]]) <= np.sqrt(3.0) * sigma * floor
         lo[zero] = np.where(inside, -np.inf, np.inf)
         hi[zero] = np.where(inside, np.inf, -np.inf)
@@ -641,24 +637,13 @@ def _uniform_terms(
     return _Stats(base=base, lo=lo, hi=hi)
 
 
-def _accumulate(terms: _Stats, carry: _Stats | None = None) -> _Stats:
-    """The terms summed (intervals intersected) along time, in place, after ``carry``.
-
-    ``carry`` holds the statistics at the step before the first (no time axis).
-    """
+def _accumulate(terms: _Stats) -> _Stats:
+    """The terms summed (intervals intersected) along time, in place."""
     if terms.A is not None:
-        arrays = (terms.base, terms.A, terms.B, terms.Q)
-        before = (None,) * 4 if carry is None else (carry.base, carry.A, carry.B, carry.Q)
-        for arr, prev in zip(arrays, before, strict=True):
+        for arr in (terms.base, terms.A, terms.B, terms.Q):
             np.cumsum(arr, axis=-1, out=arr)
-            if prev is not None:
-                arr += prev[..., None]
         return terms
     np.cumsum(terms.base, axis=-1, out=terms.base)
-    if carry is not None:
-        np.add(terms.base, carry.base[..., None], out=terms.base)
-        np.maximum(terms.lo[..., 0], carry.lo, out=terms.lo[..., 0])
-        np.minimum(terms.hi[..., 0], carry.hi, out=terms.hi[..., 0])
     np.maximum.accumulate(terms.lo, axis=-1, out=terms.lo)
     np.minimum.accumulate(terms.hi, axis=-1, out=terms.hi)
     return terms
@@ -777,8 +762,6 @@ _CHUNK = 16
 #: resolved them with a sharpness below _REVISIT.
 _REVISIT = 1.0
 _REVISIT_STEPS = 32
-#: Steps a grid takes at once while it catches up.
-_CATCH_UP = 64
 #: A margin of consistent shifts this wide is as good as any wider.
 _FAR = 10.0
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
@@ -886,16 +869,6 @@ def _shift_integral(
     return log_w, mean, var
 
 
-def _last(stats: _Stats) -> _Stats:
-    """The statistics at the last step (copies, no time axis)."""
-    return _Stats(
-        *(
-            None if arr is None else arr[..., -1].copy()
-            for arr in (stats.base, stats.A, stats.B, stats.Q, stats.lo, stats.hi)
-        )
-    )
-
-
 def _inside_share(lo: np.ndarray, *, hi: np.ndarray, grad: np.ndarray) -> np.ndarray:
     """Share of each node's cell where a linear coordinate lies within its range.
 
@@ -996,119 +969,118 @@ class _Grid:
         share = _inside_share(a - fam.lo[0], hi=fam.hi[0] - a, grad=L[0] * h)[:, None]
         share = share * _inside_share(R - fam.lo[1], hi=fam.hi[1] - R, grad=L[1] * h)
         with np.errstate(divide="ignore"):
-            self.log_prior = np.log(share)[:, :, None]
+            log_prior = np.log(share)[:, :, None]
         if fam.T_std_C > 0.0:
-            self.log_prior = self.log_prior - 0.5 * (self.delta / fam.T_std_C) ** 2
+            log_prior = log_prior - 0.5 * (self.delta / fam.T_std_C) ** 2
+        self.log_prior = np.array(np.broadcast_to(log_prior, counts), dtype=float)
         a = np.clip(a, fam.lo[0], fam.hi[0])
-        self.T37, self.unit = fam.T37(a), fam.unit(a)  # (n1, K + 1)
-        self.ln_R = (fam.ln_R_high + np.log1p(np.clip(R, fam.lo[1], fam.hi[1])))[:, :, None, None]
+        # writable C-contiguous copies: the kernels' one argument type
+        self.T37 = np.array(fam.T37(a), dtype=float, order="C")  # (n1, K + 1)
+        self.unit = np.array(fam.unit(a), dtype=float, order="C")
+        self.delta = np.array(np.broadcast_to(self.delta, counts), dtype=float)
+        ln_R = fam.ln_R_high + np.log1p(np.clip(R, fam.lo[1], fam.hi[1]))
+        self.ln_R = np.array(np.broadcast_to(ln_R, counts[:2]), dtype=float)
         self.laws = ["uniform"] if fam.noise == "uniform" else []
         if gaussian or fam.noise == "gaussian":
             self.laws.append("gaussian")
         self.next = 0  # the first step not yet taken
-        self.cem = np.zeros(self.delta.shape)  # at the last step taken
-        self.carry: dict[str, _Stats] = {}
-
-    def _temperatures(self, k0: int, k1: int) -> np.ndarray:
-        """Target temperatures of every node at steps k0..k1, (n1, n2, n3, k1 - k0 + 1)."""
-        S = self.unit[:, None, None, k0 : k1 + 1]
-        return self.T37[:, None, None, k0 : k1 + 1] + self.delta[..., None] * (1.0 - S)
+        self.cem = np.zeros(counts)  # at the last step taken
+        # The statistics carried at the last step taken: (base, lo, hi) of the uniform
+        # law, (base, A, B, Q) of the Gaussian; none (a leading axis of 0) for a law not used.
+        self.carry = {
+            "uniform": np.zeros((3 if "uniform" in self.laws else 0, *counts)),
+            "gaussian": np.zeros((4 if "gaussian" in self.laws else 0, *counts)),
+        }
+        if "uniform" in self.laws:
+            self.carry["uniform"][1] = -np.inf  # every shift consistent with no reading
+            self.carry["uniform"][2] = np.inf
 
     def advance(self, k_end: int, moments: bool = True) -> _Result | None:
-        """Take the readings up to ``k_end``; the posterior at each step taken, if ``moments``.
-
-        Without moments (catching up), in pieces of ``_CATCH_UP`` steps, which bounds
-        the memory.
-        """
-        if not moments:
-            while self.next + _CATCH_UP <= k_end:
-                self._take(self.next + _CATCH_UP - 1, False)
-        return self._take(k_end, moments)
-
-    def _take(self, k_end: int, moments: bool) -> _Result | None:
+        """Take the readings up to ``k_end``; the posterior at each step taken, if ``moments``."""
         fam, k0 = self.fam, self.next
-        start = max(k0 - 1, 0)
-        T = self._temperatures(start, k_end)
-        # The dose: the arithmetic of family_doses, each node with its own R_high.
-        x = T[..., :-1] + T[..., 1:]
-        x *= -0.5
-        x += fam.breakpoint_C  # 43 - the step's mean
-        x *= np.where(x <= 0.0, self.ln_R, fam.ln_R_low)
-        np.exp(x, out=x)
-        x *= fam.dt_min
-        if k0 == 0:
-            cem = np.zeros(T.shape)
-            np.cumsum(x, axis=-1, out=cem[..., 1:])
-        else:
-            cem = np.cumsum(x, axis=-1)
-            cem += self.cem[..., None]
-            T = T[..., 1:]
-        del x
-        self.cem = cem[..., -1].copy()
+        S = k_end - k0 + 1 if moments else 0
+        n1, n2, n3 = self.counts
+        T = np.empty((n1, n2, n3, S))
+        cem = np.empty((n1, n2, n3, S))
+        out = {law: np.empty((c.shape[0], n1, n2, n3, S)) for law, c in self.carry.items()}
+        bayes_kernels.advance(
+            self.T37,
+            self.unit,
+            self.delta,
+            self.ln_R,
+            fam.ln_R_low,
+            fam.breakpoint_C,
+            fam.dt_min,
+            k0,
+            k_end,
+            fam.y,
+            fam.obs,
+            fam.sigma,
+            fam.floor,
+            self.cem,
+            self.carry["uniform"],
+            self.carry["gaussian"],
+            T,
+            cem,
+            out["uniform"],
+            out["gaussian"],
+        )
         self.next = k_end + 1
-        y, obs = fam.y[k0 : k_end + 1], fam.obs[k0 : k_end + 1]
-        stats = {}
-        for law in self.laws:
-            if law == "uniform":  # after step 0 every node's dose is positive
-                terms = _uniform_terms(cem, y, obs, fam.sigma, fam.floor, positive=k0 > 0)
-            else:
-                terms = _gaussian_terms(cem, y, obs, fam.sigma, fam.floor)
-            stats[law] = _accumulate(terms, self.carry.get(law))
-            self.carry[law] = _last(stats[law])
         if not moments:
             return None
-        return self._moments(T, cem, stats)
+        return self._moments(T, cem, out)
 
-    def _moments(self, T: np.ndarray, cem: np.ndarray, stats: dict[str, _Stats]) -> _Result:
+    def _moments(self, T: np.ndarray, cem: np.ndarray, stats: dict[str, np.ndarray]) -> _Result:
+        """The posterior at each step from the nodes' values and the laws' statistics."""
         fam = self.fam
         law = self.laws[0]
-        log_w, s_m, s_v = _shift_integral(stats[law], fam.shift)
+        gaussian = _Stats(*stats["gaussian"]) if "gaussian" in self.laws else None
         if law == "uniform":
-            log_w = self._cell_walls(stats[law])
-        log_w += self.log_prior[..., None]
+            log_w, s_m, s_v = (np.empty(T.shape) for _ in range(3))
+            bayes_kernels.uniform_weights(
+                stats["uniform"],
+                self.log_prior,
+                *fam.shift,
+                _FAR,
+                log_w,
+                s_m,
+                s_v,
+            )
+        else:
+            log_w, s_m, s_v = _shift_integral(gaussian, fam.shift)
+            log_w += self.log_prior[..., None]
         fallback = np.zeros(log_w.shape[-1], dtype=bool)
         if law == "uniform":
             fallback = ~np.isfinite(log_w).any(axis=(0, 1, 2))
-            if fallback.any() and "gaussian" in stats:  # the Gaussian law of equal variance
-                g = stats["gaussian"]
-                sub = _Stats(
-                    *(None if v is None else v[..., fallback] for v in (g.base, g.A, g.B, g.Q))
-                )
+            if fallback.any() and gaussian is not None:  # the Gaussian law of equal variance
+                g = gaussian
+                sub = _Stats(*(v[..., fallback] for v in (g.base, g.A, g.B, g.Q)))
                 gw, gm, gv = _shift_integral(sub, fam.shift)
                 log_w[..., fallback] = gw + self.log_prior[..., None]
                 s_m[..., fallback] = gm
                 s_v[..., fallback] = gv
-        top = log_w.max(axis=(0, 1, 2))
-        top[~np.isfinite(top)] = 0.0  # no consistent node at all: weights 0
-        log_w -= top
-        p = np.exp(log_w, out=log_w)
-        total = p.sum(axis=(0, 1, 2))
+        n1, n2, n3, S = log_w.shape
+        n = max(n1, n2, n3)
+        mom, marginals, pairs = np.empty((7, S)), np.empty((3, n, S)), np.empty((3, n, n, S))
+        p = log_w
+        bayes_kernels.normalise_moments(p, T, cem, s_m, s_v, mom, marginals, pairs)
+        T_mean, T_var, cem_mean, cem_var, s_mean, s_var, total = mom
         empty = total == 0.0
-        p /= np.where(empty, 1.0, total)
-
-        def mean_var(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            mean = np.einsum("abcs,abcs->s", p, values)
-            dev = values - mean
-            return mean, np.einsum("abcs,abcs,abcs->s", p, dev, dev)
-
-        T_mean, T_var = mean_var(T)
-        cem_mean, cem_var = mean_var(cem)
-        s_mean = np.einsum("abcs,abcs->s", p, s_m)
-        s_m -= s_mean
-        s_m *= s_m
-        s_m += s_v
-        s_var = np.einsum("abcs,abcs->s", p, s_m)
 
         # theta = mu + L z: the moments of z from its marginals.
-        zs, S = self.z, p.shape[-1]
-        marg = [p.sum(axis=(1, 2)), p.sum(axis=(0, 2)), p.sum(axis=(0, 1))]  # (n_j, S)
+        zs = self.z
+        marg = [marginals[0, :n1], marginals[1, :n2], marginals[2, :n3]]  # (n_j, S)
         Ez = np.stack([z @ m for z, m in zip(zs, marg, strict=True)], axis=1)  # (S, 3)
         zc = [z[:, None] - Ez[None, :, j] for j, z in enumerate(zs)]  # (n_j, S), centred
         Czz = np.empty((S, 3, 3))
         for j in range(3):
             Czz[:, j, j] = np.einsum("is,is,is->s", zc[j], zc[j], marg[j])
-        pairs = {(0, 1): p.sum(axis=2), (0, 2): p.sum(axis=1), (1, 2): p.sum(axis=0)}
-        for (i, j), p_ij in pairs.items():
+        pair_marg = {
+            (0, 1): pairs[0, :n1, :n2],
+            (0, 2): pairs[1, :n1, :n3],
+            (1, 2): pairs[2, :n2, :n3],
+        }
+        for (i, j), p_ij in pair_marg.items():
             Czz[:, i, j] = Czz[:, j, i] = np.einsum("is,js,ijs->s", zc[i], zc[j], p_ij)
         act = fam.active
         if act.any():
@@ -1136,54 +1108,6 @@ class _Grid:
             cut=cut,
             p=p,
         )
-
-    def _cell_walls(self, st: _Stats) -> np.ndarray:
-        """Uniform law: log weights with the consistent shifts averaged over each node's cell.
-
-        The length of consistent shifts ``l(theta) = min hi - max lo`` (within the
-        shift's range) varies smoothly across a cell, but the weight
-        ``exp(base) l_+`` has a kink where ``l`` crosses 0, the wall of the set of
-        parameters consistent with every reading, and the midpoint rule resolves
-        a wall poorly (with the shift known the weight is ``exp(base)`` times the
-        indicator of the margin ``min(hi - s, s - lo) >= 0``, a jump). Taking
-        ``l`` (the margin) linear across the cell, its change along each ``z``
-        axis the smaller of the one-sided differences to the neighbouring nodes
-        (none at a crest: a kink inside the set is not smoothed), and the cell's
-        spread along its gradient as uniform of equal variance (width ``w``),
-        the cell's average of ``l_+`` is ``l`` for ``l >= w / 2``, 0 for
-        ``l <= -w / 2`` and ``(l + w / 2)^2 / (2 w)`` between (of the indicator,
-        ``clip(l / w + 1 / 2, 0, 1)``). ``exp(base)`` stays at the node's value.
-        """
-        s_lo, s_hi = self.fam.shift
-        known = s_lo == s_hi  # then the weight is exp(base) 1[margin >= 0]
-        if known:  # the margin by which the one shift is consistent
-            length = np.minimum(st.hi - s_lo, s_lo - st.lo)
-        else:
-            length = np.minimum(st.hi, s_hi) - np.maximum(st.lo, s_lo)
-        np.clip(length, -_FAR, _FAR, out=length)  # no infinities (no reading, or a dose of 0)
-        var = np.zeros(length.shape)
-        for j, n in enumerate(self.counts):
-            if n < 2:
-                continue
-            step = np.diff(length, axis=j)  # the change from each node to the next
-            before = [(1, 0) if i == j else (0, 0) for i in range(length.ndim)]
-            after = [(0, 1) if i == j else (0, 0) for i in range(length.ndim)]
-            back = np.pad(step, before, mode="edge")
-            ahead = np.pad(step, after, mode="edge")
-            # minmod: the smaller one-sided change, none at a crest (no kink smoothed away)
-            change = np.where(np.abs(back) < np.abs(ahead), back, ahead)
-            change[back * ahead <= 0.0] = 0.0
-            var += change * change
-        w = np.sqrt(var)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(w > 0, length / w, np.where(length >= 0, np.inf, -np.inf))
-            if known:
-                ramp = np.clip(t + 0.5, 0.0, 1.0)
-            else:
-                ramp = np.where(
-                    t >= 0.5, length, np.where(t <= -0.5, 0.0, 0.5 * w * (t + 0.5) ** 2)
-                )
-            return np.where(ramp > 0, st.base + np.log(np.where(ramp > 0, ramp, 1.0)), -np.inf)
 
     def nodes(self) -> np.ndarray:
         """Every node's ``(d_alpha, d_R, delta)``, (n1 n2 n3, 3) in the order of the weights."""

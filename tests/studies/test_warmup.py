@@ -20,10 +20,12 @@ from studies.config import load_study
 from studies.runs import RunSpec, execute_run
 from studies.warmup import warm_up
 
+PACKAGES = ("nss", "estimators", "control", "plant", "studies")
+
 def signatures():
     out = {}
     for name, module in list(sys.modules.items()):
-        if module is None or name.split(".")[0] not in ("nss", "estimators", "control", "plant"):
+        if module is None or name.split(".")[0] not in PACKAGES:
             continue
         for attr, value in vars(module).items():
             if isinstance(value, numba.core.dispatcher.Dispatcher):
@@ -44,8 +46,9 @@ print(json.dumps({k: sorted(set(v) - set(before.get(k, []))) for k, v in after.i
 
 def test_preset_runs_call_only_kernels_the_warm_up_compiled() -> None:
     # another condition than the warm-up's, every row: filters, stop rules, the mpc;
-    # over the nominal model and the parametric one with the shift and the body offset
-    presets = ["mpc-default", "mpc-parametric", "joint-safety"]
+    # over the nominal model and the parametric one with the shift and the body offset;
+    # an open-loop study with the Bayes reference and the bank
+    presets = ["mpc-default", "mpc-parametric", "joint-safety", "joint"]
     out = subprocess.run(
         [sys.executable, "-c", _CHECK, *presets], capture_output=True, text=True, check=True
     )
