@@ -15,6 +15,7 @@ import numpy as np
 
 from control.interfaces import OFF_C
 from estimators import Dynamics, Gaussian, StateLayout
+from estimators.interfaces import rollout
 
 __all__ = ["PeakForecast", "forecast_peak", "paper_rule", "predictive_rule"]
 
@@ -57,6 +58,21 @@ def _sigma_points(mean: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.nda
     return points, w
 
 
+#: Steps the sigma points are rolled out at a time before the forecast checks that
+#: every one has passed its peak (after a stop at 5 mm the peak comes 10-20 s later).
+_ROLLOUT_CHUNK = 32
+
+
+def _passed_peak(traj: np.ndarray, continue_steps: int) -> int | None:
+    """Steps to keep of the points' paths ``traj (H, P)``: up to the first step ``i``
+    (from ``continue_steps + 2`` on) where every point has fallen for two steps running;
+    None if there is none yet."""
+    fell = np.all(traj[1:] < traj[:-1], axis=1)  # fell[i - 1]: every point fell into step i
+    twice = fell[1:] & fell[:-1]  # twice[i - 2]: steps i - 1 and i
+    hits = np.flatnonzero(twice[max(continue_steps, 0) :])
+    return None if hits.size == 0 else int(hits[0]) + max(continue_steps, 0) + 3
+
+
 def forecast_peak(
     dynamics: Dynamics,
     estimate: Gaussian,
@@ -73,44 +89,50 @@ def forecast_peak(
     now acts from the next step, so 1 asks "is one more step safe?"), then drops
     to ``u_off_C`` for ``horizon_steps``. The estimate's uncertainty is carried by
     sigma points through the dynamics; the model's own error by the process noise,
-    accumulated linearly along the mean trajectory. The two variances are added at
-    the time of the mean peak.
+    accumulated linearly along the mean trajectory (the sigma points' mean). The two
+    variances are added at the time of the mean peak.
+
+    Each sigma point's path is one rollout (:func:`estimators.interfaces.rollout`:
+    compiled for the learned models), in pieces of ``_ROLLOUT_CHUNK`` steps: once
+    every point has fallen for two steps running the peaks are behind (conduction
+    after a stop gives one peak) and the rest is not computed. The Jacobians and
+    process noise along the mean path up to its peak are one batched call each.
     """
     i_T = StateLayout.of(dynamics).index(state)
     x = np.asarray(estimate.mean, dtype=float)
     points, w = _sigma_points(x, np.asarray(estimate.cov, dtype=float))
-    inputs = [u_now_C] * continue_steps + [u_off_C] * horizon_steps
-    P_model = np.zeros((x.size, x.size))
-    traj = np.empty((len(inputs), points.shape[0]))
-    model_var = np.empty(len(inputs))
-    mean_state = x
-    n_done = len(inputs)
-    for i, u in enumerate(inputs):
-        u_arr = np.array([u])
-        F, _ = dynamics.jacobian(mean_state, u_arr)
-        P_model = F @ P_model @ F.T + dynamics.process_noise(mean_state, u_arr)
-        points = dynamics.f(points, u_arr)
-        mean_state = w @ points
-        traj[i] = points[:, i_T]
-        model_var[i] = P_model[i_T, i_T]
-        # Conduction after a stop gives one peak: once every point has fallen for
-        # two steps running, the peaks are behind us and the rest can be skipped.
-        if (
-            i >= continue_steps + 2
-            and np.all(traj[i] < traj[i - 1])
-            and np.all(traj[i - 1] < traj[i - 2])
-        ):
-            n_done = i + 1
-            break
-    traj, model_var = traj[:n_done], model_var[:n_done]
+    inputs = np.array([u_now_C] * continue_steps + [u_off_C] * horizon_steps, dtype=float)
+    H = inputs.size
+    pieces: list[np.ndarray] = []
+    done, n_done = 0, None
+    while done < H and n_done is None:
+        k = min(_ROLLOUT_CHUNK, H - done)
+        # each point's states after steps done + 1 .. done + k: (k, P, n)
+        pieces.append(
+            np.stack([rollout(dynamics, p, inputs[done : done + k])[1:] for p in points], axis=1)
+        )
+        points = pieces[-1][-1]
+        done += k
+        n_done = _passed_peak(np.concatenate(pieces)[..., i_T], continue_steps)
+    paths = np.concatenate(pieces)[: H if n_done is None else n_done]  # (H', P, n)
+    traj = paths[..., i_T]
     mean_T = traj @ w
     i_peak = int(np.argmax(mean_T))
     peaks = traj.max(axis=0)
     peak_mean = float(w @ peaks)
     spread_var = float(w @ (peaks - peak_mean) ** 2)
+    # The model's variance after step i_peak: P <- F P F^T + Q along the mean states
+    # before each step (the estimate's mean, then the sigma points' mean after each).
+    means = np.vstack([x[None, :], np.einsum("p,kpn->kn", w, paths[:i_peak])])
+    u_steps = inputs[: i_peak + 1, None]
+    F, _ = dynamics.jacobian(means, u_steps)
+    Q = dynamics.process_noise(means, u_steps)
+    P_model = np.zeros((x.size, x.size))
+    for Fi, Qi in zip(np.asarray(F), np.asarray(Q), strict=True):
+        P_model = Fi @ P_model @ Fi.T + Qi
     return PeakForecast(
         mean_C=peak_mean,
-        std_C=float(np.sqrt(max(spread_var, 0.0) + model_var[i_peak])),
+        std_C=float(np.sqrt(max(spread_var, 0.0) + P_model[i_T, i_T])),
         time_to_peak_s=(i_peak + 1) * dynamics.dt_s,
     )
 

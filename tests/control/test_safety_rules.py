@@ -28,12 +28,16 @@ class _InputGain:
         x[..., 0] = x[..., 0] * float(np.asarray(u)[0]) / 100.0
         return x
 
-    def jacobian(self, x, u):
-        F = np.diag([float(np.asarray(u)[0]) / 100.0, 1.0])
-        return F, np.zeros((2, 1))
+    def jacobian(self, x, u):  # one state, or a batch with an input per state
+        g = np.asarray(u, dtype=float)[..., 0] / 100.0
+        F = np.zeros((*g.shape, 2, 2))
+        F[..., 0, 0], F[..., 1, 1] = g, 1.0
+        return F, np.zeros((*g.shape, 2, 1))
 
     def process_noise(self, x, u):
-        return np.diag([float(np.asarray(u)[0]) / 1000.0, 0.0])
+        Q = np.zeros((*np.shape(u)[:-1], 2, 2))
+        Q[..., 0, 0] = np.asarray(u, dtype=float)[..., 0] / 1000.0
+        return Q
 
 
 class _Scripted:
@@ -54,10 +58,11 @@ class _Scripted:
         return x
 
     def jacobian(self, x, u):
-        return np.zeros((2, 2)), np.zeros((2, 1))
+        lead = np.shape(x)[:-1]
+        return np.zeros((*lead, 2, 2)), np.zeros((*lead, 2, 1))
 
     def process_noise(self, x, u):
-        return np.zeros((2, 2))
+        return np.zeros((*np.shape(x)[:-1], 2, 2))
 
 
 def _known(x0: float, var: float = 0.0, n: int = 2) -> Gaussian:
