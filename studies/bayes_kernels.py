@@ -29,21 +29,72 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["advance", "normalise_moments", "uniform_weights"]
+__all__ = ["advance", "exp_values", "normalise_moments", "uniform_weights"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 _JIT = {"cache": True, "error_model": "numpy"}
+_FAST = {**_JIT, "fastmath": {"contract"}}
 _LOG2 = math.log(2.0)
 _LOG_2PI = math.log(2.0 * math.pi)
 _SQRT3 = math.sqrt(3.0)
 #: The running product of the likelihood's normalising terms is logged before it
-#: leaves this range (each term is at least floor^2 and far below 1e50).
-_TINY, _HUGE = 1e-250, 1e250
+#: leaves this range (each term is at least floor^2, and below 1e150 for doses below
+#: 1e75 min).
+_TINY, _HUGE = 1e-150, 1e150
+_LOG2E = 1.4426950408889634
+_LN2_HI, _LN2_LO = 6.93147180369123816490e-01, 1.90821492927058770002e-10
 
 
-@numba.njit(**_JIT)
+@numba.njit(inline="always", **_FAST)
+def _exp(x: float) -> float:
+    """``exp(x)`` without branches or calls, so that loops over it vectorise.
+
+    Range reduction ``x = k ln 2 + r`` (``|r| <= ln 2 / 2``), the Taylor series of
+    ``e^r`` to ``r^13`` (truncation below 1e-17 relative), ``2^k`` from the bits of
+    ``|k|``; ``x`` is clipped to [-708, 709] (the normal range). Measured within 1
+    ulp of ``math.exp`` (``tests/studies/test_bayes_kernels.py``).
+    """
+    x = min(max(x, -708.0), 709.0)
+    k = np.floor(x * _LOG2E + 0.5)
+    r = (x - k * _LN2_HI) - k * _LN2_LO
+    p = 1.0 / 6227020800.0
+    p = p * r + 1.0 / 479001600.0
+    p = p * r + 1.0 / 39916800.0
+    p = p * r + 1.0 / 3628800.0
+    p = p * r + 1.0 / 362880.0
+    p = p * r + 1.0 / 40320.0
+    p = p * r + 1.0 / 5040.0
+    p = p * r + 1.0 / 720.0
+    p = p * r + 1.0 / 120.0
+    p = p * r + 1.0 / 24.0
+    p = p * r + 1.0 / 6.0
+    p = p * r + 0.5
+    p = p * r + 1.0
+    p = p * r + 1.0
+    a = np.int64(abs(k))
+    s = 2.0 if a & 1 else 1.0
+    s *= 4.0 if a & 2 else 1.0
+    s *= 16.0 if a & 4 else 1.0
+    s *= 256.0 if a & 8 else 1.0
+    s *= 65536.0 if a & 16 else 1.0
+    s *= 4294967296.0 if a & 32 else 1.0
+    s *= 1.8446744073709552e19 if a & 64 else 1.0
+    s *= 3.402823669209385e38 if a & 128 else 1.0
+    s *= 1.157920892373162e77 if a & 256 else 1.0
+    s *= 1.3407807929942597e154 if a & 512 else 1.0
+    return p * s if k >= 0.0 else p / s
+
+
+@numba.njit(**_FAST)
+def exp_values(x: FloatArray, out: FloatArray) -> None:
+    """:func:`_exp` of every value of ``x (N,)`` into ``out`` (for its tests)."""
+    for i in range(x.shape[0]):
+        out[i] = _exp(x[i])
+
+
+@numba.njit(**_FAST)
 def advance(
     T37: FloatArray,
     unit: FloatArray,
@@ -96,95 +147,127 @@ def advance(
         (..., n1, n2, n3, k_end - k0 + 1); a last axis of 0 keeps none.
     """
     n1, n2, n3 = delta.shape
+    J = n2 * n3  # the (d_R, delta) nodes of one d_alpha value: the vectorised axis
     S = k_end - k0 + 1
-    keep = T_out.shape[-1] > 0
-    has_u = uniform.shape[0] > 0
-    has_g = gaussian.shape[0] > 0
+    S_out = T_out.shape[-1]
+    keep = S_out > 0
+    n_u, n_g = uniform.shape[0], gaussian.shape[0]
     h_scale = _SQRT3 * sigma
     zero_ok = _SQRT3 * sigma * floor
+    var_scale = sigma * sigma
     f2 = floor * floor
     # Each reading's log density has a term -log(c^2 + f^2) / 2: the product of the
     # (c^2 + f^2) is kept and its log taken only where a sum is wanted (or the
-    # product leaves [_TINY, _HUGE]), one log per chunk instead of one per step.
+    # product leaves [_TINY, _HUGE]).
     log_u = -(math.log(h_scale) + _LOG2)  # the uniform law's other term
-    log_g = -0.5 * (math.log(sigma * sigma) + _LOG_2PI)  # the Gaussian law's
-    n_obs = np.cumsum(obs[k0 : k_end + 1])
+    log_g = -0.5 * (math.log(var_scale) + _LOG_2PI)  # the Gaussian law's
+    off_all = delta.reshape(n1, J)
+    c0_all = cem.reshape(n1, J)
+    uni = uniform.reshape(n_u, n1, J)
+    gau = gaussian.reshape(n_g, n1, J)
+    T_o = T_out.reshape(n1, J, S_out)
+    c_o = cem_out.reshape(n1, J, S_out)
+    u_o = uniform_out.reshape(n_u, n1, J, S_out)
+    g_o = gaussian_out.reshape(n_g, n1, J, S_out)
+    lnR, T_prev, dose = np.empty(J), np.empty(J), np.empty(J)
+    prod, log_h = np.empty(J), np.empty(J)
+    ulo, uhi = np.empty(J), np.empty(J)
+    gA, gB, gQ = np.empty(J), np.empty(J), np.empty(J)
     for a in range(n1):
-        for r in range(n2):
-            lnR = ln_R[a, r]
-            for d in range(n3):
-                off = delta[a, r, d]
-                T_prev = 0.0
-                if k0 > 0:
-                    T_prev = T37[a, k0 - 1] + off * (1.0 - unit[a, k0 - 1])
-                c0 = cem[a, r, d]
-                dose = 0.0  # accumulated from zero, then the carry added (numpy's order)
-                log_h = 0.0  # the sum of log(c^2 + f^2) flushed so far
-                prod = 1.0  # and the product of the terms since
-                ulo = -np.inf
-                uhi = np.inf
-                gA = gB = gQ = 0.0
-                for s in range(S):
-                    k = k0 + s
-                    T = T37[a, k] + off * (1.0 - unit[a, k])
-                    if k > 0:
-                        x = (T_prev + T) * -0.5 + breakpoint_C
-                        x *= lnR if x <= 0.0 else ln_R_low
-                        dose += math.exp(x) * dt_min
-                    T_prev = T
-                    c = dose + c0
-                    if obs[k]:
-                        yk = y[k]
-                        h2 = c * c + f2
-                        prod *= h2
-                        if not _TINY < prod < _HUGE:
-                            log_h += math.log(prod)
-                            prod = 1.0
-                        if has_u:
-                            if c == 0.0:
-                                if not abs(yk) <= zero_ok:  # consistent with no shift
-                                    ulo = np.inf
-                                    uhi = -np.inf
-                            else:
-                                inv = 1.0 / c
-                                ratio = yk * inv - 1.0
-                                half = math.sqrt(h2) * h_scale * inv
-                                ulo = max(ulo, ratio - half)
-                                uhi = min(uhi, ratio + half)
-                        if has_g:
-                            w = 1.0 / (h2 * sigma * sigma)
-                            res = yk - c
-                            wc = w * c
-                            gA += wc * c
-                            gB += wc * res
-                            gQ += w * res * res
-                    if keep:
-                        T_out[a, r, d, s] = T
-                        cem_out[a, r, d, s] = c
-                        half_log = -0.5 * (log_h + math.log(prod))
-                        if has_u:
-                            ub = half_log + n_obs[s] * log_u
-                            uniform_out[0, a, r, d, s] = ub + uniform[0, a, r, d]
-                            uniform_out[1, a, r, d, s] = max(ulo, uniform[1, a, r, d])
-                            uniform_out[2, a, r, d, s] = min(uhi, uniform[2, a, r, d])
-                        if has_g:
-                            gb = half_log + n_obs[s] * log_g
-                            gaussian_out[0, a, r, d, s] = gb + gaussian[0, a, r, d]
-                            gaussian_out[1, a, r, d, s] = gA + gaussian[1, a, r, d]
-                            gaussian_out[2, a, r, d, s] = gB + gaussian[2, a, r, d]
-                            gaussian_out[3, a, r, d, s] = gQ + gaussian[3, a, r, d]
-                cem[a, r, d] = dose + c0
-                half_log = -0.5 * (log_h + math.log(prod))
-                n_all = n_obs[S - 1] if S > 0 else 0
-                if has_u:
-                    uniform[0, a, r, d] += half_log + n_all * log_u
-                    uniform[1, a, r, d] = max(ulo, uniform[1, a, r, d])
-                    uniform[2, a, r, d] = min(uhi, uniform[2, a, r, d])
-                if has_g:
-                    gaussian[0, a, r, d] += half_log + n_all * log_g
-                    gaussian[1, a, r, d] += gA
-                    gaussian[2, a, r, d] += gB
-                    gaussian[3, a, r, d] += gQ
+        off, c0 = off_all[a], c0_all[a]
+        for j in range(J):
+            lnR[j] = ln_R[a, j // n3]
+        if k0 > 0:
+            T_a, u_a = T37[a, k0 - 1], 1.0 - unit[a, k0 - 1]
+            for j in range(J):
+                T_prev[j] = T_a + off[j] * u_a
+        dose[:] = 0.0  # accumulated from zero, then the carry added (numpy's order)
+        prod[:] = 1.0
+        log_h[:] = 0.0
+        ulo[:] = -np.inf
+        uhi[:] = np.inf
+        gA[:] = 0.0
+        gB[:] = 0.0
+        gQ[:] = 0.0
+        n_seen = 0
+        for s in range(S):
+            k = k0 + s
+            T_a, u_a = T37[a, k], 1.0 - unit[a, k]
+            if k > 0:
+                for j in range(J):
+                    T = T_a + off[j] * u_a
+                    x = (T_prev[j] + T) * -0.5 + breakpoint_C
+                    x *= lnR[j] if x <= 0.0 else ln_R_low
+                    dose[j] += _exp(x) * dt_min
+                    T_prev[j] = T
+            else:
+                for j in range(J):
+                    T_prev[j] = T_a + off[j] * u_a
+            if obs[k]:
+                n_seen += 1
+                yk = y[k]
+                for j in range(J):
+                    c = dose[j] + c0[j]
+                    prod[j] *= c * c + f2
+                if n_u > 0 and k == 0:  # a dose that may be 0
+                    for j in range(J):
+                        c = dose[j] + c0[j]
+                        if c == 0.0:
+                            if not abs(yk) <= zero_ok:  # consistent with no shift
+                                ulo[j] = np.inf
+                                uhi[j] = -np.inf
+                        else:
+                            ratio = yk / c - 1.0
+                            half = math.sqrt(c * c + f2) * h_scale / c
+                            ulo[j] = max(ulo[j], ratio - half)
+                            uhi[j] = min(uhi[j], ratio + half)
+                elif n_u > 0:  # after step 0 every dose is positive
+                    for j in range(J):
+                        c = dose[j] + c0[j]
+                        inv = 1.0 / c
+                        ratio = yk * inv - 1.0
+                        half = math.sqrt(c * c + f2) * h_scale * inv
+                        ulo[j] = max(ulo[j], ratio - half)
+                        uhi[j] = min(uhi[j], ratio + half)
+                if n_g > 0:
+                    for j in range(J):
+                        c = dose[j] + c0[j]
+                        w = 1.0 / ((c * c + f2) * var_scale)
+                        res = yk - c
+                        wc = w * c
+                        gA[j] += wc * c
+                        gB[j] += wc * res
+                        gQ[j] += w * res * res
+                for j in range(J):
+                    if keep or not _TINY < prod[j] < _HUGE:
+                        log_h[j] += math.log(prod[j])
+                        prod[j] = 1.0
+            if keep:  # every product was logged at this step
+                for j in range(J):
+                    T_o[a, j, s] = T_prev[j]
+                    c_o[a, j, s] = dose[j] + c0[j]
+                    half_log = -0.5 * log_h[j]
+                    if n_u > 0:
+                        u_o[0, a, j, s] = half_log + n_seen * log_u + uni[0, a, j]
+                        u_o[1, a, j, s] = max(ulo[j], uni[1, a, j])
+                        u_o[2, a, j, s] = min(uhi[j], uni[2, a, j])
+                    if n_g > 0:
+                        g_o[0, a, j, s] = half_log + n_seen * log_g + gau[0, a, j]
+                        g_o[1, a, j, s] = gA[j] + gau[1, a, j]
+                        g_o[2, a, j, s] = gB[j] + gau[2, a, j]
+                        g_o[3, a, j, s] = gQ[j] + gau[3, a, j]
+        for j in range(J):
+            c0[j] += dose[j]
+            half_log = -0.5 * (log_h[j] + math.log(prod[j]))
+            if n_u > 0:
+                uni[0, a, j] += half_log + n_seen * log_u
+                uni[1, a, j] = max(ulo[j], uni[1, a, j])
+                uni[2, a, j] = min(uhi[j], uni[2, a, j])
+            if n_g > 0:
+                gau[0, a, j] += half_log + n_seen * log_g
+                gau[1, a, j] += gA[j]
+                gau[2, a, j] += gB[j]
+                gau[3, a, j] += gQ[j]
 
 
 @numba.njit(inline="always", **_JIT)
@@ -293,7 +376,7 @@ def uniform_weights(
                     log_w[a, r, d, s] = lw
 
 
-@numba.njit(**_JIT)
+@numba.njit(**_FAST)
 def normalise_moments(
     p: FloatArray,
     T: FloatArray,
@@ -311,7 +394,9 @@ def normalise_moments(
     p
         Log weights at every node and step, (n1, n2, n3, S); on return the
         normalised weights (each step scaled by its largest weight first; a step
-        with no finite weight has all-zero weights).
+        with no finite weight has all-zero weights). A weight below ``e^-708`` of
+        its step's largest is taken as ``e^-708`` of it (:func:`_exp`), one of
+        ``-inf`` as 0.
     T, cem, s_m, s_v
         Each node's temperature, dose, and the shift's conditional mean and
         variance, (n1, n2, n3, S).
@@ -338,7 +423,8 @@ def normalise_moments(
         for r in range(n2):
             for d in range(n3):
                 for s in range(S):
-                    w = math.exp(p[a, r, d, s] - top[s])
+                    lw = p[a, r, d, s]
+                    w = _exp(lw - top[s]) if lw > -np.inf else 0.0  # 0 stays 0
                     p[a, r, d, s] = w
                     total[s] += w
     norm = np.empty(S)

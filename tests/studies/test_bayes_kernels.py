@@ -95,7 +95,7 @@ def test_advance_is_the_numpy_dose_and_statistics_across_chunks(laws, y0, rng):
     chunks = [(0, 9, True), (10, 29, False), (30, 30, True), (31, K, True)]
     got, cem_last, carry = _run_kernel(T37, unit, delta, ln_R, y, obs, chunks, laws)
     kept = np.r_[0:10, 30 : K + 1]
-    np.testing.assert_array_equal(got["T"], T[..., kept])
+    np.testing.assert_allclose(got["T"], T[..., kept], rtol=1e-15, atol=0.0)  # FMA: an ulp
     np.testing.assert_allclose(got["cem"], cem[..., kept], rtol=1e-13, atol=0.0)
     np.testing.assert_allclose(cem_last, cem[..., -1], rtol=1e-13, atol=0.0)
     refs = {"uniform": uni, "gaussian": gau}
@@ -209,3 +209,18 @@ def test_normalise_moments_are_the_numpy_mixture_moments(rng):
     for j, axis in enumerate((2, 1, 0)):
         m = q.sum(axis=axis)
         np.testing.assert_allclose(pairs[j, : m.shape[0], : m.shape[1]], m, rtol=1e-13, atol=1e-300)
+
+
+def test_the_vectorised_exp_is_within_an_ulp_of_libm(rng):
+    x = np.concatenate(
+        [rng.uniform(-708.0, 709.0, 200_000), rng.uniform(-40.0, 40.0, 200_000), [0.0, -0.0]]
+    )
+    x = np.concatenate([x, np.nextafter(np.round(x[:1000] / math.log(2.0)) * math.log(2.0), 0)])
+    got = np.empty_like(x)
+    bayes_kernels.exp_values(x, got)
+    want = np.exp(x)
+    np.testing.assert_allclose(got, want, rtol=2.3e-16, atol=0.0)
+    # beyond the normal range: clipped, never inf or 0
+    out = np.empty(2)
+    bayes_kernels.exp_values(np.array([-800.0, 800.0]), out)
+    assert out[0] == pytest.approx(math.exp(-708.0)) and out[1] == pytest.approx(math.exp(709.0))
