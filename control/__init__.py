@@ -18,7 +18,7 @@ from control.interfaces import NO_STOP, OFF_C, ControlContext, Controller
 from control.oracle import ORACLE, OracleStop
 from control.playback import ProtocolPlayback
 from control.registry import CONTROLLERS, ENTRY_POINT_GROUP, make_controller, needs_estimator
-from control.simulation import SimulationRecord, simulate
+from control.simulation import RecordedPlant, SimulationRecord, simulate
 from control.stop import NECROSIS, TEMPERATURE, NecrosisStop, PaperStop, PredictiveStop, SafetyStop
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "PeakForecast",
     "PredictiveStop",
     "ProtocolPlayback",
+    "RecordedPlant",
     "SafetyStop",
     "SimulationRecord",
     "forecast_peak",

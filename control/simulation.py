@@ -14,6 +14,9 @@ before each acquisition and, when the reading arrives, steps the copy through ``
 with it and on to ``a`` with the inputs applied since (exact: the same filter as if
 the reading had come on time, known only from ``a`` on). Otherwise, and with
 ``late="on_arrival"``, the estimator takes it at ``a`` as a reading of the present.
+
+A :class:`RecordedPlant` replays the truth of a record: the rows of an open-loop
+run play the same inputs, so one rollout of the plant serves them all.
 """
 
 from __future__ import annotations
@@ -26,8 +29,9 @@ import numpy as np
 from control.interfaces import NO_STOP, Controller, Plant
 from estimators import Estimator, Gaussian
 from plant.sensors import Sensor
+from plant.target import Truth
 
-__all__ = ["LATE_MODES", "SimulationRecord", "simulate"]
+__all__ = ["LATE_MODES", "RecordedPlant", "SimulationRecord", "simulate"]
 
 #: How a late reading reaches the estimator: at the step it was taken, or on arrival.
 LATE_MODES = ("own_time", "on_arrival")
@@ -75,6 +79,48 @@ class SimulationRecord:
     stop_reason: str
     profile_C: np.ndarray | None = None
     decision: dict[str, float] = field(default_factory=dict)
+
+
+class RecordedPlant:
+    """The truth of a record, replayed: a plant for inputs it has already seen.
+
+    ``step(u_C)`` returns the record's next truth (without ``profile_C``) and raises
+    ``ValueError`` if ``u_C`` is not the input the record applied there, or past its
+    end: the replay is exact only for the same inputs, as an open-loop protocol gives
+    every row of a run.
+
+    Parameters
+    ----------
+    record
+        A simulation's record (its ``u_C``, ``T_true_C`` and ``cem_true_min``).
+    dt_s
+        The time step (s) of the plant it recorded.
+    """
+
+    def __init__(self, record: SimulationRecord, dt_s: float) -> None:
+        self.dt_s = float(dt_s)
+        self._u = np.asarray(record.u_C, dtype=float)
+        self._T = np.asarray(record.T_true_C, dtype=float)
+        self._cem = np.asarray(record.cem_true_min, dtype=float)
+        self._k = 0
+
+    def reset(self) -> Truth:
+        """Back to the start; the record's first truth."""
+        self._k = 0
+        return Truth(float(self._T[0]), float(self._cem[0]))
+
+    def step(self, u_C: float) -> Truth:
+        """The record's next truth, for the input it applied."""
+        k = self._k
+        if k + 1 >= self._T.size:
+            raise ValueError(f"the record ends after {k} steps")
+        if float(u_C) != self._u[k]:
+            raise ValueError(
+                f"the record applied {self._u[k]!r} C at step {k}, not {u_C!r}: "
+                "a replay holds only for the inputs it saw"
+            )
+        self._k = k + 1
+        return Truth(float(self._T[k + 1]), float(self._cem[k + 1]))
 
 
 def simulate(

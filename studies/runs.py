@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from control import ControlContext, SimulationRecord, make_controller, simulate
+from control import ControlContext, RecordedPlant, SimulationRecord, make_controller, simulate
 from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
 from estimators import PARAMETERS, Gaussian, StateLayout, create
@@ -491,13 +491,18 @@ def execute_run(spec: RunSpec) -> RunResult:
     dynamics = run_dynamics(study)
     layout = StateLayout.of(dynamics)
     series, metrics, pairs = {}, {}, {}
+    replay: RecordedPlant | None = None
     for i, row in enumerate(study.rows()):
         profile = PROFILE_DEPTHS_M if i == 0 and spec.run_index < study.representative_runs else ()
-        plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
+        plant: Any = replay  # open loop: every row plays the same inputs
+        if replay is None or row.estimator is None:
+            plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
         row_dynamics = dynamics
         if row.estimator is not None and row.estimator.latent_std is not None:
             row_dynamics = run_dynamics(study, row.estimator.latent_std)
         rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
+        if open_loop and replay is None:
+            replay = RecordedPlant(rec, dt)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
         if spec.run_index < study.representative_runs:
             arrays.update(plan_arrays(controller))
