@@ -29,7 +29,7 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["advance", "exp_values", "normalise_moments", "uniform_weights"]
+__all__ = ["advance", "exp_values", "log_values", "normalise_moments", "uniform_weights"]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -85,6 +85,59 @@ def _exp(x: float) -> float:
     s *= 1.157920892373162e77 if a & 256 else 1.0
     s *= 1.3407807929942597e154 if a & 512 else 1.0
     return p * s if k >= 0.0 else p / s
+
+
+#: fdlibm's log: the coefficients of ``log(1 + f) = 2 s + s R(s^2)``, ``s = f / (2 + f)``.
+_LG = (
+    6.666666666666735130e-01,
+    3.999999999940941908e-01,
+    2.857142874366239149e-01,
+    2.222219843214978396e-01,
+    1.818357216161805012e-01,
+    1.531383769920937332e-01,
+    1.479819860511658591e-01,
+)
+_MANTISSA = 0x000FFFFFFFFFFFFF
+_ONE_BITS = 0x3FF0000000000000
+_SQRT2 = math.sqrt(2.0)
+_MIN_NORMAL = 2.2250738585072014e-308
+
+
+@numba.njit(**_FAST)
+def log_values(x: FloatArray, out: FloatArray, mantissa: FloatArray) -> None:
+    """``log`` of every value of ``x (N,)`` into ``out``, in loops that vectorise.
+
+    fdlibm's algorithm (``e_log.c``): ``x = 2^k m`` with ``m`` in ``[sqrt(1/2),
+    sqrt(2))`` read from the bits of ``x``, ``log m`` by its rational form; within 1
+    ulp of ``math.log`` (``tests/studies/test_bayes_kernels.py``). Values that are
+    not positive normal numbers (0, subnormal, negative, inf, NaN) take ``math.log``.
+    ``mantissa (N,)`` is scratch.
+    """
+    n = x.shape[0]
+    bits = x.view(np.int64)
+    m_bits = mantissa.view(np.int64)
+    for j in range(n):
+        b = bits[j]
+        out[j] = np.float64((b >> 52) - 1023)  # the exponent, for now
+        m_bits[j] = (b & _MANTISSA) | _ONE_BITS
+    lg1, lg2, lg3, lg4, lg5, lg6, lg7 = _LG
+    for j in range(n):
+        m = mantissa[j]
+        k = out[j]
+        big = m > _SQRT2
+        m = 0.5 * m if big else m
+        k = k + 1.0 if big else k
+        f = m - 1.0
+        s = f / (2.0 + f)
+        z = s * s
+        w = z * z
+        t1 = w * (lg2 + w * (lg4 + w * lg6))
+        t2 = z * (lg1 + w * (lg3 + w * (lg5 + w * lg7)))
+        hfsq = 0.5 * f * f
+        out[j] = k * _LN2_HI - ((hfsq - (s * (hfsq + t2 + t1) + k * _LN2_LO)) - f)
+    for j in range(n):
+        if not _MIN_NORMAL <= x[j] < np.inf:
+            out[j] = math.log(x[j])
 
 
 @numba.njit(**_FAST)
@@ -173,6 +226,7 @@ def advance(
     prod, log_h = np.empty(J), np.empty(J)
     ulo, uhi = np.empty(J), np.empty(J)
     gA, gB, gQ = np.empty(J), np.empty(J), np.empty(J)
+    logs, scratch = np.empty(J), np.empty(J)
     for a in range(n1):
         off, c0 = off_all[a], c0_all[a]
         for j in range(J):
@@ -238,10 +292,16 @@ def advance(
                         gA[j] += wc * c
                         gB[j] += wc * res
                         gQ[j] += w * res * res
-                for j in range(J):
-                    if keep or not _TINY < prod[j] < _HUGE:
-                        log_h[j] += math.log(prod[j])
+                if keep:  # every product's log, for the statistics kept at this step
+                    log_values(prod, logs, scratch)
+                    for j in range(J):
+                        log_h[j] += logs[j]
                         prod[j] = 1.0
+                else:
+                    for j in range(J):
+                        if not _TINY < prod[j] < _HUGE:
+                            log_h[j] += math.log(prod[j])
+                            prod[j] = 1.0
             if keep:  # every product was logged at this step
                 for j in range(J):
                     T_o[a, j, s] = T_prev[j]

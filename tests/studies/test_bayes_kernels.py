@@ -224,3 +224,30 @@ def test_the_vectorised_exp_is_within_an_ulp_of_libm(rng):
     out = np.empty(2)
     bayes_kernels.exp_values(np.array([-800.0, 800.0]), out)
     assert out[0] == pytest.approx(math.exp(-708.0)) and out[1] == pytest.approx(math.exp(709.0))
+
+
+def test_the_vectorised_log_is_within_an_ulp_of_libm(rng):
+    x = np.concatenate(
+        [
+            np.exp(rng.uniform(-700.0, 700.0, 200_000)),
+            rng.uniform(0.5, 2.0, 200_000),  # about sqrt(2), where the mantissa is halved
+            [
+                1.0,
+                0.5,
+                2.0,
+                math.sqrt(2.0),
+                np.nextafter(math.sqrt(2.0), 2.0),
+                2.2250738585072014e-308,
+            ],
+        ]
+    )
+    got = np.empty_like(x)
+    bayes_kernels.log_values(x, got, np.empty_like(x))
+    want = np.log(x)
+    assert np.max(np.abs(got - want) / np.spacing(np.abs(want) + (want == 0.0))) <= 1.0
+    # what is not a positive normal number takes the library's log
+    odd = np.array([0.0, 5e-324, 1e-310, np.inf])
+    out = np.empty(4)
+    bayes_kernels.log_values(odd, out, np.empty(4))
+    with np.errstate(divide="ignore"):
+        np.testing.assert_array_equal(out, np.log(odd))
