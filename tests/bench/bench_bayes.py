@@ -1,0 +1,100 @@
+"""What a Monte Carlo run spends on the Bayes reference and on the predictive stop's forecasts.
+
+Run with ``make bench`` (or ``pytest -s -m bench tests/bench/bench_bayes.py``).
+
+- The continuous posterior (:func:`studies.bayes.condition_posterior`) of one 300-step
+  open-loop run of the presets' 2D plant, per run: the median over runs of four
+  conditions (nominal, alpha +20 %, R -20 % and Table II, uniform +-20 % sensor
+  error), with its count of grids and peak memory.
+- One forecast of the peak after a stop (:func:`control.forecast.forecast_peak`) on the
+  shipped ``default`` model, as the predictive rule asks it at every step.
+
+Measured on the 2-core machine (idle; two runs of this file, each beside the same file
+run on commit ``cf5cbc5``, before the grids' loops were compiled and the forecast rolled
+its sigma points out in compiled pieces)::
+
+    bayes posterior, 300 steps: median 0.22-0.23 s a run (0.18-0.28), 12-16 grids, 25 MB peak
+        (cf5cbc5, numpy: 0.84-0.85 s (0.57-1.24), the same grids, 51 MB)
+    forecast_peak: median 1.41-1.55 ms a decision (cf5cbc5: 2.51-2.70 ms)
+
+The forecasts here start from 40-100 s of heating at 70 C, whose peaks come late (two
+pieces of rollout each); in the fig9 study a forecast takes 0.6 ms on average (1.5 ms
+before).
+"""
+
+from __future__ import annotations
+
+import time
+import tracemalloc
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.bench
+
+CONDITIONS = {
+    "nominal": {},
+    "alpha+20pct": {"d_alpha": 0.2},
+    "R-20pct": {"d_R": -0.2},
+    "table2": {"d_alpha": 0.2, "d_R": -0.2},
+}
+RUNS_PER_CONDITION = 3
+
+
+def test_bench_bayes_posterior_per_run() -> None:
+    from plant.error_models import apply_errors
+    from plant.sensors import CemSensor
+    from plant.target import TargetPlant
+    from studies.bayes import condition_posterior, nominal_plant
+    from studies.config import Condition, load_study
+    from studies.runs import study_truth
+
+    study = load_study("fig6")[0]
+    nominal = nominal_plant(study)
+    u = np.full(study.steps + 1, 70.0)
+    u[100:] = 37.0
+    times, grids, peaks = [], [], []
+    rng = np.random.default_rng(11)
+    for name, errors in CONDITIONS.items():
+        cond = Condition(name=name, random_halfwidth=0.2, **errors)
+        config, law = study_truth(study, cond)
+        _, law = apply_errors(cond.error_models(), nominal, CemSensor())
+        for run in range(RUNS_PER_CONDITION):
+            plant = TargetPlant(config, study.steps, study.plant.depth_m, (), rng.normal(0, 0.5))
+            plant.reset()
+            cem = np.array([0.0] + [plant.step(v).CEM_min for v in u[:-1]])
+            y = cem * (1.0 + law.shift + rng.uniform(-0.2, 0.2, cem.size))
+            if run == 0 and name == "nominal":
+                condition_posterior(study, cond, u, y)  # the FEM knots, memoised
+            t0 = time.perf_counter()
+            post = condition_posterior(study, cond, u, y)
+            times.append(time.perf_counter() - t0)
+            grids.append(int(post.grid_index.max()) + 1)
+            if run == 0:  # the memory, apart: tracing slows every allocation
+                tracemalloc.start()
+                condition_posterior(study, cond, u, y)
+                peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
+                tracemalloc.stop()
+    print(
+        f"\nbayes posterior, {study.steps} steps: median {np.median(times):.2f} s a run "
+        f"({min(times):.2f}-{max(times):.2f}), {min(grids)}-{max(grids)} grids, "
+        f"{max(peaks):.0f} MB peak"
+    )
+
+
+def test_bench_forecast_per_decision() -> None:
+    from control.forecast import forecast_peak
+    from estimators import Gaussian
+    from nss import load_dynamics
+
+    dyn = load_dynamics("default")
+    x = dyn.rest_state()
+    rng = np.random.default_rng(3)
+    times = []
+    for i in range(60):
+        mean = dyn.rollout(x, np.full(40 + i, 70.0))[-1]  # heating, before the stop
+        cov = np.diag(rng.uniform(0.01, 0.1, dyn.dim) * np.r_[1.0, 0.01, np.ones(dyn.dim - 2)])
+        t0 = time.perf_counter()
+        forecast_peak(dyn, Gaussian(mean, cov), u_now_C=70.0)
+        times.append(time.perf_counter() - t0)
+    print(f"\nforecast_peak: median {np.median(times) * 1e3:.2f} ms a decision")
