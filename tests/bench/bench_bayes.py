@@ -18,8 +18,8 @@ its sigma points out in compiled pieces)::
     forecast_peak: median 1.41-1.55 ms a decision (cf5cbc5: 2.51-2.70 ms)
 
 The forecasts here start from 40-100 s of heating at 70 C, whose peaks come late (two
-pieces of rollout each). In the fig9 study, under cProfile, a forecast took 1.9 ms on average (4.5 ms
-before).
+pieces of rollout each). In the fig9 study, under cProfile, a forecast took 1.9 ms on
+average (4.5 ms before).
 """
 
 from __future__ import annotations

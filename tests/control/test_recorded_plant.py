@@ -26,7 +26,7 @@ def _record(plant):
 def test_a_replay_is_the_plant_it_recorded_under_the_same_inputs() -> None:
     config = PlantConfig(domain=Domain(dim=1, cells_x=20))
     fem = TargetPlant(config, STEPS, 0.003, (), 0.3)
-    record, plan = _record(fem)
+    record, _ = _record(fem)
     replayed, _ = _record(RecordedPlant(record, fem.dt_s))
     for name in ("u_C", "T_true_C", "cem_true_min", "y"):
         np.testing.assert_array_equal(getattr(replayed, name), getattr(record, name))
