@@ -8,7 +8,7 @@ their chi-square bands. :func:`load_results` reads a study directory's run files
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -145,10 +145,21 @@ def summarise(study: StudyConfig, runs: Sequence[RunResult]) -> list[dict[str, A
     return records
 
 
-def load_results(study: StudyConfig, out_dir: Path) -> StudyResults:
-    """Read every finished run of a study directory and summarise it."""
-    runs = [
-        load_run(run_path(out_dir, s.condition.name, s.run_index))
-        for s in finished_specs(out_dir, make_specs(study))
-    ]
+def load_results(
+    study: StudyConfig,
+    out_dir: Path,
+    known: Mapping[tuple[str, int], RunResult] | None = None,
+) -> StudyResults:
+    """Read every finished run of a study directory and summarise it.
+
+    ``known`` holds runs already in memory as :func:`studies.storage.save_run` returned
+    them, by ``(condition, run)``; they are not read again.
+    """
+    known = known or {}
+    runs = []
+    for s in finished_specs(out_dir, make_specs(study)):
+        run = known.get((s.condition.name, s.run_index))
+        runs.append(
+            run if run is not None else load_run(run_path(out_dir, s.condition.name, s.run_index))
+        )
     return StudyResults(study, out_dir, runs, summarise(study, runs))

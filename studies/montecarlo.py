@@ -32,7 +32,7 @@ from plant.output_paths import remove_stale_temporaries
 from studies.aggregate import StudyResults, load_results, summarise
 from studies.config import StudyConfig
 from studies.outputs import write_outputs, write_study_json
-from studies.runs import execute_run, make_specs
+from studies.runs import RunResult, execute_run, make_specs
 from studies.storage import load_run, run_path, save_run
 
 __all__ = [
@@ -86,12 +86,15 @@ def run_study(
     done = len(specs) - len(todo)
     if on_run:
         on_run(done, len(specs))
+    made: dict[tuple[str, int], RunResult] = {}  # the runs made now: not read again
     for _, result in executor.map(execute_run, todo):
-        save_run(run_path(out, result.condition, result.run), result)
+        made[(result.condition, result.run)] = save_run(
+            run_path(out, result.condition, result.run), result
+        )
         done += 1
         if on_run:
             on_run(done, len(specs))
-    results = load_results(study, out)
+    results = load_results(study, out, made)
     if write:
         write_outputs(results)
     return results

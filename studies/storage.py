@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -86,8 +86,13 @@ def pairs_of(result: RunResult) -> dict[str, tuple[str, str]]:
     return pairs_from_labels(labels)
 
 
-def save_run(path: Path, result: RunResult) -> None:
-    """Write one run atomically (arrays in npz, metrics as JSON; no pickles)."""
+def save_run(path: Path, result: RunResult) -> RunResult:
+    """Write one run atomically (arrays in npz, metrics as JSON; no pickles).
+
+    Returns the run as :func:`load_run` will read it back (its metadata through the
+    JSON it was written as, the same arrays), so that a study can summarise the runs
+    it just made without reading them again.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"{label}{_SEP}{k}": v for label, s in result.series.items() for k, v in s.items()}
     meta = {
@@ -100,42 +105,49 @@ def save_run(path: Path, result: RunResult) -> None:
         "truth": result.truth,
         "parameter_names": list(result.parameter_names),
     }
+    meta_json = json.dumps(meta)
     buf = io.BytesIO()
-    np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(json.dumps(meta)), **arrays)
+    np.savez_compressed(buf, t_s=result.t_s, meta_json=np.str_(meta_json), **arrays)
     with output_file(path) as tmp:
         tmp.write_bytes(buf.getvalue())
+    return _from_stored(json.loads(meta_json), arrays, result.t_s)
 
 
 def load_run(path: Path) -> RunResult:
     """Read a run written by :func:`save_run` (or by an earlier version)."""
     z = read_npz(path, "run file")
     try:
-        meta = json.loads(str(z["meta_json"]))
-        labels = list(meta["labels"])
-        series: dict[str, dict[str, np.ndarray]] = {label: {} for label in labels}
-        for key, value in z.items():
-            if _SEP in key:
-                label, name = key.split(_SEP, 1)
-                series[label][name] = value
-        stored = meta.get("pairs")
-        if stored is None:
-            pairs = pairs_from_labels(labels)
-        else:
-            pairs = {label: _pair(stored[label]) for label in labels}
-        result = RunResult(
-            meta["condition"],
-            int(meta["run"]),
-            series,
-            named_stop_reasons(meta["metrics"]),
-            z["t_s"],
-            pairs,
-            tuple(str(n) for n in meta.get("state_names", ())),
-            {str(k): float(v) for k, v in meta.get("truth", {}).items()},
-            tuple(str(n) for n in meta.get("parameter_names", ())),
-        )
+        return _from_stored(json.loads(str(z["meta_json"])), z, z["t_s"])
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise DataError(f"cannot read run file {path}: {exc!r}") from None
-    return result
+
+
+def _from_stored(
+    meta: dict[str, Any], arrays: Mapping[str, np.ndarray], t_s: np.ndarray
+) -> RunResult:
+    """A run from its stored metadata and its arrays (``label<sep>name`` keys)."""
+    labels = list(meta["labels"])
+    series: dict[str, dict[str, np.ndarray]] = {label: {} for label in labels}
+    for key, value in arrays.items():
+        if _SEP in key:
+            label, name = key.split(_SEP, 1)
+            series[label][name] = value
+    stored = meta.get("pairs")
+    if stored is None:
+        pairs = pairs_from_labels(labels)
+    else:
+        pairs = {label: _pair(stored[label]) for label in labels}
+    return RunResult(
+        meta["condition"],
+        int(meta["run"]),
+        series,
+        named_stop_reasons(meta["metrics"]),
+        t_s,
+        pairs,
+        tuple(str(n) for n in meta.get("state_names", ())),
+        {str(k): float(v) for k, v in meta.get("truth", {}).items()},
+        tuple(str(n) for n in meta.get("parameter_names", ())),
+    )
 
 
 def _pair(value: Any) -> tuple[str, str]:
