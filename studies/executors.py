@@ -3,6 +3,11 @@
 Every executor yields ``(index, result)`` pairs as runs finish (not in order), so
 the caller can save each result at once. Results depend only on the spec, so all
 executors give identical numbers.
+
+Every executor is also a context manager. Inside ``with`` the process executor keeps
+one pool of workers for every ``map`` (the workers' imports, compiled kernels and
+memoised plant responses then serve study after study); outside, each ``map`` starts
+and ends its own pool.
 """
 
 from __future__ import annotations
@@ -36,7 +41,17 @@ def _single_threaded(fn: Callable[[S], R], spec: S) -> R:
     return fn(spec)
 
 
-class LocalExecutor:
+class _NoPool:
+    """The context manager of an executor that keeps no pool of its own."""
+
+    def __enter__(self) -> Any:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+class LocalExecutor(_NoPool):
     """Serial, in this process."""
 
     name = "local"
@@ -58,6 +73,25 @@ class ProcessExecutor:
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = workers or os.cpu_count() or 1
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        ctx = multiprocessing.get_context("spawn")
+        return ProcessPoolExecutor(
+            max_workers=self.workers, mp_context=ctx, initializer=ignore_interrupts
+        )
+
+    def __enter__(self) -> ProcessExecutor:
+        """Keep one pool for every ``map`` until the ``with`` block ends."""
+        if self._pool is None:
+            self._pool = self._new_pool()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Shut the pool down, after the runs that are running."""
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
 
     def map(self, fn: Callable[[S], R], specs: Sequence[S]) -> Iterator[tuple[int, R]]:
         """Yield ``(index, fn(spec))`` as runs finish; at most 2 x workers in flight.
@@ -65,31 +99,38 @@ class ProcessExecutor:
         Closing the iterator early (the caller was interrupted) cancels the runs
         not yet started and waits for the ones running; workers ignore SIGINT.
         """
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=ctx, initializer=ignore_interrupts
-        ) as pool:
-            pending: dict[Any, int] = {}
-            queue = iter(enumerate(specs))
-            try:
-                for i, spec in queue:
-                    pending[pool.submit(_single_threaded, fn, spec)] = i
-                    if len(pending) >= 2 * self.workers:
-                        break
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        i = pending.pop(fut)
-                        yield i, fut.result()
-                        nxt = next(queue, None)
-                        if nxt is not None:
-                            pending[pool.submit(_single_threaded, fn, nxt[1])] = nxt[0]
-            finally:
-                for fut in pending:
-                    fut.cancel()
+        if self._pool is not None:
+            yield from self._map(self._pool, fn, specs)
+            return
+        with self._new_pool() as pool:
+            yield from self._map(pool, fn, specs)
+
+    def _map(
+        self, pool: ProcessPoolExecutor, fn: Callable[[S], R], specs: Sequence[S]
+    ) -> Iterator[tuple[int, R]]:
+        pending: dict[Any, int] = {}
+        queue = iter(enumerate(specs))
+        try:
+            for i, spec in queue:
+                pending[pool.submit(_single_threaded, fn, spec)] = i
+                if len(pending) >= 2 * self.workers:
+                    break
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    i = pending.pop(fut)
+                    yield i, fut.result()
+                    nxt = next(queue, None)
+                    if nxt is not None:
+                        pending[pool.submit(_single_threaded, fn, nxt[1])] = nxt[0]
+        finally:
+            for fut in pending:
+                fut.cancel()
+            if self._pool is pool:  # a kept pool: wait for the runs still running
+                wait(pending)
 
 
-class RayExecutor:
+class RayExecutor(_NoPool):
     """Ray tasks on a cluster (``address``) or on a local one started here (one thread each)."""
 
     name = "ray"

@@ -96,43 +96,49 @@ class _RunCounts:
 
 
 def _run_studies(args, studies, out, counts: _RunCounts) -> list[str]:
+    from studies.executors import make_executor
+
+    index: list[str] = []
+    # one pool of workers for every study: their imports, compiled kernels and
+    # memoised plant responses serve them all
+    with make_executor(args.executor, args.workers, args.address) as executor:
+        for study in studies:
+            target = out / study.name if len(studies) > 1 else out
+            index.append(_run_one(args, study, target, counts, executor))
+    return index
+
+
+def _run_one(args, study, target, counts: _RunCounts, executor) -> str:
+    """Run one study into ``target`` and write its outputs; its line of the index."""
     from tqdm import tqdm
 
-    from studies.executors import make_executor
     from studies.montecarlo import run_study
     from studies.outputs import finish_study
     from studies.tables import summary_table
 
-    executor = make_executor(args.executor, args.workers, args.address)
-    index: list[str] = []
-    for study in studies:
-        target = out / study.name if len(studies) > 1 else out
-        with tqdm(
-            total=study.total_runs,
-            desc=study.name,
-            unit="run",
-            dynamic_ncols=True,
-            leave=True,
-        ) as bar:
+    with tqdm(
+        total=study.total_runs,
+        desc=study.name,
+        unit="run",
+        dynamic_ncols=True,
+        leave=True,
+    ) as bar:
 
-            def progress(done: int, total: int, bar=bar) -> None:
-                counts.study_progress(done)
-                bar.total = total
-                bar.n = done
-                bar.refresh()
+        def progress(done: int, total: int, bar=bar) -> None:
+            counts.study_progress(done)
+            bar.total = total
+            bar.n = done
+            bar.refresh()
 
-            results = run_study(
-                study, target, executor=executor, resume=args.resume, on_run=progress
-            )
-        counts.study_finished(study.total_runs)
-        finish_study(results, recording=not args.no_recording)
-        print(summary_table(results))
-        print(f"wrote {target}/summary.json, runs.csv, report.md")
-        index.append(
-            f"- [{study.name}]({study.name}/report.md): {len(study.conditions)} "
-            f"condition(s), {study.total_runs} run(s), {study.kind.replace('_', ' ')}"
-        )
-    return index
+        results = run_study(study, target, executor=executor, resume=args.resume, on_run=progress)
+    counts.study_finished(study.total_runs)
+    finish_study(results, recording=not args.no_recording)
+    print(summary_table(results))
+    print(f"wrote {target}/summary.json, runs.csv, report.md")
+    return (
+        f"- [{study.name}]({study.name}/report.md): {len(study.conditions)} "
+        f"condition(s), {study.total_runs} run(s), {study.kind.replace('_', ' ')}"
+    )
 
 
 def check_estimators(studies) -> None:

@@ -149,3 +149,26 @@ def test_pool_workers_run_single_threaded() -> None:
     """Each worker gets one core's worth of numba threads: the pool is the parallelism."""
     results = dict(make_executor("process", 2).map(_numba_threads, [0, 1, 2]))
     assert results == {0: 1, 1: 1, 2: 1}
+
+
+def _pid(_: object) -> int:
+    import os
+
+    return os.getpid()
+
+
+def test_a_kept_pool_serves_every_map_until_its_block_ends(tmp_path) -> None:
+    """Inside ``with``, one pool runs study after study (as ``necrotherm study paper``),
+    with the numbers of any other executor; outside, each map has a pool of its own."""
+    executor = make_executor("process", 2)
+    with executor as pool:
+        first = set(dict(pool.map(_pid, range(6))).values())
+        study = study_from_dict(TINY)
+        kept = run_study(study, tmp_path / "kept", executor=pool)
+        again = set(dict(pool.map(_pid, range(6))).values())
+    assert first == again and len(first) <= 2  # the same workers, study after study
+    run_study(study, tmp_path / "local", executor=make_executor("local"))
+    assert _runs_csv(tmp_path / "kept") == _runs_csv(tmp_path / "local")
+    assert len(kept.runs) == 6
+    after = set(dict(executor.map(_pid, range(6))).values())
+    assert after.isdisjoint(first)  # the kept pool was shut: a new one
