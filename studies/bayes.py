@@ -148,8 +148,11 @@ on the run covered least, the quadrature with cells half as wide gives the same
 bands). The discrete prior's posterior covers 0.31-0.35 of the same samples.
 After 100 s the mean of ``T`` is within 0.17 C of the truth (0.06 C on average
 over runs of the largest per run; 0.56-0.68 C and 0.30-0.37 C for the discrete
-prior). A 300-step run takes about 1.2 s on the 2D plant (two busy cores) once
-the 13 FEM knots are solved (memoised), and its arrays peak at about 40 MB.
+prior). A 300-step run takes about 0.2 s on the 2D plant once the 13 FEM knots
+are solved (memoised), and its arrays peak at about 25 MB
+(``tests/bench/bench_bayes.py``): the grids step through the compiled loops of
+:mod:`studies.bayes_kernels` (0.85 s and 51 MB in numpy, the same posteriors to
+1.5e-12 relative).
 
 The family holds the condition's truth only for these error models (and random
 noise and dropout); a condition with other error models, or with errors outside
