@@ -103,18 +103,16 @@ def forecast_peak(
     points, w = _sigma_points(x, np.asarray(estimate.cov, dtype=float))
     inputs = np.array([u_now_C] * continue_steps + [u_off_C] * horizon_steps, dtype=float)
     H = inputs.size
-    pieces: list[np.ndarray] = []
-    done, n_done = 0, None
-    while done < H and n_done is None:
-        k = min(_ROLLOUT_CHUNK, H - done)
-        # each point's states after steps done + 1 .. done + k: (k, P, n)
-        pieces.append(
-            np.stack([rollout(dynamics, p, inputs[done : done + k])[1:] for p in points], axis=1)
-        )
-        points = pieces[-1][-1]
-        done += k
-        n_done = _passed_peak(np.concatenate(pieces)[..., i_T], continue_steps)
-    paths = np.concatenate(pieces)[: H if n_done is None else n_done]  # (H', P, n)
+    paths = np.empty((0, *points.shape))  # each point's states after each step: (H', P, n)
+    n_done = None
+    while paths.shape[0] < H and n_done is None:
+        done = paths.shape[0]
+        U = inputs[done : done + _ROLLOUT_CHUNK]
+        piece = np.stack([rollout(dynamics, p, U)[1:] for p in points], axis=1)
+        paths = np.concatenate([paths, piece])
+        points = piece[-1]
+        n_done = _passed_peak(paths[..., i_T], continue_steps)
+    paths = paths[:n_done]  # None: the whole horizon
     traj = paths[..., i_T]
     mean_T = traj @ w
     i_peak = int(np.argmax(mean_T))

@@ -42,15 +42,12 @@ RUNS_PER_CONDITION = 3
 
 
 def test_bench_bayes_posterior_per_run() -> None:
-    from plant.error_models import apply_errors
-    from plant.sensors import CemSensor
     from plant.target import TargetPlant
-    from studies.bayes import condition_posterior, nominal_plant
+    from studies.bayes import condition_posterior
     from studies.config import Condition, load_study
     from studies.runs import study_truth
 
     study = load_study("fig6")[0]
-    nominal = nominal_plant(study)
     u = np.full(study.steps + 1, 70.0)
     u[100:] = 37.0
     times, grids, peaks = [], [], []
@@ -58,7 +55,6 @@ def test_bench_bayes_posterior_per_run() -> None:
     for name, errors in CONDITIONS.items():
         cond = Condition(name=name, random_halfwidth=0.2, **errors)
         config, law = study_truth(study, cond)
-        _, law = apply_errors(cond.error_models(), nominal, CemSensor())
         for run in range(RUNS_PER_CONDITION):
             plant = TargetPlant(config, study.steps, study.plant.depth_m, (), rng.normal(0, 0.5))
             plant.reset()

@@ -166,7 +166,10 @@ def test_a_kept_pool_serves_every_map_until_its_block_ends(tmp_path) -> None:
         study = study_from_dict(TINY)
         kept = run_study(study, tmp_path / "kept", executor=pool)
         again = set(dict(pool.map(_pid, range(6))).values())
-    assert first == again and len(first) <= 2  # the same workers, study after study
+        # every worker the pool ever started (it spawns on demand and never replaces one;
+        # which of them takes a task is up to it, so the maps' own sets may differ)
+        workers = set(pool._pool._processes)
+    assert first | again <= workers and len(workers) <= 2  # the same pool, study after study
     run_study(study, tmp_path / "local", executor=make_executor("local"))
     assert _runs_csv(tmp_path / "kept") == _runs_csv(tmp_path / "local")
     assert len(kept.runs) == 6
