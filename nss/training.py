@@ -5,10 +5,10 @@ Library code never prints: progress goes to the ``on_epoch`` callback.
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -22,6 +22,7 @@ from nss.layout import D_ALPHA, PARAMETER_STATES, check_parameters
 from nss.model import NSSNet
 from nss.noise import ProcessNoise, estimate_process_noise
 from nss.normalization import Normalizer
+from nss.validation_queue import ValidationQueue
 from nss.windows import chunk_bounds
 from plant.errors import ConfigError, DataError
 
@@ -237,7 +238,12 @@ class TrainingConfig:
 
 @dataclass(frozen=True, slots=True)
 class EpochInfo:
-    """Progress record passed to ``on_epoch`` after every epoch."""
+    """Progress record passed to ``on_epoch`` after every epoch.
+
+    ``val`` holds the figures of the latest validation that finished since the last
+    record (validations run beside the epochs after them), or None; ``best_score`` is
+    the best score of those finished so far.
+    """
 
     phase: str
     epoch: int
@@ -371,22 +377,24 @@ def _evaluate_group(net: NSSNet, data: Trajectories, cfg: TrainingConfig) -> dic
     T_err = np.abs(s[:, :, iT] - data.T_C)
     c_err = np.abs(s[:, :, iC] - data.cem_min)
     logc_err = np.abs(np.log1p(s[:, :, iC]) - np.log1p(data.cem_min))
-    # Perturbed starts from a quarter of the way in: T +- dT, CEM x/ factor.
+    # Perturbed starts from a quarter of the way in: T +- dT, CEM x/ factor. The four
+    # perturbations are one rollout of 4 E episodes: each step's cost is mostly torch's
+    # per-operation overhead, and every row comes out as it does alone (bit for bit).
     k0 = K // 4
     x0 = states[:, k0]
     d_T, fac = cfg.perturb_T_C, cfg.perturb_cem_factor
-    grow, final = 0.0, 0.0
+    starts = []
     for sT, sc in ((d_T, fac), (-d_T, 1.0 / fac), (d_T, 1.0 / fac), (-d_T, fac)):
         xp = x0.clone()
         xp[:, iT] += sT
         xp[:, iC] *= sc
-        sp, _ = net.rollout(xp, u[:, k0:])
-        dev = (sp[:, :, iT] - states[:, k0:, iT]).abs().double().numpy() / d_T
-        if not np.isfinite(dev).all():
-            grow = final = math.inf
-            break
-        grow = max(grow, float(dev.max()))
-        final = max(final, float(dev[:, -1].max()))
+        starts.append(xp)
+    sp, _ = net.rollout(torch.cat(starts), u[:, k0:].repeat(len(starts), 1))
+    dev = (sp[:, :, iT] - states[:, k0:, iT].repeat(len(starts), 1)).abs().double().numpy() / d_T
+    if np.isfinite(dev).all():
+        grow, final = float(dev.max()), float(dev[:, -1].max())
+    else:
+        grow = final = math.inf
     return {
         "max_abs_T_err_C": float(T_err.max()),
         "sq_T_err": float((T_err**2).sum()),
@@ -481,8 +489,11 @@ def train(
     Notes
     -----
     Deterministic for ``config.seed``: weights, split and batches come from a
-    private ``torch.Generator``; the global torch RNG is not used. Thread count
-    is left to the caller (``torch.set_num_threads``).
+    private ``torch.Generator``; the global torch RNG is not used. Torch's thread
+    count is left to the caller (``torch.set_num_threads``). Beside it, the
+    validations run in a thread of their own, and in the rollout phase each group's
+    rollout and gradient in one of its own (with two groups, two cores make an epoch
+    about twice as fast; the results are the same, bit for bit, on any number).
     """
     arch = arch or NSSArchitecture()
     cfg = config or TrainingConfig()
@@ -520,37 +531,60 @@ def train(
     tg = [_Group.of(net, g, g.u_C.size / n_steps) for g in tr]
     T0 = float(np.median(np.concatenate([g.T_C[:, 0] for g in tr])))
 
-    history: list[dict[str, float]] = []
-    best: dict[str, Any] = {"score": math.inf, "state": None, "metrics": None}
-    evals_since_best = 0
+    with (
+        ValidationQueue(lambda n: evaluate(n, va, cfg), t_start) as queue,
+        ThreadPoolExecutor(len(tg), thread_name_prefix="nss-group") as group_pool,
+    ):
+        final = _optimise(net, cfg, tg, T0, gen, queue, group_pool, t_start, on_epoch)
+    noise = estimate_process_noise(net, va)
+    noise = estimate_process_noise(net, va)
+    metrics = {**init_metrics, **{f"val_{k}": v for k, v in final.items()}}
+    return TrainResult(
+        net=net,
+        config=cfg,
+        metrics=metrics,
+        noise=noise,
+        train_idx=train_idx,
+        val_idx=val_idx,
+        history=queue.history,
+        wall_time_s=time.perf_counter() - t_start,
+        dataset_hash="+".join(g.content_hash for g in groups if g.content_hash),
+    )
 
-    def validate(phase: str, epoch: int, loss: float) -> dict[str, float]:
-        nonlocal evals_since_best
-        m = evaluate(net, va, cfg)
-        history.append(
-            {
-                "phase_rollout": float(phase == "rollout"),
-                "epoch": epoch,
-                "loss": loss,
-                **m,
-                "elapsed_s": time.perf_counter() - t_start,
-            }
-        )
-        if m["score"] < best["score"]:
-            best.update(score=m["score"], state=copy.deepcopy(net.state_dict()), metrics=m)
-            evals_since_best = 0
-        else:
-            evals_since_best += 1
-        return m
+
+def _optimise(
+    net: NSSNet,
+    cfg: TrainingConfig,
+    tg: list[_Group],
+    T0: float,
+    gen: torch.Generator,
+    queue: ValidationQueue,
+    group_pool: ThreadPoolExecutor,
+    t_start: float,
+    on_epoch: Callable[[EpochInfo], None] | None,
+) -> dict[str, float]:
+    """:func:`train`'s two phases on ``net``; leaves it the best validated net and
+    returns that net's validation figures.
+
+    Validations run in ``queue``'s thread, beside the epochs that follow them (in line
+    when ``cfg.patience`` needs each result before the next epoch).
+    """
+    validated = True  # whether the net as it is now has been sent for validation
+
+    def validate(phase: str, epoch: int, loss: float) -> dict[str, float] | None:
+        """Send the net for validation; the figures of the latest validation finished."""
+        nonlocal validated
+        queue.submit(net, phase, epoch, loss)
+        validated = True
+        return queue.collect(wait=bool(cfg.patience))
 
     def out_of_time() -> bool:
         return time.perf_counter() - t_start > cfg.max_seconds
 
     def report(phase: str, epoch: int, n: int, loss: float, val: dict | None) -> None:
         if on_epoch is not None:
-            on_epoch(
-                EpochInfo(phase, epoch, n, loss, time.perf_counter() - t_start, val, best["score"])
-            )
+            elapsed = time.perf_counter() - t_start
+            on_epoch(EpochInfo(phase, epoch, n, loss, elapsed, val, queue.best_score))
 
     def batches() -> list[tuple[_Group, torch.Tensor]]:
         out = []
@@ -584,17 +618,21 @@ def train(
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
                 opt.step()
+                validated = False
                 x = states[:, -1]
                 total += float(loss.detach())
                 count += 1
         loss_mean = total / max(count, 1)
-        val = validate("warmup", epoch, loss_mean) if epoch % cfg.eval_every == 0 else None
+        if epoch % cfg.eval_every == 0:
+            val = validate("warmup", epoch, loss_mean)
+        else:
+            val = queue.collect()
         report("warmup", epoch, cfg.warmup_epochs, loss_mean, val)
         if out_of_time():
             break
 
     # Phase 2: full-episode rollouts over all training episodes, one Adam step per epoch
-    # (the gradient of the mean over all groups' steps, accumulated group by group).
+    # (the gradient of the mean over all groups' steps).
     rounds = list(cfg.restarts) if cfg.restarts else [cfg.epochs]
     n_total = sum(rounds)
     starts = [g.start(net, slice(None), T0) for g in tg]
@@ -610,37 +648,65 @@ def train(
             for pg in opt.param_groups:
                 pg["lr"] = lr
             opt.zero_grad(set_to_none=True)
-            loss_f = 0.0
-            for g, x0 in zip(tg, starts, strict=True):
-                states, lograte = net.rollout(x0, g.u)
-                loss = _loss(net, cfg, states[:, 1:], lograte, g.T[:, 1:], g.c[:, 1:], g.r)
-                if len(tg) > 1:
-                    loss = g.weight * loss
-                loss.backward()
-                loss_f += float(loss.detach())
+            loss_f = _full_episode_gradients(net, cfg, tg, starts, group_pool)
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.grad_clip)
             opt.step()
+            validated = False
             epoch += 1
-            val = validate("rollout", epoch, loss_f) if epoch % cfg.eval_every == 0 else None
+            if epoch % cfg.eval_every == 0:
+                val = validate("rollout", epoch, loss_f)
+            else:
+                val = queue.collect()
             report("rollout", epoch, n_total, loss_f, val)
-            if out_of_time() or (cfg.patience and evals_since_best >= cfg.patience):
+            if out_of_time() or (cfg.patience and queue.since_best >= cfg.patience):
                 stop = True
                 break
 
-    final = validate("final", epoch, math.nan)
-    if best["state"] is not None:
-        net.load_state_dict(best["state"])
-        final = best["metrics"]
-    noise = estimate_process_noise(net, va)
-    metrics = {**init_metrics, **{f"val_{k}": v for k, v in final.items()}}
-    return TrainResult(
-        net=net,
-        config=cfg,
-        metrics=metrics,
-        noise=noise,
-        train_idx=train_idx,
-        val_idx=val_idx,
-        history=history,
-        wall_time_s=time.perf_counter() - t_start,
-        dataset_hash="+".join(g.content_hash for g in groups if g.content_hash),
-    )
+    if not validated:  # the net as it ended
+        queue.submit(net, "final", epoch, math.nan)
+    queue.collect(wait=True)
+    if queue.best_state is None:  # no model stayed bounded: keep the last
+        assert queue.latest is not None
+        return queue.latest
+    net.load_state_dict(queue.best_state)
+    assert queue.best_figures is not None
+    return queue.best_figures
+
+
+def _full_episode_gradients(
+    net: NSSNet,
+    cfg: TrainingConfig,
+    tg: list[_Group],
+    starts: list[torch.Tensor],
+    pool: ThreadPoolExecutor,
+) -> float:
+    """Set the parameters' ``grad`` to that of the loss over all groups' full episodes;
+    returns the loss.
+
+    Each group's rollout and backward pass run in a thread of their own: torch
+    releases the GIL in its operations, and a step's cost is mostly their overhead.
+    The gradients are summed in group order, as ``loss.backward()`` group after group
+    accumulates them (bit for bit).
+    """
+    params = list(net.parameters())
+
+    def one(g: _Group, x0: torch.Tensor) -> tuple[tuple[torch.Tensor | None, ...], float]:
+        states, lograte = net.rollout(x0, g.u)
+        loss = _loss(net, cfg, states[:, 1:], lograte, g.T[:, 1:], g.c[:, 1:], g.r)
+        if len(tg) > 1:
+            loss = g.weight * loss
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        return grads, float(loss.detach())
+
+    results = list(pool.map(one, tg, starts))
+    for i, p in enumerate(params):
+        total = None
+        for grads, _ in results:
+            gi = grads[i]
+            if gi is not None:
+                total = gi if total is None else total + gi
+        p.grad = total
+    loss_f = 0.0
+    for _, loss in results:
+        loss_f += loss
+    return loss_f

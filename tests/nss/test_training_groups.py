@@ -88,3 +88,30 @@ def test_groups_must_agree() -> None:
     one = short.subset(np.array([0]))
     with pytest.raises(DataError, match="2 episodes per group"):
         train([short, one], ARCH, FAST)
+
+
+def test_perturbation_figures_are_those_of_four_separate_rollouts() -> None:
+    """``evaluate`` runs its four perturbed starts as one batch; each must behave as alone."""
+    import torch
+
+    net = make_net(ARCH)
+    data = linear_trajectories(n_episodes=5, steps=80)
+    cfg = TrainingConfig()
+    got = evaluate(net, data, cfg)
+    u = torch.as_tensor(data.u_C, dtype=torch.float32)
+    iT, iC = net.arch.slices.T, net.arch.slices.CEM
+    with torch.no_grad():
+        states, _ = net.rollout(net.rest_state(data.n_episodes), u)
+        k0 = data.u_C.shape[1] // 4
+        grow = final = 0.0
+        d_T, fac = cfg.perturb_T_C, cfg.perturb_cem_factor
+        for sT, sc in ((d_T, fac), (-d_T, 1 / fac), (d_T, 1 / fac), (-d_T, fac)):
+            xp = states[:, k0].clone()
+            xp[:, iT] += sT
+            xp[:, iC] *= sc
+            sp, _ = net.rollout(xp, u[:, k0:])
+            dev = (sp[:, :, iT] - states[:, k0:, iT]).abs().double().numpy() / d_T
+            grow, final = max(grow, dev.max()), max(final, dev[:, -1].max())
+    assert grow > 0.01  # the random net reacts to the perturbations
+    assert got["perturb_T_growth"] == grow
+    assert got["perturb_T_final"] == final
