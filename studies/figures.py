@@ -369,7 +369,7 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
 
 
 def _errors(results: Any, cond: Any, path: Path) -> Path | None:
-    from studies.metrics import chi2_band, nees_T
+    from studies.metrics import chi2_band, nees_T, percentiles_over_runs
 
     runs = results.runs_of(cond.name)
     if not runs:
@@ -382,8 +382,7 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
     for label in labels:
         err = np.stack([r.series[label]["T_mean_C"] - r.series[label]["T_true_C"] for r in runs])
         t = _time(runs[0], err.shape[1])
-        with np.errstate(all="ignore"):
-            p05, p50, p95 = np.nanpercentile(err, (5, 50, 95), axis=0)
+        p05, p50, p95 = percentiles_over_runs(err, (5, 50, 95))
         pair = pairs[label]
         color = pair_color(*pair)
         axE.fill_between(t, p05, p95, color=color, alpha=0.15, lw=0)

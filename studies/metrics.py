@@ -25,6 +25,7 @@ __all__ = [
     "nees",
     "nees_T",
     "per_step_consistency",
+    "percentiles_over_runs",
     "run_metrics",
 ]
 
@@ -85,6 +86,33 @@ def nees_T(err_T: np.ndarray, var_T: np.ndarray) -> np.ndarray:
     """
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(var_T > 0, err_T**2 / np.where(var_T > 0, var_T, 1.0), np.inf)
+    return out
+
+
+def percentiles_over_runs(a: np.ndarray, q: Sequence[float]) -> np.ndarray:
+    """``np.nanpercentile(a, q, axis=0)`` of a ``(runs, steps)`` array, ``(len(q), steps)``.
+
+    The same values (numpy's linear method, NaN where a step has no finite run), in
+    whole-array operations: numpy's own loops over the steps in Python, about 40 ms
+    for 100 runs of 300 steps.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    qs = np.asarray(q, dtype=np.float64) / 100.0
+    srt = np.sort(a, axis=0)  # NaN last
+    n = np.sum(~np.isnan(a), axis=0)
+    # numpy's virtual index for the linear method, (n - 1) q, and its lerp
+    virtual = (n[None, :] - 1) * qs[:, None]
+    below = np.floor(virtual)
+    gamma = virtual - below
+    last = np.maximum(n - 1, 0)[None, :]
+    i0 = np.clip(below, 0, last).astype(np.intp)
+    i1 = np.clip(below + 1, 0, last).astype(np.intp)
+    cols = np.arange(a.shape[1])[None, :]
+    lo, hi = srt[i0, cols], srt[i1, cols]
+    with np.errstate(invalid="ignore"):  # inf - inf where a step's values are infinite
+        diff = hi - lo
+        out = np.where(gamma >= 0.5, hi - diff * (1.0 - gamma), lo + diff * gamma)
+    out[:, n == 0] = np.nan
     return out
 
 

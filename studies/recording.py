@@ -48,6 +48,7 @@ from plant.dose import ABLATION_THRESHOLD_MIN
 from plant.tissue import BRAIN
 from plant.version import package_version
 from studies.figures import Z95, pair_color, rgb255
+from studies.metrics import percentiles_over_runs
 from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER
 from studies.storage import pairs_of
 from studies.study_toml import study_toml
@@ -540,13 +541,18 @@ def _log_depth(rec: rr.RecordingStream, path: str, t: np.ndarray, T: np.ndarray)
         ),
         static=True,
     )
-    color = rgb255("#d62728")
-    # One bar chart per frame costs about 2 ms: at most _PROFILE_FRAMES frames per run.
+    # The depths and the colour once; the bars' heights per frame. A frame costs about
+    # 0.7 ms (1.4 ms with the depths and colour again): at most _PROFILE_FRAMES per run.
+    profile = f"{path}/profile"
+    static = [  # as component batches: from_fields without values warns (rerun 0.41)
+        rr.components.TensorDataBatch(DEPTHS_MM).described(rr.BarChart.descriptor_abscissa()),
+        rr.components.ColorBatch(rgb255("#d62728")).described(rr.BarChart.descriptor_color()),
+    ]
+    rec.log(profile, static, static=True)
     for k in range(0, T.shape[0], max(1, -(-T.shape[0] // _PROFILE_FRAMES))):
         rec.set_time("step", sequence=k)
         rec.set_time("t_s", duration=float(t[k]))
-        rise = T[k] - BRAIN.T_blood_C
-        rec.log(f"{path}/profile", rr.BarChart(rise, abscissa=DEPTHS_MM, color=color))
+        rec.log(profile, rr.BarChart.from_fields(values=T[k] - BRAIN.T_blood_C))
     rec.reset_time()
 
 
@@ -578,8 +584,7 @@ def _log_envelopes(log: _Logger, results: Any) -> None:
             err = np.stack(
                 [r.series[label]["T_mean_C"] - r.series[label]["T_true_C"] for r in runs]
             )
-            with np.errstate(all="ignore"):
-                q = np.nanpercentile(err, _PERCENTILES, axis=0)
+            q = percentiles_over_runs(err, _PERCENTILES)
             t = _t_axis(runs[0], err.shape[1])
             for pct, row in zip(_PERCENTILES, q, strict=True):
                 path = entity_path(cond.name, "envelope", label, "T_err_C", f"p{pct:02d}")

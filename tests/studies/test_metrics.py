@@ -8,7 +8,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from studies.metrics import RunSeries, aggregate, chi2_band, coverage, nees, run_metrics
+from studies.metrics import (
+    RunSeries,
+    aggregate,
+    chi2_band,
+    coverage,
+    nees,
+    percentiles_over_runs,
+    run_metrics,
+)
 
 
 def _series(T_true, T_mean, T_var=1.0, stop_index=None, limit=46.0) -> RunSeries:
@@ -86,3 +94,32 @@ def test_aggregate_mean_std_worst() -> None:
         "n": 2,
     }
     assert agg["cem_delivered_min"]["worst"] == 50.0
+
+
+def test_percentiles_over_runs_are_numpys_nanpercentile_bit_for_bit() -> None:
+    import warnings
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        R, K = int(rng.integers(1, 40)), int(rng.integers(1, 30))
+        a = rng.normal(size=(R, K)) * 10 ** rng.uniform(-3, 3)
+        if trial % 3:
+            a[rng.random((R, K)) < rng.uniform(0, 0.9)] = np.nan  # runs of unequal length
+        if trial % 7 == 0:
+            a[:, 0] = np.nan  # a step no run reached
+        if trial % 11 == 0:
+            a[0, :] = np.inf
+        if trial % 13 == 0:
+            a = np.round(a)  # ties
+        q = (5, 50, 95) if trial % 2 else (2.5, 25, 50, 75, 97.5)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            want = np.nanpercentile(a, q, axis=0)
+        got = percentiles_over_runs(a, q)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want, err_msg=f"trial {trial}")
+    # By hand: one step with runs 1, 2, 3, 4 and NaN; another with no finite run.
+    a = np.array([[1.0, np.nan], [2.0, np.nan], [3.0, np.nan], [4.0, np.nan], [np.nan, np.nan]])
+    got = percentiles_over_runs(a, (0, 50, 90))
+    np.testing.assert_array_equal(got[:, 0], [1.0, 2.5, 3.7])
+    assert np.isnan(got[:, 1]).all()

@@ -21,6 +21,7 @@ rr = pytest.importorskip("rerun")
 
 from studies.recording import (  # noqa: E402
     APPLICATION_ID,
+    DEPTHS_MM,
     default_blueprint,
     entity_path,
     write_recording,
@@ -95,6 +96,21 @@ def _scalars(batches: list[Any]) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(steps)[order], np.asarray(vals, dtype=np.float64)[order]
 
 
+def _check_depth_profile(batches: list[Any], profile_C: np.ndarray) -> None:
+    """The bar chart over depth: its depths and colour once, the rise above 37 C per frame."""
+    static = [b for b in batches if "step" not in b.schema.names]
+    (abscissa,) = [v for b in static for v in b.column("BarChart:abscissa").to_pylist()]
+    np.testing.assert_allclose(abscissa[0]["buffer"], DEPTHS_MM)
+    frames = {}
+    for b in batches:
+        if "step" in b.schema.names:
+            steps, values = b.column("step").to_pylist(), b.column("BarChart:values").to_pylist()
+            frames.update({k: v[0] for k, v in zip(steps, values, strict=True)})
+    assert 0 in frames and len(frames) > 10
+    for k, tensor in frames.items():
+        np.testing.assert_allclose(tensor["buffer"], profile_C[k] - 37.0, atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def recording(results) -> tuple[StudyResults, Path, dict[str, list[Any]]]:
     path = write_recording(results)
@@ -151,7 +167,10 @@ def test_representative_runs_hold_the_full_series(recording) -> None:
                     label == "oracle"
                 )
             assert data[entity_path(cond.name, "plant", "depth", "heatmap", run=run.run)]
-            assert data[entity_path(cond.name, "plant", "depth", "profile", run=run.run)]
+            _check_depth_profile(
+                data[entity_path(cond.name, "plant", "depth", "profile", run=run.run)],
+                next(s["profile_C"] for s in run.series.values() if "profile_C" in s),
+            )
         # Runs past the representative ones: no series, but their metrics are logged.
         for run in runs[study.representative_runs :]:
             assert entity_path(cond.name, "plant", "T_C", run=run.run) not in data
