@@ -223,12 +223,19 @@ class CemMeasurement:
         equal to :meth:`h`, :meth:`jacobian` and :meth:`noise` (the first a copy).
         """
         x = np.asarray(x, dtype=float)
-        if x.ndim == 1 and self.shift_index is None:  # a filter's per-step call, in floats
-            c = float(x[self.dose_index])
+        if x.ndim == 1:  # a filter's per-step call, in floats (the same arithmetic)
+            i, j = self.dose_index, self.shift_index
+            c = float(x[i])
             y = np.empty(1)
-            y[0] = c
             H = np.zeros((1, x.shape[0]))
-            H[0, self.dose_index] = 1.0
+            if j is None:
+                y[0] = c
+                H[0, i] = 1.0
+            else:
+                s = float(x[j])
+                y[0] = c * (1.0 + s)
+                H[0, i] = 1.0 + s
+                H[0, j] = c
             R = np.empty((1, 1))
             R[0, 0] = self.rel_std**2 * (c * c + self.floor_min**2)
             return y, H, R

@@ -73,3 +73,19 @@ def test_measurement_model_one_state_equals_its_row_in_a_batch() -> None:
         np.testing.assert_array_equal(m.noise(X[i]), R[i])
         np.testing.assert_array_equal(m.jacobian(X[i]), H[i])
         np.testing.assert_array_equal(m.h(X[i]), h[i])
+
+
+@pytest.mark.parametrize("shift_index", [None, 4])
+def test_linearize_is_h_jacobian_and_noise(shift_index: int | None) -> None:
+    """The per-step float path gives what the general calls give, bit for bit."""
+    m = CemMeasurement.for_sensor(0.2, dose_index=1, shift_index=shift_index)
+    X = np.random.default_rng(6).uniform(-0.5, 50.0, (9, 5))
+    for x in (*X, X):  # one state (the fast path), then a batch
+        y, H, R = m.linearize(x)
+        np.testing.assert_array_equal(y, m.h(x))
+        np.testing.assert_array_equal(H, m.jacobian(x))
+        np.testing.assert_array_equal(R, m.noise(x))
+    y, H, R = m.linearize(X[0])
+    if shift_index is not None:
+        assert y[0] == X[0, 1] * (1.0 + X[0, 4]) and H[0, 4] == X[0, 1]
+    assert y.shape == (1,) and H.shape == (1, 5) and R.shape == (1, 1)
