@@ -56,6 +56,9 @@ class ConstantStates:
         self._base = base
         self._n = int(base.dim)
         self._m = len(names)
+        # The appended states' blocks of F and Q (set by slicing: no index arrays per call)
+        self._identity = np.eye(self._m)
+        self._walk = walk**2 * np.eye(self._m)
 
     @property
     def base(self) -> Any:
@@ -128,8 +131,7 @@ class ConstantStates:
         F_b = np.asarray(F_b, dtype=float)
         F = np.zeros((*F_b.shape[:-2], self.dim, self.dim))
         F[..., : self._n, : self._n] = F_b
-        idx = np.arange(self._n, self.dim)
-        F[..., idx, idx] = 1.0
+        F[..., self._n :, self._n :] = self._identity
         return F
 
     def _pad_rows(self, G_b: FloatArray) -> FloatArray:
@@ -141,6 +143,5 @@ class ConstantStates:
     def _noise_block(self, Q_b: FloatArray) -> FloatArray:
         Q = np.zeros((*Q_b.shape[:-2], self.dim, self.dim))
         Q[..., : self._n, : self._n] = Q_b
-        idx = np.arange(self._n, self.dim)
-        Q[..., idx, idx] = self.walk_std**2
+        Q[..., self._n :, self._n :] = self._walk
         return Q
