@@ -537,7 +537,6 @@ def train(
     ):
         final = _optimise(net, cfg, tg, T0, gen, queue, group_pool, t_start, on_epoch)
     noise = estimate_process_noise(net, va)
-    noise = estimate_process_noise(net, va)
     metrics = {**init_metrics, **{f"val_{k}": v for k, v in final.items()}}
     return TrainResult(
         net=net,
