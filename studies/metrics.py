@@ -93,11 +93,13 @@ def percentiles_over_runs(a: np.ndarray, q: Sequence[float]) -> np.ndarray:
     """``np.nanpercentile(a, q, axis=0)`` of a ``(runs, steps)`` array, ``(len(q), steps)``.
 
     The same values (numpy's linear method, NaN where a step has no finite run), in
-    whole-array operations: numpy's own loops over the steps in Python, about 40 ms
-    for 100 runs of 300 steps.
+    whole-array operations: numpy's own loops over the steps in Python (14 ms against
+    0.3 ms for 100 runs of 300 steps).
     """
     a = np.asarray(a, dtype=np.float64)
     qs = np.asarray(q, dtype=np.float64) / 100.0
+    if a.shape[0] == 0:
+        return np.full((qs.size, a.shape[1]), np.nan)
     srt = np.sort(a, axis=0)  # NaN last
     n = np.sum(~np.isnan(a), axis=0)
     # numpy's virtual index for the linear method, (n - 1) q, and its lerp

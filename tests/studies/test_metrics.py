@@ -123,3 +123,4 @@ def test_percentiles_over_runs_are_numpys_nanpercentile_bit_for_bit() -> None:
     got = percentiles_over_runs(a, (0, 50, 90))
     np.testing.assert_array_equal(got[:, 0], [1.0, 2.5, 3.7])
     assert np.isnan(got[:, 1]).all()
+    assert np.isnan(percentiles_over_runs(np.empty((0, 3)), (5, 95))).all()  # no runs
