@@ -81,6 +81,7 @@ from plant.validation import (
     check_std,
 )
 from studies.spread import TRUNCATION_SD, Spread, as_spread_or_value, bounds, draw, mean_of
+from studies.wiring import LATENT_DRIVES
 
 __all__ = [
     "BAYES",
@@ -116,6 +117,13 @@ def _fmt_value(v: float | Spread) -> str:
     if isinstance(v, Spread):
         return f"{_fmt_pct(v.mean)}-sd{v.sd * 100:g}pct"
     return _fmt_pct(v)
+
+
+def check_latent_drive(name: str, value: object) -> str:
+    """A latent noise's drive: one of :data:`studies.wiring.LATENT_DRIVES`."""
+    if value not in LATENT_DRIVES:
+        raise ConfigError(f"{name} must be one of {', '.join(LATENT_DRIVES)}, got {value!r}")
+    return str(value)
 
 
 def _given(v: float | Spread) -> bool:
@@ -327,13 +335,15 @@ class EstimatorSpec:
     estimator only: the process noise on the model's latent states is a tuning of
     the filter as much as of the model, and approximations differ in what they
     need (the ``joint`` preset's particle filter needs five times what its
-    Gaussian filters need).
+    Gaussian filters need). ``latent_drive``, when given, replaces the study's
+    ``latent_drive`` likewise.
     """
 
     name: str
     settings: tuple[tuple[str, Any], ...] = ()
     label: str = ""
     latent_std: float | None = None
+    latent_drive: str | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", settings_tuple(self.settings, "estimator settings"))
@@ -346,6 +356,8 @@ class EstimatorSpec:
         if self.latent_std is not None:
             what = f"estimator {self.label!r} latent_std"
             object.__setattr__(self, "latent_std", check_std(what, self.latent_std))
+        if self.latent_drive is not None:
+            check_latent_drive(f"estimator {self.label!r} latent_drive", self.latent_drive)
 
     @property
     def settings_dict(self) -> dict[str, Any]:
@@ -629,6 +641,10 @@ class StudyConfig:
         Process-noise standard deviation added to the model's latent states (the
         unseen profile behind the target's temperature), which the learned Q
         leaves at zero; lets the filters absorb modelling errors.
+    latent_drive
+        ``"constant"``: that noise at every step; ``"heating"``: scaled by the
+        device's heating drive of the step, none with the device off
+        (:class:`studies.wiring.InflatedNoise`).
     eval_until_s
         Open loop: the window "before the stop" of the metrics (the paper: 100 s).
     representative_runs
@@ -657,6 +673,7 @@ class StudyConfig:
     model: str = "default"
     q_scale: float = 1.0
     latent_std: float = 0.01
+    latent_drive: str = "constant"
     eval_until_s: float = 100.0
     representative_runs: int = 3
     stop: StopRule = field(default_factory=StopRule)
@@ -688,6 +705,7 @@ class StudyConfig:
         check_count("representative_runs", self.representative_runs, minimum=0)
         check_positive("q_scale", self.q_scale)
         check_std("latent_std", self.latent_std)
+        check_latent_drive("latent_drive", self.latent_drive)
         check_nonnegative("eval_until_s", self.eval_until_s)
         if not self.conditions or not self.estimators:
             raise ConfigError("a study needs at least one condition and one estimator")
@@ -763,11 +781,12 @@ class StudyConfig:
     def to_dict(self) -> dict[str, Any]:
         """Plain-data record (JSON-compatible)."""
         d = dataclasses.asdict(self)
-        # An estimator's own latent_std only where it has one: the records (and
+        # An estimator's own latent noise only where it has one: the records (and
         # fingerprints) of studies without it are those of before.
         d["estimators"] = [
             {"name": e.name, "label": e.label, "settings": dict(e.settings)}
             | ({} if e.latent_std is None else {"latent_std": e.latent_std})
+            | ({} if e.latent_drive is None else {"latent_drive": e.latent_drive})
             for e in self.estimators
         ]
         d["controllers"] = [
@@ -790,6 +809,8 @@ class StudyConfig:
         d.pop("representative_runs")
         if not d["controllers"]:
             d.pop("controllers")
+        if d["latent_drive"] == "constant":
+            d.pop("latent_drive")
         for section, defaults in (("prior", PriorSpec()), ("measurement", MeasurementModel())):
             for key in _ADDED_DEFAULTS[section]:
                 if d[section][key] == getattr(defaults, key):
@@ -939,7 +960,7 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
         allowed = {"name", "settings", "label"} | (
-            {"latent_std"} if spec_type is EstimatorSpec else {"estimators"}
+            {"latent_std", "latent_drive"} if spec_type is EstimatorSpec else {"estimators"}
         )
         unknown = _unknown(e, allowed)
         if unknown:
@@ -951,7 +972,7 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         settings = e.get("settings", {})
         if not isinstance(settings, Mapping):
             raise ConfigError(f"{where}.settings must be a table")
-        extra = {k: e[k] for k in ("latent_std", "estimators") if k in e}
+        extra = {k: e[k] for k in ("latent_std", "latent_drive", "estimators") if k in e}
         specs.append(
             spec_type(name=e["name"], label=e.get("label", ""), settings=settings, **extra)
         )

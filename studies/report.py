@@ -286,13 +286,20 @@ def _figures(figures_dir: Path, names: list[str]) -> list[str]:
 
 def _latent_noise_text(study: Any) -> str:
     """The latent process noise the estimators assume: the study's, and any row's own."""
-    own: dict[float, list[str]] = {}
+
+    def words(std: float, drive: str) -> str:
+        return f"{std:g}" + (" times the heating drive" if drive == "heating" else "")
+
+    study_words = words(study.latent_std, study.latent_drive)
+    own: dict[str, list[str]] = {}
     for e in study.estimators:
-        if e.latent_std is not None and e.latent_std != study.latent_std:
-            own.setdefault(e.latent_std, []).append(e.label)
-    text = f"Latent process noise (sd per step): {study.latent_std:g}"
+        std = study.latent_std if e.latent_std is None else e.latent_std
+        drive = study.latent_drive if e.latent_drive is None else e.latent_drive
+        if words(std, drive) != study_words:
+            own.setdefault(words(std, drive), []).append(e.label)
+    text = f"Latent process noise (sd per step): {study_words}"
     if own:
-        text += " (" + "; ".join(f"{', '.join(ls)}: {v:g}" for v, ls in own.items()) + ")"
+        text += " (" + "; ".join(f"{', '.join(ls)}: {v}" for v, ls in own.items()) + ")"
     return text + "."
 
 

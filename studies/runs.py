@@ -195,18 +195,21 @@ def _measurement(study: StudyConfig, layout: StateLayout) -> CemMeasurement:
     )
 
 
-def run_dynamics(study: StudyConfig, latent_std: float | None = None) -> Any:
+def run_dynamics(
+    study: StudyConfig, latent_std: float | None = None, latent_drive: str | None = None
+) -> Any:
     """The dynamics the study's estimators assume: the tuned learned model, with the
     body offset when ``[prior] estimate_body_offset`` asks for it and the
     ``sensor_shift`` state when ``[measurement] estimate_shift`` does.
 
-    ``latent_std`` replaces the study's (an estimator's own, see
+    ``latent_std`` and ``latent_drive`` replace the study's (an estimator's own, see
     :class:`studies.config.EstimatorSpec`); the state layout is the same either way.
     """
     p = study.prior
     body_walk = p.body_walk_std_C if p.estimate_body_offset else None
     latent = study.latent_std if latent_std is None else latent_std
-    dynamics = assumed_dynamics(study.model, study.q_scale, latent, body_walk)
+    drive = study.latent_drive if latent_drive is None else latent_drive
+    dynamics = assumed_dynamics(study.model, study.q_scale, latent, body_walk, drive)
     m = study.measurement
     return with_sensor_shift(dynamics, m.shift_walk_std) if m.estimate_shift else dynamics
 
@@ -498,8 +501,9 @@ def execute_run(spec: RunSpec) -> RunResult:
         if replay is None or row.estimator is None:
             plant = TargetPlant(plant_config, steps, study.plant.depth_m, profile, offset_C)
         row_dynamics = dynamics
-        if row.estimator is not None and row.estimator.latent_std is not None:
-            row_dynamics = run_dynamics(study, row.estimator.latent_std)
+        own = row.estimator
+        if own is not None and (own.latent_std is not None or own.latent_drive is not None):
+            row_dynamics = run_dynamics(study, own.latent_std, own.latent_drive)
         rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
         if open_loop and replay is None:
             replay = RecordedPlant(rec, dt)

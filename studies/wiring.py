@@ -22,19 +22,36 @@ from estimators.interfaces import (
 )
 from estimators.layout import LATENT, PARAMETERS, StateLayout
 from plant.errors import ConfigError
+from plant.protocols import DEVICE_MAX_C, DEVICE_MIN_C
 from plant.tissue import BRAIN
 
 __all__ = [
+    "LATENT_DRIVES",
     "SENSOR_SHIFT",
     "InflatedNoise",
     "assumed_dynamics",
     "build_dynamics",
+    "heating_drive",
     "prior_belief",
     "with_sensor_shift",
 ]
 
 #: Name of the sensor's relative shift as a state.
 SENSOR_SHIFT = "sensor_shift"
+
+#: How the latent process noise follows the input (see :class:`InflatedNoise`).
+LATENT_DRIVES = ("constant", "heating")
+
+
+def heating_drive(u_C: Any) -> np.ndarray:
+    """The device's heating drive in [0, 1]: 0 when off (at body temperature), 1 at full.
+
+    ``(u_C - 37) / (70 - 37)``, clipped: the surface's excess over the body's
+    temperature, to which the heat flux into the tissue (and so a learned model's
+    error in a step) is proportional.
+    """
+    u = np.asarray(u_C, dtype=np.float64)
+    return np.clip((u - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C), 0.0, 1.0)
 
 
 class InflatedNoise:
@@ -46,14 +63,33 @@ class InflatedNoise:
     (the unseen temperature profile) get none; a filter facing modelling errors
     the model never saw must be allowed to move them, or it keeps a bias (about
     0.2 C for the EKF and 1 C for a particle filter under Table II, measured).
+
+    With ``latent_drive = "heating"`` the latent standard deviation is
+    ``latent_std`` times :func:`heating_drive` of the step's input: the model's
+    error is that of the heat it is told of, so a step with the device off adds
+    none. A filter then stays as confident while the tissue cools as its
+    parameters make it, instead of widening by a random walk the model does not
+    need there (measured in the ``joint`` conditions: the mean NEES of T of the
+    Gaussian filters 0.3-0.7 after the switch-off with the constant walk).
     """
 
     #: ``f`` is the wrapped model's (what :mod:`control.symbolic` reads).
     noise_only = True
 
-    def __init__(self, base: Any, scale: float = 1.0, latent_std: float = 0.0) -> None:
+    def __init__(
+        self,
+        base: Any,
+        scale: float = 1.0,
+        latent_std: float = 0.0,
+        latent_drive: str = "constant",
+    ) -> None:
+        if latent_drive not in LATENT_DRIVES:
+            raise ConfigError(
+                f"latent_drive must be one of {', '.join(LATENT_DRIVES)}, got {latent_drive!r}"
+            )
         self._base = base
         self.scale = float(scale)
+        self.latent_drive = latent_drive
         self.state_names = base.state_names
         self.dt_s = base.dt_s
         self.layout = StateLayout.of(base)
@@ -85,7 +121,7 @@ class InflatedNoise:
     def linearize(self, x: np.ndarray, u: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``f``, ``F`` and this model's ``Q`` in one pass (see ``Dynamics.linearize``)."""
         fx, F, Q = linearize_dynamics(self._base, x, u)
-        return fx, F, self.scale * Q + self._extra
+        return fx, F, self._noise(Q, u)
 
     def linearized_rollout(
         self, x0: np.ndarray, u: Any
@@ -93,7 +129,7 @@ class InflatedNoise:
         """The wrapped model's path (see :func:`estimators.interfaces.linearized_rollout`),
         with this model's ``Q``."""
         X, F, G, Q = linearized_rollout(self._base, x0, u)
-        return X, F, G, self.scale * Q + self._extra
+        return X, F, G, self._noise(Q, u)
 
     def rollout(self, x0: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's path (see :func:`estimators.interfaces.rollout`)."""
@@ -101,7 +137,19 @@ class InflatedNoise:
 
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""
-        return self.scale * np.asarray(self._base.process_noise(x, u)) + self._extra
+        return self._noise(np.asarray(self._base.process_noise(x, u)), u)
+
+    def _noise(self, Q: np.ndarray, u: Any) -> np.ndarray:
+        """``scale * Q`` plus the latent noise of the inputs ``u`` (one, or one per ``Q``)."""
+        if self.latent_drive == "constant":
+            return self.scale * Q + self._extra
+        drive = heating_drive(u).ravel()
+        if drive.size == 1:
+            return self.scale * Q + self._extra * float(drive[0]) ** 2
+        lead = Q.shape[:-2]
+        if drive.size != int(np.prod(lead)):
+            raise ValueError(f"{drive.size} inputs for process noise of shape {Q.shape}")
+        return self.scale * Q + self._extra * (drive**2).reshape(*lead, 1, 1)
 
 
 def build_dynamics(
@@ -109,10 +157,12 @@ def build_dynamics(
     q_scale: float = 1.0,
     latent_std: float = 0.0,
     body_walk_std_C: float | None = None,
+    latent_drive: str = "constant",
 ) -> Any:
-    """The NSS model ``model`` (name or path) with tuned process noise; with
-    ``body_walk_std_C``, the body temperature's offset as the state ``body_offset_C``
-    (:class:`nss.body.BodyOffset`, that random walk per step, inside the tuning)."""
+    """The NSS model ``model`` (name or path) with tuned process noise
+    (:class:`InflatedNoise`); with ``body_walk_std_C``, the body temperature's
+    offset as the state ``body_offset_C`` (:class:`nss.body.BodyOffset`, that random
+    walk per step, inside the tuning)."""
     from nss import load_dynamics
     from nss.body import BodyOffset
 
@@ -125,7 +175,7 @@ def build_dynamics(
         base = BodyOffset(base, base.dose_law, body_walk_std_C)
     if q_scale == 1.0 and latent_std == 0.0:
         return base
-    return InflatedNoise(base, q_scale, latent_std)
+    return InflatedNoise(base, q_scale, latent_std, latent_drive)
 
 
 #: :func:`build_dynamics`, memoised: loading a checkpoint is pure, so each Monte

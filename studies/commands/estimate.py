@@ -137,6 +137,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "model's own, which leaves filters unable to absorb modelling errors)",
     )
     parser.add_argument(
+        "--latent-drive",
+        choices=("constant", "heating"),
+        default="constant",
+        help="how that noise follows the input: at every step (default), or scaled by the "
+        "device's heating drive (u - 37) / 33, none with the device off",
+    )
+    parser.add_argument(
         "--allow-raw-doses",
         action="store_true",
         help="pass negative or implausibly large measured doses to the estimator unchanged "
@@ -233,13 +240,19 @@ def _check_inputs(cols: dict, path: str, dt_s: float, *, allow_raw_doses: bool =
     return t, u, y
 
 
-def _load_model(name: str, q_scale: float, latent_std: float, body_walk_std_C: float | None):
+def _load_model(
+    name: str,
+    q_scale: float,
+    latent_std: float,
+    body_walk_std_C: float | None,
+    latent_drive: str = "constant",
+):
     from plant.errors import ConfigError
     from studies.wiring import build_dynamics
 
     if not q_scale > 0 or latent_std < 0:
         raise ConfigError("--q-scale must be > 0 and --latent-std >= 0")
-    return build_dynamics(name, q_scale, latent_std, body_walk_std_C)
+    return build_dynamics(name, q_scale, latent_std, body_walk_std_C, latent_drive)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -266,7 +279,7 @@ def run(args: argparse.Namespace) -> int:
     out = check_output(args.out, allow_stdout=True, make_parents=True)
     cols = read_csv_columns(args.csv, INPUT_COLUMNS)
     body_walk = args.body_walk_std if args.estimate_body_offset else None
-    dynamics = _load_model(args.model, args.q_scale, args.latent_std, body_walk)
+    dynamics = _load_model(args.model, args.q_scale, args.latent_std, body_walk, args.latent_drive)
     if args.estimate_shift:
         dynamics = with_sensor_shift(dynamics, args.shift_walk_std)
     names = tuple(dynamics.state_names)
