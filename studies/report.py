@@ -286,17 +286,27 @@ def _figures(figures_dir: Path, names: list[str]) -> list[str]:
 
 def _latent_noise_text(study: Any) -> str:
     """The latent process noise the estimators assume: the study's, and any row's own."""
+    rows = [
+        (
+            e.label,
+            study.latent_std if e.latent_std is None else e.latent_std,
+            study.latent_drive if e.latent_drive is None else e.latent_drive,
+        )
+        for e in study.estimators
+    ]
+    # "at every step" only where some row's noise follows the heating instead
+    mixed = "heating" in {study.latent_drive, *(drive for _, _, drive in rows)}
 
     def words(std: float, drive: str) -> str:
-        return f"{std:g}" + (" times the heating drive" if drive == "heating" else "")
+        if drive == "heating":
+            return f"{std:g} times the heating drive"
+        return f"{std:g} at every step" if mixed else f"{std:g}"
 
     study_words = words(study.latent_std, study.latent_drive)
     own: dict[str, list[str]] = {}
-    for e in study.estimators:
-        std = study.latent_std if e.latent_std is None else e.latent_std
-        drive = study.latent_drive if e.latent_drive is None else e.latent_drive
+    for label, std, drive in rows:
         if words(std, drive) != study_words:
-            own.setdefault(words(std, drive), []).append(e.label)
+            own.setdefault(words(std, drive), []).append(label)
     text = f"Latent process noise (sd per step): {study_words}"
     if own:
         text += " (" + "; ".join(f"{', '.join(ls)}: {v}" for v, ls in own.items()) + ")"

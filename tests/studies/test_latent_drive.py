@@ -137,11 +137,13 @@ def test_the_setting_round_trips_and_old_studies_keep_their_fingerprint() -> Non
 
 def test_the_report_says_which_rows_assume_another_drive() -> None:
     assert _latent_noise_text(study_from_dict(STUDY)) == (
-        "Latent process noise (sd per step): 0.004 (ekf-heating: 0.004 times the heating drive)."
+        "Latent process noise (sd per step): 0.004 at every step "
+        "(ekf-heating: 0.004 times the heating drive)."
     )
     heating = study_from_dict({**STUDY, "latent_drive": "heating"})
     assert _latent_noise_text(heating) == (
-        "Latent process noise (sd per step): 0.004 times the heating drive (ekf-constant: 0.004)."
+        "Latent process noise (sd per step): 0.004 times the heating drive "
+        "(ekf-constant: 0.004 at every step)."
     )
 
 
