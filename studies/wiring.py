@@ -47,8 +47,8 @@ def heating_drive(u_C: Any) -> np.ndarray:
     """The device's heating drive in [0, 1]: 0 when off (at body temperature), 1 at full.
 
     ``(u_C - 37) / (70 - 37)``, clipped: the surface's excess over the body's
-    temperature, to which the heat flux into the tissue (and so a learned model's
-    error in a step) is proportional.
+    temperature, to which the heat flux into the tissue is proportional (and, as
+    :class:`InflatedNoise` takes it, a learned model's error in a step).
     """
     u = np.asarray(u_C, dtype=np.float64)
     return np.clip((u - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C), 0.0, 1.0)
@@ -69,8 +69,9 @@ class InflatedNoise:
     error is that of the heat it is told of, so a step with the device off adds
     none. A filter then stays as confident while the tissue cools as its
     parameters make it, instead of widening by a random walk the model does not
-    need there (measured in the ``joint`` conditions: the mean NEES of T of the
-    Gaussian filters 0.3-0.7 after the switch-off with the constant walk).
+    need there (measured in the ``joint`` conditions nearer the nominal tissue, 100
+    runs each: with the constant walk the mean NEES of T of the EKF, FLS and ``mm``
+    after 150 s was 0.2-1.0, the exact posterior's 0.8-1.4).
     """
 
     #: ``f`` is the wrapped model's (what :mod:`control.symbolic` reads).
