@@ -204,6 +204,10 @@ def test_the_joint_presets_estimate_the_parameters_of_the_papers_errors() -> Non
     assert {c.shift for c in joint.conditions if c.shift} == {-0.5, -0.2, 0.2, 0.5}
     assert all(c.random_halfwidth >= 0.2 for c in joint.conditions)
     assert "mm" in [e.label for e in joint.estimators]
+    # the latent walk only while heating, but for the particle filter, which needs it
+    drives = {e.label: e.latent_drive or joint.latent_drive for e in joint.estimators}
+    assert drives == {"openloop": "heating", "ekf": "heating", "ukf": "heating",
+                      "pf": "constant", "fls": "heating", "mm": "heating"}  # fmt: skip
     fig9, safety = load_study("joint-safety")
     (plain,) = load_study("safety")
     assert (
