@@ -81,7 +81,7 @@ from plant.validation import (
     check_std,
 )
 from studies.spread import TRUNCATION_SD, Spread, as_spread_or_value, bounds, draw, mean_of
-from studies.wiring import LATENT_DRIVES
+from studies.wiring import check_latent_drive
 
 __all__ = [
     "BAYES",
@@ -117,13 +117,6 @@ def _fmt_value(v: float | Spread) -> str:
     if isinstance(v, Spread):
         return f"{_fmt_pct(v.mean)}-sd{v.sd * 100:g}pct"
     return _fmt_pct(v)
-
-
-def check_latent_drive(name: str, value: object) -> str:
-    """A latent noise's drive: one of :data:`studies.wiring.LATENT_DRIVES`."""
-    if value not in LATENT_DRIVES:
-        raise ConfigError(f"{name} must be one of {', '.join(LATENT_DRIVES)}, got {value!r}")
-    return str(value)
 
 
 def _given(v: float | Spread) -> bool:

@@ -31,6 +31,7 @@ __all__ = [
     "InflatedNoise",
     "assumed_dynamics",
     "build_dynamics",
+    "check_latent_drive",
     "heating_drive",
     "prior_belief",
     "with_sensor_shift",
@@ -52,6 +53,13 @@ def heating_drive(u_C: Any) -> np.ndarray:
     """
     u = np.asarray(u_C, dtype=np.float64)
     return np.clip((u - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C), 0.0, 1.0)
+
+
+def check_latent_drive(name: str, value: object) -> str:
+    """A latent noise's drive: one of :data:`LATENT_DRIVES` (else one ConfigError line)."""
+    if value not in LATENT_DRIVES:
+        raise ConfigError(f"{name} must be one of {', '.join(LATENT_DRIVES)}, got {value!r}")
+    return str(value)
 
 
 class InflatedNoise:
@@ -84,10 +92,7 @@ class InflatedNoise:
         latent_std: float = 0.0,
         latent_drive: str = "constant",
     ) -> None:
-        if latent_drive not in LATENT_DRIVES:
-            raise ConfigError(
-                f"latent_drive must be one of {', '.join(LATENT_DRIVES)}, got {latent_drive!r}"
-            )
+        check_latent_drive("latent_drive", latent_drive)
         self._base = base
         self.scale = float(scale)
         self.latent_drive = latent_drive
@@ -144,9 +149,12 @@ class InflatedNoise:
         """``scale * Q`` plus the latent noise of the inputs ``u`` (one, or one per ``Q``)."""
         if self.latent_drive == "constant":
             return self.scale * Q + self._extra
-        drive = heating_drive(u).ravel()
-        if drive.size == 1:
-            return self.scale * Q + self._extra * float(drive[0]) ** 2
+        ua = np.asarray(u, dtype=np.float64)
+        if ua.size == 1:  # a filter's step: in floats (numpy's clip costs more than the rest)
+            v = (float(ua.reshape(())) - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C)
+            d = min(max(v, 0.0), 1.0)
+            return self.scale * Q + self._extra * (d * d)
+        drive = heating_drive(ua).ravel()
         lead = Q.shape[:-2]
         if drive.size != int(np.prod(lead)):
             raise ValueError(f"{drive.size} inputs for process noise of shape {Q.shape}")
