@@ -21,6 +21,7 @@ from estimators.interfaces import Dynamics, Measurement
 from estimators.layout import LATENT, PARAMETERS, PHYSICAL, StateLayout
 from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.multiple_model import MMConfig, MultipleModelEstimator
+from estimators.noise_adaptive import NoiseAdaptive, NoiseScaleConfig
 from estimators.openloop import OpenLoop, OpenLoopConfig
 from estimators.particle import ParticleFilter, PFConfig
 from estimators.registry import (
@@ -51,6 +52,8 @@ __all__ = [
     "MMConfig",
     "Measurement",
     "MultipleModelEstimator",
+    "NoiseAdaptive",
+    "NoiseScaleConfig",
     "OpenLoop",
     "OpenLoopConfig",
     "PFConfig",

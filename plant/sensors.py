@@ -241,6 +241,17 @@ class CemMeasurement:
             return y, H, R
         return self.h(x).copy(), self.jacobian(x), self.noise(x)
 
+    def sensor_share(self, x: np.ndarray) -> np.ndarray:
+        """The share of ``R(x)`` that is the sensor's own random error, shape (...).
+
+        ``CEM^2 / (CEM^2 + floor_min^2)``: the floor stands for the model's error at
+        doses near zero, where a relative error reads nothing. An estimator that learns
+        the sensor's noise level (:class:`estimators.noise_adaptive.NoiseAdaptive`)
+        scales this share of ``R`` only.
+        """
+        c = np.asarray(x, dtype=float)[..., self.dose_index]
+        return c * c / (c * c + self.floor_min**2)  # type: ignore[no-any-return]
+
     def noise(self, x: np.ndarray) -> np.ndarray:
         """Measurement noise covariance R(x), shape (..., 1, 1)."""
         x = np.asarray(x, dtype=float)

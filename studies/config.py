@@ -135,7 +135,13 @@ _ADDED_DEFAULTS = {
         "estimate_body_offset",
         "body_walk_std_C",
     ),
-    "measurement": ("estimate_shift", "shift_walk_std", "late"),
+    "measurement": (
+        "estimate_shift",
+        "shift_walk_std",
+        "late",
+        "estimate_noise",
+        "noise_prior_readings",
+    ),
 }
 
 #: Label of the exact Bayesian reference's row (:mod:`studies.bayes`).
@@ -329,7 +335,9 @@ class EstimatorSpec:
     the filter as much as of the model, and approximations differ in what they
     need (the ``joint`` preset's particle filter needs five times what its
     Gaussian filters need). ``latent_drive``, when given, replaces the study's
-    ``latent_drive`` likewise.
+    ``latent_drive`` likewise, and ``estimate_noise`` the study's ``[measurement]
+    estimate_noise`` (``mm`` should not learn the noise: see
+    :mod:`estimators.noise_adaptive`).
     """
 
     name: str
@@ -337,6 +345,7 @@ class EstimatorSpec:
     label: str = ""
     latent_std: float | None = None
     latent_drive: str | None = None
+    estimate_noise: bool | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "settings", settings_tuple(self.settings, "estimator settings"))
@@ -351,6 +360,11 @@ class EstimatorSpec:
             object.__setattr__(self, "latent_std", check_std(what, self.latent_std))
         if self.latent_drive is not None:
             check_latent_drive(f"estimator {self.label!r} latent_drive", self.latent_drive)
+        if self.estimate_noise is not None and not isinstance(self.estimate_noise, bool):
+            raise ConfigError(
+                f"estimator {self.label!r} estimate_noise must be true or false, "
+                f"got {self.estimate_noise!r}"
+            )
 
     @property
     def settings_dict(self) -> dict[str, Any]:
@@ -513,6 +527,11 @@ class MeasurementModel:
     reaches the estimators: ``"own_time"`` at the step it was taken, where the
     estimator can replay (every built-in but ``fls``, which takes it on arrival);
     ``"on_arrival"`` as a reading of the present.
+
+    With ``estimate_noise`` every estimator that reads the sensor learns the scale
+    of ``rel_std``'s variance from the readings
+    (:class:`estimators.noise_adaptive.NoiseAdaptive`), with a prior that weighs
+    ``rel_std`` like ``noise_prior_readings`` readings.
     """
 
     rel_std: float = 0.2 / 3**0.5
@@ -520,6 +539,8 @@ class MeasurementModel:
     estimate_shift: bool = False
     shift_walk_std: float = 1e-4
     late: str = "own_time"
+    estimate_noise: bool = False
+    noise_prior_readings: float = 10.0
 
     def __post_init__(self) -> None:
         if self.late not in LATE_MODES:
@@ -533,6 +554,11 @@ class MeasurementModel:
                 f"[measurement] estimate_shift must be true or false, got {self.estimate_shift!r}"
             )
         check_std("[measurement] shift_walk_std", self.shift_walk_std)
+        if not isinstance(self.estimate_noise, bool):
+            raise ConfigError(
+                f"[measurement] estimate_noise must be true or false, got {self.estimate_noise!r}"
+            )
+        check_positive("[measurement] noise_prior_readings", self.noise_prior_readings)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -780,6 +806,7 @@ class StudyConfig:
             {"name": e.name, "label": e.label, "settings": dict(e.settings)}
             | ({} if e.latent_std is None else {"latent_std": e.latent_std})
             | ({} if e.latent_drive is None else {"latent_drive": e.latent_drive})
+            | ({} if e.estimate_noise is None else {"estimate_noise": e.estimate_noise})
             for e in self.estimators
         ]
         d["controllers"] = [
@@ -953,7 +980,9 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         if not isinstance(e, Mapping):
             raise ConfigError(f"{where} must be a table or a name")
         allowed = {"name", "settings", "label"} | (
-            {"latent_std", "latent_drive"} if spec_type is EstimatorSpec else {"estimators"}
+            {"latent_std", "latent_drive", "estimate_noise"}
+            if spec_type is EstimatorSpec
+            else {"estimators"}
         )
         unknown = _unknown(e, allowed)
         if unknown:
@@ -965,7 +994,8 @@ def _named_specs(raw: Any, what: str, spec_type: type) -> tuple[Any, ...]:
         settings = e.get("settings", {})
         if not isinstance(settings, Mapping):
             raise ConfigError(f"{where}.settings must be a table")
-        extra = {k: e[k] for k in ("latent_std", "latent_drive", "estimators") if k in e}
+        own = ("latent_std", "latent_drive", "estimate_noise", "estimators")
+        extra = {k: e[k] for k in own if k in e}
         specs.append(
             spec_type(name=e["name"], label=e.get("label", ""), settings=settings, **extra)
         )

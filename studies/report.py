@@ -313,6 +313,42 @@ def _latent_noise_text(study: Any) -> str:
     return text + "."
 
 
+def _noise_scales(results: Any, label: str) -> list[float]:
+    """Every run's ``noise_scale_end`` of the rows of estimator ``label``."""
+    return [
+        float(m.get("noise_scale_end", math.nan))  # type: ignore[arg-type]
+        for r in results.runs
+        for row, m in r.metrics.items()
+        if r.pairs.get(row, ("",))[0] == label
+    ]
+
+
+def _noise_learning_text(study: Any, metrics: Any) -> str | None:
+    """Which estimators learn the sensor's noise level, and the scales they learned."""
+    learning = [
+        e.label
+        for e in study.estimators
+        if (study.measurement.estimate_noise if e.estimate_noise is None else e.estimate_noise)
+        and e.name != "openloop"
+    ]
+    if not learning:
+        return None
+    scales = []
+    for label in learning:
+        values = [v for v in metrics(label) if v == v]
+        if values:
+            lo, hi = min(values), max(values)
+            scales.append(f"{label} {lo:.2f}-{hi:.2f}")
+    text = (
+        f"Sensor noise level learned from the readings by {', '.join(learning)} "
+        f"(prior worth {study.measurement.noise_prior_readings:g} readings)"
+    )
+    if scales:
+        text += "; scale of the assumed noise variance at the end, over all runs: "
+        text += ", ".join(scales)
+    return text + "."
+
+
 def render_report(results: Any) -> str:
     """Markdown report of a :class:`studies.montecarlo.StudyResults`."""
     study = results.study
@@ -326,6 +362,9 @@ def render_report(results: Any) -> str:
         f"{study.plant.depth_m * 1000:g} mm."
     )
     lines.append(_latent_noise_text(study))
+    learned = _noise_learning_text(study, lambda label: _noise_scales(results, label))
+    if learned:
+        lines.append(learned)
     if study.kind == "open_loop":
         lines.append(f'"Before the stop" is t <= {study.eval_until_s:g} s.')
     else:

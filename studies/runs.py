@@ -24,7 +24,14 @@ import numpy as np
 from control import ControlContext, RecordedPlant, SimulationRecord, make_controller, simulate
 from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
-from estimators import PARAMETERS, Gaussian, StateLayout, create
+from estimators import (
+    PARAMETERS,
+    Gaussian,
+    NoiseAdaptive,
+    NoiseScaleConfig,
+    StateLayout,
+    create,
+)
 from plant import BRAIN, CemMeasurement, CemSensor, PlantConfig
 from plant.dose import ABLATION_THRESHOLD_MIN, CemParameters
 from plant.error_models import apply_errors, build_plant, wrap_sensor
@@ -396,11 +403,11 @@ def _run_row(
     plan_C: np.ndarray | None,
     dynamics: Any,
     layout: StateLayout,
-) -> tuple[SimulationRecord, Any]:
+) -> tuple[SimulationRecord, Any, Any]:
     """Simulate one row on its own rollout of the plant, over the assumed ``dynamics``.
 
-    Returns the record and the controller (whose ``plans``, for a planning one, the
-    representative runs keep)."""
+    Returns the record, the controller (whose ``plans``, for a planning one, the
+    representative runs keep) and the estimator (None for the oracle)."""
     study = spec.study
     context = ControlContext(
         dt_s=plant.dt_s,
@@ -418,6 +425,10 @@ def _run_row(
         rng = np.random.default_rng(spec.seed(1, zlib.crc32(row.label.encode())))
         e = row.estimator
         estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
+        learn = study.measurement.estimate_noise if e.estimate_noise is None else e.estimate_noise
+        if learn and estimator.uses_measurements:
+            prior_readings = study.measurement.noise_prior_readings
+            estimator = NoiseAdaptive(estimator, NoiseScaleConfig(prior_readings=prior_readings))
     # Drawn once per run from stream 0: every row sees the same sensor errors.
     sampled = SampledSensor(law, study.steps, np.random.default_rng(spec.seed(0)))
     sensor = wrap_sensor(cond.error_models(), sampled)
@@ -431,7 +442,7 @@ def _run_row(
         prior=_prior(study, layout) if estimator is not None else None,
         late=study.measurement.late,
     )
-    return record, controller
+    return record, controller, estimator
 
 
 def plan_arrays(controller: Any) -> dict[str, np.ndarray]:
@@ -504,7 +515,9 @@ def execute_run(spec: RunSpec) -> RunResult:
         own = row.estimator
         if own is not None and (own.latent_std is not None or own.latent_drive is not None):
             row_dynamics = run_dynamics(study, own.latent_std, own.latent_drive)
-        rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
+        rec, controller, estimator = _run_row(
+            spec, cond, row, plant, law, plan, row_dynamics, layout
+        )
         if open_loop and replay is None:
             replay = RecordedPlant(rec, dt)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
@@ -515,6 +528,8 @@ def execute_run(spec: RunSpec) -> RunResult:
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
         metrics[row.label].update(_parameter_metrics(arrays, layout, stop_index))
         metrics[row.label].update(_forecast_metrics(rec.decision, metrics[row.label]))
+        if isinstance(estimator, NoiseAdaptive):  # the sensor's noise level it learned
+            metrics[row.label]["noise_scale_end"] = estimator.noise_scale
         if not open_loop:
             metrics[row.label].update(
                 _control_metrics(arrays, dt, study.stop.cem_target_min, rec.decision)
