@@ -28,8 +28,11 @@ per step (the scale of the step before in the update), not the iterated fixed po
 
 What it also absorbs: readings that the estimator predicts worse than it claims (a
 model error) raise ``lambda`` too, so the estimator then trusts them less. The scale
-is constant over a run (no forgetting) and its own uncertainty is not carried into
-the state's covariance.
+is constant over a run (no forgetting), so the steps at the prior's scale stay in
+the sums: a sensor better than assumed is learned slowly (a Kalman filter on a random
+walk, true scale 0.25: 0.33 after 400 steps, 0.29 after 1500; true scale 4: 3.8 and
+3.9), on the wide side. Its own uncertainty is not carried into the state's
+covariance.
 
 The wrapper needs nothing of the estimator but the :class:`Estimator` interface; it
 drives the wrapped estimator's hooks with a scaled view of the measurement
@@ -188,6 +191,12 @@ class NoiseAdaptive(Estimator):
         nu = self.config.prior_readings
         self._a0 = self._b0 = 0.5 * nu
         self._a, self._b = self._a0, self._b0
+
+    def __getattr__(self, name: str) -> Any:
+        """Anything else is the wrapped estimator's (a smoother's ``smoothed``, say)."""
+        if name.startswith("_") or name == "inner":
+            raise AttributeError(name)
+        return getattr(self.inner, name)
 
     @property
     def replayable(self) -> bool:  # type: ignore[override]

@@ -111,6 +111,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="random walk of sensor_shift per step (default 1e-4)",
     )
     parser.add_argument(
+        "--estimate-noise",
+        action="store_true",
+        help="learn the level of the sensor's random error from the readings (a scale of "
+        "the variance --random-halfwidth implies; not for mm, see docs/design.md)",
+    )
+    parser.add_argument(
+        "--noise-prior-readings",
+        type=positive,
+        default=10.0,
+        metavar="N",
+        help="weight of the assumed noise level, in readings, with --estimate-noise (default 10)",
+    )
+    parser.add_argument(
         "--estimate-body-offset",
         action="store_true",
         help="make the body temperature's offset from 37 C a state body_offset_C (prior: "
@@ -261,7 +274,14 @@ def run(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from estimators import PARAMETERS, EstimatorError, StateLayout, create
+    from estimators import (
+        PARAMETERS,
+        EstimatorError,
+        NoiseAdaptive,
+        NoiseScaleConfig,
+        StateLayout,
+        create,
+    )
     from plant.errors import ConfigError, DataError
     from plant.io import read_csv_columns, write_csv_columns
     from plant.output_paths import check_output
@@ -317,6 +337,8 @@ def run(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(np.random.SeedSequence(args.seed))
     try:
         est = create(args.estimator, dynamics, measurement, config, rng)
+        if args.estimate_noise:
+            est = NoiseAdaptive(est, NoiseScaleConfig(prior_readings=args.noise_prior_readings))
         est.reset(prior)
         traj = est.run(u[:-1], y[1:])
     except EstimatorError as exc:
@@ -343,7 +365,12 @@ def run(args: argparse.Namespace) -> int:
     report = sys.stderr if out.mode == "stdout" else sys.stdout
     print(
         f"{args.estimator} over {len(t)} rows ({n_missing} missing y): final T "
-        f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min",
+        f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min"
+        + (
+            f", sensor noise variance {est.noise_scale:.3g} x the assumed"
+            if isinstance(est, NoiseAdaptive)
+            else ""
+        ),
         file=report,
     )
     print(f"wrote {'standard output' if out.mode == 'stdout' else out.path}", file=report)
