@@ -64,6 +64,10 @@ class SimulationRecord:
         Temperatures at the plant's profile depths ``(K+1, D)``, when it reads them.
     decision
         The controller's ``decision`` once it stopped (empty for one without).
+    noise_scale
+        For an estimator that learns the sensor's noise level (one with a
+        ``noise_scale``, :class:`estimators.NoiseAdaptive`): the scale of the assumed
+        noise variance after each step ``(K+1,)``; None for any other.
     """
 
     t_s: np.ndarray
@@ -79,6 +83,7 @@ class SimulationRecord:
     stop_reason: str
     profile_C: np.ndarray | None = None
     decision: dict[str, float] = field(default_factory=dict)
+    noise_scale: np.ndarray | None = None
 
 
 class RecordedPlant:
@@ -185,6 +190,10 @@ def simulate(
         mean = np.empty((steps + 1, belief.mean.size))
         cov = np.empty((steps + 1, belief.mean.size, belief.mean.size))
         mean[0], cov[0] = belief.mean, belief.cov
+    scale = None
+    if estimator is not None and hasattr(estimator, "noise_scale"):
+        scale = np.full(steps + 1, np.nan)
+        scale[0] = estimator.noise_scale
     latency = int(getattr(sensor, "latency_steps", 0))
     replay = latency > 0 and estimator is not None and late == "own_time" and estimator.replayable
     # Per acquisition step: the estimator as it was just before it, to replay from.
@@ -210,6 +219,8 @@ def simulate(
             belief = estimator.estimate
             mean[k + 1], cov[k + 1] = belief.mean, belief.cov
             nis[k + 1] = step_nis
+            if scale is not None:
+                scale[k + 1] = estimator.noise_scale
     return SimulationRecord(
         t,
         u,
@@ -224,6 +235,7 @@ def simulate(
         controller.stop_reason,
         profile,
         dict(getattr(controller, "decision", {})),
+        scale,
     )
 
 

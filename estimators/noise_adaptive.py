@@ -22,7 +22,8 @@ covariance and ``r = y - h(m)``: the expected squared residual of the readings u
 the posterior, in units of the assumed noise, less the floor's expected part. For a
 linear-Gaussian model its expectation at the true scale is ``p lambda`` whatever the
 filter's gain (``w = 1``), so ``b / a`` settles on ``lambda``; a reading the floor
-dominates (``w`` near 0) counts for next to nothing. The prior ``IG(nu / 2, nu / 2)``
+dominates (``w`` near 0) adds nothing to ``a`` and to ``b`` only what its residual
+exceeds the floor by. The prior ``IG(nu / 2, nu / 2)``
 (``nu``: ``prior_readings``) weighs the assumed noise like ``nu`` readings. One pass
 per step (the scale of the step before in the update), not the iterated fixed point.
 
@@ -49,7 +50,14 @@ PF and FLS goes from 0.86, 0.92, 0.77 and 0.76 to 0.98, 0.94, 0.91 and 0.92, abo
 that of the same filters told the true noise. Tried and not kept: the scale's update
 from the innovation of the prediction (``e ~ N(0, H P H^T + lambda R)``, score and
 Fisher information matched), which reads a prediction wider than its error as a
-sensor better than assumed (the PF's scale fell to 0.9 under the +-40 % sensor).
+sensor better than assumed (the PF's scale fell to 0.9 under the +-40 % sensor); and
+the posterior's expected log-likelihood matched in the same way (a reading counts
+``(lambda w / (1 - w + lambda w))^2`` of one), which equals the update above where
+``w = 1`` but ignores the readings the floor dominates even when their residual exceeds
+the floor (20 runs per condition: the EKF and FLS alike, the PF in range in 7
+conditions instead of 11, 0.81 under the +-40 % sensor instead of 0.91). Those
+readings do move the scale here: the PF's particles spread wider than the floor while
+the dose is near zero, and its scale starts at about 1.7 before the dose rises.
 
 References
 ----------

@@ -19,6 +19,7 @@ Layout (entity paths come from :func:`entity_path`)::
     /cond/{cond}/run/{run:04d}/sensor/y_CEM_min             measured CEM
     /cond/{cond}/run/{run:04d}/est/{label}/{T_mean_C,T_lo_C,T_hi_C,CEM_mean_min,nis}
     /cond/{cond}/run/{run:04d}/est/{label}/{T_true_C,u_C}   closed loop: its own plant
+    /cond/{cond}/run/{run:04d}/est/{label}/noise_scale      the sensor noise level it learned
     /cond/{cond}/run/{run:04d}/est/{label}/param/{name}/{mean,lo,hi}  parameter states
     /cond/{cond}/run/{run:04d}/plant/param/{name}           the parameter's true value
     /cond/{cond}/run/{run:04d}/events                       stop and ablated, text logs
@@ -232,6 +233,12 @@ def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
         ),
         _plot(p(), [p("est", label, "nis") for label in labels], "NIS", t_end, legend=False),
     ]
+    shown = next((r for r in runs if r.run == r0), runs[0]) if runs else None
+    learners = [label for label in labels if shown and "noise_scale" in shown.series[label]]
+    if learners:
+        paths = [p("est", label, "noise_scale") for label in learners]
+        name = "sensor noise learned: scale of the assumed variance"
+        comparison.append(_plot(p(), paths, name, t_end, legend=False))
     cem = [p("plant", "CEM_min"), p("sensor", "y_CEM_min")]
     cem += [p("est", label, "CEM_mean_min") for label in labels]
     sensing = [
@@ -418,6 +425,9 @@ def _log_run(log: _Logger, results: Any, run: Any, depth_T: np.ndarray | None) -
         ):
             log.style(p("est", label, key), name, color, width)
             log.series(p("est", label, key), t, val)
+        if "noise_scale" in s:
+            log.style(p("est", label, "noise_scale"), f"{label} noise scale", color, 1.5)
+            log.series(p("est", label, "noise_scale"), t, s["noise_scale"])
         for name in _parameters(results):
             if s["x_mean"].shape[1] != len(run.state_names):
                 break  # a row without an estimator

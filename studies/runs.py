@@ -265,6 +265,8 @@ def _arrays(rec: SimulationRecord, layout: StateLayout | None) -> dict[str, np.n
     )
     if rec.profile_C is not None:
         arrays["profile_C"] = rec.profile_C
+    if rec.noise_scale is not None:
+        arrays["noise_scale"] = rec.noise_scale
     return arrays
 
 
@@ -403,11 +405,11 @@ def _run_row(
     plan_C: np.ndarray | None,
     dynamics: Any,
     layout: StateLayout,
-) -> tuple[SimulationRecord, Any, Any]:
+) -> tuple[SimulationRecord, Any]:
     """Simulate one row on its own rollout of the plant, over the assumed ``dynamics``.
 
-    Returns the record, the controller (whose ``plans``, for a planning one, the
-    representative runs keep) and the estimator (None for the oracle)."""
+    Returns the record and the controller (whose ``plans``, for a planning one, the
+    representative runs keep)."""
     study = spec.study
     context = ControlContext(
         dt_s=plant.dt_s,
@@ -442,7 +444,7 @@ def _run_row(
         prior=_prior(study, layout) if estimator is not None else None,
         late=study.measurement.late,
     )
-    return record, controller, estimator
+    return record, controller
 
 
 def plan_arrays(controller: Any) -> dict[str, np.ndarray]:
@@ -515,9 +517,7 @@ def execute_run(spec: RunSpec) -> RunResult:
         own = row.estimator
         if own is not None and (own.latent_std is not None or own.latent_drive is not None):
             row_dynamics = run_dynamics(study, own.latent_std, own.latent_drive)
-        rec, controller, estimator = _run_row(
-            spec, cond, row, plant, law, plan, row_dynamics, layout
-        )
+        rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
         if open_loop and replay is None:
             replay = RecordedPlant(rec, dt)
         arrays = _arrays(rec, layout if row.estimator is not None else None)
@@ -528,8 +528,8 @@ def execute_run(spec: RunSpec) -> RunResult:
         metrics[row.label] = _metrics(t, arrays, stop_index, study.stop.T_limit_C, rec.stop_reason)
         metrics[row.label].update(_parameter_metrics(arrays, layout, stop_index))
         metrics[row.label].update(_forecast_metrics(rec.decision, metrics[row.label]))
-        if isinstance(estimator, NoiseAdaptive):  # the sensor's noise level it learned
-            metrics[row.label]["noise_scale_end"] = estimator.noise_scale
+        if "noise_scale" in arrays:  # the sensor's noise level it learned
+            metrics[row.label]["noise_scale_end"] = float(arrays["noise_scale"][-1])
         if not open_loop:
             metrics[row.label].update(
                 _control_metrics(arrays, dt, study.stop.cem_target_min, rec.decision)

@@ -40,6 +40,9 @@ def test_the_learning_row_widens_to_the_sensor_and_the_others_are_unchanged() ->
     res = execute_run(RunSpec(study, 0, 0))
     learned = res.metrics["ekf"]["noise_scale_end"]
     assert 2.5 < learned < 6.0  # the truth: 4 times the assumed variance
+    scale = res.series["ekf"]["noise_scale"]  # after every step, from the prior's 1
+    assert scale.shape == (121,) and scale[0] == 1.0 and scale[-1] == learned
+    assert "noise_scale" not in res.series["ekf-assumed"]
     assert "noise_scale_end" not in res.metrics["ekf-assumed"]
     assert "noise_scale_end" not in res.metrics["openloop"]
     # the row that does not learn is the one of a study without the setting, bit for bit
@@ -52,6 +55,23 @@ def test_the_learning_row_widens_to_the_sensor_and_the_others_are_unchanged() ->
     first = int(np.argmax(res.series["ekf"]["y_cem_min"] > 1e-3))
     np.testing.assert_allclose(wide[: first - 5], narrow[: first - 5], rtol=1e-6)
     assert np.mean(wide[first + 20 :]) > 1.2 * np.mean(narrow[first + 20 :])
+
+
+def test_the_recording_holds_the_learned_scale(tmp_path) -> None:
+    import rerun as rr
+
+    from studies.api import run_study
+    from studies.executors import make_executor
+    from studies.recording import entity_path, write_recording
+
+    study = study_from_dict({**STUDY, "runs": 2, "representative_runs": 1})
+    results = run_study(study, tmp_path / "out", executor=make_executor("local", 1), figures=False)
+    path = write_recording(results)
+    chunks = rr.chunk.RrdReader(str(path)).stream().to_chunks()
+    seen = {str(c.entity_path) for c in chunks}
+    cond = study.conditions[0].name
+    assert entity_path(cond, "est", "ekf", "noise_scale", run=0) in seen
+    assert entity_path(cond, "est", "ekf-assumed", "noise_scale", run=0) not in seen
 
 
 def test_bad_values_are_one_line_errors() -> None:
