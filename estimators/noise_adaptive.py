@@ -123,8 +123,10 @@ class ScaledNoise:
         return y, H, self._scaled(x, R)
 
     def _scaled(self, x: FloatArray, R: FloatArray) -> FloatArray:
-        factor = 1.0 + (self.scale - 1.0) * sensor_share(self.base, x)
-        return R * factor[..., None, None]
+        share = sensor_share(self.base, x)
+        if share.ndim == 0:  # one state (a filter's step): a float factor
+            return R * (1.0 + (self.scale - 1.0) * float(share))
+        return R * (1.0 + (self.scale - 1.0) * share)[..., None, None]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -241,13 +243,15 @@ class NoiseAdaptive(Estimator):
         """The inverse-gamma update from the wrapped estimator's new posterior."""
         g = self.inner._estimate()
         y_hat, H, R = linearize_measurement(measurement, g.mean)
-        r = y - y_hat
-        E = np.outer(r, r) + H @ g.cov @ H.T
-        if R.shape == (1, 1):
-            q = float(E[0, 0]) / float(R[0, 0])
+        p = y.shape[0]
+        if R.shape == (1, 1):  # one reading (the usual case): in floats
+            h = H[0]
+            r0 = float(y[0]) - float(y_hat[0])
+            q = (r0 * r0 + float(g.cov.dot(h).dot(h))) / float(R[0, 0])
         else:
+            r = y - y_hat
+            E = np.outer(r, r) + H @ g.cov @ H.T
             q = float(np.trace(np.linalg.solve(R, E)))
-        p = r.shape[0]
         w = float(sensor_share(measurement, g.mean))
         if math.isfinite(q) and math.isfinite(w):
             self._a += 0.5 * w * p

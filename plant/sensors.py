@@ -249,7 +249,11 @@ class CemMeasurement:
         the sensor's noise level (:class:`estimators.noise_adaptive.NoiseAdaptive`)
         scales this share of ``R`` only.
         """
-        c = np.asarray(x, dtype=float)[..., self.dose_index]
+        x = np.asarray(x, dtype=float)
+        if x.ndim == 1:  # one state (a filter's step), in floats
+            c = float(x[self.dose_index])
+            return np.asarray(c * c / (c * c + self.floor_min**2))
+        c = x[..., self.dose_index]
         return c * c / (c * c + self.floor_min**2)  # type: ignore[no-any-return]
 
     def noise(self, x: np.ndarray) -> np.ndarray:

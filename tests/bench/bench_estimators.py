@@ -357,3 +357,22 @@ def test_batch_ekf_kernel_throughput_on_a_linear_model():
         return B * steps
 
     print(f"BatchEKF kernels, n={n}, B={B}: {1.0 / _median_per_step(run):12,.0f} filter-steps/s")
+
+
+def test_noise_adaptive_overhead(model):
+    """What learning the sensor's noise level adds to a step (``estimators.NoiseAdaptive``:
+    one more estimate and measurement linearisation, the inverse-gamma update)."""
+    from estimators import NoiseAdaptive
+
+    dyn, meas, prior, u, y = model
+    runs = {}
+    for name in ("ekf", "ukf"):
+        runs[name] = _estimator_loop(create(name, dyn, meas), prior, u, y)
+        wrapped = NoiseAdaptive(create(name, dyn, meas))
+        runs[f"{name}+noise"] = _estimator_loop(wrapped, prior, u, y)
+    t, low = _interleaved(runs)
+    for name in ("ekf", "ukf"):
+        learn = f"{name}+noise"
+        extra = (t[learn] - t[name]) * 1e6
+        print(f"{name:4s} {_us(t[name], low[name])}, learning the noise "
+              f"{_us(t[learn], low[learn])} (+{extra:.1f} us)")  # fmt: skip
