@@ -323,30 +323,20 @@ def _noise_scales(results: Any, label: str) -> list[float]:
     ]
 
 
-def _noise_learning_text(study: Any, metrics: Any) -> str | None:
-    """Which estimators learn the sensor's noise level, and the scales they learned."""
-    learning = [
-        e.label
-        for e in study.estimators
-        if (study.measurement.estimate_noise if e.estimate_noise is None else e.estimate_noise)
-        and e.name != "openloop"
-    ]
-    if not learning:
+def _noise_learning_text(study: Any, scales: dict[str, list[float]]) -> str | None:
+    """Which estimators learned the sensor's noise level (``scales``: per estimator
+    label, every run's ``noise_scale_end``; NaN where it did not learn), and the range
+    of the scales they ended with."""
+    learned = {label: [v for v in values if v == v] for label, values in scales.items()}
+    ranges = [f"{label} {min(v):.2f}-{max(v):.2f}" for label, v in learned.items() if v]
+    if not ranges:
         return None
-    scales = []
-    for label in learning:
-        values = [v for v in metrics(label) if v == v]
-        if values:
-            lo, hi = min(values), max(values)
-            scales.append(f"{label} {lo:.2f}-{hi:.2f}")
-    text = (
-        f"Sensor noise level learned from the readings by {', '.join(learning)} "
-        f"(prior worth {study.measurement.noise_prior_readings:g} readings)"
+    names = ", ".join(label for label, v in learned.items() if v)
+    return (
+        f"Sensor noise level learned from the readings by {names} (prior worth "
+        f"{study.measurement.noise_prior_readings:g} readings); scale of the assumed noise "
+        f"variance at the end, over all runs: {', '.join(ranges)}."
     )
-    if scales:
-        text += "; scale of the assumed noise variance at the end, over all runs: "
-        text += ", ".join(scales)
-    return text + "."
 
 
 def render_report(results: Any) -> str:
@@ -362,7 +352,8 @@ def render_report(results: Any) -> str:
         f"{study.plant.depth_m * 1000:g} mm."
     )
     lines.append(_latent_noise_text(study))
-    learned = _noise_learning_text(study, lambda label: _noise_scales(results, label))
+    scales = {e.label: _noise_scales(results, e.label) for e in study.estimators}
+    learned = _noise_learning_text(study, scales)
     if learned:
         lines.append(learned)
     if study.kind == "open_loop":

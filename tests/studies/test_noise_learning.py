@@ -104,13 +104,12 @@ def test_the_settings_round_trip_and_old_studies_keep_their_fingerprint() -> Non
 
 def test_the_report_names_the_learning_rows_and_their_scales() -> None:
     study = study_from_dict(STUDY)
-    scales = {"ekf": [2.0, math.nan, 3.5]}
-    text = _noise_learning_text(study, lambda label: scales.get(label, []))
-    assert text == (
+    scales = {"openloop": [math.nan] * 3, "ekf": [2.0, math.nan, 3.5], "ekf-assumed": []}
+    assert _noise_learning_text(study, scales) == (
         "Sensor noise level learned from the readings by ekf (prior worth 10 readings); "
         "scale of the assumed noise variance at the end, over all runs: ekf 2.00-3.50."
     )
-    assert _noise_learning_text(study_from_dict({**STUDY, "measurement": {}}), dict.get) is None
+    assert _noise_learning_text(study, {"ekf": [math.nan]}) is None
 
 
 def test_the_joint_preset_learns_it_for_every_filter_but_mm() -> None:
