@@ -213,10 +213,11 @@ def simulate(
         if estimator is not None:
             if replay:
                 estimator, step_nis = _step_replaying(estimator, sensor, before, u, y, k, latency)
+                belief = estimator.estimate
             else:
-                estimator.step(u[k : k + 1], y[k + 1])
+                # the step's own estimate: a particle filter's costs a pass over its particles
+                belief = estimator.step(u[k : k + 1], y[k + 1])
                 step_nis = estimator.last_step.nis
-            belief = estimator.estimate
             mean[k + 1], cov[k + 1] = belief.mean, belief.cov
             nis[k + 1] = step_nis
             if scale is not None:

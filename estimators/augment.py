@@ -19,6 +19,7 @@ from estimators.interfaces import (
     f_and_jacobians,
     linearize_dynamics,
     linearized_rollout,
+    process_noise_diagonal,
     rollout,
 )
 from estimators.layout import StateLayout
@@ -119,6 +120,18 @@ class ConstantStates:
         """``blockdiag(Q_base, walk_std^2 I)`` (batches too)."""
         x = np.asarray(x, dtype=float)
         return self._noise_block(np.asarray(self._base.process_noise(x[..., : self._n], u)))
+
+    def process_noise_diagonal(self, x: FloatArray, u: Any) -> FloatArray | None:
+        """The diagonal of :meth:`process_noise` when the base's ``Q`` is diagonal, else
+        None (see :func:`estimators.interfaces.process_noise_diagonal`)."""
+        x = np.asarray(x, dtype=float)
+        diag_b = process_noise_diagonal(self._base, x[..., : self._n], u)
+        if diag_b is None:
+            return None
+        out = np.empty(x.shape)
+        out[..., : self._n] = diag_b
+        out[..., self._n :] = np.diagonal(self._walk)
+        return out
 
     def _with_constants(self, fx_b: FloatArray, x: FloatArray) -> FloatArray:
         """The base's next state with the appended states of ``x`` after it, unchanged."""

@@ -154,6 +154,18 @@ def linearize_dynamics(
     return fx, F, np.asarray(dynamics.process_noise(x, u), dtype=np.float64)
 
 
+def process_noise_diagonal(dynamics: Dynamics, x: FloatArray, u: Any) -> FloatArray | None:
+    """The diagonal ``(..., n)`` of ``Q(x, u)`` when the dynamics offer
+    ``process_noise_diagonal`` and their ``Q`` is diagonal (it returns None otherwise);
+    None for dynamics without it. A particle filter draws its process noise from it
+    without building ``N`` matrices."""
+    diag = getattr(dynamics, "process_noise_diagonal", None)
+    if diag is None:
+        return None
+    out = diag(x, u)
+    return None if out is None else np.asarray(out, dtype=np.float64)
+
+
 def linearize_measurement(
     measurement: Measurement, x: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -90,7 +90,7 @@ from estimators.base import Estimator, StepInfo
 from estimators.compiled import diagonal_noise
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
-from estimators.interfaces import Dynamics, FloatArray, Measurement
+from estimators.interfaces import Dynamics, FloatArray, Measurement, process_noise_diagonal
 from estimators.kalman import nis, psd_repair
 from estimators.layout import PARAMETERS, StateLayout
 from estimators.numeric import NAN
@@ -509,13 +509,27 @@ class ParticleFilter(Estimator):
                 self._X = kernel_move(self._X, *moments, self.rng, **self._kernel)
         X = self._X
         mean_next = np.asarray(self.dynamics.f(X, u), dtype=np.float64)
-        at = X if cfg.process_noise_at == "particles" else self._weights() @ X
-        Q = np.asarray(self.dynamics.process_noise(at, u), dtype=np.float64)
         z = self.rng.standard_normal(X.shape)
-        self._X = mean_next + _noise(Q, z)
+        self._X = mean_next + self._process_noise(X, u, z)
         if not np.all(np.isfinite(self._X)):
             raise EstimatorError("pf: dynamics produced NaN or inf particles")
         return StepInfo(ess=self._ess(), resampled=resampled)
+
+    def _process_noise(self, X: FloatArray, u: FloatArray, z: FloatArray) -> FloatArray:
+        """The process noise of every particle from standard normals ``z``.
+
+        Where the dynamics give ``Q``'s diagonal (:func:`process_noise_diagonal`) and it
+        is positive, ``z sqrt(diag)``: the floats the Cholesky route gives for a
+        diagonal ``Q``, without building ``N`` matrices.
+        """
+        if self.config.process_noise_at == "particles":
+            diag = process_noise_diagonal(self.dynamics, X, u)
+            if diag is not None and diag.shape == X.shape and bool(np.all(diag > 0.0)):
+                return z * np.sqrt(diag)
+            at = X
+        else:
+            at = self._weights() @ X
+        return _noise(np.asarray(self.dynamics.process_noise(at, u), dtype=np.float64), z)
 
     def _update(self, y: FloatArray, measurement: Measurement) -> StepInfo:
         X = self._X

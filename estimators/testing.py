@@ -185,7 +185,8 @@ def check_models(
     """Check a model's optional one-pass methods against its plain methods.
 
     The Gaussian filters call ``Dynamics.f_and_jacobian``, ``Dynamics.linearize``
-    and ``Measurement.linearize`` (see :mod:`estimators.interfaces`) instead of the
+    and ``Measurement.linearize``, the particle filter ``Dynamics.process_noise_diagonal``
+    (see :mod:`estimators.interfaces`) instead of the
     plain methods when a model has them, without converting what they return;
     this checks that each present one returns float64 arrays equal to what the
     plain methods give, for one state ``x (n,)`` and, with ``x (N, n)``, a batch.
@@ -245,6 +246,15 @@ def check_models(
         for got, key in zip(measurement.linearize(x), "hHR", strict=True):
             same(got, key, "Measurement.linearize")
         checked.append("Measurement.linearize")
+    if hasattr(dynamics, "process_noise_diagonal"):
+        diag = dynamics.process_noise_diagonal(x, u)
+        if diag is not None:  # None: a Q that is not diagonal
+            Q = np.asarray(plain["Q"], dtype=np.float64)
+            if np.any(Q != np.diagonal(Q, axis1=-2, axis2=-1)[..., None] * np.eye(Q.shape[-1])):
+                raise AssertionError("Dynamics.process_noise_diagonal: Q is not diagonal")
+            plain["Qdiag"] = np.diagonal(Q, axis1=-2, axis2=-1)
+            same(np.asarray(diag), "Qdiag", "Dynamics.process_noise_diagonal")
+        checked.append("Dynamics.process_noise_diagonal")
     if hasattr(dynamics, "linearized_rollout") and np.ndim(x) == 1:
         u_seq = np.repeat(np.atleast_1d(np.asarray(u, dtype=np.float64))[None], 4, axis=0)
         got_path = linearized_rollout(dynamics, x, u_seq)

@@ -210,6 +210,22 @@ class BodyOffset:
         xs, us = self._shifted(np.asarray(x, dtype=float), u)
         return self._noise(np.asarray(self._base.process_noise(xs, us), dtype=float))
 
+    def process_noise_diagonal(self, x: FloatArray, u: Any) -> FloatArray | None:
+        """The diagonal of :meth:`process_noise` when the base's ``Q`` is diagonal
+        (its ``process_noise_diagonal``), else None: the same floats."""
+        base = getattr(self._base, "process_noise_diagonal", None)
+        if base is None:
+            return None
+        xs, us = self._shifted(np.asarray(x, dtype=float), u)
+        diag_b = base(xs, us)
+        if diag_b is None:
+            return None
+        diag_b = np.asarray(diag_b, dtype=float)
+        out = np.empty((*diag_b.shape[:-1], self._n + 1))
+        out[..., : self._n] = diag_b
+        out[..., self._n] = self.walk_std**2
+        return out
+
     def _one_step(self, x: FloatArray, u: Any) -> tuple[FloatArray, ...] | None:
         """One state's step as a path of one step (:func:`_rollout`, the same arithmetic
         as the shift, the base's kernel and :func:`_linear` apart, in one compiled call:

@@ -267,6 +267,8 @@ class NSSDynamics:
         q = self.noise
         self._Q0 = q.matrix(np.zeros(()))
         self._Q0[s.CEM, s.CEM] = 0.0
+        self._Q0_diag = np.diagonal(self._Q0).copy()
+        self._Q0_correlated = bool(np.any(self._Q0 != np.diag(self._Q0_diag)))
         self._q_rel = q.cem_rel_std
         self._q_abs2 = q.cem_abs_std_min**2
         #: The matrices packed, by name, for the compiled kernels.
@@ -444,6 +446,27 @@ class NSSDynamics:
             Q[_CEM, _CEM] = r * r + self._q_abs2
             return Q
         X, U, lead = self._flat(x, u)
+        n = self.dim
+        return self._noise_batch(self._dose_increments(X, U)).reshape(*lead, n, n)
+
+    def process_noise_diagonal(self, x: ArrayLike, u: ArrayLike) -> FloatArray | None:
+        """The diagonal ``(..., n)`` of :meth:`process_noise`, whose ``Q`` is diagonal
+        (each state's noise is its own), with the same floats; None if the noise model
+        correlates states. What a particle filter draws its noise from."""
+        if self._Q0_correlated:
+            return None
+        if self._as_one(x, u) is not None:
+            return np.diagonal(self.process_noise(x, u)).copy()
+        X, U, lead = self._flat(x, u)
+        q = self._q_rel * self._dose_increments(X, U)
+        diag = np.empty(X.shape)
+        diag[:] = self._Q0_diag
+        diag[:, _CEM] = q * q + self._q_abs2  # process_noise_batch's arithmetic
+        return diag.reshape(*lead, self.dim)
+
+    def _dose_increments(self, X: FloatArray, U: FloatArray) -> FloatArray:
+        """The predicted dose increments ``(N,)`` of a batch (``f``'s, when it was just
+        called at the same states: a particle filter asks for Q right after f)."""
         last = getattr(self._local, "last_batch", None)
         if (
             last is not None
@@ -451,11 +474,10 @@ class NSSDynamics:
             and np.array_equal(last[0], X)
             and np.array_equal(last[1], U)
         ):
-            xn = last[2]  # a particle filter asks for Q right after f at the same states
+            xn = last[2]
         else:
             xn = self._batch(X, U, jac=False)[0]
-        n = self.dim
-        return self._noise_batch(xn[:, _CEM] - X[:, _CEM]).reshape(*lead, n, n)
+        return xn[:, _CEM] - X[:, _CEM]
 
     def _noise_batch(self, dcem_min: FloatArray) -> FloatArray:
         """``Q (N, n, n)`` from the dose increments ``(N,)``: ``self.noise.matrix``, compiled."""

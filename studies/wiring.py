@@ -18,6 +18,7 @@ from estimators.interfaces import (
     f_and_jacobians,
     linearize_dynamics,
     linearized_rollout,
+    process_noise_diagonal,
     rollout,
 )
 from estimators.layout import LATENT, PARAMETERS, StateLayout
@@ -101,6 +102,7 @@ class InflatedNoise:
         self.layout = StateLayout.of(base)
         self.state_groups = dict(self.layout.groups)
         self._extra = np.diag(self.layout.per_group({LATENT: latent_std**2}))
+        self._extra_diag = np.diagonal(self._extra).copy()
 
     @property
     def base(self) -> Any:
@@ -144,6 +146,26 @@ class InflatedNoise:
     def process_noise(self, x: np.ndarray, u: Any) -> np.ndarray:
         """The wrapped model's Q, scaled, plus the latent-state noise."""
         return self._noise(np.asarray(self._base.process_noise(x, u)), u)
+
+    def process_noise_diagonal(self, x: np.ndarray, u: Any) -> np.ndarray | None:
+        """The diagonal of :meth:`process_noise` when the wrapped model's ``Q`` is
+        diagonal, else None: the same floats (the latent noise is diagonal)."""
+        diag = process_noise_diagonal(self._base, x, u)
+        if diag is None:
+            return None
+        extra = self._extra_diag
+        if self.latent_drive == "constant":
+            return self.scale * diag + extra
+        ua = np.asarray(u, dtype=np.float64)
+        if ua.size == 1:
+            v = (float(ua.reshape(())) - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C)
+            d = min(max(v, 0.0), 1.0)
+            return self.scale * diag + extra * (d * d)
+        drive = heating_drive(ua).ravel()
+        lead = diag.shape[:-1]
+        if drive.size != int(np.prod(lead)):
+            raise ValueError(f"{drive.size} inputs for process noise of shape {diag.shape}")
+        return self.scale * diag + extra * (drive**2).reshape(*lead, 1)
 
     def _noise(self, Q: np.ndarray, u: Any) -> np.ndarray:
         """``scale * Q`` plus the latent noise of the inputs ``u`` (one, or one per ``Q``)."""

@@ -364,6 +364,7 @@ def test_one_pass_methods_equal_the_plain_methods() -> None:
                     "Dynamics.f_and_jacobian",
                     "Dynamics.linearize",
                     "Measurement.linearize",
+                    "Dynamics.process_noise_diagonal",
                     *path,
                 ]
         # one state through the packed kernel equals the same state in a batch
