@@ -153,34 +153,37 @@ class InflatedNoise:
         diag = process_noise_diagonal(self._base, x, u)
         if diag is None:
             return None
-        extra = self._extra_diag
+        drive2 = self._drive_squared(u, diag.shape[:-1])
+        if drive2 is None:
+            return self.scale * diag + self._extra_diag
+        if isinstance(drive2, float):
+            return self.scale * diag + self._extra_diag * drive2
+        return self.scale * diag + self._extra_diag * drive2[..., None]
+
+    def _noise(self, Q: np.ndarray, u: Any) -> np.ndarray:
+        """``scale * Q`` plus the latent noise of the inputs ``u`` (one, or one per ``Q``)."""
+        drive2 = self._drive_squared(u, Q.shape[:-2])
+        if drive2 is None:
+            return self.scale * Q + self._extra
+        if isinstance(drive2, float):
+            return self.scale * Q + self._extra * drive2
+        return self.scale * Q + self._extra * drive2[..., None, None]
+
+    def _drive_squared(self, u: Any, lead: tuple[int, ...]) -> float | np.ndarray | None:
+        """The squared heating drive of the inputs ``u``: None for the constant walk, a
+        float for one input (a filter's step: numpy's clip costs more than the rest),
+        else an array of shape ``lead`` (one input per noise matrix)."""
         if self.latent_drive == "constant":
-            return self.scale * diag + extra
+            return None
         ua = np.asarray(u, dtype=np.float64)
         if ua.size == 1:
             v = (float(ua.reshape(())) - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C)
             d = min(max(v, 0.0), 1.0)
-            return self.scale * diag + extra * (d * d)
+            return d * d
         drive = heating_drive(ua).ravel()
-        lead = diag.shape[:-1]
         if drive.size != int(np.prod(lead)):
-            raise ValueError(f"{drive.size} inputs for process noise of shape {diag.shape}")
-        return self.scale * diag + extra * (drive**2).reshape(*lead, 1)
-
-    def _noise(self, Q: np.ndarray, u: Any) -> np.ndarray:
-        """``scale * Q`` plus the latent noise of the inputs ``u`` (one, or one per ``Q``)."""
-        if self.latent_drive == "constant":
-            return self.scale * Q + self._extra
-        ua = np.asarray(u, dtype=np.float64)
-        if ua.size == 1:  # a filter's step: in floats (numpy's clip costs more than the rest)
-            v = (float(ua.reshape(())) - DEVICE_MIN_C) / (DEVICE_MAX_C - DEVICE_MIN_C)
-            d = min(max(v, 0.0), 1.0)
-            return self.scale * Q + self._extra * (d * d)
-        drive = heating_drive(ua).ravel()
-        lead = Q.shape[:-2]
-        if drive.size != int(np.prod(lead)):
-            raise ValueError(f"{drive.size} inputs for process noise of shape {Q.shape}")
-        return self.scale * Q + self._extra * (drive**2).reshape(*lead, 1, 1)
+            raise ValueError(f"{drive.size} inputs for process noise of {lead} states")
+        return (drive**2).reshape(lead)
 
 
 def build_dynamics(
