@@ -29,9 +29,16 @@ _OPEN_LOOP = "openloop"
 Pairs = dict[str, tuple[str, str]]
 
 
+#: From this magnitude on a figure is printed in scientific notation (a NEES of 1e13
+#: written out in full reads as a table cell's worth of digits, not as a number).
+_SCIENTIFIC_FROM = 1e5
+
+
 def _f(v: float | None, digits: int = 2) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "-"
+    if abs(v) >= _SCIENTIFIC_FROM:
+        return f"{v:.{max(digits, 1) + 1}g}"
     return f"{v:.{digits}f}"
 
 
@@ -152,6 +159,43 @@ def _parameter_table(
             continue
         lines.append(f"| {r['estimator']} | " + " | ".join(cells) + " |")
     return lines
+
+
+#: The exact posterior's uniform priors: each parameter's range is +- the study's
+#: ``[prior]`` half-width of that name (:meth:`studies.bayes.BayesGrid.for_study`).
+_BAYES_RANGES = (
+    ("d_alpha", "d_alpha_halfwidth"),
+    ("d_R", "d_R_halfwidth"),
+    ("shift", "sensor_shift_halfwidth"),
+)
+
+
+def _outside_bayes_prior_text(study: Any, runs: list[Any]) -> str | None:
+    """How many runs drew a truth outside the ranges ``bayes`` integrates over, or None.
+
+    Such a run's exact posterior piles up at the edge of its range with little spread,
+    so its NEES measures the wrong prior, not the estimator (one such run can carry the
+    condition's mean NEES to 1e13).
+    """
+    if not study.has_bayes or not runs:
+        return None
+    limits = [(name, float(getattr(study.prior, field))) for name, field in _BAYES_RANGES]
+    outside = {name: 0 for name, _ in limits}
+    n_out = 0
+    for r in runs:
+        beyond = [n for n, h in limits if abs(r.truth.get(n, 0.0)) > h * (1.0 + 1e-9)]
+        for n in beyond:
+            outside[n] += 1
+        n_out += bool(beyond)
+    if not n_out:
+        return None
+    which = ", ".join(f"{n} in {c}" for n, c in outside.items() if c)
+    ranges = ", ".join(f"{n} +-{h:g}" for n, h in limits)
+    return (
+        f"{n_out} of {len(runs)} runs drew a truth outside the prior of `bayes` ({ranges}; "
+        f"outside: {which}): there its posterior piles up at the range's edge, and its "
+        "coverage and NEES are those of a prior that excludes the truth."
+    )
 
 
 def _estimator(rec: dict[str, Any], pairs: Pairs) -> str:
@@ -383,6 +427,9 @@ def render_report(results: Any) -> str:
         if verdict:
             lines += [verdict, ""]
         runs = results.runs_of(cond.name)
+        outside = _outside_bayes_prior_text(study, runs)
+        if outside:
+            lines += [outside, ""]
         control = _control_table(recs, governor) if study.kind == "closed_loop" else []
         if control:
             lines += ["Ablation control:", "", *control, ""]
