@@ -6,6 +6,22 @@ current mean. Update: linearise ``h`` at the predicted mean (or, with
 EKF), Cholesky-solved gain, Joseph-form covariance. ``R(x)`` is evaluated at the
 linearisation point, which matters for relative (state-dependent) sensor noise.
 
+Optional compensation of an exponential increment (off by default):
+``lognormal_increments`` names states whose step is ``x_i' = x_i + exp(l(x, u))`` with
+``l`` close to linear in the state over the belief (a rate learned in log
+coordinates: CEM43's dose, whose rate is ``R^(43 - T)``). The first-order predict
+takes ``exp(l)`` as linear in ``x``; the filter adds to ``Q_ii`` the variance of what
+that leaves out, the remainder ``r = inc (e^X - 1 - X)`` with ``inc = exp(l(x_hat))``
+and ``X = J (x - x_hat) ~ N(0, s^2)``, ``s^2 = J P J^T``, ``J = dl/dx`` read off the
+state's row of ``F`` (``F_i = e_i + inc J``)::
+
+    Var r = inc^2 (e^(s^2) (e^(s^2) - 1) - 2 s^2 e^(s^2 / 2) + s^2)   (~ inc^2 s^4 / 2)
+
+The remainder's mean, ``inc (e^(s^2 / 2) - 1)``, and its correlation with the state
+are left out: predicting with the lognormal mean (the exact moments of a Gaussian
+belief) made the filter worse where the belief is far from Gaussian (the sensor's
+gain against the dose, in the ``joint`` conditions), as measured in the README.
+
 Optional mean constraints (off by default) implement what the physics implies
 without the estimator knowing the physics: ``nonnegative_states`` (state names)
 clips those components of the mean at zero, ``nondecreasing_states`` keeps them at
@@ -15,6 +31,7 @@ the covariance is left as computed.
 References
 ----------
 Bell & Cathey (1993), "The iterated Kalman filter update as a Gauss-Newton method".
+Gelb (1974), *Applied Optimal Estimation*, sec. 6.1 (second-order filters).
 Simon (2010), "Kalman filtering with state constraints: a survey".
 """
 
@@ -31,6 +48,7 @@ from estimators.compiled import predict_condition_scalar
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
+    ArrayLike,
     Dynamics,
     FloatArray,
     Measurement,
@@ -49,7 +67,7 @@ from estimators.kalman import (
 )
 from estimators.layout import StateLayout
 
-__all__ = ["EKFConfig", "ExtendedKalmanFilter", "make"]
+__all__ = ["EKFConfig", "ExtendedKalmanFilter", "lognormal_remainder_variance", "make"]
 
 _SHAPE_11 = (1, 1)
 
@@ -123,17 +141,23 @@ class EKFConfig:
     nondecreasing_states : tuple of str
         Names of the states whose mean may not fall below the previous step's
         estimate (integer indices deprecated, as above).
+    lognormal_increments : tuple of str
+        Names of the states whose increment per step is the exponential of a
+        function near-linear in the state (``x_i' = x_i + exp(l)``, e.g.
+        ``("CEM_min",)``): the predict adds the variance its linearisation of the
+        exponential leaves out (module docstring).
     """
 
     iterations: int = 1
     nonnegative_states: tuple[StateRef, ...] = ()
     nondecreasing_states: tuple[StateRef, ...] = ()
+    lognormal_increments: tuple[StateRef, ...] = ()
 
     def __post_init__(self) -> None:
         if int(self.iterations) < 1:
             raise EstimatorConfigError(f"iterations must be >= 1, got {self.iterations}")
         object.__setattr__(self, "iterations", int(self.iterations))
-        for name in ("nonnegative_states", "nondecreasing_states"):
+        for name in ("nonnegative_states", "nondecreasing_states", "lognormal_increments"):
             object.__setattr__(self, name, _state_refs(getattr(self, name), name))
 
 
@@ -173,6 +197,9 @@ class ExtendedKalmanFilter(Estimator):
         self._nonneg = _state_indices(cfg.nonnegative_states, "nonnegative_states", layout)
         self._nondec = _state_indices(cfg.nondecreasing_states, "nondecreasing_states", layout)
         self._constrained = bool(self._nonneg.size or self._nondec.size)
+        self._lognormal = _state_indices(
+            cfg.lognormal_increments, "lognormal_increments", layout
+        ).tolist()
         self._iterations = cfg.iterations
         self._H_shape = (1, self._n)
 
@@ -188,7 +215,19 @@ class ExtendedKalmanFilter(Estimator):
         self._floor = self._x[self._nondec].copy()
 
     def _predict(self, u: FloatArray) -> StepInfo | None:
-        return self._predict_with(*linearize_dynamics(self.dynamics, self._x, u))
+        return self._predict_with(*self._linearized(u))
+
+    def _linearized(self, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``f``, ``F`` and ``Q`` at the current mean, ``Q`` with the remainder's variance
+        of each ``lognormal_increments`` state added (module docstring)."""
+        fx, F, Q = linearize_dynamics(self.dynamics, self._x, u)
+        if not self._lognormal:
+            return fx, F, Q
+        Q = np.array(Q, dtype=np.float64)  # the model's may be shared or read-only
+        for i in self._lognormal:
+            extra = lognormal_remainder_variance(float(fx[i]) - float(self._x[i]), F[i], i, self._P)
+            Q[i, i] += extra
+        return fx, F, Q
 
     def _predict_with(self, fx: FloatArray, F: FloatArray, Q: FloatArray) -> StepInfo | None:
         """The predict from the dynamics linearised at the current mean."""
@@ -280,7 +319,7 @@ class ExtendedKalmanFilter(Estimator):
         The same arithmetic as ``_predict`` then ``_update`` (bit for bit); the model
         evaluations are shared with the two-call path it falls back to.
         """
-        fx, F, Q = linearize_dynamics(self.dynamics, self._x, u)
+        fx, F, Q = self._linearized(u)
         if self._constrained:  # the update linearises at the constrained prediction
             return self._merged(self._predict_with(fx, F, Q), self._update(y, measurement))
         lin = linearize_measurement(measurement, fx)
@@ -297,6 +336,31 @@ class ExtendedKalmanFilter(Estimator):
     def _estimate(self) -> Gaussian:
         # the filter never writes into its arrays after this (each step makes new ones)
         return Gaussian.handed_over(self._x, self._P)
+
+
+def lognormal_remainder_variance(
+    inc: ArrayLike, F_i: ArrayLike, i: int, P: ArrayLike
+) -> FloatArray:
+    """The variance of ``inc (e^X - 1 - X)``, ``X ~ N(0, s^2)``: what linearising an
+    increment ``inc = exp(l)`` at the mean leaves out (0 where ``inc <= 0``).
+
+    ``F_i`` is the state's row of ``F`` (``e_i + inc dl/dx``), ``P`` the belief's
+    covariance; ``s^2 = J P J^T`` with ``J = (F_i - e_i) / inc``. One belief
+    (``inc`` a scalar, ``F_i (n,)``, ``P (n, n)``) or a batch (``(B,)``, ``(B, n)``,
+    ``(B, n, n)``); the result has ``inc``'s shape.
+    """
+    inc = np.asarray(inc, dtype=np.float64)
+    d = np.array(F_i, dtype=np.float64)
+    d[..., i] -= 1.0
+    grows = inc > 0.0
+    scale = np.where(grows, inc, 1.0)
+    s2 = np.maximum(np.einsum("...i,...ij,...j->...", d, np.asarray(P), d), 0.0) / scale**2
+    # e^(s2) (e^(s2) - 1) - 2 s2 e^(s2/2) + s2 as (m - s2) + m^2 - 2 s2 h, m = e^(s2) - 1,
+    # h = e^(s2/2) - 1: each term O(s2^2), so no digits cancel when s2 is small.
+    m = np.expm1(s2)
+    h = np.expm1(0.5 * s2)
+    var = scale**2 * np.maximum((m - s2) + m * m - 2.0 * s2 * h, 0.0)
+    return np.where(grows, var, 0.0)
 
 
 def make(

@@ -80,7 +80,7 @@ import numpy as np
 
 from estimators.augment import ConstantStates
 from estimators.base import Estimator, StepInfo, step_info
-from estimators.ekf import ExtendedKalmanFilter
+from estimators.ekf import EKFConfig, ExtendedKalmanFilter, lognormal_remainder_variance
 from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.interfaces import (
@@ -144,6 +144,7 @@ class MMConfig:
     weight_floor: float = 1e-8
     grid_states: tuple[str, ...] | None = None
     initial_weights: Literal["prior", "uniform"] = "prior"
+    lognormal_increments: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.grid_states is not None:
@@ -167,6 +168,11 @@ class MMConfig:
         if not (math.isfinite(floor) and 0.0 <= floor < 1.0):
             raise EstimatorConfigError(f"weight_floor must be in [0, 1), got {self.weight_floor}")
         object.__setattr__(self, "weight_floor", floor)
+        object.__setattr__(
+            self,
+            "lognormal_increments",
+            EKFConfig(lognormal_increments=self.lognormal_increments).lognormal_increments,
+        )
         if self.initial_weights not in ("prior", "uniform"):
             raise EstimatorConfigError(
                 f"initial_weights must be 'prior' or 'uniform', got {self.initial_weights!r}"
@@ -423,7 +429,20 @@ class MultipleModelEstimator(Estimator):
             )
         self._members = members
         self._single = members == 1
-        self._ekf = None if self._has_params else ExtendedKalmanFilter(dynamics, measurement)
+        ekf_config = EKFConfig(lognormal_increments=cfg.lognormal_increments)
+        self._ekf = (
+            None if self._has_params else ExtendedKalmanFilter(dynamics, measurement, ekf_config)
+        )
+        # Each lognormal state's index among the members' own (non-parameter) states.
+        r_list = r_idx.tolist()
+        self._lognormal: list[int] = []
+        for name in cfg.lognormal_increments:
+            i = layout.index(name)
+            if i not in r_list:
+                raise EstimatorConfigError(
+                    f"mm: lognormal_increments names {name!r}, a gridded parameter state"
+                )
+            self._lognormal.append(r_list.index(i))
         # The model the members' predict runs on: ConstantStates only append parameter
         # states (all pinned here, constant under f), so the bank calls the innermost
         # base model on its own states, once for the whole bank.
@@ -540,10 +559,16 @@ class MultipleModelEstimator(Estimator):
             self._u[:] = u
             u = self._u
         fx, F, Q = linearize_dynamics(self._core, Xc, u)
-        if self._core_full:
-            return fx, F, Q
-        r = self._r_idx
-        return fx[..., self._rs], F[..., r[:, None], r], Q[..., r[:, None], r]
+        if not self._core_full:
+            r = self._r_idx
+            fx, F, Q = fx[..., self._rs], F[..., r[:, None], r], Q[..., r[:, None], r]
+        if self._lognormal:
+            Q = np.array(Q, dtype=np.float64)
+            x_r = X[..., self._rs]
+            for i in self._lognormal:
+                inc = fx[..., i] - x_r[..., i]
+                Q[..., i, i] += lognormal_remainder_variance(inc, F[..., i, :], i, self._P)
+        return fx, F, Q
 
     def _predict(self, u: FloatArray) -> StepInfo | None:
         if self._ekf is not None:

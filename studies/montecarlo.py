@@ -32,7 +32,7 @@ from plant.output_paths import remove_stale_temporaries
 from studies.aggregate import StudyResults, load_results, summarise
 from studies.config import StudyConfig
 from studies.outputs import write_outputs, write_study_json
-from studies.runs import RunResult, execute_run, make_specs
+from studies.runs import RunResult, check_estimators_on_model, execute_run, make_specs
 from studies.storage import load_run, run_path, save_run
 
 __all__ = [
@@ -74,6 +74,7 @@ def run_study(
         Also write summary.json, runs.csv and report.md.
     """
     out = Path(out_dir)
+    check_estimators_on_model(study)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -221,6 +221,16 @@ def run_dynamics(
     return with_sensor_shift(dynamics, m.shift_walk_std) if m.estimate_shift else dynamics
 
 
+def check_estimators_on_model(study: StudyConfig) -> None:
+    """Build every estimator row once over the study's model, so that a setting only
+    the model can check (a state that it does not have, say) fails with the
+    estimator's one-line error before a run starts or anything is written."""
+    dynamics = run_dynamics(study)
+    measurement = _measurement(study, StateLayout.of(dynamics))
+    for e in study.estimators:
+        create(e.name, dynamics, measurement, e.settings_dict, np.random.default_rng(0))
+
+
 def _horizon_steps(study: StudyConfig, dt_s: float) -> int:
     """The longest forecast any controller of the study makes after its last step."""
     horizons = [study.stop.horizon_s]

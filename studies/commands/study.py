@@ -145,6 +145,7 @@ def check_estimators(studies) -> None:
     """Refuse, before anything runs, an unknown estimator or bad settings in any study."""
     from estimators import available, get, make_config
     from plant.errors import ConfigError
+    from studies.runs import check_estimators_on_model
 
     names = available()
     for study in studies:
@@ -155,3 +156,4 @@ def check_estimators(studies) -> None:
                     f"available: {', '.join(sorted(names))}"
                 )
             make_config(get(e.name).config_type, e.settings_dict, name=e.name)
+        check_estimators_on_model(study)  # settings that name the model's states

@@ -479,6 +479,19 @@ def test_the_bank_runs_on_the_shipped_nss_with_a_sensor_shift() -> None:
     ref = ekf.run(u, y)
     np.testing.assert_allclose(mm.member_means[3], ref.means[-1], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(mm.member_covs[3], ref.covs[-1], rtol=1e-8, atol=1e-14)
+    # ... and so with the dose's lognormal increment compensated, which widens it
+    lognormal = {"lognormal_increments": ["CEM_min"]}
+    mm_ln = create("mm", dyn, meas, {"points": 5, **lognormal})
+    mm_ln.reset(prior)
+    mm_ln.run(u, y)
+    ekf_ln = create("ekf", PinnedParameters(dyn), meas, lognormal)
+    ekf_ln.reset(Gaussian([*prior.mean[:n], mm.grid[3, 0]], np.diag(member)))
+    ref_ln = ekf_ln.run(u, y)
+    np.testing.assert_allclose(mm_ln.member_means[3], ref_ln.means[-1], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(mm_ln.member_covs[3], ref_ln.covs[-1], rtol=1e-8, atol=1e-14)
+    assert ref_ln.covs[60, 0, 0] > ref.covs[60, 0, 0]  # T while the dose rises
+    with pytest.raises(EstimatorConfigError, match="a gridded parameter state"):
+        create("mm", dyn, meas, {"lognormal_increments": ["sensor_shift"]})
 
 
 def test_each_gridded_state_reports_its_own_cells_variance() -> None:
