@@ -43,8 +43,29 @@ def test_every_example_is_tested() -> None:
     assert {p.name for p in (ROOT / "examples").glob("*.py")} == {
         "alpha_sweep.py",
         "custom_figure.py",
+        "held_out_mixes.py",
         "plugin_estimator.py",
     }
+
+
+def test_held_out_mixes_tabulates_every_joint_estimator_per_mix(tmp_path) -> None:
+    out = tmp_path / "held-out"
+    proc = _run(
+        str(ROOT / "examples" / "held_out_mixes.py"),
+        *("--runs", "1", "--steps", "30", "--executor", "local", "--out", str(out)),
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.splitlines()
+    assert lines[0].split() == ["coverage95", "nees_T_median", "err_after_stop_C"]
+    rows = lines[2:-1]  # pandas names each condition on its first row only
+    labels = ["ekf", "ukf", "pf", "fls", "mm", "bayes"]
+    assert [r.split()[-4] for r in rows] == labels * 3
+    assert [r.split()[0] for r in rows[:: len(labels)]] == ["prior-mix", "mix-b", "mix-c"]
+    runs = pd.read_csv(out / "runs.csv")
+    c = runs[runs.condition == "mix-c"].iloc[0]
+    assert (c.true_d_alpha, c.true_d_R, c.true_shift) == pytest.approx((0.25, -0.25, 0.35))
+    assert "Study `held-out`" in (out / "report.md").read_text()
 
 
 def test_alpha_sweep_tabulates_and_plots_the_error_against_its_size(tmp_path) -> None:
