@@ -37,9 +37,10 @@ Simon (2010), "Kalman filtering with state constraints: a survey".
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -225,8 +226,7 @@ class ExtendedKalmanFilter(Estimator):
             return fx, F, Q
         Q = np.array(Q, dtype=np.float64)  # the model's may be shared or read-only
         for i in self._lognormal:
-            extra = lognormal_remainder_variance(float(fx[i]) - float(self._x[i]), F[i], i, self._P)
-            Q[i, i] += extra
+            Q[i, i] += _remainder_variance_one(float(fx[i] - self._x[i]), F[i], i, self._P)
         return fx, F, Q
 
     def _predict_with(self, fx: FloatArray, F: FloatArray, Q: FloatArray) -> StepInfo | None:
@@ -349,6 +349,8 @@ def lognormal_remainder_variance(
     (``inc`` a scalar, ``F_i (n,)``, ``P (n, n)``) or a batch (``(B,)``, ``(B, n)``,
     ``(B, n, n)``); the result has ``inc``'s shape.
     """
+    if isinstance(inc, float | np.floating):  # one belief (the EKF's step)
+        return np.float64(_remainder_variance_one(float(inc), F_i, i, P))
     inc = np.asarray(inc, dtype=np.float64)
     d = np.array(F_i, dtype=np.float64)
     d[..., i] -= 1.0
@@ -361,6 +363,17 @@ def lognormal_remainder_variance(
     h = np.expm1(0.5 * s2)
     var = scale**2 * np.maximum((m - s2) + m * m - 2.0 * s2 * h, 0.0)
     return np.where(grows, var, 0.0)
+
+
+def _remainder_variance_one(inc: float, F_i: Any, i: int, P: Any) -> float:
+    """:func:`lognormal_remainder_variance` of one belief, in floats."""
+    if not inc > 0.0:
+        return 0.0
+    d = np.array(F_i, dtype=np.float64)
+    d[i] -= 1.0
+    s2 = max(float(d @ (P @ d)), 0.0) / (inc * inc)
+    m, h = math.expm1(s2), math.expm1(0.5 * s2)
+    return inc * inc * max((m - s2) + m * m - 2.0 * s2 * h, 0.0)
 
 
 def make(
