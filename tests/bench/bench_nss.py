@@ -103,8 +103,9 @@ def test_bench_dynamics_timing() -> None:
 
 
 def test_bench_parametric_vs_default() -> None:
-    """What one EKF step costs with the parameter states (n = 7), without (n = 5) and with
-    the body offset too (n = 8, :class:`nss.body.BodyOffset`)."""
+    """What one EKF step costs with the parameter states (n = 7), without (n = 5), with
+    the body offset too (n = 8, :class:`nss.body.BodyOffset`) and with the dose's
+    lognormal increment compensated (n = 7)."""
     from estimators import Gaussian, create
     from nss.body import BodyOffset
     from plant.sensors import CemMeasurement
@@ -113,7 +114,7 @@ def test_bench_parametric_vs_default() -> None:
     steps = 300
     u = np.where(np.arange(steps) < 100, 70.0, 37.0)
     cases: dict = {}
-    names = ("default", "parametric", "parametric+body")
+    names = ("default", "parametric", "parametric+body", "parametric+lognormal")
     for name in names:
         nss = load_dynamics(name.split("+")[0])
         n_par = len(nss.arch.parameters)
@@ -130,7 +131,9 @@ def test_bench_parametric_vs_default() -> None:
             dyn = BodyOffset(nss, nss.dose_law, 1e-4)
             x1, x0, P0 = np.r_[x1, 0.2], np.r_[x0, 0.0], [*P0, 0.25]
         prior = Gaussian(x0, np.diag(P0))
-        ekf = create("ekf", dyn, meas)
+        # the dose's lognormal increment (EKFConfig.lognormal_increments): what it costs
+        settings = {"lognormal_increments": ["CEM_min"]} if name.endswith("+lognormal") else {}
+        ekf = create("ekf", dyn, meas, settings)
 
         def run(ekf=ekf, prior=prior, y=y) -> None:
             ekf.reset(prior)
@@ -142,7 +145,8 @@ def test_bench_parametric_vs_default() -> None:
         cases[f"{name}/fj"] = ((lambda d=dyn, x=x1, v=u1: d.f_and_jacobian(x, v)), 500)
         cases[f"{name}/ekf"] = (run, 1)
     t = _median_times(cases)
-    print("\nOne EKF-style step, default (n=5), parametric (n=7) and with the body offset (n=8),")
+    print("\nOne EKF-style step, default (n=5), parametric (n=7), with the body offset (n=8)")
+    print("and with the dose's lognormal increment (n=7),")
     print("median of interleaved rounds:")
     for name in names:
         print(
