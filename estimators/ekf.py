@@ -68,9 +68,21 @@ from estimators.kalman import (
 )
 from estimators.layout import StateLayout
 
-__all__ = ["EKFConfig", "ExtendedKalmanFilter", "lognormal_remainder_variance", "make"]
+__all__ = [
+    "MAX_LOG_INCREMENT_VARIANCE",
+    "EKFConfig",
+    "ExtendedKalmanFilter",
+    "lognormal_remainder_variance",
+    "make",
+]
 
 _SHAPE_11 = (1, 1)
+
+#: The largest variance of the log increment that :func:`lognormal_remainder_variance`
+#: takes, ``s^2 = 9`` (a rate uncertain by a factor e^3 = 20 at one sd): the remainder's
+#: variance grows as ``e^(2 s^2)``, which past this is an overflow rather than a belief
+#: about the dose (over 3 runs of each `joint` condition it stayed below 1.2).
+MAX_LOG_INCREMENT_VARIANCE = 9.0
 
 
 StateRef = str | int
@@ -347,7 +359,8 @@ def lognormal_remainder_variance(
     ``F_i`` is the state's row of ``F`` (``e_i + inc dl/dx``), ``P`` the belief's
     covariance; ``s^2 = J P J^T`` with ``J = (F_i - e_i) / inc``. One belief
     (``inc`` a scalar, ``F_i (n,)``, ``P (n, n)``) or a batch (``(B,)``, ``(B, n)``,
-    ``(B, n, n)``); the result has ``inc``'s shape.
+    ``(B, n, n)``); the result has ``inc``'s shape. ``s^2`` is capped at
+    :data:`MAX_LOG_INCREMENT_VARIANCE`.
     """
     if isinstance(inc, float | np.floating):  # one belief (the EKF's step)
         return np.float64(_remainder_variance_one(float(inc), F_i, i, P))
@@ -356,7 +369,8 @@ def lognormal_remainder_variance(
     d[..., i] -= 1.0
     grows = inc > 0.0
     scale = np.where(grows, inc, 1.0)
-    s2 = np.maximum(np.einsum("...i,...ij,...j->...", d, np.asarray(P), d), 0.0) / scale**2
+    s2 = np.einsum("...i,...ij,...j->...", d, np.asarray(P), d) / scale**2
+    s2 = np.clip(s2, 0.0, MAX_LOG_INCREMENT_VARIANCE)
     # e^(s2) (e^(s2) - 1) - 2 s2 e^(s2/2) + s2 as (m - s2) + m^2 - 2 s2 h, m = e^(s2) - 1,
     # h = e^(s2/2) - 1: each term O(s2^2), so no digits cancel when s2 is small.
     m = np.expm1(s2)
@@ -371,7 +385,7 @@ def _remainder_variance_one(inc: float, F_i: Any, i: int, P: Any) -> float:
         return 0.0
     d = np.array(F_i, dtype=np.float64)
     d[i] -= 1.0
-    s2 = max(float(d @ (P @ d)), 0.0) / (inc * inc)
+    s2 = min(max(float(d @ (P @ d)), 0.0) / (inc * inc), MAX_LOG_INCREMENT_VARIANCE)
     m, h = math.expm1(s2), math.expm1(0.5 * s2)
     return inc * inc * max((m - s2) + m * m - 2.0 * s2 * h, 0.0)
 

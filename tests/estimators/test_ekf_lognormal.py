@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from estimators import EKFConfig, ExtendedKalmanFilter, Gaussian
-from estimators.ekf import lognormal_remainder_variance
+from estimators.ekf import MAX_LOG_INCREMENT_VARIANCE, lognormal_remainder_variance
 from estimators.errors import EstimatorConfigError
 from estimators.linear import LinearMeasurement
 
@@ -138,3 +138,23 @@ def test_a_study_row_naming_a_state_the_model_lacks_fails_before_writing(tmp_pat
     assert (
         main(["study", str(toml), "--executor", "local", "--no-recording", "--out", str(out)]) == 0
     )
+
+
+def test_a_batch_of_beliefs_gets_each_ones_variance() -> None:
+    rng = np.random.default_rng(5)
+    B, n = 6, 3
+    L = rng.normal(size=(B, n, n)) * 0.4
+    P = L @ np.swapaxes(L, 1, 2)
+    F_i = rng.normal(size=(B, n))
+    inc = np.array([0.5, 2.0, 0.0, -1.0, 1e-3, 0.8])  # none where the dose does not grow
+    got = lognormal_remainder_variance(inc, F_i, 1, P)
+    one = [
+        lognormal_remainder_variance(float(c), f, 1, p) for c, f, p in zip(inc, F_i, P, strict=True)
+    ]
+    assert got.shape == (B,) and got[2] == got[3] == 0.0
+    np.testing.assert_allclose(got, np.array(one), rtol=1e-12, atol=0.0)
+    # a belief far wider than the increment (s^2 ~ 1e5 here) is capped, not an overflow
+    s2_cap = MAX_LOG_INCREMENT_VARIANCE
+    e = math.exp(s2_cap)
+    capped = 1e-3**2 * (e * (e - 1) - 2 * s2_cap * math.sqrt(e) + s2_cap)
+    assert np.isfinite(got).all() and got[4] == pytest.approx(capped, rel=1e-12)
