@@ -19,6 +19,7 @@ import numpy as np
 
 from control.governor import GOVERNOR
 from control.registry import only_stops
+from studies.bayes import BayesGrid
 from studies.config import BAYES
 from studies.runs import ORACLE, TRUE_PARAMETER
 
@@ -161,36 +162,37 @@ def _parameter_table(
     return lines
 
 
-#: The exact posterior's uniform priors: each parameter's range is +- the study's
-#: ``[prior]`` half-width of that name (:meth:`studies.bayes.BayesGrid.for_study`).
-_BAYES_RANGES = (
-    ("d_alpha", "d_alpha_halfwidth"),
-    ("d_R", "d_R_halfwidth"),
-    ("shift", "sensor_shift_halfwidth"),
-)
+def _range_text(lo: float, hi: float) -> str:
+    return f"+-{hi:g}" if lo == -hi else f"{lo:g} to {hi:g}"
 
 
 def _outside_bayes_prior_text(study: Any, runs: list[Any]) -> str | None:
     """How many runs drew a truth outside the ranges ``bayes`` integrates over, or None.
 
-    Such a run's exact posterior piles up at the edge of its range with little spread,
-    so its NEES measures the wrong prior, not the estimator (one such run can carry the
+    The ranges are those of the study's :meth:`studies.bayes.BayesGrid.for_study`. Such
+    a run's exact posterior piles up at the edge of its range with little spread, so its
+    NEES measures the wrong prior, not the estimator (one such run can carry the
     condition's mean NEES to 1e13).
     """
     if not study.has_bayes or not runs:
         return None
-    limits = [(name, float(getattr(study.prior, field))) for name, field in _BAYES_RANGES]
-    outside = {name: 0 for name, _ in limits}
+    grid = BayesGrid.for_study(study)
+    limits = {name: getattr(grid, f"{name}_range") for name in ("d_alpha", "d_R", "shift")}
+    outside = dict.fromkeys(limits, 0)
     n_out = 0
     for r in runs:
-        beyond = [n for n, h in limits if abs(r.truth.get(n, 0.0)) > h * (1.0 + 1e-9)]
+        beyond = [
+            n
+            for n, (lo, hi) in limits.items()
+            if not lo - 1e-9 <= r.truth.get(n, 0.5 * (lo + hi)) <= hi + 1e-9
+        ]
         for n in beyond:
             outside[n] += 1
         n_out += bool(beyond)
     if not n_out:
         return None
     which = ", ".join(f"{n} in {c}" for n, c in outside.items() if c)
-    ranges = ", ".join(f"{n} +-{h:g}" for n, h in limits)
+    ranges = ", ".join(f"{n} {_range_text(*limits[n])}" for n in limits)
     return (
         f"{n_out} of {len(runs)} runs drew a truth outside the prior of `bayes` ({ranges}; "
         f"outside: {which}): there its posterior piles up at the range's edge, and its "
