@@ -437,7 +437,10 @@ class MultipleModelEstimator(Estimator):
         r_list = r_idx.tolist()
         self._lognormal: list[int] = []
         for name in cfg.lognormal_increments:
-            i = layout.index(name)
+            try:
+                i = layout.index(name)
+            except EstimatorConfigError as exc:
+                raise EstimatorConfigError(f"mm: lognormal_increments: {exc}") from None
             if i not in r_list:
                 raise EstimatorConfigError(
                     f"mm: lognormal_increments names {name!r}, a gridded parameter state"

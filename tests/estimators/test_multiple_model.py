@@ -492,6 +492,8 @@ def test_the_bank_runs_on_the_shipped_nss_with_a_sensor_shift() -> None:
     assert ref_ln.covs[60, 0, 0] > ref.covs[60, 0, 0]  # T while the dose rises
     with pytest.raises(EstimatorConfigError, match="a gridded parameter state"):
         create("mm", dyn, meas, {"lognormal_increments": ["sensor_shift"]})
+    with pytest.raises(EstimatorConfigError, match=r"^mm: lognormal_increments: no state named"):
+        create("mm", dyn, meas, {"lognormal_increments": ["dose"]})
 
 
 def test_each_gridded_state_reports_its_own_cells_variance() -> None:
