@@ -506,6 +506,15 @@ class MultipleModelEstimator(Estimator):
         P[:, r[:, None], r] = np.reshape(self._P, (self._members, r.size, r.size))
         return P
 
+    def posterior_components(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The belief as the mixture it is: ``(weights (M,), means (M, n), covs (M, n, n))``.
+
+        Without the grid cells' widths that :attr:`estimate` adds to the gridded
+        parameters: what :class:`~estimators.noise_adaptive.NoiseAdaptive` learns the
+        sensor's noise from, each member's residual being its own.
+        """
+        return self.weights, self.member_means, self.member_covs
+
     # ----------------------------------------------------------------- hooks
     def _reset(self, prior: Gaussian) -> None:
         cfg: MMConfig = self.config

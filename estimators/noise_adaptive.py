@@ -37,11 +37,19 @@ covariance.
 
 The wrapper needs nothing of the estimator but the :class:`Estimator` interface; it
 drives the wrapped estimator's hooks with a scaled view of the measurement
-(:class:`ScaledNoise`). It reads the estimator's posterior as a Gaussian, so it
-suits those whose covariance is their belief: the EKF, UKF, FLS and PF, not ``mm``,
-whose reported covariance includes its grid cells' widths (measured over the nominal
-tissue and sensor, 20 runs: ``mm``'s scale rises to about 2.3 and its coverage of T
-falls to 0.78-0.84; in one of those runs the EKF's settles at 0.84).
+(:class:`ScaledNoise`). It reads the estimator's posterior as a Gaussian, which suits
+those whose covariance is their belief: the EKF, UKF, FLS and PF. An estimator whose
+belief is a mixture says so with a ``posterior_components()`` method, ``(weights (M,),
+means (M, n), covs (M, n, n))``, and the sums above are then the weighted sums of the
+components' (the expectation under the mixture). ``mm`` has one: its reported
+covariance adds its grid cells' widths, which the single-Gaussian sums read as sensor
+noise (over the nominal tissue and sensor, 20 runs: a scale of about 2.3, coverage of
+T 0.78-0.84). From its members the scale ends at 0.94-1.01 where the sensor is the
+assumed one (the ``joint`` conditions, 40 runs each). But under a sensor twice as noisy
+(random +-40 %) it ends at 1.9, not 4: the weights favour the members whose residuals
+are smallest, and its coverage there rises only from 0.72 to 0.74; over the 15
+conditions its coverage is in [0.90, 0.995] in 12 instead of 13, the mean NEES of T in
+its band in 7 instead of 5. The ``joint`` preset's ``mm`` does not learn it.
 
 Measured on the ``joint`` conditions (20 runs each, ``necrotherm study`` with
 ``[measurement] estimate_noise = true``): under a sensor with twice the random error
@@ -241,6 +249,10 @@ class NoiseAdaptive(Estimator):
 
     def _learn(self, y: FloatArray, measurement: Measurement) -> None:
         """The inverse-gamma update from the wrapped estimator's new posterior."""
+        components = getattr(self.inner, "posterior_components", None)
+        if components is not None:
+            self._learn_mixture(y, measurement, *components())
+            return
         g = self.inner._estimate()
         y_hat, H, R = linearize_measurement(measurement, g.mean)
         p = y.shape[0]
@@ -256,6 +268,28 @@ class NoiseAdaptive(Estimator):
         if math.isfinite(q) and math.isfinite(w):
             self._a += 0.5 * w * p
             self._b += 0.5 * max(q - (1.0 - w) * p, 0.0)
+
+    def _learn_mixture(
+        self,
+        y: FloatArray,
+        measurement: Measurement,
+        weights: FloatArray,
+        means: FloatArray,
+        covs: FloatArray,
+    ) -> None:
+        """The same update with the posterior a mixture of Gaussians: each sum is the
+        weighted sum of the components' (the expectation under the mixture)."""
+        y_hat, H, R = linearize_measurement(measurement, means)  # (M, p), (M, p, n), (M, p, p)
+        p = y.shape[0]
+        r = y - y_hat
+        E = r[:, :, None] * r[:, None, :] + H @ covs @ np.swapaxes(H, -1, -2)
+        q = np.trace(np.linalg.solve(R, E), axis1=-2, axis2=-1)
+        w = sensor_share(measurement, means)
+        ok = np.isfinite(q) & np.isfinite(w)
+        if ok.any():
+            wk = weights[ok] / weights[ok].sum()
+            self._a += 0.5 * p * float(wk @ w[ok])
+            self._b += 0.5 * float(wk @ np.maximum(q[ok] - (1.0 - w[ok]) * p, 0.0))
 
     def _estimate(self) -> Gaussian:
         return self.inner._estimate()

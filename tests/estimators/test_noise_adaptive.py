@@ -150,3 +150,31 @@ def test_reset_forgets_the_learned_scale_and_the_runs_repeat() -> None:
         means.append([est.step(0.0, y).mean[0] for y in ys])
         assert est.noise_scale > 2.0
     np.testing.assert_array_equal(means[0], means[1])
+
+
+def test_a_bank_learns_from_its_members_not_from_the_grid_cells_widths() -> None:
+    """Over ``mm`` the expected squared residual is the weighted sum of the members'
+    (the expectation under the mixture it is), each at its own mean and covariance;
+    the grid cells' widths that its :attr:`estimate` reports are not noise."""
+    from estimators.augment import ConstantStates
+    from estimators.testing import linear_problem
+
+    base = linear_problem(np.random.default_rng(3), steps=5)
+    dyn = ConstantStates(base.dynamics, ("bias",), walk_std=0.01)
+    R = base.measurement.R
+    meas = LinearMeasurement([[1.0, 0.5, 1.0]], R)
+    prior = Gaussian([*base.prior.mean, 0.0], np.diag([0.5, 0.3, 0.35**2]))
+    nu = 4.0
+    est = NoiseAdaptive(create("mm", dyn, meas, {"points": 3}), NoiseScaleConfig(prior_readings=nu))
+    est.reset(prior)
+    y = base.y[0] + 0.7
+    est.step(base.u[0], y)
+    w, m, P = est.inner.weights, est.inner.member_means, est.inner.member_covs
+    H = meas.H[0]
+    q = [((y[0] - H @ m[i]) ** 2 + H @ P[i] @ H) / R[0, 0] for i in range(3)]
+    expected = (nu / 2 + float(w @ q) / 2) / (nu / 2 + 0.5)
+    assert est.noise_scale == pytest.approx(expected, rel=1e-12)
+    # the mixture's one Gaussian, cell widths included, reads more noise
+    g = est.estimate
+    q_mix = ((y[0] - H @ g.mean) ** 2 + H @ g.cov @ H) / R[0, 0]
+    assert (nu / 2 + q_mix / 2) / (nu / 2 + 0.5) > 1.05 * expected
