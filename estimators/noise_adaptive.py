@@ -206,6 +206,8 @@ class NoiseAdaptive(Estimator):
             )
         super().__init__(inner.dynamics, inner.measurement, config, None)
         self.inner = inner
+        # resolved once: the lookup would otherwise run at every reading
+        self._components = getattr(inner, "posterior_components", None)
         nu = self.config.prior_readings
         self._a0 = self._b0 = 0.5 * nu
         self._a, self._b = self._a0, self._b0
@@ -249,9 +251,8 @@ class NoiseAdaptive(Estimator):
 
     def _learn(self, y: FloatArray, measurement: Measurement) -> None:
         """The inverse-gamma update from the wrapped estimator's new posterior."""
-        components = getattr(self.inner, "posterior_components", None)
-        if components is not None:
-            self._learn_mixture(y, measurement, *components())
+        if self._components is not None:
+            self._learn_mixture(y, measurement, *self._components())
             return
         g = self.inner._estimate()
         y_hat, H, R = linearize_measurement(measurement, g.mean)
