@@ -96,6 +96,10 @@ class ControlContext:
     plant
         The true plant, for a controller handed the truth (the oracle); None
         for every other controller.
+    family
+        The plant family and prior, for a controller that knows the physics up to
+        its parameters (:class:`studies.bayes_stop.PlantFamily`, the ``bayes``
+        stop); None for every other controller.
     """
 
     dt_s: float
@@ -103,6 +107,7 @@ class ControlContext:
     dynamics: Any
     plan_C: np.ndarray | None = None
     plant: Any = None
+    family: Any = None
 
     @property
     def layout(self) -> StateLayout:

@@ -8,7 +8,9 @@ entry point::
     hold = "my_package.hold:REGISTRATION"
 
 ``traits={"needs_estimator": False}`` marks a controller that runs without an
-estimator (it is given the true plant instead, as the oracle is).
+estimator (it is given the true plant instead, as the oracle is); with
+``"needs_family": True`` too it is given the plant family instead of the truth
+(``ControlContext.family``, as the ``bayes`` stop is).
 """
 
 from __future__ import annotations
@@ -34,7 +36,14 @@ from control.stop import (
 )
 from plant.registry import Registration, Registry
 
-__all__ = ["CONTROLLERS", "ENTRY_POINT_GROUP", "make_controller", "needs_estimator", "only_stops"]
+__all__ = [
+    "CONTROLLERS",
+    "ENTRY_POINT_GROUP",
+    "make_controller",
+    "needs_estimator",
+    "needs_family",
+    "only_stops",
+]
 
 ENTRY_POINT_GROUP = "necrotherm.controllers"
 
@@ -90,8 +99,16 @@ CONTROLLERS = Registry(
             oracle.ORACLE,
             GOVERNOR_NAME,
         )
-    },
+    }
+    # The predictive rule on the exact posterior lives beside that posterior (studies.bayes).
+    | {"bayes": "studies.bayes_stop:REGISTRATION"},
 )
+
+
+def needs_family(name: str) -> bool:
+    """Whether the controller ``name`` is built from the plant family
+    (``ControlContext.family``) instead of the truth or an estimator's belief."""
+    return bool(CONTROLLERS.get(name).traits.get("needs_family", False))
 
 
 def needs_estimator(name: str) -> bool:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from control import ControlContext, RecordedPlant, SimulationRecord, make_controller, simulate
+from control.registry import needs_family
 from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
 from estimators import (
@@ -39,7 +40,8 @@ from plant.protocols import parse as parse_protocol
 from plant.sensor_timing import at_capture_time, latency_steps
 from plant.sensors import SampledSensor
 from plant.target import TargetPlant
-from studies.bayes import BayesPosterior, condition_posterior
+from studies.bayes import BayesGrid, BayesPosterior, condition_posterior, nominal_plant
+from studies.bayes_stop import PlantFamily
 from studies.config import BAYES, OPEN_LOOP_PROTOCOL, Condition, Row, StudyConfig
 from studies.metrics import RunSeries, run_metrics
 from studies.wiring import SENSOR_SHIFT, assumed_dynamics, prior_belief, with_sensor_shift
@@ -421,12 +423,22 @@ def _run_row(
     Returns the record and the controller (whose ``plans``, for a planning one, the
     representative runs keep)."""
     study = spec.study
+    family = None
+    if needs_family(row.controller.name):  # it knows the physics, not the truth
+        family = PlantFamily(
+            nominal=nominal_plant(study),
+            depth_m=study.plant.depth_m,
+            grid=BayesGrid.for_study(study),
+            law=law,
+            latency_steps=latency_steps(cond.error_models()),
+        )
     context = ControlContext(
         dt_s=plant.dt_s,
         steps=study.steps,
         dynamics=dynamics,
         plan_C=plan_C,
-        plant=None if row.estimator is not None else plant,
+        plant=None if row.estimator is not None or family is not None else plant,
+        family=family,
     )
     controller = make_controller(
         row.controller.name, context, row.controller.settings_with(study.stop)

@@ -1,0 +1,278 @@
+"""The predictive stop over the exact posterior: what a calibrated belief can deliver.
+
+The closed-loop counterpart of the ``bayes`` row (:mod:`studies.bayes`). The
+controller ``bayes`` knows the plant up to the four numbers of that module's family
+(``d_alpha``, ``d_R``, the sensor's ``shift``, the body offset ``delta``), with the
+estimators' own prior over them (the study's ``[prior]``), and nothing else of the
+truth. Each step it conditions its grid posterior on the reading, then applies the
+predictive rule of :mod:`control.stop` to the posterior's forecast: it stops when the
+mean plus ``z`` standard deviations of the peak at the target after one more step,
+then off, reaches ``T_limit - margin``. Its dose is therefore the most a stop rule
+can deliver from what the readings say, at that confidence, when its belief is exact;
+the ``oracle``'s is the most any stop can deliver. A filter's row between the two
+shows how much of the gap is its belief.
+
+The family is that of :mod:`studies.bayes` (FEM step responses at the target, body
+offset by superposition, trapezoid CEM43), on a discrete grid:
+
+- ``d_alpha`` on ``d_alpha_count`` equally spaced nodes of the prior's range, their
+  responses the cubic spline through the study grid's FEM knots (13 by default);
+- ``d_R`` on ``d_R_count`` nodes, the offset on the ``"grid"`` rule's
+  ``delta_count`` cells (each weighted by its prior mass), equal weights otherwise;
+- the shift integrated exactly over its uniform prior
+  (:func:`studies.bayes._shift_integral`).
+
+The sensor law is taken as Gaussian with the condition's relative variance (at least
+``min_rel_std``) and the dose floor of :class:`plant.sensors.CemMeasurement`: the
+noise model the estimators are given, so the row bounds a filter with the same
+assumptions and no model error. A reading's latency (the ``timing`` error) is known
+and applied: a late reading is conditioned on the dose at its acquisition.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from control.interfaces import NO_STOP, OFF_C, ControlContext
+from control.stop import SafetyStop, StopParams, check_horizon
+from estimators import Gaussian
+from plant.dataset import PlantConfig
+from plant.errors import ConfigError
+from plant.registry import Registration
+from plant.sensors import CemSensor
+from plant.validation import check_count, check_nonnegative
+from studies.bayes import BayesGrid, _family_responses, _shift_integral, _Stats
+
+__all__ = ["BAYES_STOP", "REGISTRATION", "BayesStop", "BayesStopParams", "PlantFamily"]
+
+#: Registry name (and row label) of the controller.
+BAYES_STOP = "bayes"
+#: Largest grid (points over d_alpha, d_R and the offset) a run may ask for.
+_MAX_POINTS = 200_000
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlantFamily:
+    """What a controller that knows the physics up to its parameters is built from.
+
+    Attributes
+    ----------
+    nominal
+        The study's plant before any condition's errors.
+    depth_m
+        Target depth (m).
+    grid
+        The prior ranges, the offset's prior sd and the likelihood's guards
+        (:meth:`studies.bayes.BayesGrid.for_study`).
+    law
+        The condition's sensor law (its random error; its shift is the unknown).
+    latency_steps
+        Steps by which a reading arrives after its acquisition.
+    """
+
+    nominal: PlantConfig
+    depth_m: float
+    grid: BayesGrid
+    law: CemSensor
+    latency_steps: int = 0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BayesStopParams(StopParams):
+    """The predictive rule's settings and the grid's resolution.
+
+    Parameters
+    ----------
+    margin_C, z, horizon_s
+        As :class:`control.stop.PredictiveParams`.
+    d_alpha_count, d_R_count, delta_count
+        Nodes of each parameter (one where its prior range has no width).
+    """
+
+    margin_C: float = 0.0
+    z: float = 2.0
+    horizon_s: float = 60.0
+    d_alpha_count: int = 25
+    d_R_count: int = 13
+    delta_count: int = 41
+
+    def __post_init__(self) -> None:
+        super(BayesStopParams, self).__post_init__()
+        check_nonnegative("margin_C", self.margin_C)
+        check_nonnegative("z", self.z)
+        check_horizon(self.horizon_s)
+        for name in ("d_alpha_count", "d_R_count", "delta_count"):
+            check_count(name, getattr(self, name))
+        if self.d_alpha_count * self.d_R_count * self.delta_count > _MAX_POINTS:
+            raise ConfigError(
+                f"the bayes stop's grid may hold at most {_MAX_POINTS} points, got "
+                f"{self.d_alpha_count} x {self.d_R_count} x {self.delta_count}"
+            )
+
+
+def _nodes(lo: float, hi: float, count: int) -> np.ndarray:
+    return np.array([0.5 * (lo + hi)]) if lo == hi else np.linspace(lo, hi, count)
+
+
+class BayesStop(SafetyStop):
+    """The predictive rule on the exact grid posterior over the plant family."""
+
+    params: BayesStopParams
+
+    def __init__(self, context: ControlContext, params: BayesStopParams) -> None:
+        family: PlantFamily | None = getattr(context, "family", None)
+        if family is None:
+            raise ConfigError("the bayes stop needs the plant family (ControlContext.family)")
+        super().__init__(context, params)
+        nominal, grid = family.nominal, family.grid
+        self._horizon = round(params.horizon_s / context.dt_s)
+        length = context.steps + self._horizon + 2
+        knots = grid.d_alpha_nodes
+        free, unit = _family_responses(
+            nominal, tuple(float(d) for d in knots), length, float(family.depth_m)
+        )
+        d_alphas = _nodes(*grid.d_alpha_range, params.d_alpha_count)
+        if knots.size > 1:
+            free = CubicSpline(knots, free, axis=0)(d_alphas)
+            unit = CubicSpline(knots, unit, axis=0)(d_alphas)
+        self._free, self._unit = np.asarray(free), np.asarray(unit)  # (n_a, length + 1)
+        d_Rs = _nodes(*grid.d_R_range, params.d_R_count)
+        self._R_high = np.array([nominal.cem.with_errors(float(d)).R_high for d in d_Rs])
+        self._R_low, self._bp = nominal.cem.R_low, nominal.cem.breakpoint_C
+        deltas, prior = BayesGrid(
+            T_std_C=grid.T_std_C, delta_count=params.delta_count, delta_span_sd=grid.delta_span_sd
+        ).delta_nodes()
+        self._deltas = deltas
+        self._log_prior_d = np.log(prior)
+        self._shift_range = grid.shift_range
+        self._sigma = max(family.law.rel_std, grid.min_rel_std)
+        self._floor = grid.floor_min
+        self._T_blood = nominal.tissue.T_blood_C
+        self._dt_min = nominal.scheme.dt_s / 60.0
+        self._latency = int(family.latency_steps)
+        shape = (d_alphas.size, d_Rs.size, deltas.size)
+        self._stats = {name: np.zeros(shape) for name in ("base", "A", "B", "Q")}
+        self._cem = np.zeros(shape)
+        # The family's dose at each step a late reading may still refer to.
+        self._cem_past: collections.deque[np.ndarray] = collections.deque(
+            [self._cem.copy()], maxlen=self._latency + 1
+        )
+        self._u: list[float] = []  # the inputs applied, u[j] during step j -> j + 1
+        self._T_now = self._temperatures(0)
+        #: The posterior's share of each ``(d_alpha, delta)`` point (the last step's).
+        self.weights = np.full((d_alphas.size, deltas.size), 1.0 / (d_alphas.size * deltas.size))
+
+    # ------------------------------------------------------------------ the family
+    def _response(self, k: int, future_C: list[float]) -> np.ndarray:
+        """Target T of every ``(d_alpha, delta)`` at steps ``k + 1 .. k + len(future)``
+        under the inputs applied so far, then ``future_C`` from step ``k`` on."""
+        u = np.array([*self._u[:k], *future_C])
+        du = np.diff(u, prepend=self._T_blood)
+        steps = np.arange(k + 1, k + 1 + len(future_C))
+        j = np.flatnonzero(du)
+        lag = steps[:, None] - j[None, :]  # (M, J); du[j] acts from step j + 1
+        on = lag > 0
+        T37 = self._free[:, steps] + np.einsum(
+            "amj,j->am", np.where(on, self._unit[:, np.maximum(lag, 0)], 0.0), du[j]
+        )
+        body = 1.0 - self._unit[:, steps]
+        return T37[:, None, :] + self._deltas[None, :, None] * body[:, None, :]
+
+    def _temperatures(self, k: int) -> np.ndarray:
+        """Target T of every ``(d_alpha, delta)`` at step ``k``, (n_a, n_d)."""
+        if k == 0:
+            T37 = self._free[:, 0]
+            return T37[:, None] + self._deltas[None, :] * (1.0 - self._unit[:, :1])
+        return self._response(k - 1, [self._u[k - 1]])[..., 0]
+
+    def _advance(self, k: int) -> None:
+        """The family's T and dose at step ``k``, from the inputs up to step ``k - 1``."""
+        T_prev, self._T_now = self._T_now, self._temperatures(k)
+        exponent = self._bp - 0.5 * (T_prev + self._T_now)  # (n_a, n_d)
+        rate = np.where(
+            exponent[:, None, :] > 0.0,
+            np.power(self._R_low, exponent)[:, None, :],
+            np.power(self._R_high[None, :, None], exponent[:, None, :]),
+        )
+        self._cem = self._cem + rate * self._dt_min
+        self._cem_past.append(self._cem)
+
+    def _condition(self, y: float, lag: int) -> None:
+        """Condition on a reading of the dose ``lag`` steps ago (Gaussian law, as the
+        ``gaussian`` likelihood of :mod:`studies.bayes`: ``log L(s) = base - (Q - 2 B s +
+        A s^2) / 2``)."""
+        if lag >= len(self._cem_past):
+            return  # taken before the run began
+        cem = self._cem_past[-1 - lag]
+        V = self._sigma**2 * (cem * cem + self._floor**2)
+        r = y - cem  # the residual at s = 0
+        st = self._stats
+        st["base"] -= 0.5 * np.log(2.0 * math.pi * V)
+        st["A"] += cem * cem / V
+        st["B"] += cem * r / V
+        st["Q"] += r * r / V
+
+    def _posterior(self) -> np.ndarray:
+        """The posterior's weights over ``(d_alpha, delta)``, the shift and d_R summed."""
+        log_w, _, _ = _shift_integral(_Stats(**self._stats), self._shift_range)
+        log_w = log_w + self._log_prior_d[None, None, :]
+        w = np.exp(log_w - log_w.max()).sum(axis=1)
+        return w / w.sum()
+
+    # ----------------------------------------------------------------- controller
+    def act(self, t_s: float, belief: Gaussian | None, y: np.ndarray) -> float:
+        """Condition on the reading taken now, then the stop check (see the module)."""
+        if self.stop_reason != NO_STOP:
+            return OFF_C
+        k = round(t_s / self.context.dt_s)
+        if k != len(self._u):
+            raise ConfigError(
+                f"the bayes stop is called once per step from step 0: expected step "
+                f"{len(self._u)}, got {k}"
+            )
+        if k > 0:
+            self._advance(k)
+        value = float(y[0])
+        if value == value:  # NaN: nothing arrived
+            self._condition(value, self._latency)
+        u = super().act(t_s, belief, y)
+        self._u.append(u)
+        return u
+
+    def _peak(self, k: int, u_now_C: float, continue_steps: int) -> tuple[float, float]:
+        """Mean and sd of the peak after ``continue_steps`` more at ``u_now_C``, then off."""
+        future = [u_now_C] * continue_steps + [OFF_C] * self._horizon
+        peaks = self._response(k, future).max(axis=-1)
+        w = self.weights
+        mean = float(np.sum(w * peaks))
+        return mean, math.sqrt(max(float(np.sum(w * (peaks - mean) ** 2)), 0.0))
+
+    def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
+        k = len(self._u)
+        self.weights = self._posterior()
+        p = self.params
+        mean, sd = self._peak(k, u_now_C, 1)
+        stop = mean + p.z * sd >= p.T_limit_C - p.margin_C
+        if stop:
+            now_mean, now_sd = self._peak(k, u_now_C, 0)
+            self.decision = {"forecast_peak_C": now_mean, "forecast_peak_std_C": now_sd}
+        return bool(stop)
+
+
+def make(context: ControlContext, params: BayesStopParams) -> BayesStop:
+    """Factory used by the registry (the constructor)."""
+    return BayesStop(context, params)
+
+
+REGISTRATION = Registration(
+    BAYES_STOP,
+    BayesStop,
+    BayesStopParams,
+    "the predictive rule on the exact posterior over the plant family (the calibrated bound)",
+    {"needs_estimator": False, "needs_family": True},
+)

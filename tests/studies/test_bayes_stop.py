@@ -1,0 +1,129 @@
+"""The ``bayes`` stop: the predictive rule on the exact posterior over the plant family."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from control.interfaces import ControlContext
+from control.registry import make_controller, needs_estimator, needs_family, only_stops
+from plant import CemSensor, Domain, PlantConfig
+from plant.errors import ConfigError
+from plant.protocols import parse as parse_protocol
+from plant.target import TargetPlant
+from studies.bayes import BayesGrid, grid_posterior
+from studies.bayes_stop import PlantFamily
+from studies.config import study_from_dict
+from studies.runs import RunSpec, execute_run
+
+NOMINAL = PlantConfig(domain=Domain(dim=1, cells_x=20))
+DEPTH_M = 0.003
+K = 60
+U = parse_protocol("step-off:40").values(K + 1, 1.0)
+
+
+def _controller(grid: BayesGrid, law: CemSensor, **settings: object):
+    family = PlantFamily(nominal=NOMINAL, depth_m=DEPTH_M, grid=grid, law=law)
+    context = ControlContext(dt_s=1.0, steps=K, dynamics=None, plan_C=U, family=family)
+    return make_controller("bayes", context, settings)
+
+
+def test_its_posterior_is_the_grid_posterior_of_the_same_nodes(rng):
+    """Conditioned step by step on the readings of an open-loop run, its weights over
+    (d_alpha, delta) give the discrete grid posterior's means of both at every step."""
+    grid = BayesGrid(
+        continuous=False,
+        d_alpha_count=5,
+        d_R_count=3,
+        shift_range=(0.1, 0.1),
+        shift_count=1,
+        delta_count=7,
+    )
+    law = CemSensor(random_halfwidth=0.2, noise="gaussian")
+    plant = TargetPlant(NOMINAL, K, DEPTH_M, (), 0.3)
+    cem = [plant.truth.CEM_min] + [plant.step(float(U[k])).CEM_min for k in range(K)]
+    y = np.array(cem) * (1.1 + rng.normal(0.0, law.rel_std, K + 1))
+    y[0] = math.nan
+    post = grid_posterior(NOMINAL, DEPTH_M, U, y, law, grid)
+    # A limit it never reaches: it plays the protocol and conditions on every reading.
+    stop = _controller(grid, law, T_limit_C=90.0, d_alpha_count=5, d_R_count=3, delta_count=7)
+    a_nodes, (d_nodes, _) = grid.d_alpha_nodes, grid.delta_nodes()
+    checked = 0
+    for k in range(K + 1):
+        assert stop.act(float(k), None, y[k : k + 1]) == U[k]
+        w = stop.weights
+        if k >= 20:  # once the dose reads something
+            assert np.sum(w.sum(axis=1) * a_nodes) == pytest.approx(post.d_alpha_mean[k], abs=1e-9)
+            assert np.sum(w.sum(axis=0) * d_nodes) == pytest.approx(post.delta_mean_C[k], abs=1e-9)
+            checked += 1
+    assert checked == K - 19
+    assert post.d_alpha_std[K] < 0.5 * post.d_alpha_std[20]  # the readings told it something
+
+
+def _study(**prior: float) -> dict:
+    return {
+        "name": "bs",
+        "kind": "closed_loop",
+        "runs": 2,
+        "steps": 90,
+        "seed": 3,
+        "model": "paper",
+        "plant": {"dim": 1, "cells_x": 40},
+        "prior": prior,
+        "controllers": ["oracle", "bayes"],
+        "conditions": [{"name": "nominal", "random_halfwidth": 0.2, "protocol": "constant:70"}],
+    }
+
+
+def test_knowing_the_plant_it_stops_where_the_oracle_does():
+    """With a prior that is a point at the truth, its forecast is the true peak's."""
+    study = study_from_dict(
+        _study(T_std_C=0.0, d_alpha_halfwidth=0.0, d_R_halfwidth=0.0, sensor_shift_halfwidth=0.0)
+    )
+    for run in range(2):
+        m = execute_run(RunSpec(study, 0, run)).metrics
+        assert m["bayes"]["stop_time_s"] == m["oracle"]["stop_time_s"] > 0
+        assert m["bayes"]["cem_delivered_min"] == pytest.approx(
+            m["oracle"]["cem_delivered_min"], rel=1e-9
+        )
+        assert m["bayes"]["forecast_peak_std_C"] == 0.0
+        assert m["bayes"]["forecast_peak_C"] == pytest.approx(
+            m["bayes"]["peak_T_after_stop_C"], abs=1e-9
+        )
+
+
+def test_an_uncertain_prior_stops_earlier_than_the_oracle_and_below_the_limit():
+    m = execute_run(RunSpec(study_from_dict(_study()), 0, 0)).metrics
+    assert m["bayes"]["forecast_peak_std_C"] > 0.01
+    assert m["bayes"]["stop_time_s"] < m["oracle"]["stop_time_s"]
+    assert m["bayes"]["peak_T_C"] < 46.0
+    assert m["bayes"]["forecast_band_holds"] == 1.0
+
+
+def test_it_is_a_stop_built_from_the_family_not_the_truth():
+    assert only_stops("bayes") and needs_family("bayes") and not needs_estimator("bayes")
+    context = ControlContext(dt_s=1.0, steps=K, dynamics=None, plant=object())
+    with pytest.raises(ConfigError, match="plant family"):
+        make_controller("bayes", context)
+
+
+@pytest.mark.parametrize(
+    ("settings", "match"),
+    [
+        ({"d_alpha_count": 0}, "d_alpha_count"),
+        ({"z": -1.0}, "z"),
+        ({"d_alpha_count": 100, "d_R_count": 100, "delta_count": 100}, "at most"),
+    ],
+)
+def test_bad_settings_raise(settings, match):
+    with pytest.raises(ConfigError, match=match):
+        _controller(BayesGrid(), CemSensor(random_halfwidth=0.2), **settings)
+
+
+def test_it_must_be_called_at_every_step_in_order():
+    stop = _controller(BayesGrid(), CemSensor(random_halfwidth=0.2))
+    stop.act(0.0, None, np.array([math.nan]))
+    with pytest.raises(ConfigError, match="expected step 1, got 2"):
+        stop.act(2.0, None, np.array([math.nan]))
