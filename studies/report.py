@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from control.governor import GOVERNOR
-from control.registry import only_stops
+from control.registry import needs_family, only_stops
 from studies.bayes import BayesGrid
 from studies.config import BAYES
 from studies.runs import ORACLE, TRUE_PARAMETER
@@ -80,7 +80,9 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
+def _closed_loop_table(records: list[dict[str, Any]], pairs: Pairs) -> list[str]:
+    """One row per controller; a row without an estimator (the oracle, the ``bayes``
+    stop) has no estimation error to show."""
     lines = [
         "| controller | stop time (s), mean | peak T after stop (C), mean | worst "
         "| runs above limit | time above limit (s), mean | CEM delivered (min), mean "
@@ -89,12 +91,14 @@ def _closed_loop_table(records: list[dict[str, Any]]) -> list[str]:
     ]
     for r in records:
         exceeded = _m(r, "exceeded_limit") * r["n_runs"]
+        estimated = pairs.get(r["estimator"], ("?", ""))[0] != ""
+        err = _f(_m(r, "max_err_before_stop_C")) if estimated else "-"
         lines.append(
             f"| {r['estimator']} | {_f(_m(r, 'stop_time_s'), 1)} "
             f"| {_f(_m(r, 'peak_T_after_stop_C'))} | {_f(_m(r, 'peak_T_after_stop_C', 'worst'))} "
             f"| {round(exceeded) if math.isfinite(exceeded) else '-'} / {r['n_runs']} "
             f"| {_f(_m(r, 'time_above_limit_s'), 1)} | {_f(_m(r, 'cem_delivered_min'), 1)} "
-            f"| {_f(_m(r, 'max_err_before_stop_C'))} | {_pct(_m(r, 'forecast_band_holds'))} |"
+            f"| {err} | {_pct(_m(r, 'forecast_band_holds'))} |"
         )
     return lines
 
@@ -412,6 +416,12 @@ def render_report(results: Any) -> str:
             f"feedback stops at measured CEM {s.cem_target_min:g} min. `{ORACLE}` stops on the "
             "true plant's forecast."
         )
+        if any(needs_family(c.name) for c in study.controllers):
+            lines.append(
+                "`bayes` applies the predictive rule to the exact posterior over the physics "
+                "plant family under the estimators' prior, not to an estimator: the most a "
+                "calibrated belief delivers with that rule."
+            )
     lines.append("")
     lines += _figures(figures_dir, ["overview.png"])
     for cond in study.conditions:
@@ -419,7 +429,10 @@ def render_report(results: Any) -> str:
         if not recs:
             continue
         lines += [f"## {cond.name}", ""]
-        lines += _open_loop_table(recs) if study.kind == "open_loop" else _closed_loop_table(recs)
+        if study.kind == "open_loop":
+            lines += _open_loop_table(recs)
+        else:
+            lines += _closed_loop_table(recs, pairs)
         lines.append("")
         verdict = (
             _open_loop_verdict(recs, pairs)

@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 
 from control import ControlContext, RecordedPlant, SimulationRecord, make_controller, simulate
-from control.registry import needs_family
 from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
+from control.registry import needs_family
 from estimators import (
     PARAMETERS,
     Gaussian,

@@ -47,7 +47,11 @@ def summary_table(results: Any) -> str:
         f"{'>limit':>7} {'CEM_min':>8} {'maxerr':>7} {'ablated':>7} {'t_abl_s':>7}"
     )
     rows = [head, "-" * len(head)]
+    pairs = results.pairs()
     for r in records:
+        # a row without an estimator (the oracle, the bayes stop) has no estimation error
+        estimated = pairs.get(r["estimator"], ("?", ""))[0] != ""
+        err = _cell(r, "max_err_before_stop_C") if estimated else "-"
         n_over = r["metrics"]["exceeded_limit"]["mean"] * r["n_runs"]
         rate = r["metrics"].get("ablated", {}).get("mean", math.nan)
         ablated = f"{round(rate * r['n_runs'])}/{r['n_runs']}" if math.isfinite(rate) else "-"
@@ -57,7 +61,7 @@ def summary_table(results: Any) -> str:
             f"{_cell(r, 'peak_T_C'):>7} "
             f"{_cell(r, 'peak_T_C', 'worst'):>7} "
             f"{round(n_over):>3}/{r['n_runs']:<3} {_cell(r, 'cem_delivered_min', digits=1):>8} "
-            f"{_cell(r, 'max_err_before_stop_C'):>7} {ablated:>7} "
+            f"{err:>7} {ablated:>7} "
             f"{_cell(r, 'time_to_ablation_s', 'median', digits=0):>7}"
         )
     return "\n".join(rows)

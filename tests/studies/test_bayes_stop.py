@@ -127,3 +127,19 @@ def test_it_must_be_called_at_every_step_in_order():
     stop.act(0.0, None, np.array([math.nan]))
     with pytest.raises(ConfigError, match="expected step 1, got 2"):
         stop.act(2.0, None, np.array([math.nan]))
+
+
+def test_tables_show_no_estimation_error_for_the_rows_without_an_estimator(tmp_path):
+    from studies.api import run_study
+    from studies.tables import summary_table
+
+    settings = {"runs": 1, "estimators": ["ekf"], "controllers": ["predictive", "bayes"]}
+    study = study_from_dict(_study() | settings)
+    results = run_study(study, tmp_path / "s", figures=False)
+    rows = {line.split()[1]: line.split() for line in summary_table(results).splitlines()[2:]}
+    assert rows["bayes"][7] == rows["oracle"][7] == "-"  # maxerr
+    assert rows["ekf/predictive"][7] != "-"
+    report = (tmp_path / "s" / "report.md").read_text()
+    assert "`bayes` applies the predictive rule to the exact posterior" in report
+    bayes_row = next(line for line in report.splitlines() if line.startswith("| bayes |"))
+    assert bayes_row.split("|")[8].strip() == "-"

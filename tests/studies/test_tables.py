@@ -38,7 +38,7 @@ def test_long_condition_and_row_names_keep_the_columns_aligned() -> None:
         _record("nominal", "a-very-long-estimator-label/predictive-z3"),
     ]
     for kind in ("open_loop", "closed_loop"):
-        results = SimpleNamespace(study=SimpleNamespace(kind=kind), summary=records)
+        results = SimpleNamespace(study=SimpleNamespace(kind=kind), summary=records, pairs=dict)
         lines = summary_table(results).splitlines()
         assert len({len(line) for line in lines}) == 1, lines
         assert lines[2].startswith("alpha+20pct_random20pct_shift-20pct ")
@@ -51,6 +51,8 @@ def test_closed_loop_peaks_are_over_the_whole_run_as_the_limit_count() -> None:
     record["metrics"]["peak_T_after_stop_C"] = {"mean": 45.70, "worst": 45.82}
     record["metrics"]["peak_T_C"] = {"mean": 45.76, "worst": 46.06}
     record["metrics"]["exceeded_limit"] = {"mean": 0.1}
-    results = SimpleNamespace(study=SimpleNamespace(kind="closed_loop"), summary=[record])
+    results = SimpleNamespace(
+        study=SimpleNamespace(kind="closed_loop"), summary=[record], pairs=dict
+    )
     row = summary_table(results).splitlines()[2].split()
     assert row[3:6] == ["45.76", "46.06", "1/10"]
