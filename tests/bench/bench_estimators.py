@@ -22,6 +22,7 @@ import pytest
 
 from estimators import BatchEKF, Gaussian, create
 from estimators.fixed_lag import FixedLagSmoother
+from tests.bench.peers import FILTERPY_EKF_ISSUE_S, filterpy_ekf_loop, scaled_target
 
 pytestmark = pytest.mark.bench
 
@@ -122,42 +123,9 @@ def _us(s: float, best: float | None = None) -> str:
     return f"{s * 1e6:8.1f} us/step{low}"
 
 
-def _scaled_target(target_s: float, peer_here_s: float, peer_issue_s: float) -> str:
-    """The issue's target scaled by how much slower the peer runs here than it quotes.
-
-    The issue's absolute targets come with the peer's time on the machine they were
-    set on; the ratio of the peer's two times says how much slower this machine is.
-    """
-    f = peer_here_s / peer_issue_s
-    scaled = target_s * f * 1e6
-    return f"  target {target_s * 1e6:.0f} us x {f:.2f} (peer here / issue's) = {scaled:.0f} us"
-
-
 def test_ekf_per_step(model):
-    from filterpy.kalman import ExtendedKalmanFilter as FilterpyEKF
-
     dyn, meas, prior, u, y = model
-
-    class NonlinearEKF(FilterpyEKF):
-        def predict_x(self, u=0):
-            self.x = dyn.f(self.x[:, 0], u)[:, None]
-
-    def peer() -> int:
-        kf = NonlinearEKF(dim_x=dyn.dim, dim_z=1)
-        kf.x, kf.P = prior.mean[:, None].copy(), prior.cov.copy()
-        for k in range(STEPS):
-            x = kf.x[:, 0]
-            kf.F = dyn.jacobian(x, u[k])[0]
-            kf.Q = dyn.process_noise(x, u[k])
-            kf.predict(u=u[k])
-            xp = kf.x[:, 0]
-            kf.update(
-                np.array([[y[k]]]),
-                HJacobian=lambda x: meas.jacobian(x[:, 0]),
-                Hx=lambda x: meas.h(x[:, 0])[:, None],
-                R=meas.noise(xp),
-            )
-        return STEPS
+    peer = filterpy_ekf_loop(dyn, meas, prior, u, y)
 
     x = prior.mean
     ua = np.array([70.0])
@@ -185,7 +153,7 @@ def test_ekf_per_step(model):
     print(f"  models alone        {_us(t['model'])}  (NSS linearize {_us(t['lin'])}, "
           f"f_and_jacobian {_us(t['fj'])})")  # fmt: skip
     print(f"  EKF overhead        {_us(t['ours'] - t['model'])}")
-    print(_scaled_target(15e-6, t["peer"], 35e-6))
+    print(scaled_target(15e-6, t["peer"], FILTERPY_EKF_ISSUE_S))
 
 
 def test_ukf_per_step(model):
@@ -226,7 +194,7 @@ def test_ukf_per_step(model):
           f"({t['peer'] / t['ours']:.2f}x filterpy)")  # fmt: skip
     print(f"UKF (filterpy, peer)  {_us(t['peer'], low['peer'])}")
     print(f"  models alone        {_us(t['model'])}  (f on {sig.shape[0]} points, Q at the mean)")
-    print(_scaled_target(80e-6, t["peer"], 120e-6))
+    print(scaled_target(80e-6, t["peer"], 120e-6))
 
 
 def test_pf_10k_particles(model):

@@ -13,6 +13,7 @@ import pytest
 from nss import load_dynamics
 from plant.dataset import make_paper_dataset, simulate_at_depth
 from plant.protocols import parse
+from tests.bench.peers import FILTERPY_EKF_ISSUE_S, filterpy_ekf_loop, scaled_target
 
 pytestmark = pytest.mark.bench
 
@@ -144,6 +145,9 @@ def test_bench_parametric_vs_default() -> None:
         cases[f"{name}/lin"] = ((lambda d=dyn, x=x1, v=u1: d.linearize(x, v)), 500)
         cases[f"{name}/fj"] = ((lambda d=dyn, x=x1, v=u1: d.f_and_jacobian(x, v)), 500)
         cases[f"{name}/ekf"] = (run, 1)
+        if name == "parametric":  # the peer, over the same model and readings
+            peer = filterpy_ekf_loop(dyn, meas, prior, u, y)
+            cases["peer"] = (peer, 1)
     t = _median_times(cases)
     print("\nOne EKF-style step, default (n=5), parametric (n=7), with the body offset (n=8)")
     print("and with the dose's lognormal increment (n=7),")
@@ -152,5 +156,8 @@ def test_bench_parametric_vs_default() -> None:
         print(
             f"  {name:16s}: linearize {t[f'{name}/lin'] * 1e6:.1f} us, "
             f"f_and_jacobian {t[f'{name}/fj'] * 1e6:.1f} us, "
-            f"EKF step {t[f'{name}/ekf'] / steps * 1e6:.1f} us (target 25 us)"
+            f"EKF step {t[f'{name}/ekf'] / steps * 1e6:.1f} us"
         )
+    peer_s = t["peer"] / steps
+    print(f"  filterpy's EKF over parametric (peer): {peer_s * 1e6:.1f} us")
+    print(scaled_target(25e-6, peer_s, FILTERPY_EKF_ISSUE_S))
