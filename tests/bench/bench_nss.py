@@ -104,9 +104,10 @@ def test_bench_dynamics_timing() -> None:
 
 
 def test_bench_parametric_vs_default() -> None:
-    """What one EKF step costs with the parameter states (n = 7), without (n = 5), with
-    the body offset too (n = 8, :class:`nss.body.BodyOffset`) and with the dose's
-    lognormal increment compensated (n = 7)."""
+    """What one EKF step costs with the parameter states (``parametric``, n = 9), without
+    (``default``, n = 7), with the body offset too (n = 10, :class:`nss.body.BodyOffset`)
+    and with the dose's lognormal increment compensated (n = 9), beside filterpy's EKF
+    over ``parametric`` in the same rounds (the issue's 25 us target is scaled by it)."""
     from estimators import Gaussian, create
     from nss.body import BodyOffset
     from plant.sensors import CemMeasurement
@@ -149,8 +150,8 @@ def test_bench_parametric_vs_default() -> None:
             peer = filterpy_ekf_loop(dyn, meas, prior, u, y)
             cases["peer"] = (peer, 1)
     t = _median_times(cases)
-    print("\nOne EKF-style step, default (n=5), parametric (n=7), with the body offset (n=8)")
-    print("and with the dose's lognormal increment (n=7),")
+    print("\nOne EKF-style step, default (n=7), parametric (n=9), with the body offset (n=10)")
+    print("and with the dose's lognormal increment (n=9),")
     print("median of interleaved rounds:")
     for name in names:
         print(
