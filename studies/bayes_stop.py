@@ -2,15 +2,17 @@
 
 The closed-loop counterpart of the ``bayes`` row (:mod:`studies.bayes`). The
 controller ``bayes`` knows the plant up to the four numbers of that module's family
-(``d_alpha``, ``d_R``, the sensor's ``shift``, the body offset ``delta``), with the
-estimators' own prior over them (the study's ``[prior]``), and nothing else of the
-truth. Each step it conditions its grid posterior on the reading, then applies the
-predictive rule of :mod:`control.stop` to the posterior's forecast: it stops when the
-mean plus ``z`` standard deviations of the peak at the target after one more step,
-then off, reaches ``T_limit - margin``. Its dose is therefore the most a stop rule
-can deliver from what the readings say, at that confidence, when its belief is exact;
-the ``oracle``'s is the most any stop can deliver. A filter's row between the two
-shows how much of the gap is its belief.
+(``d_alpha``, ``d_R``, the sensor's ``shift``, the body offset ``delta``), with that
+row's prior over them (uniform over the ranges of the study's ``[prior]``, the offset
+``N(0, T_std_C^2)``), and nothing else of the truth.
+
+Each step it conditions its grid posterior on the reading, then applies the predictive
+rule of :mod:`control.stop` to the posterior's forecast: it stops when the mean plus
+``z`` standard deviations of the peak at the target after one more step, then off,
+reaches ``T_limit - margin``. Its dose is therefore the most a stop rule can deliver
+from what the readings say, at that confidence, when its belief is exact; the
+``oracle``'s is the most any stop can deliver. A filter's row between the two shows how
+much of the gap is its belief.
 
 The family is that of :mod:`studies.bayes` (FEM step responses at the target, body
 offset by superposition, trapezoid CEM43), on a discrete grid:
@@ -125,7 +127,7 @@ class BayesStop(SafetyStop):
     params: BayesStopParams
 
     def __init__(self, context: ControlContext, params: BayesStopParams) -> None:
-        family: PlantFamily | None = getattr(context, "family", None)
+        family: PlantFamily | None = context.family
         if family is None:
             raise ConfigError("the bayes stop needs the plant family (ControlContext.family)")
         super().__init__(context, params)
@@ -163,32 +165,44 @@ class BayesStop(SafetyStop):
             [self._cem.copy()], maxlen=self._latency + 1
         )
         self._u: list[float] = []  # the inputs applied, u[j] during step j -> j + 1
+        # sum_j (u[j] - u[j-1]) S(t - j) over the inputs applied so far, (n_a, length + 1)
+        self._acc = np.zeros_like(self._free)
         self._T_now = self._temperatures(0)
-        #: The posterior's share of each ``(d_alpha, delta)`` point (the last step's).
-        self.weights = np.full((d_alphas.size, deltas.size), 1.0 / (d_alphas.size * deltas.size))
+        #: The posterior's share of each ``(d_alpha, delta)`` point at the last stop check
+        #: (before any: the prior's).
+        self.weights = np.outer(np.full(d_alphas.size, 1.0 / d_alphas.size), prior)
 
     # ------------------------------------------------------------------ the family
     def _response(self, k: int, future_C: list[float]) -> np.ndarray:
         """Target T of every ``(d_alpha, delta)`` at steps ``k + 1 .. k + len(future)``
-        under the inputs applied so far, then ``future_C`` from step ``k`` on."""
-        u = np.array([*self._u[:k], *future_C])
-        du = np.diff(u, prepend=self._T_blood)
-        steps = np.arange(k + 1, k + 1 + len(future_C))
-        j = np.flatnonzero(du)
-        lag = steps[:, None] - j[None, :]  # (M, J); du[j] acts from step j + 1
-        on = lag > 0
-        T37 = self._free[:, steps] + np.einsum(
-            "amj,j->am", np.where(on, self._unit[:, np.maximum(lag, 0)], 0.0), du[j]
-        )
+        under the inputs applied so far (``k`` of them), then ``future_C`` from step ``k``.
+
+        Superposition: the applied inputs' part is accumulated as they come
+        (:meth:`_apply`); the future's steps add ``du_i S(m - i)``, its few changes only.
+        """
+        m = len(future_C)
+        steps = np.arange(k + 1, k + 1 + m)
+        T37 = self._free[:, steps] + self._acc[:, steps]
+        last = self._u[-1] if self._u else self._T_blood
+        du = np.diff(np.array(future_C), prepend=last)  # du[i] acts from step k + i + 1
+        for i in np.flatnonzero(du):
+            T37[:, i:] += du[i] * self._unit[:, 1 : m - i + 1]
         body = 1.0 - self._unit[:, steps]
         return T37[:, None, :] + self._deltas[None, :, None] * body[:, None, :]
 
     def _temperatures(self, k: int) -> np.ndarray:
-        """Target T of every ``(d_alpha, delta)`` at step ``k``, (n_a, n_d)."""
-        if k == 0:
-            T37 = self._free[:, 0]
-            return T37[:, None] + self._deltas[None, :] * (1.0 - self._unit[:, :1])
-        return self._response(k - 1, [self._u[k - 1]])[..., 0]
+        """Target T of every ``(d_alpha, delta)`` at step ``k``, (n_a, n_d), from the
+        inputs applied before it."""
+        T37 = self._free[:, k] + self._acc[:, k]
+        return T37[:, None] + self._deltas[None, :] * (1.0 - self._unit[:, k : k + 1])
+
+    def _apply(self, u_C: float) -> None:
+        """Record the input of the step that starts now (step ``k = len(self._u)``)."""
+        k = len(self._u)
+        du = u_C - (self._u[-1] if self._u else self._T_blood)
+        if du != 0.0:  # it acts from step k + 1 on: S(t - k)
+            self._acc[:, k + 1 :] += du * self._unit[:, 1 : self._acc.shape[1] - k]
+        self._u.append(u_C)
 
     def _advance(self, k: int) -> None:
         """The family's T and dose at step ``k``, from the inputs up to step ``k - 1``."""
@@ -241,7 +255,7 @@ class BayesStop(SafetyStop):
         if value == value:  # NaN: nothing arrived
             self._condition(value, self._latency)
         u = super().act(t_s, belief, y)
-        self._u.append(u)
+        self._apply(u)
         return u
 
     def _peak(self, k: int, u_now_C: float, continue_steps: int) -> tuple[float, float]:
@@ -262,11 +276,6 @@ class BayesStop(SafetyStop):
             now_mean, now_sd = self._peak(k, u_now_C, 0)
             self.decision = {"forecast_peak_C": now_mean, "forecast_peak_std_C": now_sd}
         return bool(stop)
-
-
-def make(context: ControlContext, params: BayesStopParams) -> BayesStop:
-    """Factory used by the registry (the constructor)."""
-    return BayesStop(context, params)
 
 
 REGISTRATION = Registration(

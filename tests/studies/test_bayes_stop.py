@@ -24,15 +24,19 @@ K = 60
 U = parse_protocol("step-off:40").values(K + 1, 1.0)
 
 
-def _controller(grid: BayesGrid, law: CemSensor, **settings: object):
-    family = PlantFamily(nominal=NOMINAL, depth_m=DEPTH_M, grid=grid, law=law)
+def _controller(grid: BayesGrid, law: CemSensor, latency: int = 0, **settings: object):
+    family = PlantFamily(
+        nominal=NOMINAL, depth_m=DEPTH_M, grid=grid, law=law, latency_steps=latency
+    )
     context = ControlContext(dt_s=1.0, steps=K, dynamics=None, plan_C=U, family=family)
     return make_controller("bayes", context, settings)
 
 
-def test_its_posterior_is_the_grid_posterior_of_the_same_nodes(rng):
+@pytest.mark.parametrize("latency", [0, 3])
+def test_its_posterior_is_the_grid_posterior_of_the_same_nodes(latency, rng):
     """Conditioned step by step on the readings of an open-loop run, its weights over
-    (d_alpha, delta) give the discrete grid posterior's means of both at every step."""
+    (d_alpha, delta) give the discrete grid posterior's means of both at every step;
+    readings that arrive ``latency`` steps late are those of their acquisition."""
     grid = BayesGrid(
         continuous=False,
         d_alpha_count=5,
@@ -48,17 +52,21 @@ def test_its_posterior_is_the_grid_posterior_of_the_same_nodes(rng):
     y[0] = math.nan
     post = grid_posterior(NOMINAL, DEPTH_M, U, y, law, grid)
     # A limit it never reaches: it plays the protocol and conditions on every reading.
-    stop = _controller(grid, law, T_limit_C=90.0, d_alpha_count=5, d_R_count=3, delta_count=7)
+    stop = _controller(
+        grid, law, latency, T_limit_C=90.0, d_alpha_count=5, d_R_count=3, delta_count=7
+    )
+    arriving = np.r_[np.full(latency, math.nan), y[: K + 1 - latency]]
     a_nodes, (d_nodes, _) = grid.d_alpha_nodes, grid.delta_nodes()
     checked = 0
     for k in range(K + 1):
-        assert stop.act(float(k), None, y[k : k + 1]) == U[k]
-        w = stop.weights
-        if k >= 20:  # once the dose reads something
-            assert np.sum(w.sum(axis=1) * a_nodes) == pytest.approx(post.d_alpha_mean[k], abs=1e-9)
-            assert np.sum(w.sum(axis=0) * d_nodes) == pytest.approx(post.delta_mean_C[k], abs=1e-9)
+        assert stop.act(float(k), None, arriving[k : k + 1]) == U[k]
+        w, taken = stop.weights, k - latency  # the posterior given the readings up to `taken`
+        if taken >= 20:  # once the dose reads something
+            a_mean, d_mean = np.sum(w.sum(axis=1) * a_nodes), np.sum(w.sum(axis=0) * d_nodes)
+            assert a_mean == pytest.approx(post.d_alpha_mean[taken], abs=1e-9)
+            assert d_mean == pytest.approx(post.delta_mean_C[taken], abs=1e-9)
             checked += 1
-    assert checked == K - 19
+    assert checked == K - 19 - latency
     assert post.d_alpha_std[K] < 0.5 * post.d_alpha_std[20]  # the readings told it something
 
 
