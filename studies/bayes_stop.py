@@ -41,13 +41,13 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from control.interfaces import NO_STOP, OFF_C, ControlContext
-from control.stop import SafetyStop, StopParams, check_horizon
+from control.stop import PredictiveParams, SafetyStop
 from estimators import Gaussian
 from plant.dataset import PlantConfig
 from plant.errors import ConfigError
 from plant.registry import Registration
 from plant.sensors import CemSensor
-from plant.validation import check_count, check_nonnegative
+from plant.validation import check_count
 from studies.bayes import BayesGrid, _family_responses, _shift_integral, _Stats
 
 __all__ = ["BAYES_STOP", "REGISTRATION", "BayesStop", "BayesStopParams", "PlantFamily"]
@@ -85,29 +85,22 @@ class PlantFamily:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
-class BayesStopParams(StopParams):
-    """The predictive rule's settings and the grid's resolution.
+class BayesStopParams(PredictiveParams):
+    """The predictive rule's settings (:class:`control.stop.PredictiveParams`) and the
+    grid's resolution.
 
     Parameters
     ----------
-    margin_C, z, horizon_s
-        As :class:`control.stop.PredictiveParams`.
     d_alpha_count, d_R_count, delta_count
         Nodes of each parameter (one where its prior range has no width).
     """
 
-    margin_C: float = 0.0
-    z: float = 2.0
-    horizon_s: float = 60.0
     d_alpha_count: int = 25
     d_R_count: int = 13
     delta_count: int = 41
 
     def __post_init__(self) -> None:
         super(BayesStopParams, self).__post_init__()
-        check_nonnegative("margin_C", self.margin_C)
-        check_nonnegative("z", self.z)
-        check_horizon(self.horizon_s)
         for name in ("d_alpha_count", "d_R_count", "delta_count"):
             check_count(name, getattr(self, name))
         if self.d_alpha_count * self.d_R_count * self.delta_count > _MAX_POINTS:

@@ -102,13 +102,14 @@ def test_bad_files(tmp_path) -> None:
 
 #: The presets' fingerprints since runs draw their truth (``[prior] truth_from_prior``):
 #: directories written before hold other numbers and must not resume; since then, a new
-#: field at its default must leave these unchanged.
+#: field at its default must leave these unchanged. fig9's since it has the ``bayes`` stop
+#: beside its rules (a new row: its directories from before must not resume either).
 _PRESET_FINGERPRINTS = {
     "fig5": "e49ebb8123ce4542b607dd71ebf6a1aef710ce08f3c73d7e45ea51ef9832bb00",
     "fig6": "c16e5a5308c5dd332b42ec8f9285bda1d9494422a00bf7dfd0f474ddd383fac8",
     "fig7": "84c77ba92fe7e09298e815c07ada238601e6185b6d88125a35e1016a2129bd83",
     "fig8": "49fd87b324d9a9c515728cb89d3df4c290aeaf705240b7c04bb454f13ac8598b",
-    "fig9": "504470fab7c7f737c6a3e5bcff55f658448c4f248ee220e39a6a585980a379c3",
+    "fig9": "64515308a6a12b3592ce865465bbe960c11bb091ee7bdfb730b0681ec2ac3950",
     "sweep": "b1f592610910f09497edafa9251ad3059f78176200effe970ffaae45d5910b2a",
 }
 
@@ -163,7 +164,9 @@ def test_the_safety_preset_tries_every_error_both_ways_and_the_worst_pairs() -> 
     assert {(0.2, 0.2, 0), (0.2, 0, -0.2), (0.2, -0.2, 0)} <= errors
     # Every run differs: the sensor's random error is on in every condition.
     assert all(c.random_halfwidth == 0.2 for c in study.conditions)
-    assert [r.controller.name for r in study.rows()][:3] == ["oracle", "paper", "predictive"]
+    # The references first (the truth's stop, the exact posterior's), then the rules.
+    names = [r.controller.name for r in study.rows()]
+    assert names[:4] == ["oracle", "bayes", "paper", "predictive"]
 
 
 def test_an_include_file_sets_fields_of_every_study_it_includes(tmp_path) -> None:
