@@ -10,7 +10,8 @@ entry point::
 ``traits={"needs_estimator": False}`` marks a controller that runs without an
 estimator (it is given the true plant instead, as the oracle is); with
 ``"needs_family": True`` too it is given the plant family instead of the truth
-(``ControlContext.family``, as the ``bayes`` stop is).
+(``ControlContext.family``, as the ``bayes`` stop is), and ``"own_belief": True``
+marks one whose row shows the belief it holds (``belief_series()``) instead of the truth.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from control.stop import (
     SafetyStop,
     StopParams,
 )
+from plant.errors import ConfigError
 from plant.registry import Registration, Registry
 
 __all__ = [
@@ -41,6 +43,7 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "make_controller",
     "needs_estimator",
+    "has_own_belief",
     "needs_family",
     "only_stops",
 ]
@@ -109,6 +112,16 @@ def needs_family(name: str) -> bool:
     """Whether the controller ``name`` is built from the plant family
     (``ControlContext.family``) instead of the truth or an estimator's belief."""
     return bool(CONTROLLERS.get(name).traits.get("needs_family", False))
+
+
+def has_own_belief(name: str) -> bool:
+    """Whether the controller ``name`` holds a belief of its own without an estimator
+    (``belief_series()``, as the ``bayes`` stop does): its row shows that belief, not the
+    truth. False for a name not registered here (a plug-in no longer installed)."""
+    try:
+        return bool(CONTROLLERS.get(name).traits.get("own_belief", False))
+    except ConfigError:
+        return False
 
 
 def needs_estimator(name: str) -> bool:

@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from control.interfaces import NO_STOP, OFF_C, ControlContext
+from control.interfaces import OFF_C, ControlContext
 from control.stop import PredictiveParams, SafetyStop
 from estimators import Gaussian
 from plant.dataset import PlantConfig
@@ -161,9 +161,12 @@ class BayesStop(SafetyStop):
         # sum_j (u[j] - u[j-1]) S(t - j) over the inputs applied so far, (n_a, length + 1)
         self._acc = np.zeros_like(self._free)
         self._T_now = self._temperatures(0)
-        #: The posterior's share of each ``(d_alpha, delta)`` point at the last stop check
+        #: The posterior's share of each ``(d_alpha, delta)`` point after the last call
         #: (before any: the prior's).
         self.weights = np.outer(np.full(d_alphas.size, 1.0 / d_alphas.size), prior)
+        self._belief: dict[str, list[float]] = {
+            key: [] for key in ("T_mean_C", "cem_mean_min", "T_var", "cem_var", "T_cem_cov")
+        }
 
     # ------------------------------------------------------------------ the family
     def _response(self, k: int, future_C: list[float]) -> np.ndarray:
@@ -225,17 +228,54 @@ class BayesStop(SafetyStop):
         st["Q"] += r * r / V
 
     def _posterior(self) -> np.ndarray:
-        """The posterior's weights over ``(d_alpha, delta)``, the shift and d_R summed."""
+        """The posterior's weights over ``(d_alpha, d_R, delta)``, the shift integrated."""
         log_w, _, _ = _shift_integral(_Stats(**self._stats), self._shift_range)
         log_w = log_w + self._log_prior_d[None, None, :]
-        w = np.exp(log_w - log_w.max()).sum(axis=1)
+        w = np.exp(log_w - log_w.max())
         return w / w.sum()
+
+    def _record_belief(self, w: np.ndarray) -> None:
+        """The posterior's mean and covariance of (T, CEM) at the target now."""
+        w_ad = w.sum(axis=1)
+        T, cem = self._T_now, self._cem
+        T_mean = float(np.sum(w_ad * T))
+        cem_mean = float(np.sum(w * cem))
+        dT = T - T_mean
+        dC = cem - cem_mean
+        b = self._belief
+        b["T_mean_C"].append(T_mean)
+        b["cem_mean_min"].append(cem_mean)
+        b["T_var"].append(max(float(np.sum(w_ad * dT * dT)), 0.0))
+        b["cem_var"].append(max(float(np.sum(w * dC * dC)), 0.0))
+        b["T_cem_cov"].append(float(np.sum(w * dT[:, None, :] * dC)))
+
+    def belief_series(self) -> dict[str, np.ndarray]:
+        """Its belief at the target at every step so far, as a row's series.
+
+        ``T_mean_C``, ``T_std_C``, ``cem_mean_min``, ``cem_std_min`` (K + 1,) and ``cov``
+        (K + 1, 2, 2), the covariance of (T, CEM): what :mod:`studies.runs` keeps for a
+        row in place of an estimator's (the posterior given the readings up to each step).
+        """
+        b = {key: np.array(v) for key, v in self._belief.items()}
+        cov = np.empty((b["T_var"].size, 2, 2))
+        # floored as a known truth's (studies.runs): a point posterior has no variance
+        cov[:, 0, 0], cov[:, 1, 1] = np.maximum(b["T_var"], 1e-12), np.maximum(b["cem_var"], 1e-12)
+        cov[:, 0, 1] = cov[:, 1, 0] = b["T_cem_cov"]
+        return {
+            "T_mean_C": b["T_mean_C"],
+            "T_std_C": np.sqrt(b["T_var"]),
+            "cem_mean_min": b["cem_mean_min"],
+            "cem_std_min": np.sqrt(b["cem_var"]),
+            "cov": cov,
+        }
 
     # ----------------------------------------------------------------- controller
     def act(self, t_s: float, belief: Gaussian | None, y: np.ndarray) -> float:
-        """Condition on the reading taken now, then the stop check (see the module)."""
-        if self.stop_reason != NO_STOP:
-            return OFF_C
+        """Condition on the reading taken now, then the stop check (see the module).
+
+        After the stop it goes on conditioning (off), so that its belief is the
+        filtering posterior at every step of the run (:meth:`belief_series`).
+        """
         k = round(t_s / self.context.dt_s)
         if k != len(self._u):
             raise ConfigError(
@@ -247,6 +287,9 @@ class BayesStop(SafetyStop):
         value = float(y[0])
         if value == value:  # NaN: nothing arrived
             self._condition(value, self._latency)
+        w = self._posterior()
+        self.weights = w.sum(axis=1)
+        self._record_belief(w)
         u = super().act(t_s, belief, y)
         self._apply(u)
         return u
@@ -261,7 +304,6 @@ class BayesStop(SafetyStop):
 
     def too_hot(self, belief: Gaussian | None, u_now_C: float) -> bool:
         k = len(self._u)
-        self.weights = self._posterior()
         p = self.params
         mean, sd = self._peak(k, u_now_C, 1)
         stop = mean + p.z * sd >= p.T_limit_C - p.margin_C
@@ -276,5 +318,5 @@ REGISTRATION = Registration(
     BayesStop,
     BayesStopParams,
     "the predictive rule on the exact posterior over the plant family (the calibrated bound)",
-    {"needs_estimator": False, "needs_family": True},
+    {"needs_estimator": False, "needs_family": True, "own_belief": True},
 )

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from studies.runs import ORACLE
+from studies.runs import ORACLE, row_has_belief
 
 __all__ = [
     "DPI",
@@ -306,15 +306,23 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
     depth = f"{study.plant.depth_m * 1000:g} mm"
     groups: list[tuple[str, list[str]]]
     if closed:
-        # Each rule's controllers, then the oracle (the reference in every panel).
-        oracle = [lb for lb in labels if pairs[lb] == ("", ORACLE)]
+        # Each rule's controllers, then the references in every panel: the oracle and a
+        # controller's own belief (the bayes stop).
+        references = [
+            lb
+            for lb in labels
+            if pairs[lb] == ("", ORACLE) or (not pairs[lb][0] and row_has_belief(pairs[lb]))
+        ]
+        # The controllers the estimators ran under, in order (the study's `[stop] rules`
+        # unless it names its controllers).
+        rules = list(dict.fromkeys(pairs[lb][1] for lb in labels if pairs[lb][0]))
         groups = [
             (
                 f"stop rule: {rule}",
-                [lb for lb in labels if pairs[lb][0] and pairs[lb][1] == rule] + oracle,
+                [lb for lb in labels if pairs[lb][0] and pairs[lb][1] == rule] + references,
             )
-            for rule in study.stop.rules
-        ]
+            for rule in rules
+        ] or [("references", references)]
     else:
         groups = [("estimates", labels)]
     fig, axes = _new_figure("estimates", 2, len(groups), sharex=True)
@@ -336,7 +344,7 @@ def _estimates(results: Any, cond: Any, path: Path) -> Path | None:
                 axC.plot(t, s["y_cem_min"], ".", color="#7f7f7f", ms=2, label="sensed CEM")
             mean, std = s["T_mean_C"], s["T_std_C"]
             axT.plot(t, mean, color=color, ls=_linestyle(pair), lw=1.6, label=label)
-            if pair[0]:  # a row without an estimator (the oracle) has no band
+            if row_has_belief(pair):  # a row that knows the truth (the oracle) has no band
                 axT.fill_between(
                     t, mean - Z95 * std, mean + Z95 * std, color=color, alpha=0.12, lw=0
                 )
@@ -387,7 +395,7 @@ def _errors(results: Any, cond: Any, path: Path) -> Path | None:
         color = pair_color(*pair)
         axE.fill_between(t, p05, p95, color=color, alpha=0.15, lw=0)
         axE.plot(t, p50, color=color, ls=_linestyle(pair), lw=1.5, label=label)
-        if not pair[0]:  # no estimator (the oracle): no NEES
+        if not row_has_belief(pair):  # the truth (the oracle): no NEES
             continue
         vals = np.full((len(runs), err.shape[1]), np.nan)
         for i, r in enumerate(runs):

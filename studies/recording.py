@@ -50,7 +50,7 @@ from plant.tissue import BRAIN
 from plant.version import package_version
 from studies.figures import Z95, pair_color, rgb255
 from studies.metrics import percentiles_over_runs
-from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER
+from studies.runs import PROFILE_DEPTHS_M, TRUE_PARAMETER, row_has_belief
 from studies.storage import pairs_of
 from studies.study_toml import study_toml
 
@@ -145,13 +145,16 @@ def _row_groups(results: Any) -> list[tuple[str, list[str]]]:
     """Row labels grouped by estimator (its stop rules or controllers as variants).
 
     Rows without an estimator (the oracle, the governor) form one group of their own,
-    last; ``bayes`` is a group like the estimators'.
+    last; ``bayes`` is a group like the estimators', and so is a controller that holds
+    its own belief (the ``bayes`` stop).
     """
     groups: dict[str, list[str]] = {}
     references: list[str] = []
-    for label, (estimator, _) in results.pairs().items():
+    for label, (estimator, controller) in results.pairs().items():
         if estimator:
             groups.setdefault(estimator, []).append(label)
+        elif row_has_belief((estimator, controller)):
+            groups[label] = [label]
         else:
             references.append(label)
     out = list(groups.items())
@@ -211,6 +214,8 @@ def _condition_tab(results: Any, cond: Any, r0: int) -> rrb.Container:
         # The legend would cover the data: the name says what is drawn, hovering names it.
         if title == _REFERENCES:
             what = ", ".join(group)
+        elif not pairs[group[0]][0]:  # a controller's own belief (the bayes stop)
+            what = "its own belief: mean, 95 % band, own plant's truth"
         elif closed:
             controllers = [pairs[label][1] for label in group]
             what = ", ".join(controllers)

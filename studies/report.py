@@ -21,7 +21,7 @@ from control.governor import GOVERNOR
 from control.registry import needs_family, only_stops
 from studies.bayes import BayesGrid
 from studies.config import BAYES
-from studies.runs import ORACLE, TRUE_PARAMETER
+from studies.runs import ORACLE, TRUE_PARAMETER, row_has_belief
 
 __all__ = ["render_report"]
 
@@ -81,8 +81,8 @@ def _open_loop_table(records: list[dict[str, Any]]) -> list[str]:
 
 
 def _closed_loop_table(records: list[dict[str, Any]], pairs: Pairs) -> list[str]:
-    """One row per controller; a row without an estimator (the oracle, the ``bayes``
-    stop) has no estimation error to show."""
+    """One row per controller; a row that holds no belief (the oracle) has no estimation
+    error to show."""
     lines = [
         "| controller | stop time (s), mean | peak T after stop (C), mean | worst "
         "| runs above limit | time above limit (s), mean | CEM delivered (min), mean "
@@ -91,8 +91,8 @@ def _closed_loop_table(records: list[dict[str, Any]], pairs: Pairs) -> list[str]
     ]
     for r in records:
         exceeded = _m(r, "exceeded_limit") * r["n_runs"]
-        estimated = pairs.get(r["estimator"], ("?", ""))[0] != ""
-        err = _f(_m(r, "max_err_before_stop_C")) if estimated else "-"
+        believes = row_has_belief(pairs.get(r["estimator"], ("?", "")))
+        err = _f(_m(r, "max_err_before_stop_C")) if believes else "-"
         lines.append(
             f"| {r['estimator']} | {_f(_m(r, 'stop_time_s'), 1)} "
             f"| {_f(_m(r, 'peak_T_after_stop_C'))} | {_f(_m(r, 'peak_T_after_stop_C', 'worst'))} "

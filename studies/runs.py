@@ -24,7 +24,7 @@ import numpy as np
 from control import ControlContext, RecordedPlant, SimulationRecord, make_controller, simulate
 from control.mpc import OK as PLAN_OK
 from control.oracle import ORACLE
-from control.registry import needs_family
+from control.registry import has_own_belief, needs_family
 from estimators import (
     PARAMETERS,
     Gaussian,
@@ -57,10 +57,19 @@ __all__ = [
     "RunSpec",
     "execute_run",
     "make_specs",
+    "row_has_belief",
     "run_dynamics",
     "study_plant",
     "study_truth",
 ]
+
+
+def row_has_belief(pair: tuple[str, str]) -> bool:
+    """Whether a row of this ``(estimator label, controller)`` shows a belief (an
+    estimator's, or its controller's own: the ``bayes`` stop), not the truth (the oracle,
+    the governor)."""
+    return bool(pair[0]) or has_own_belief(pair[1])
+
 
 #: Why a closed-loop controller switched the device off (a name, never averaged):
 #: not at all, a temperature rule, or the measured dose reaching the target.
@@ -241,10 +250,20 @@ def _horizon_steps(study: StudyConfig, dt_s: float) -> int:
     return round(max(horizons) / dt_s)
 
 
-def _arrays(rec: SimulationRecord, layout: StateLayout | None) -> dict[str, np.ndarray]:
-    """A row's series from its simulation record."""
+#: What a controller's own belief (``belief_series()``) gives a row's series.
+_OWN_BELIEF = ("T_mean_C", "T_std_C", "cem_mean_min", "cem_std_min", "cov")
+
+
+def _arrays(
+    rec: SimulationRecord, layout: StateLayout | None, own: dict[str, np.ndarray] | None = None
+) -> dict[str, np.ndarray]:
+    """A row's series from its simulation record; ``own`` is the belief series of a
+    controller that holds one without an estimator (the ``bayes`` stop)."""
     K1 = rec.t_s.size
-    if rec.mean is None or layout is None:
+    if own is not None:
+        arrays = {key: np.asarray(own[key], dtype=float) for key in _OWN_BELIEF}
+        arrays.update(x_mean=np.zeros((K1, 0)), x_std=np.zeros((K1, 0)))
+    elif rec.mean is None or layout is None:
         # No estimator: the "estimate" is the truth, known exactly.
         arrays = {
             "T_mean_C": rec.T_true_C.copy(),
@@ -542,7 +561,10 @@ def execute_run(spec: RunSpec) -> RunResult:
         rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
         if open_loop and replay is None:
             replay = RecordedPlant(rec, dt)
-        arrays = _arrays(rec, layout if row.estimator is not None else None)
+        own = getattr(controller, "belief_series", None)
+        arrays = _arrays(
+            rec, layout if row.estimator is not None else None, own() if own is not None else None
+        )
         if spec.run_index < study.representative_runs:
             arrays.update(plan_arrays(controller))
         stop_index = eval_index if open_loop else rec.stop_index

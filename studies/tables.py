@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from studies.runs import row_has_belief
+
 __all__ = ["summary_table"]
 
 
@@ -49,9 +51,9 @@ def summary_table(results: Any) -> str:
     rows = [head, "-" * len(head)]
     pairs = results.pairs()
     for r in records:
-        # a row without an estimator (the oracle, the bayes stop) has no estimation error
-        estimated = pairs.get(r["estimator"], ("?", ""))[0] != ""
-        err = _cell(r, "max_err_before_stop_C") if estimated else "-"
+        # a row that holds no belief (the oracle) has no estimation error
+        believes = row_has_belief(pairs.get(r["estimator"], ("?", "")))
+        err = _cell(r, "max_err_before_stop_C") if believes else "-"
         n_over = r["metrics"]["exceeded_limit"]["mean"] * r["n_runs"]
         rate = r["metrics"].get("ablated", {}).get("mean", math.nan)
         ablated = f"{round(rate * r['n_runs'])}/{r['n_runs']}" if math.isfinite(rate) else "-"

@@ -67,6 +67,13 @@ def test_its_posterior_is_the_grid_posterior_of_the_same_nodes(latency, rng):
             assert d_mean == pytest.approx(post.delta_mean_C[taken], abs=1e-9)
             checked += 1
     assert checked == K - 19 - latency
+    if latency == 0:  # its belief of T and the dose at every step is the posterior's
+        b = stop.belief_series()
+        np.testing.assert_allclose(b["T_mean_C"], post.T_mean_C, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b["T_std_C"], post.T_std_C, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(b["cem_mean_min"], post.cem_mean_min, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(b["cem_std_min"], post.cem_std_min, rtol=1e-6, atol=1e-9)
+        assert b["cov"].shape == (K + 1, 2, 2)
     assert post.d_alpha_std[K] < 0.5 * post.d_alpha_std[20]  # the readings told it something
 
 
@@ -97,6 +104,7 @@ def test_knowing_the_plant_it_stops_where_the_oracle_does():
             m["oracle"]["cem_delivered_min"], rel=1e-9
         )
         assert m["bayes"]["forecast_peak_std_C"] == 0.0
+        assert m["bayes"]["max_err_C"] == pytest.approx(0.0, abs=1e-9)  # it knows T too
         assert m["bayes"]["forecast_peak_C"] == pytest.approx(
             m["bayes"]["peak_T_after_stop_C"], abs=1e-9
         )
@@ -108,6 +116,9 @@ def test_an_uncertain_prior_stops_earlier_than_the_oracle_and_below_the_limit():
     assert m["bayes"]["stop_time_s"] < m["oracle"]["stop_time_s"]
     assert m["bayes"]["peak_T_C"] < 46.0
     assert m["bayes"]["forecast_band_holds"] == 1.0
+    # Its row is its belief: an error and a band, not the truth's zeros.
+    assert 0.0 < m["bayes"]["max_err_before_stop_C"] < 1.0
+    assert 0.5 < m["bayes"]["coverage95"] <= 1.0
 
 
 def test_it_is_a_stop_built_from_the_family_not_the_truth():
@@ -137,7 +148,7 @@ def test_it_must_be_called_at_every_step_in_order():
         stop.act(2.0, None, np.array([math.nan]))
 
 
-def test_tables_show_no_estimation_error_for_the_rows_without_an_estimator(tmp_path):
+def test_tables_show_the_bayes_stops_error_and_none_for_the_oracle(tmp_path):
     from studies.api import run_study
     from studies.tables import summary_table
 
@@ -145,9 +156,18 @@ def test_tables_show_no_estimation_error_for_the_rows_without_an_estimator(tmp_p
     study = study_from_dict(_study() | settings)
     results = run_study(study, tmp_path / "s", figures=False)
     rows = {line.split()[1]: line.split() for line in summary_table(results).splitlines()[2:]}
-    assert rows["bayes"][7] == rows["oracle"][7] == "-"  # maxerr
-    assert rows["ekf/predictive"][7] != "-"
+    assert rows["oracle"][7] == "-"  # maxerr: the oracle holds no belief
+    assert rows["bayes"][7] != "-" and rows["ekf/predictive"][7] != "-"
     report = (tmp_path / "s" / "report.md").read_text()
     assert "`bayes` applies the predictive rule to the exact posterior" in report
-    bayes_row = next(line for line in report.splitlines() if line.startswith("| bayes |"))
-    assert bayes_row.split("|")[8].strip() == "-"
+    row: dict[str, list[str]] = {}  # the first table's rows: the closed-loop one
+    for line in report.splitlines():
+        if line.startswith("| "):
+            row.setdefault(line.split("|")[1].strip(), line.split("|"))
+    assert row["oracle"][8].strip() == "-"
+    assert float(row["bayes"][8]) > 0.0
+    # The recording gives it a panel of its own (with its band), the oracle the references'.
+    from studies.recording import _REFERENCES, _row_groups
+
+    groups = dict(_row_groups(results))
+    assert groups["bayes"] == ["bayes"] and groups[_REFERENCES] == ["oracle"]
