@@ -48,7 +48,14 @@ from plant.errors import ConfigError
 from plant.registry import Registration
 from plant.sensors import CemSensor
 from plant.validation import check_count
-from studies.bayes import BayesGrid, _family_responses, _shift_integral, _Stats
+from studies.bayes import (
+    _LOG_CUTOFF,
+    _LOG_SQRT_2PI,
+    BayesGrid,
+    _family_responses,
+    _shift_integral,
+    _Stats,
+)
 
 __all__ = ["BAYES_STOP", "REGISTRATION", "BayesStop", "BayesStopParams", "PlantFamily"]
 
@@ -228,11 +235,42 @@ class BayesStop(SafetyStop):
         st["Q"] += r * r / V
 
     def _posterior(self) -> np.ndarray:
-        """The posterior's weights over ``(d_alpha, d_R, delta)``, the shift integrated."""
-        log_w, _, _ = _shift_integral(_Stats(**self._stats), self._shift_range)
-        log_w = log_w + self._log_prior_d[None, None, :]
-        w = np.exp(log_w - log_w.max())
+        """The posterior's weights over ``(d_alpha, d_R, delta)``, the shift integrated.
+
+        Only the points whose upper bound (the shift's likelihood integrated over the
+        whole line, not just the prior's range; its peak for a prior of one shift) comes
+        within ``exp(-_LOG_CUTOFF)`` of a weight the grid has are integrated exactly; the
+        others weigh less than that relative to it (0 here), as in
+        :func:`studies.bayes._weights`.
+        """
+        st = self._stats
+        A, B = st["A"], st["B"]
+        c0 = st["base"] - 0.5 * st["Q"] + self._log_prior_d[None, None, :]
+        informed = A > 0.0
+        Ap = np.where(informed, A, 1.0)
+        lo, hi = self._shift_range
+        if hi > lo:  # the Gaussian in the shift integrated over the whole line
+            bound = np.where(
+                informed,
+                c0 + 0.5 * B * B / Ap + _LOG_SQRT_2PI - 0.5 * np.log(Ap),
+                c0 + math.log(hi - lo),
+            )
+        else:  # one shift: the likelihood at it, at most its peak
+            bound = c0 + 0.5 * B * B / Ap
+        top = np.unravel_index(int(np.argmax(bound)), bound.shape)
+        reached = self._log_weights(tuple(np.array([i]) for i in top))[0]
+        keep = np.nonzero(bound >= reached - _LOG_CUTOFF)
+        w = np.zeros(bound.shape)
+        log_w = self._log_weights(keep)
+        w[keep] = np.exp(log_w - log_w.max())
         return w / w.sum()
+
+    def _log_weights(self, idx: tuple[np.ndarray, ...]) -> np.ndarray:
+        """The exact log weights of the grid points ``idx`` (the shift integrated)."""
+        st = self._stats
+        stats = _Stats(**{name: st[name][idx] for name in ("base", "A", "B", "Q")})
+        log_w, _, _ = _shift_integral(stats, self._shift_range)
+        return log_w + self._log_prior_d[idx[2]]
 
     def _record_belief(self, w: np.ndarray) -> None:
         """The posterior's mean and covariance of (T, CEM) at the target now."""
