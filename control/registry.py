@@ -41,9 +41,9 @@ from plant.registry import Registration, Registry
 __all__ = [
     "CONTROLLERS",
     "ENTRY_POINT_GROUP",
+    "has_own_belief",
     "make_controller",
     "needs_estimator",
-    "has_own_belief",
     "needs_family",
     "only_stops",
 ]

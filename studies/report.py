@@ -18,8 +18,9 @@ from typing import Any
 import numpy as np
 
 from control.governor import GOVERNOR
-from control.registry import needs_family, only_stops
+from control.registry import only_stops
 from studies.bayes import BayesGrid
+from studies.bayes_stop import BAYES_STOP
 from studies.config import BAYES
 from studies.runs import ORACLE, TRUE_PARAMETER, row_has_belief
 
@@ -416,7 +417,7 @@ def render_report(results: Any) -> str:
             f"feedback stops at measured CEM {s.cem_target_min:g} min. `{ORACLE}` stops on the "
             "true plant's forecast."
         )
-        if any(needs_family(c.name) for c in study.controllers):
+        if any(pair == ("", BAYES_STOP) for pair in pairs.values()):
             lines.append(
                 "`bayes` applies the predictive rule to the exact posterior over the physics "
                 "plant family under the estimators' prior, not to an estimator: the most a "
