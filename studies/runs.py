@@ -561,10 +561,8 @@ def execute_run(spec: RunSpec) -> RunResult:
         rec, controller = _run_row(spec, cond, row, plant, law, plan, row_dynamics, layout)
         if open_loop and replay is None:
             replay = RecordedPlant(rec, dt)
-        own = getattr(controller, "belief_series", None)
-        arrays = _arrays(
-            rec, layout if row.estimator is not None else None, own() if own is not None else None
-        )
+        own = controller.belief_series() if has_own_belief(row.controller.name) else None
+        arrays = _arrays(rec, layout if row.estimator is not None else None, own)
         if spec.run_index < study.representative_runs:
             arrays.update(plan_arrays(controller))
         stop_index = eval_index if open_loop else rec.stop_index
