@@ -56,6 +56,7 @@ from studies.bayes import (
     _shift_integral,
     _Stats,
 )
+from studies.bayes import _nodes as equal_nodes
 
 __all__ = ["BAYES_STOP", "REGISTRATION", "BayesStop", "BayesStopParams", "PlantFamily"]
 
@@ -118,7 +119,9 @@ class BayesStopParams(PredictiveParams):
 
 
 def _nodes(lo: float, hi: float, count: int) -> np.ndarray:
-    return np.array([0.5 * (lo + hi)]) if lo == hi else np.linspace(lo, hi, count)
+    """``count`` equally spaced nodes from ``lo`` to ``hi``; one (the midpoint) for a
+    range of no width or a count of one."""
+    return equal_nodes(lo, hi, 1 if lo == hi else count)
 
 
 class BayesStop(SafetyStop):
