@@ -8,6 +8,8 @@ Run with ``make bench`` (or ``pytest -s -m bench tests/bench/bench_bayes.py``).
   error), with its count of grids and peak memory.
 - One forecast of the peak after a stop (:func:`control.forecast.forecast_peak`) on the
   shipped ``default`` model, as the predictive rule asks it at every step.
+- The closed-loop ``bayes`` stop's row (:mod:`studies.bayes_stop`) over fig9's 200-step
+  runs: 0.18 s a run (2026-12-24, the other core busy with the slow tests).
 
 Measured on the 2-core machine (idle; two runs of this file, each beside the same file
 run on commit ``cf5cbc5``, before the grids' loops were compiled and the forecast rolled
@@ -94,3 +96,25 @@ def test_bench_forecast_per_decision() -> None:
         forecast_peak(dyn, Gaussian(mean, cov), u_now_C=70.0)
         times.append(time.perf_counter() - t0)
     print(f"\nforecast_peak: median {np.median(times) * 1e3:.2f} ms a decision")
+
+
+def test_bench_bayes_stop_per_run() -> None:
+    """The ``bayes`` stop (:mod:`studies.bayes_stop`) over fig9's 200-step Table II runs:
+    its conditioning, posterior and forecasts at every step, beside the oracle's row."""
+    import dataclasses
+
+    from studies.config import ControllerSpec, load_study
+    from studies.runs import RunSpec, execute_run
+
+    (fig9,) = load_study("fig9")
+    alone = dataclasses.replace(fig9, controllers=(), estimators=fig9.estimators[:1])
+    with_stop = dataclasses.replace(alone, controllers=(ControllerSpec(name="bayes"),))
+    execute_run(RunSpec(with_stop, 0, 0))  # the family's FEM solves, memoised per process
+    times = {"oracle": [], "oracle + bayes": []}
+    for run in range(1, 6):  # interleaved
+        for name, study in (("oracle", alone), ("oracle + bayes", with_stop)):
+            t0 = time.perf_counter()
+            execute_run(RunSpec(study, 0, run))
+            times[name].append(time.perf_counter() - t0)
+    stop_s = np.median(times["oracle + bayes"]) - np.median(times["oracle"])
+    print(f"\nbayes stop: {stop_s:.2f} s a 200-step run (median of 5, the oracle's row subtracted)")
