@@ -319,7 +319,37 @@ def _closed_loop_verdict(records: list[dict[str, Any]], pairs: Pairs, stop_label
         best = _closed_loop_best(records, rule, pairs, stop_labels)
         if best:
             text += "\n\n" + best
+    bound = _bayes_stop_text(records, pairs)
+    if bound:
+        text += "\n\n" + bound
     return text
+
+
+def _bayes_stop_text(records: list[dict[str, Any]], pairs: Pairs) -> str:
+    """The ``bayes`` stop's dose, and the filters' predictive stops' as shares of it."""
+    bound = next((r for r in records if pairs.get(r["estimator"]) == ("", BAYES_STOP)), None)
+    if bound is None:
+        return ""
+    dose = _m(bound, "cem_delivered_min")
+    over = _m(bound, "exceeded_limit") * bound["n_runs"]
+    n_over = round(over) if math.isfinite(over) else "-"
+    text = (
+        f"The predictive rule on the exact posterior (**{bound['estimator']}**) delivered "
+        f"{_f(dose, 1)} min, above the limit in {n_over}/{bound['n_runs']} runs"
+    )
+    doses = [
+        _m(r, "cem_delivered_min")
+        for r in records
+        if _estimator(r, pairs) not in ("", _OPEN_LOOP) and _controller(r, pairs) == "predictive"
+    ]
+    doses = [d for d in doses if math.isfinite(d)]
+    if doses and dose > 0:
+        lo, hi = min(doses), max(doses)
+        text += (
+            f"; the filters' predictive stops delivered {_f(lo, 1)}-{_f(hi, 1)} min, "
+            f"{lo / dose:.0%}-{hi / dose:.0%} of it"
+        )
+    return text + "."
 
 
 def _stop_labels(study: Any) -> set[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -160,6 +161,16 @@ def test_tables_show_the_bayes_stops_error_and_none_for_the_oracle(tmp_path):
     assert rows["bayes"][7] != "-" and rows["ekf/predictive"][7] != "-"
     report = (tmp_path / "s" / "report.md").read_text()
     assert "`bayes` applies the predictive rule to the exact posterior" in report
+    verdict = re.search(
+        r"The predictive rule on the exact posterior \(\*\*bayes\*\*\) delivered ([0-9.]+) min, "
+        r"above the limit in 0/1 runs; the filters' predictive stops delivered ([0-9.]+)-([0-9.]+) "
+        r"min, ([0-9]+)%-([0-9]+)% of it\.",
+        report,
+    )
+    assert verdict is not None, report
+    bayes_min, ekf_min = float(verdict[1]), float(verdict[2])
+    # the share is of the unrounded doses: within a rounding of the printed ones
+    assert abs(int(verdict[4]) - 100 * ekf_min / bayes_min) < 2
     row: dict[str, list[str]] = {}  # the first table's rows: the closed-loop one
     for line in report.splitlines():
         if line.startswith("| "):
