@@ -450,8 +450,8 @@ def render_report(results: Any) -> str:
         if any(pair == ("", BAYES_STOP) for pair in pairs.values()):
             lines.append(
                 "`bayes` applies the predictive rule to the exact posterior over the physics "
-                "plant family under the estimators' prior, not to an estimator: the most a "
-                "calibrated belief delivers with that rule."
+                "plant family (uniform over the estimators' prior ranges), not to an "
+                "estimator: what a calibrated belief delivers with that rule."
             )
     lines.append("")
     lines += _figures(figures_dir, ["overview.png"])
