@@ -53,7 +53,13 @@ keep every likelihood finite:
 
 - a minimum relative noise: the relative standard deviation used is
   ``sigma = max(r / sqrt(3), min_rel_std)``; a noise-free sensor (``r = 0``)
-  would make the likelihood a delta that no grid point meets exactly;
+  would make the likelihood a delta that no grid point meets exactly. Where the
+  floor sets it (``r / sqrt(3) < min_rel_std``, a noise-free sensor included) the
+  law is the Gaussian whatever the condition's: the floor stands for model error,
+  not for a bounded sensor error, and a uniform law at it favours, within the band
+  of consistent shifts, the plants that predict the smallest dose (measured on a
+  noise-free nominal study, 10 runs: coverage of T 0.455 under the uniform law at
+  the floor, 0.908 under the Gaussian);
 - a dose floor: the error scales with ``h = sqrt(CEM^2 + floor_min^2)`` instead of
   ``CEM``, as in the estimators' :class:`~plant.sensors.CemMeasurement`
   (``R = rel_std^2 (CEM^2 + floor^2)``), so the readings near ``CEM = 0`` are not
@@ -190,6 +196,7 @@ __all__ = [
     "family_doses",
     "family_temperatures",
     "grid_posterior",
+    "likelihood_law",
     "nominal_plant",
 ]
 
@@ -1218,7 +1225,7 @@ def _continuous_posterior(
         dt_min=nominal.scheme.dt_s / 60.0,
         y=np.where(obs, y, 0.0),
         obs=obs,
-        noise=law.noise,
+        noise=likelihood_law(law, grid),
         sigma=max(law.rel_std, grid.min_rel_std),
         floor=grid.floor_min,
         shift=grid.shift_range,
@@ -1337,6 +1344,14 @@ def _continuous_posterior(
     )
 
 
+def likelihood_law(law: CemSensor, grid: BayesGrid) -> str:
+    """The law the likelihood takes: the condition's, but the Gaussian where the floor
+    ``min_rel_std`` sets the noise (see the module docstring)."""
+    if law.noise == "uniform" and law.rel_std >= grid.min_rel_std:
+        return "uniform"
+    return "gaussian"
+
+
 def grid_posterior(
     nominal: PlantConfig,
     depth_m: float,
@@ -1386,7 +1401,7 @@ def grid_posterior(
     sigma = max(law.rel_std, grid.min_rel_std)
     log_prior_d = np.log(prior_d)
 
-    if law.noise == "uniform":
+    if likelihood_law(law, grid) == "uniform":
         W_ard, W_s = _weights(
             _uniform_stats(cem, y0, obs, sigma, grid.floor_min), log_prior_d, shifts
         )

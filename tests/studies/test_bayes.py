@@ -31,6 +31,7 @@ from studies.bayes import (
     family_doses,
     family_temperatures,
     grid_posterior,
+    likelihood_law,
     nominal_plant,
 )
 from studies.config import Condition, study_from_dict
@@ -170,7 +171,7 @@ def test_posterior_equals_the_brute_force_over_the_grid(noise, delta_rule, rng):
 
 def test_uniform_law_without_a_consistent_point_falls_back_to_the_gaussian(rng):
     grid = BayesGrid(**{**TINY, "shift_range": (-0.1, 0.1)})
-    law = CemSensor(random_halfwidth=0.02)
+    law = CemSensor(random_halfwidth=0.05)  # above the floor: the uniform law
     _, cem = _truth(_plant(0.0, 0.0, 0.0), U)
     y = _readings(cem, law, 0.5, rng)  # a shift far outside the grid
     post = grid_posterior(NOMINAL, DEPTH_M, U, y, law, grid)
@@ -603,7 +604,7 @@ def test_continuous_without_a_consistent_node_falls_back_and_flags(rng):
     refinement gives up, and from that step on the Gaussian law's posterior is given,
     finite and flagged."""
     grid = BayesGrid(shift_range=(-0.1, 0.1), max_levels=2)
-    law = CemSensor(random_halfwidth=0.02)
+    law = CemSensor(random_halfwidth=0.05)  # above the floor: the uniform law
     _, cem = _truth(_plant(0.0, 0.0, 0.0), U)
     post = grid_posterior(NOMINAL, DEPTH_M, U, _readings(cem, law, 0.5, rng), law, grid)
     assert 0 < post.n_fallback < U.size
@@ -626,3 +627,22 @@ def test_continuous_grids_too_coarse_flag_what_they_cannot_resolve(rng):
     assert coarse.n_unresolved > 0 and fine.n_unresolved == 0
     assert np.all(np.isfinite(coarse.T_mean_C)) and np.all(np.isfinite(coarse.T_std_C))
     assert fine.grid_index.max() > 0 and coarse.grid_index[0] == fine.grid_index[0] == 0
+
+
+def test_the_floor_takes_the_gaussian_law(rng):
+    """Where ``min_rel_std`` sets the noise (a noise-free sensor included) the likelihood is
+    the Gaussian's, whatever the condition's law: the same posterior as a Gaussian sensor's."""
+    grid = BayesGrid(**TINY)
+    _, cem = _truth(_plant(0.1, 0.0, 0.0), U)
+    for r in (0.0, 0.02):
+        y = _readings(cem, CemSensor(random_halfwidth=r), 0.0, rng)
+        post = {
+            noise: grid_posterior(
+                NOMINAL, DEPTH_M, U, y, CemSensor(random_halfwidth=r, noise=noise), grid
+            )
+            for noise in ("uniform", "gaussian")
+        }
+        np.testing.assert_array_equal(post["uniform"].T_mean_C, post["gaussian"].T_mean_C)
+        assert likelihood_law(CemSensor(random_halfwidth=r), grid) == "gaussian"
+    assert likelihood_law(CemSensor(random_halfwidth=0.05), grid) == "uniform"
+    assert likelihood_law(CemSensor(random_halfwidth=0.05, noise="gaussian"), grid) == "gaussian"
