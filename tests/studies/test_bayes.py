@@ -632,17 +632,18 @@ def test_continuous_grids_too_coarse_flag_what_they_cannot_resolve(rng):
 def test_the_floor_takes_the_gaussian_law(rng):
     """Where ``min_rel_std`` sets the noise (a noise-free sensor included) the likelihood is
     the Gaussian's, whatever the condition's law: the same posterior as a Gaussian sensor's."""
-    grid = BayesGrid(**TINY)
     _, cem = _truth(_plant(0.1, 0.0, 0.0), U)
-    for r in (0.0, 0.02):
-        y = _readings(cem, CemSensor(random_halfwidth=r), 0.0, rng)
-        post = {
-            noise: grid_posterior(
-                NOMINAL, DEPTH_M, U, y, CemSensor(random_halfwidth=r, noise=noise), grid
-            )
-            for noise in ("uniform", "gaussian")
-        }
-        np.testing.assert_array_equal(post["uniform"].T_mean_C, post["gaussian"].T_mean_C)
-        assert likelihood_law(CemSensor(random_halfwidth=r), grid) == "gaussian"
+    for grid in (BayesGrid(**TINY), BayesGrid()):  # the discrete prior and the continuous
+        for r in (0.0, 0.02):
+            y = _readings(cem, CemSensor(random_halfwidth=r), 0.0, rng)
+            post = {
+                noise: grid_posterior(
+                    NOMINAL, DEPTH_M, U, y, CemSensor(random_halfwidth=r, noise=noise), grid
+                )
+                for noise in ("uniform", "gaussian")
+            }
+            np.testing.assert_array_equal(post["uniform"].T_mean_C, post["gaussian"].T_mean_C)
+            assert likelihood_law(CemSensor(random_halfwidth=r), grid) == "gaussian"
+    grid = BayesGrid()
     assert likelihood_law(CemSensor(random_halfwidth=0.05), grid) == "uniform"
     assert likelihood_law(CemSensor(random_halfwidth=0.05, noise="gaussian"), grid) == "gaussian"
