@@ -53,6 +53,7 @@ from studies.bayes import (
     _LOG_SQRT_2PI,
     BayesGrid,
     _family_responses,
+    _gaussian_terms,
     _shift_integral,
     _Stats,
 )
@@ -223,19 +224,15 @@ class BayesStop(SafetyStop):
         self._cem_past.append(self._cem)
 
     def _condition(self, y: float, lag: int) -> None:
-        """Condition on a reading of the dose ``lag`` steps ago (Gaussian law, as the
-        ``gaussian`` likelihood of :mod:`studies.bayes`: ``log L(s) = base - (Q - 2 B s +
-        A s^2) / 2``)."""
+        """Condition on a reading of the dose ``lag`` steps ago (the Gaussian law's terms
+        of :mod:`studies.bayes`)."""
         if lag >= len(self._cem_past):
             return  # taken before the run began
         cem = self._cem_past[-1 - lag]
-        V = self._sigma**2 * (cem * cem + self._floor**2)
-        r = y - cem  # the residual at s = 0
-        st = self._stats
-        st["base"] -= 0.5 * np.log(2.0 * math.pi * V)
-        st["A"] += cem * cem / V
-        st["B"] += cem * r / V
-        st["Q"] += r * r / V
+        observed = np.ones(cem.shape[-1], dtype=bool)
+        terms = _gaussian_terms(cem, y, observed, self._sigma, self._floor)
+        for name, value in self._stats.items():
+            value += getattr(terms, name)
 
     def _posterior(self) -> np.ndarray:
         """The posterior's weights over ``(d_alpha, d_R, delta)``, the shift integrated.
