@@ -176,7 +176,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial.hermite_e import hermegauss
 from scipy.interpolate import CubicSpline
-from scipy.special import log_ndtr, ndtr
+from scipy.special import ndtr
 
 from plant.dataset import PlantConfig
 from plant.error_models import Diffusivity, apply_errors, build_plant
@@ -824,24 +824,16 @@ def _z_nodes(count: int) -> np.ndarray:
     return (np.arange(count) + 0.5) * (2.0 / count) - 1.0
 
 
-def _log_ndtr_diff(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``log(Phi(b) - Phi(a))`` for ``a < b``, accurate in both tails."""
-    flip = a > 0.0  # in the upper tail: Phi(b) - Phi(a) = Phi(-a) - Phi(-b)
-    lo = np.where(flip, -b, a)
-    hi = np.where(flip, -a, b)
-    l_hi = log_ndtr(hi)
-    return l_hi + np.log1p(-np.exp(log_ndtr(lo) - l_hi))
-
-
 def _shift_integral(
     stats: _Stats, shift: tuple[float, float]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``log int L ds`` over the shift's range, and the shift's conditional moments.
 
     Exact: under the Gaussian law ``L`` is Gaussian in ``s`` (a truncated normal
-    integral), under the uniform law constant on the interval of consistent
-    shifts (its length). A range of zero width evaluates ``L`` at its one shift.
-    The uniform prior's density, a constant, is left out.
+    integral, :func:`studies.bayes_kernels.gaussian_weights`'s), under the uniform
+    law constant on the interval of consistent shifts (its length). A range of zero
+    width evaluates ``L`` at its one shift. The uniform prior's density, a constant,
+    is left out.
 
     Returns
     -------
@@ -858,24 +850,14 @@ def _shift_integral(
             log_length = 0.0 if s_lo == s_hi else np.log(np.where(ok, length, 1.0))
             log_w = np.where(ok, stats.base + log_length, -np.inf)
         return log_w, 0.5 * (lo + hi), np.where(ok, length * length / 12.0, 0.0)
-    A, B = stats.A, stats.B
-    c0 = stats.base - 0.5 * stats.Q  # log L(s) = c0 + s B - s^2 A / 2
-    if s_lo == s_hi:
-        return c0 + s_lo * (B - 0.5 * s_lo * A), np.full(A.shape, s_lo), np.zeros(A.shape)
-    pos = A > 0.0
-    Ap = np.where(pos, A, 1.0)
-    m = B / Ap  # the likelihood's peak in s; A is its precision
-    r = np.sqrt(Ap)
-    alpha, beta = (s_lo - m) * r, (s_hi - m) * r
-    log_z = _log_ndtr_diff(alpha, beta)
-    log_w = np.where(
-        pos, c0 + 0.5 * B * m + _LOG_SQRT_2PI - np.log(r) + log_z, c0 + math.log(s_hi - s_lo)
+    parts = np.broadcast_arrays(stats.base, stats.A, stats.B, stats.Q)
+    packed = np.stack([np.ravel(v) for v in parts]).astype(np.float64, copy=False)
+    n = packed.shape[1]
+    out = [np.empty((1, 1, n, 1)) for _ in range(3)]
+    bayes_kernels.gaussian_weights(  # (the kernel's grid: every point a delta node)
+        packed.reshape(4, 1, 1, n, 1), np.zeros((1, 1, n)), float(s_lo), float(s_hi), *out
     )
-    phi_a = np.exp(-0.5 * alpha * alpha - _LOG_SQRT_2PI - log_z)  # phi(alpha) / Z
-    phi_b = np.exp(-0.5 * beta * beta - _LOG_SQRT_2PI - log_z)
-    mean = np.where(pos, m + (phi_a - phi_b) / r, 0.5 * (s_lo + s_hi))
-    var = (1.0 + alpha * phi_a - beta * phi_b - (phi_a - phi_b) ** 2) / Ap
-    var = np.where(pos, np.maximum(var, 0.0), (s_hi - s_lo) ** 2 / 12.0)
+    log_w, mean, var = (np.reshape(v, parts[0].shape) for v in out)
     return log_w, mean, var
 
 
@@ -1057,8 +1039,10 @@ class _Grid:
                 s_v,
             )
         else:
-            log_w, s_m, s_v = _shift_integral(gaussian, fam.shift)
-            log_w += self.log_prior[..., None]
+            log_w, s_m, s_v = (np.empty(T.shape) for _ in range(3))
+            bayes_kernels.gaussian_weights(
+                stats["gaussian"], self.log_prior, *fam.shift, log_w, s_m, s_v
+            )
         fallback = np.zeros(log_w.shape[-1], dtype=bool)
         if law == "uniform":
             fallback = ~np.isfinite(log_w).any(axis=(0, 1, 2))

@@ -12,6 +12,8 @@ pass:
 - :func:`uniform_weights`: under the uniform law, the log weights with the
   consistent shifts averaged over each node's cell (the walls of the consistent
   set, see :func:`uniform_weights`), and the shift's conditional moments;
+- :func:`gaussian_weights`: under the Gaussian law, the log weights with the
+  shift integrated out (a truncated normal integral), and its conditional moments;
 - :func:`normalise_moments`: the weights normalised per step (log-sum-exp), and
   the posterior's moments and marginals from them.
 
@@ -29,7 +31,14 @@ import numba
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["advance", "exp_values", "log_values", "normalise_moments", "uniform_weights"]
+__all__ = [
+    "advance",
+    "exp_values",
+    "gaussian_weights",
+    "log_values",
+    "normalise_moments",
+    "uniform_weights",
+]
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -434,6 +443,145 @@ def uniform_weights(
                     if ramp > 0.0:
                         lw = stats[0, a, r, d, s] + math.log(ramp) + log_prior[a, r, d]
                     log_w[a, r, d, s] = lw
+
+
+_SQRT1_2 = math.sqrt(0.5)
+#: A shift range this many of the likelihood's sds beyond its peak on both sides holds
+#: all of it (to rounding).
+_FAR_Z = 10.0
+_LOG_SQRT_2PI = 0.5 * _LOG_2PI
+
+
+@numba.njit(inline="always", **_JIT)
+def _log_ndtr(x: float) -> float:
+    """``log Phi(x)``, accurate in both tails (as ``scipy.special.log_ndtr``).
+
+    ``log(erfc(-x / sqrt 2) / 2)`` down to ``x = -20``, below it the asymptotic
+    series ``-x^2 / 2 - log(-x) - log sqrt(2 pi) + log(1 + sum_k (-1)^k (2k-1)!! /
+    x^(2k))`` (its terms fall below 1e-17 of the sum by the tenth); above ``x = 0``
+    ``log1p(-erfc(x / sqrt 2) / 2)``.
+    """
+    if x > 0.0:
+        return math.log1p(-0.5 * math.erfc(x * _SQRT1_2))
+    if x > -20.0:
+        return math.log(0.5 * math.erfc(-x * _SQRT1_2))
+    inv2 = 1.0 / (x * x)
+    term = 1.0
+    total = 1.0
+    for k in range(1, 12):
+        term *= -(2.0 * k - 1.0) * inv2
+        total += term
+    return -0.5 * x * x - math.log(-x) - _LOG_SQRT_2PI + math.log(total)
+
+
+@numba.njit(inline="always", **_JIT)
+def _beyond_end(t: float) -> tuple[float, float]:
+    """A normal truncated ``t`` sds before its mean: its mean's and variance's distances.
+
+    For ``x ~ N(0, 1)`` restricted to ``x <= -t`` (``t`` large), ``E[-t - x] = eps``
+    and ``Var x = eps (c - eps)`` with ``eps = 1 / (t + c)``, ``c = 2 / (t + 3 / (t +
+    ...))``: the Mills ratio's continued fraction, free of the cancellation of the
+    closed form (``phi(t) / Phi(-t) - t`` is ``t`` times smaller than either term).
+    """
+    c = 0.0
+    for k in range(40, 1, -1):
+        c = k / (t + c)
+    eps = 1.0 / (t + c)
+    return eps, eps * (c - eps)
+
+
+@numba.njit(**_JIT)
+def gaussian_weights(
+    stats: FloatArray,
+    log_prior: FloatArray,
+    s_lo: float,
+    s_hi: float,
+    log_w: FloatArray,
+    s_mean: FloatArray,
+    s_var: FloatArray,
+) -> None:
+    """Gaussian law: every node's log weight, the shift integrated out, per step.
+
+    ``log L(s) = base - (Q - 2 B s + A s^2) / 2`` is Gaussian in ``s``: its integral
+    over ``[s_lo, s_hi]`` is a truncated normal's, and the shift's conditional
+    moments are that truncated normal's (``A = 0``, no reading of a dose yet, leaves
+    the shift uniform over its range; ``s_lo == s_hi`` evaluates ``L`` at the one
+    shift). A likelihood peaking far beyond an end of the range (a node whose doses
+    are far from the readings') takes the one-sided tail's moments
+    (:func:`_beyond_end`).
+
+    Parameters
+    ----------
+    stats
+        ``(base, A, B, Q)`` at each node and step, (4, n1, n2, n3, S).
+    log_prior
+        Every node's log prior weight, (n1, n2, n3).
+    s_lo, s_hi
+        The shift's range.
+    log_w, s_mean, s_var
+        Outputs, (n1, n2, n3, S): the log weight, the shift's conditional mean and
+        variance.
+    """
+    _, n1, n2, n3, S = stats.shape
+    known = s_lo == s_hi
+    log_span = math.log(s_hi - s_lo) if not known else 0.0
+    flat_var = (s_hi - s_lo) ** 2 / 12.0
+    for a in range(n1):
+        for r in range(n2):
+            for d in range(n3):
+                lp = log_prior[a, r, d]
+                for s in range(S):
+                    A = stats[1, a, r, d, s]
+                    B = stats[2, a, r, d, s]
+                    c0 = stats[0, a, r, d, s] - 0.5 * stats[3, a, r, d, s]
+                    if known:
+                        log_w[a, r, d, s] = c0 + s_lo * (B - 0.5 * s_lo * A) + lp
+                        s_mean[a, r, d, s] = s_lo
+                        s_var[a, r, d, s] = 0.0
+                        continue
+                    if not A > 0.0:
+                        log_w[a, r, d, s] = c0 + log_span + lp
+                        s_mean[a, r, d, s] = 0.5 * (s_lo + s_hi)
+                        s_var[a, r, d, s] = flat_var
+                        continue
+                    m = B / A  # the likelihood's peak in s; A is its precision
+                    root = math.sqrt(A)
+                    alpha = (s_lo - m) * root
+                    beta = (s_hi - m) * root
+                    if alpha < -_FAR_Z and beta > _FAR_Z:
+                        # the range holds the whole likelihood: Z = 1 and phi = 0 to
+                        # rounding (Phi(-10) = 8e-24, phi(10) = 8e-23)
+                        log_w[a, r, d, s] = c0 + 0.5 * B * m + _LOG_SQRT_2PI - math.log(root) + lp
+                        s_mean[a, r, d, s] = m
+                        s_var[a, r, d, s] = 1.0 / A
+                        continue
+                    if alpha > 0.0:  # upper tail: Phi(b) - Phi(a) = Phi(-a) - Phi(-b)
+                        lo, hi = -beta, -alpha
+                    else:
+                        lo, hi = alpha, beta
+                    l_hi = _log_ndtr(hi)
+                    log_z = l_hi + math.log1p(-math.exp(_log_ndtr(lo) - l_hi))
+                    log_w[a, r, d, s] = (
+                        c0 + 0.5 * B * m + _LOG_SQRT_2PI - math.log(root) + log_z + lp
+                    )
+                    # Beyond one end by over _FAR_Z sds with the other end's density
+                    # e^-40 of it: the one-sided tail, without the cancellation.
+                    if beta < -_FAR_Z and alpha * alpha - beta * beta > 80.0:
+                        eps, var = _beyond_end(-beta)
+                        s_mean[a, r, d, s] = s_hi - eps / root
+                        s_var[a, r, d, s] = var / A
+                        continue
+                    if alpha > _FAR_Z and beta * beta - alpha * alpha > 80.0:
+                        eps, var = _beyond_end(alpha)
+                        s_mean[a, r, d, s] = s_lo + eps / root
+                        s_var[a, r, d, s] = var / A
+                        continue
+                    phi_a = math.exp(-0.5 * alpha * alpha - _LOG_SQRT_2PI - log_z)
+                    phi_b = math.exp(-0.5 * beta * beta - _LOG_SQRT_2PI - log_z)
+                    mean = m + (phi_a - phi_b) / root
+                    s_mean[a, r, d, s] = min(max(mean, s_lo), s_hi)
+                    var = (1.0 + alpha * phi_a - beta * phi_b - (phi_a - phi_b) ** 2) / A
+                    s_var[a, r, d, s] = max(var, 0.0)
 
 
 @numba.njit(**_FAST)

@@ -4,8 +4,9 @@ Run with ``make bench`` (or ``pytest -s -m bench tests/bench/bench_bayes.py``).
 
 - The continuous posterior (:func:`studies.bayes.condition_posterior`) of one 300-step
   open-loop run of the presets' 2D plant, per run: the median over runs of four
-  conditions (nominal, alpha +20 %, R -20 % and Table II, uniform +-20 % sensor
-  error), with its count of grids and peak memory.
+  conditions (nominal, alpha +20 %, R -20 % and Table II), with its count of grids and
+  peak memory, under a uniform +-20 % sensor error and under a noise-free sensor (the
+  Gaussian law at the noise floor, as in most of fig6-fig8).
 - One forecast of the peak after a stop (:func:`control.forecast.forecast_peak`) on the
   shipped ``default`` model, as the predictive rule asks it at every step.
 - The closed-loop ``bayes`` stop's row (:mod:`studies.bayes_stop`) over fig9's 200-step
@@ -18,6 +19,12 @@ its sigma points out in compiled pieces)::
     bayes posterior, 300 steps: median 0.22-0.23 s a run (0.18-0.28), 12-16 grids, 25 MB peak
         (cf5cbc5, numpy: 0.84-0.85 s (0.57-1.24), the same grids, 51 MB)
     forecast_peak: median 1.41-1.55 ms a decision (cf5cbc5: 2.51-2.70 ms)
+
+The noise-free sensor's posterior, two runs each interleaved with commit ``9d2c3e3``
+(before the Gaussian law's shift integral was compiled, 2026-12-24)::
+
+    bayes posterior, noise-free: median 0.22-0.25 s a run, 14-18 grids, 14 MB peak
+        (9d2c3e3, numpy's log_ndtr: 0.45-0.49 s, the same grids, 27 MB)
 
 The forecasts here start from 40-100 s of heating at 70 C, whose peaks come late (two
 pieces of rollout each). In the fig9 study, under cProfile, a forecast took 1.9 ms on
@@ -43,7 +50,8 @@ CONDITIONS = {
 RUNS_PER_CONDITION = 3
 
 
-def test_bench_bayes_posterior_per_run() -> None:
+@pytest.mark.parametrize("halfwidth", [0.2, 0.0], ids=["uniform20pct", "noise-free"])
+def test_bench_bayes_posterior_per_run(halfwidth: float) -> None:
     from plant.target import TargetPlant
     from studies.bayes import condition_posterior
     from studies.config import Condition, load_study
@@ -55,13 +63,14 @@ def test_bench_bayes_posterior_per_run() -> None:
     times, grids, peaks = [], [], []
     rng = np.random.default_rng(11)
     for name, errors in CONDITIONS.items():
-        cond = Condition(name=name, random_halfwidth=0.2, **errors)
+        cond = Condition(name=name, random_halfwidth=halfwidth, **errors)
         config, law = study_truth(study, cond)
         for run in range(RUNS_PER_CONDITION):
             plant = TargetPlant(config, study.steps, study.plant.depth_m, (), rng.normal(0, 0.5))
             plant.reset()
             cem = np.array([0.0] + [plant.step(v).CEM_min for v in u[:-1]])
-            y = cem * (1.0 + law.shift + rng.uniform(-0.2, 0.2, cem.size))
+            noise = rng.uniform(-halfwidth, halfwidth, cem.size)
+            y = cem * (1.0 + law.shift + noise)
             if run == 0 and name == "nominal":
                 condition_posterior(study, cond, u, y)  # the FEM knots, memoised
             t0 = time.perf_counter()
@@ -73,9 +82,10 @@ def test_bench_bayes_posterior_per_run() -> None:
                 condition_posterior(study, cond, u, y)
                 peaks.append(tracemalloc.get_traced_memory()[1] / 1e6)
                 tracemalloc.stop()
+    sensor = "uniform +-20 %" if halfwidth else "noise-free (the Gaussian law at the floor)"
     print(
-        f"\nbayes posterior, {study.steps} steps: median {np.median(times):.2f} s a run "
-        f"({min(times):.2f}-{max(times):.2f}), {min(grids)}-{max(grids)} grids, "
+        f"\nbayes posterior, {study.steps} steps, {sensor}: median {np.median(times):.2f} s "
+        f"a run ({min(times):.2f}-{max(times):.2f}), {min(grids)}-{max(grids)} grids, "
         f"{max(peaks):.0f} MB peak"
     )
 

@@ -4,7 +4,9 @@ Each reference below is the whole-array numpy arithmetic the grids ran before th
 loops were compiled (the dose of :func:`studies.bayes.family_doses`, the laws'
 statistics of the discrete prior, the cell walls and the moments); the kernels
 must give the same numbers to rounding, across chunks of steps carried from one
-call to the next, with dropouts, a dose of zero and both laws.
+call to the next, with dropouts, a dose of zero and both laws. The Gaussian law's
+shift integral, which replaced numpy's closed form (inaccurate far in the tails), is
+checked against the integral at 50 digits.
 """
 
 from __future__ import annotations
@@ -13,9 +15,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.special import log_ndtr
 
 from studies import bayes_kernels
-from studies.bayes import _FAR, _gaussian_stats, _uniform_stats
+from studies.bayes import _FAR, _gaussian_stats, _shift_integral, _Stats, _uniform_stats
 
 N1, N2, N3, K = 4, 3, 5, 60
 BREAKPOINT_C, LN_R_LOW, DT_MIN = 43.0, math.log(0.25), 1.0 / 60.0
@@ -168,6 +171,65 @@ def test_uniform_weights_are_the_numpy_cell_walls(shift, shape, rng):
         np.testing.assert_array_equal(g[~finite], w[~finite], err_msg=name)
         np.testing.assert_allclose(g[finite], w[finite], rtol=1e-14, atol=1e-15, err_msg=name)
     assert np.isfinite(want[0]).any() and not np.isfinite(want[0]).all()
+
+
+def _truncated_normal(base, A, B, Q, s_lo, s_hi):
+    """``log int L ds`` over [s_lo, s_hi] and the shift's moments, at 50 digits (mpmath)."""
+    mp = pytest.importorskip("mpmath")
+    with mp.workdps(50):
+        base, A, B, Q = (mp.mpf(float(v)) for v in (base, A, B, Q))
+        c0 = base - Q / 2
+        if s_lo == s_hi:
+            return float(c0 + s_lo * (B - s_lo * A / 2)), s_lo, 0.0
+        if A == 0:
+            return float(c0 + mp.log(s_hi - s_lo)), 0.5 * (s_lo + s_hi), (s_hi - s_lo) ** 2 / 12
+        m, sd = B / A, 1 / mp.sqrt(A)
+        a, b = (s_lo - m) / sd, (s_hi - m) / sd
+        Z = mp.ncdf(b) - mp.ncdf(a) if a < 0 else mp.ncdf(-a) - mp.ncdf(-b)
+        pa, pb = mp.npdf(a) / Z, mp.npdf(b) / Z
+        log_w = c0 + B * m / 2 + mp.log(mp.sqrt(2 * mp.pi) * sd * Z)
+        var = sd**2 * (1 + a * pa - b * pb - (pa - pb) ** 2)
+        return float(log_w), float(m + sd * (pa - pb)), float(var)
+
+
+@pytest.mark.parametrize("shift", [(-0.6, 0.6), (0.1, 0.1)])
+@pytest.mark.parametrize("shape", [(6, 5, 4, 7), (1, 5, 1, 3)])
+def test_gaussian_weights_are_the_truncated_normal_integral(shift, shape, rng):
+    # The likelihood's peak m = B / A inside the range, near its ends and far beyond
+    # them (there the closed form's moments cancel to a thousandth of their terms); its
+    # sd 1 / sqrt(A) from far wider than the range (no dose yet) to 1e-4.
+    A = 10.0 ** rng.uniform(-4.0, 8.0, shape)
+    A.flat[::5] = 0.0  # nodes without a reading of a dose
+    m = rng.choice([0.0, 0.3, -0.59, 0.61, 0.65, -2.0, 5.0], shape) + rng.normal(0, 0.01, shape)
+    stats = np.stack(
+        (rng.normal(-50.0, 5.0, shape), A, A * m, A * m * m + rng.uniform(0.0, 20.0, shape))
+    )
+    log_prior = np.log(rng.uniform(0.1, 1.0, shape[:3]))
+    got = [np.empty(shape) for _ in range(3)]
+    bayes_kernels.gaussian_weights(stats, log_prior, *shift, *got)
+    want = np.empty((3, *shape))
+    for idx in np.ndindex(shape):
+        want[(slice(None), *idx)] = _truncated_normal(*stats[(slice(None), *idx)], *shift)
+    want[0] += log_prior[..., None]
+    # log L's peak, base - (Q - B^2 / A) / 2, cancels Q's digits; and in a far tail
+    # log Z ~ -beta^2 / 2 carries beta's rounding: each to rounding of its terms
+    rounding = 1e-15 * (np.abs(stats[0]) + stats[3] + np.abs(want[0])) + 1e-13
+    assert np.all(np.abs(got[0] - want[0]) <= rounding)
+    np.testing.assert_allclose(got[1], want[1], rtol=0.0, atol=1e-10, err_msg="s_mean")
+    np.testing.assert_allclose(got[2], want[2], rtol=1e-6, atol=1e-17, err_msg="s_var")
+    # studies.bayes's entry point for arrays of any shape is the kernel
+    log_w, s_mean, s_var = _shift_integral(_Stats(*stats[:, 0]), shift)
+    np.testing.assert_allclose(log_w, got[0][0] - log_prior[0, ..., None], rtol=1e-15)
+    np.testing.assert_array_equal(s_mean, got[1][0])
+    np.testing.assert_array_equal(s_var, got[2][0])
+
+
+def test_the_log_normal_cdf_is_scipys_in_both_tails():
+    x = np.concatenate([np.linspace(-60.0, 40.0, 20_001), [-20.0, np.nextafter(-20.0, 0.0), 0.0]])
+    got = np.array([bayes_kernels._log_ndtr(v) for v in x])
+    # scipy takes log Phi = -Phi(-x) above x = 6 (relative error Phi(-x) / 2 < 1e-9)
+    np.testing.assert_allclose(got, log_ndtr(x), rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(got[x < 6.0], log_ndtr(x[x < 6.0]), rtol=3e-15, atol=0.0)
 
 
 def test_normalise_moments_are_the_numpy_mixture_moments(rng):
