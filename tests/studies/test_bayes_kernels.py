@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 
+import mpmath as mp
 import numpy as np
 import pytest
 from scipy.special import log_ndtr
@@ -175,7 +176,6 @@ def test_uniform_weights_are_the_numpy_cell_walls(shift, shape, rng):
 
 def _truncated_normal(base, A, B, Q, s_lo, s_hi):
     """``log int L ds`` over [s_lo, s_hi] and the shift's moments, at 50 digits (mpmath)."""
-    mp = pytest.importorskip("mpmath")
     with mp.workdps(50):
         base, A, B, Q = (mp.mpf(float(v)) for v in (base, A, B, Q))
         c0 = base - Q / 2
