@@ -774,7 +774,6 @@ _REVISIT = 1.0
 _REVISIT_STEPS = 32
 #: A margin of consistent shifts this wide is as good as any wider.
 _FAR = 10.0
-_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True, slots=True)

@@ -50,7 +50,6 @@ from plant.sensors import CemSensor
 from plant.validation import check_count
 from studies.bayes import (
     _LOG_CUTOFF,
-    _LOG_SQRT_2PI,
     BayesGrid,
     _family_responses,
     _gaussian_terms,
@@ -58,6 +57,7 @@ from studies.bayes import (
     _Stats,
 )
 from studies.bayes import _nodes as equal_nodes
+from studies.bayes_kernels import _LOG_SQRT_2PI
 
 __all__ = ["BAYES_STOP", "REGISTRATION", "BayesStop", "BayesStopParams", "PlantFamily"]
 
