@@ -191,7 +191,7 @@ def simulate(
         cov = np.empty((steps + 1, belief.mean.size, belief.mean.size))
         mean[0], cov[0] = belief.mean, belief.cov
     scale = None
-    if estimator is not None and hasattr(estimator, "noise_scale"):
+    if estimator is not None and getattr(estimator, "noise_scale", None) is not None:
         scale = np.full(steps + 1, np.nan)
         scale[0] = estimator.noise_scale
     latency = int(getattr(sensor, "latency_steps", 0))

@@ -60,8 +60,21 @@ Diagnostics
     1 / sum w_i^2`` (the bank's effective number of models, after the step) and
     the members' covariance repairs, summed.
 
-A model without parameter states gives a bank of one member: the EKF, to the
-last bit (same kernels, same order of operations).
+Noise scales (``noise_scales``)
+    The sensor's noise level as one more hypothesis of each member: the grid is
+    repeated once per scale, each copy with the measurement's sensor noise times
+    its scale, and the likelihood weights then learn the level as they learn the
+    parameters. Unlike a variational scale learned from the members' residuals
+    (:class:`~estimators.noise_adaptive.NoiseAdaptive`), which the weights bias
+    towards the members that fit best, a member with too small a noise is
+    penalised by its own likelihood. Measured on the ``joint`` preset (40 runs per
+    condition; shift grid, scales 0.25-4): under a sensor twice as noisy as
+    assumed the coverage of T 0.995 instead of 0.725, the error after the stop
+    0.23 C instead of 0.78; 0.01-0.06 C more after the stop where the sensor is
+    the assumed one.
+
+A model without parameter states and one noise scale gives a bank of one member:
+the EKF, to the last bit (same kernels, same order of operations).
 
 References
 ----------
@@ -92,6 +105,7 @@ from estimators.interfaces import (
 )
 from estimators.kalman import chol_solve, predict_repaired, symmetrize, update_repaired
 from estimators.layout import PARAMETERS, StateLayout
+from estimators.noise_adaptive import sensor_share
 
 __all__ = ["MAX_MEMBERS", "MMConfig", "MultipleModelEstimator", "PinnedParameters", "make"]
 
@@ -129,6 +143,15 @@ class MMConfig:
         temperature error before the stop (within 1.5 standard errors either way),
         ``"prior"`` the smaller in about 3 runs of 4.
 
+    noise_scales : tuple of float
+        Hypotheses on the sensor's noise: each grid point once per scale, the
+        member's measurement noise ``R(x) (1 + (scale - 1) w(x))`` (``w`` the
+        measurement's ``sensor_share``, 1 without one, as in
+        :class:`~estimators.noise_adaptive.ScaledNoise`), equal prior weights
+        over the scales. Default ``(1.0,)``: the assumed noise only.
+        :attr:`MultipleModelEstimator.noise_scale` is then the weights' mean of
+        the scales (None with one scale).
+
     Notes
     -----
     The grid's resolution matters more than its weights: with ``points = 3`` a
@@ -145,8 +168,26 @@ class MMConfig:
     grid_states: tuple[str, ...] | None = None
     initial_weights: Literal["prior", "uniform"] = "prior"
     lognormal_increments: tuple[str, ...] = ()
+    noise_scales: tuple[float, ...] = (1.0,)
 
     def __post_init__(self) -> None:
+        scales = self.noise_scales
+        if isinstance(scales, str | bytes) or not hasattr(scales, "__iter__"):
+            raise EstimatorConfigError(
+                f"noise_scales must be a list of positive numbers, got {scales!r}"
+            )
+        scales = tuple(scales)
+        if not scales or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in scales
+        ):
+            raise EstimatorConfigError(
+                "noise_scales must be a non-empty list of positive numbers, "
+                f"got {self.noise_scales!r}"
+            )
+        if len(set(scales)) != len(scales):
+            raise EstimatorConfigError(f"noise_scales has a value twice: {self.noise_scales!r}")
+        object.__setattr__(self, "noise_scales", tuple(float(v) for v in scales))
         if self.grid_states is not None:
             names = self.grid_states
             if isinstance(names, str) or not all(isinstance(n, str) for n in names):
@@ -416,7 +457,8 @@ class MultipleModelEstimator(Estimator):
         self._p_idx, self._r_idx = p_idx, r_idx
         self._ps, self._rs = _as_slice(p_idx), _as_slice(r_idx)
         self._has_params = bool(p_idx.size)
-        members = cfg.points ** int(p_idx.size)
+        self._scales = np.array(cfg.noise_scales)
+        members = cfg.points ** int(p_idx.size) * self._scales.size
         if members > MAX_MEMBERS:
             raise EstimatorConfigError(
                 f"mm: {cfg.points} points on each of {p_idx.size} parameter states "
@@ -431,7 +473,9 @@ class MultipleModelEstimator(Estimator):
         self._single = members == 1
         ekf_config = EKFConfig(lognormal_increments=cfg.lognormal_increments)
         self._ekf = (
-            None if self._has_params else ExtendedKalmanFilter(dynamics, measurement, ekf_config)
+            None
+            if self._has_params or self._scales.size > 1
+            else ExtendedKalmanFilter(dynamics, measurement, ekf_config)
         )
         # Each lognormal state's index among the members' own (non-parameter) states.
         r_list = r_idx.tolist()
@@ -506,6 +550,15 @@ class MultipleModelEstimator(Estimator):
         P[:, r[:, None], r] = np.reshape(self._P, (self._members, r.size, r.size))
         return P
 
+    @property
+    def noise_scale(self) -> float | None:
+        """The posterior mean of the sensor's noise scale over ``noise_scales`` (the
+        weights' mean of the members' scales); None with a single scale (it learns none)."""
+        if self._scales.size == 1:
+            return None
+        self._require_ready()
+        return float(self._w @ self._member_scale)
+
     def posterior_components(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """The belief as the mixture it is: ``(weights (M,), means (M, n), covs (M, n, n))``.
 
@@ -535,14 +588,26 @@ class MultipleModelEstimator(Estimator):
         axes = [m_p[j] + cfg.span * sd[j] * offsets for j in range(p.size)]
         spacing = np.array([a[1] - a[0] if a.size > 1 else 0.0 for a in axes])
         self._cell_var = spacing**2 / 12.0
-        theta = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, p.size)
-        # Gaussian conditioning on theta: the pseudo-inverse for a degenerate P_pp
-        P_pp_inv = np.linalg.pinv(P_pp, hermitian=True)
-        d = theta - m_p
-        gain = P_rp @ P_pp_inv  # (n_r, n_p)
-        X_r = m_r + d @ gain.T
-        P_cond = symmetrize(P_rr - gain @ P_rp.T)
-        if cfg.initial_weights == "prior":
+        theta = (
+            np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, p.size)
+            if p.size
+            else np.zeros((1, 0))
+        )
+        # Each grid point once per noise scale (the scale varying fastest).
+        S = self._scales.size
+        theta = np.repeat(theta, S, axis=0)
+        self._member_scale = np.tile(self._scales, theta.shape[0] // S)
+        if p.size:
+            # Gaussian conditioning on theta: the pseudo-inverse for a degenerate P_pp
+            P_pp_inv = np.linalg.pinv(P_pp, hermitian=True)
+            d = theta - m_p
+            gain = P_rp @ P_pp_inv  # (n_r, n_p)
+            X_r = m_r + d @ gain.T
+            P_cond = symmetrize(P_rr - gain @ P_rp.T)
+        else:  # a bank over the noise scales alone
+            X_r = np.broadcast_to(m_r, (theta.shape[0], m_r.size))
+            P_cond = symmetrize(P_rr)
+        if cfg.initial_weights == "prior" and p.size:
             logw = -0.5 * np.einsum("ij,jk,ik->i", d, P_pp_inv, d)
         else:
             logw = np.zeros(theta.shape[0])
@@ -598,6 +663,9 @@ class MultipleModelEstimator(Estimator):
             return self._with_ess(self._ekf._update(y, measurement))
         X = self._X
         y_pred, H, R = linearize_measurement(measurement, X)
+        if self._scales.size > 1:  # each member's sensor noise at its own scale
+            share = sensor_share(measurement, X)
+            R = R * (1.0 + (self._member_scale - 1.0) * share)[:, None, None]
         try:
             res, repairs = update_repaired(
                 X[..., self._rs], self._P, y, y_pred, H[..., self._rs], R

@@ -49,7 +49,8 @@ assumed one (the ``joint`` conditions, 40 runs each). But under a sensor twice a
 (random +-40 %) it ends at 1.9, not 4: the weights favour the members whose residuals
 are smallest, and its coverage there rises only from 0.72 to 0.74; over the 15
 conditions its coverage is in [0.90, 0.995] in 12 instead of 13, the mean NEES of T in
-its band in 7 instead of 5. The ``joint`` preset's ``mm`` does not learn it.
+its band in 7 instead of 5. The ``joint`` preset's ``mm`` learns the level by
+its own members instead (``MMConfig.noise_scales``).
 
 Measured on the ``joint`` conditions (20 runs each, ``necrotherm study`` with
 ``[measurement] estimate_noise = true``): under a sensor with twice the random error

@@ -19,7 +19,7 @@ import pytest
 import nss
 from estimators import create
 from estimators.augment import ConstantStates
-from estimators.errors import EstimatorConfigError
+from estimators.errors import EstimatorConfigError, EstimatorError
 from estimators.gaussian import Gaussian
 from estimators.linear import LinearDynamics, LinearMeasurement
 from estimators.multiple_model import (
@@ -28,7 +28,7 @@ from estimators.multiple_model import (
     MultipleModelEstimator,
     PinnedParameters,
 )
-from estimators.testing import LinearProblem, linear_problem
+from estimators.testing import LinearProblem, kalman_reference, linear_problem
 from plant import CemMeasurement
 
 SD_BIAS = 0.7 / math.sqrt(3.0)
@@ -45,11 +45,14 @@ def _biased(steps: int = 40, bias: float = BIAS, seed: int = 3) -> tuple[LinearP
     return LinearProblem(base.dynamics, meas, prior, base.u, base.y + bias, base.x), dyn
 
 
-def _kf_known_bias(problem: LinearProblem, bias: float, steps: int | None = None):
-    """Textbook KF of the 2-state system with the bias known: means, covs, y_hat, S per step."""
+def _kf_known_bias(
+    problem: LinearProblem, bias: float, steps: int | None = None, noise_scale: float = 1.0
+):
+    """Textbook KF of the 2-state system with the bias known (and the measurement noise
+    ``noise_scale`` times the assumed): means, covs, y_hat, S per step."""
     d = problem.dynamics
     H = problem.measurement.H[:, :2]
-    R = problem.measurement.R
+    R = noise_scale * problem.measurement.R
     x = problem.prior.mean[:2].copy()
     P = problem.prior.cov[:2, :2].copy()
     means, covs, y_hat, S_all = [x], [P], [], []
@@ -239,6 +242,62 @@ def test_the_weights_are_the_members_gaussian_likelihoods() -> None:
         w_before = w
 
 
+def test_noise_scales_are_hypotheses_weighed_like_the_grids_points() -> None:
+    # Each grid point once per scale (the scale fastest): member (bias b, scale s) is the
+    # KF that knows the bias and has the noise s R, weighted by its likelihood under the
+    # prior on b and equal prior weights on the scales (MMAE over both is exact here).
+    problem, dyn = _biased()
+    scales = (0.5, 1.0, 3.0)
+    cfg = {"points": 3, "weight_floor": 0.0, "noise_scales": scales}
+    mm = create("mm", dyn, problem.measurement, cfg)
+    mm.reset(problem.prior)
+    assert mm.members == 9
+    pairs = [(b, s) for b in (-BIAS, 0.0, BIAS) for s in scales]
+    np.testing.assert_allclose(mm.grid[:, 0], [b for b, _ in pairs], rtol=1e-15)
+    refs = [_kf_known_bias(problem, b, steps=5, noise_scale=s) for b, s in pairs]
+    logw = np.array([-0.5 * b**2 / SD_BIAS**2 for b, _ in pairs])
+    for k in range(5):
+        mm.step(problem.u[k], problem.y[k])
+        if refs[0][2][k] is not None:
+            logw = logw + [_log_normal(problem.y[k], r[2][k], r[3][k]) for r in refs]
+        w = np.exp(logw - np.logaddexp.reduce(logw))
+        np.testing.assert_allclose(mm.weights, w, rtol=1e-10)
+        assert mm.noise_scale == pytest.approx(w @ [s for _, s in pairs], rel=1e-12)
+        for i, r in enumerate(refs):
+            np.testing.assert_allclose(mm.member_means[i, :2], r[0][k + 1], rtol=1e-10)
+            np.testing.assert_allclose(mm.member_covs[i, :2, :2], r[1][k + 1], rtol=1e-10)
+
+
+def test_a_bank_over_noise_scales_alone_learns_the_sensors_noise() -> None:
+    # No parameter states: a bank of Kalman filters that differ only in R. Readings
+    # whose noise has 4 times the assumed variance put the weight on the scale 4.
+    base = linear_problem(np.random.default_rng(8), steps=400, missing=())
+    rng = np.random.default_rng(9)
+    sd = 2.0 * math.sqrt(base.measurement.R[0, 0])
+    y = base.x[1:] @ base.measurement.H.T + rng.normal(0.0, sd, (400, 1))
+    cfg = {"noise_scales": (0.25, 1, 4), "weight_floor": 0.0}
+    mm = create("mm", base.dynamics, base.measurement, cfg)
+    with pytest.raises(EstimatorError, match="reset"):
+        _ = mm.noise_scale
+    mm.reset(base.prior)
+    assert mm.members == 3 and mm.noise_scale == pytest.approx(7.0 / 4.0)
+    mm.run(base.u, y)
+    assert mm.weights[2] > 1 - 1e-9 and mm.noise_scale == pytest.approx(4.0, rel=1e-8)
+    told = LinearProblem(
+        base.dynamics,
+        LinearMeasurement(base.measurement.H, 4.0 * base.measurement.R),
+        base.prior,
+        base.u,
+        y,
+        base.x,
+    )
+    means, covs, _, _ = kalman_reference(told)
+    np.testing.assert_allclose(mm.estimate.mean, means[-1], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(mm.estimate.cov, covs[-1], rtol=0, atol=1e-9)
+    # one scale: no bank, no learning (the EKF itself)
+    assert create("mm", base.dynamics, base.measurement).noise_scale is None
+
+
 def test_the_estimate_is_the_mixtures_moments() -> None:
     problem, dyn = _biased(bias=0.3)
     mm = create("mm", dyn, problem.measurement, {"points": 5})
@@ -383,6 +442,12 @@ def test_a_partly_missing_measurement_uses_the_observed_components() -> None:
         ({"span": 0.0}, "span"),
         ({"weight_floor": -1e-3}, "weight_floor"),
         ({"initial_weights": "flat"}, "initial_weights"),
+        ({"noise_scales": ()}, "noise_scales"),
+        ({"noise_scales": (1.0, -2.0)}, "noise_scales"),
+        ({"noise_scales": (1.0, math.inf)}, "noise_scales"),
+        ({"noise_scales": "1,4"}, "noise_scales"),
+        ({"noise_scales": (1.0, True)}, "noise_scales"),
+        ({"noise_scales": (1.0, 4.0, 1.0)}, "twice"),
     ],
 )
 def test_bad_configs_are_refused(config, match) -> None:

@@ -57,6 +57,28 @@ def test_the_learning_row_widens_to_the_sensor_and_the_others_are_unchanged() ->
     assert np.mean(wide[first + 20 :]) > 1.2 * np.mean(narrow[first + 20 :])
 
 
+def test_a_bank_over_noise_scales_learns_the_sensors_noise_as_its_weights() -> None:
+    # ``mm`` learns no scale by the variational wrapper but by its own members, one per
+    # scale (the paper model has no parameter states: a bank over the scales alone).
+    rows = [
+        {"name": "openloop"},
+        {"name": "mm", "estimate_noise": False},
+        {
+            "name": "mm",
+            "label": "mm-scales",
+            "estimate_noise": False,
+            "settings": {"noise_scales": [0.25, 1.0, 4.0, 16.0]},
+        },
+    ]
+    res = execute_run(RunSpec(study_from_dict({**STUDY, "estimators": rows}), 0, 0))
+    scale = res.series["mm-scales"]["noise_scale"]
+    assert scale[0] == pytest.approx((0.25 + 1 + 4 + 16) / 4)  # equal prior weights
+    assert res.metrics["mm-scales"]["noise_scale_end"] == pytest.approx(4.0, rel=0.02)
+    assert "noise_scale" not in res.series["mm"]  # one scale: it learns none
+    mm_cov, one = res.series["mm-scales"]["cov"][-1, 0, 0], res.series["mm"]["cov"][-1, 0, 0]
+    assert mm_cov > 1.2 * one  # it trusts the noisy readings less
+
+
 def test_the_recording_holds_the_learned_scale(tmp_path) -> None:
     import rerun as rr
 
