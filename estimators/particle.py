@@ -81,6 +81,7 @@ Silverman (1986), Density Estimation for Statistics and Data Analysis, sec. 4.3.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
@@ -108,6 +109,10 @@ __all__ = [
 
 #: Regularisation schemes (:attr:`PFConfig.regularization`).
 REGULARIZATIONS = ("shrinkage_kernel", "gaussian_kernel", "none")
+
+#: The most particles a filter takes: 10 million states of a 10-state model are already
+#: 800 MB an array, and a step holds several.
+MAX_PARTICLES = 10_000_000
 
 #: Factor on the resampling threshold that absorbs the round-off of the ESS: the ESS
 #: of ``N`` equal weights ``exp(-log N)`` comes out a few ulps below ``N``, so with
@@ -168,9 +173,13 @@ class PFConfig:
     process_noise_at: Literal["particles", "mean"] = "particles"
 
     def __post_init__(self) -> None:
-        if int(self.n_particles) < 2:
-            raise EstimatorConfigError(f"n_particles must be >= 2, got {self.n_particles}")
-        object.__setattr__(self, "n_particles", int(self.n_particles))
+        n = self.n_particles
+        whole = isinstance(n, numbers.Integral) or (isinstance(n, float) and n.is_integer())
+        if isinstance(n, bool) or not whole or not 2 <= int(n) <= MAX_PARTICLES:
+            raise EstimatorConfigError(
+                f"n_particles must be an integer in [2, {MAX_PARTICLES:,}], got {n!r}"
+            )
+        object.__setattr__(self, "n_particles", int(n))
         if not 0.0 <= float(self.resample_threshold) <= 1.0:
             raise EstimatorConfigError(
                 f"resample_threshold must be in [0, 1], got {self.resample_threshold}"

@@ -22,6 +22,11 @@ __all__ = ["ACTIVATIONS", "NSSArchitecture"]
 #: Activations with an analytic derivative in :mod:`nss.dynamics`.
 ACTIVATIONS = ("tanh",)
 
+#: Bounds of the network's size: far above what the dynamics at one depth need (the
+#: shipped models: 32, 64, 32), and below what runs out of memory before training.
+MAX_HIDDEN_LAYERS = 16
+MAX_HIDDEN_WIDTH = 4096
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class NSSArchitecture:
@@ -114,6 +119,11 @@ class NSSArchitecture:
         object.__setattr__(self, "parameter_scale", scale)
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ConfigError(f"hidden widths must be positive integers, got {self.hidden}")
+        if len(self.hidden) > MAX_HIDDEN_LAYERS or max(self.hidden) > MAX_HIDDEN_WIDTH:
+            raise ConfigError(
+                f"at most {MAX_HIDDEN_LAYERS} hidden layers of at most {MAX_HIDDEN_WIDTH} "
+                f"units, got {self.hidden}"
+            )
         if self.activation not in ACTIVATIONS:
             raise ConfigError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
         if self.n_latent < 0:

@@ -18,6 +18,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -79,8 +80,12 @@ class CheckpointError(DataError):
 
 
 def metadata_path(path: str | Path) -> Path:
-    """The JSON file beside a ``.safetensors`` file."""
-    return Path(path).with_suffix(".json")
+    """The JSON file beside a ``.safetensors`` file (beside its target, for a symlink:
+    the weights and their metadata stay together however the checkpoint is named)."""
+    path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    return path.with_suffix(".json")
 
 
 def expected_tensors(arch: NSSArchitecture) -> dict[str, tuple[int, ...]]:

@@ -53,6 +53,11 @@ def fit_linear(
         ``(order, order)`` and ``(order,)``; the output is the first state.
     """
     K = u.shape[1]
+    if not np.any(u):
+        raise DataError(
+            "every episode's input stays at rest (u = 37 C throughout): the dataset holds "
+            "no response to learn the dynamics from"
+        )
     h = impulse_response(y, u, K)
     r = (len(h) - 1) // 2
     if r < order:
@@ -64,6 +69,12 @@ def fit_linear(
     H1 = hankel(h[1 : r + 1], h[r : 2 * r])
     U, S, Vt = np.linalg.svd(H0)
     n = order
+    if not S[n - 1] > 1e-12 * S[0]:
+        raise DataError(
+            f"the dataset's responses have fewer than {order} independent modes (the "
+            f"Hankel matrix's singular values {S[:n].tolist()}): use richer inputs or "
+            "fewer latent states"
+        )
     sq = np.sqrt(S[:n])
     A = (U[:, :n] / sq).T @ H1 @ (Vt[:n].T / sq)
     B = sq * Vt[:n, 0]

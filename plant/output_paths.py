@@ -212,6 +212,8 @@ def check_output_directory(path: str | os.PathLike[str]) -> Path:
         One line when ``path`` is something other than a directory, cannot be
         created, or is read-only.
     """
+    if not os.fspath(path):
+        raise DataError("the output directory is empty")
     out = Path(path)
     try:
         if out.exists() and not out.is_dir():

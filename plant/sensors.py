@@ -17,7 +17,11 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 from plant.errors import ConfigError
-from plant.validation import check_fraction, check_positive, check_sensor_factors
+from plant.validation import (
+    check_fraction,
+    check_positive_std,
+    check_sensor_factors,
+)
 
 if TYPE_CHECKING:
     from plant.target import Truth
@@ -152,8 +156,8 @@ class CemMeasurement:
     shift_index: int | None = None
 
     def __post_init__(self) -> None:
-        check_positive("rel_std", self.rel_std)
-        check_positive("floor_min", self.floor_min)
+        check_positive_std("rel_std", self.rel_std)
+        check_positive_std("floor_min", self.floor_min)
         for name in ("dose_index", "shift_index"):
             i = getattr(self, name)
             if i is None and name == "shift_index":

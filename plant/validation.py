@@ -106,6 +106,14 @@ def check_std(name: str, value: object) -> float:
     return v
 
 
+def check_positive_std(name: str, value: object) -> float:
+    """A standard deviation that must be > 0 (one a variance is divided by)."""
+    v = check_std(name, value)
+    if not v > 0:
+        raise ConfigError(f"{name} must be > 0, got {v:g}")
+    return v
+
+
 def check_fraction(name: str, value: object) -> float:
     """A probability in [0, 1) (1 would drop every sample)."""
     v = check_finite(name, value)
@@ -134,8 +142,14 @@ def check_relative_error(name: str, value: object, *, upper: float = math.inf) -
     return v
 
 
+#: One past the largest seed: what every generator of the project takes, torch's
+#: ``manual_seed`` (a signed 64-bit integer) included.
+SEED_LIMIT = 2**63
+
+
 def check_seed(name: str, value: object) -> int:
-    """A random seed: an integer >= 0 (what ``numpy.random.SeedSequence`` accepts)."""
+    """A random seed: an integer in ``[0, 2^63)`` (what ``numpy.random.SeedSequence`` and
+    torch's ``manual_seed`` both accept)."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         if isinstance(value, float) and value.is_integer():
             value = int(value)
@@ -143,6 +157,8 @@ def check_seed(name: str, value: object) -> int:
             raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
     if value < 0:
         raise ConfigError(f"{name} must be an integer >= 0, got {value}")
+    if value >= SEED_LIMIT:
+        raise ConfigError(f"{name} must be an integer below 2^63, got {value}")
     return int(value)
 
 

@@ -92,6 +92,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         message = str(exc).replace("\r", "\\r").replace("\n", "\\n")
         print(f"necrotherm {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        # The file system refused (a name too long, a disk full, no permission) where
+        # no check could foresee it: the user's to fix, one line.
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(
+            f"necrotherm {args.command}: error: {where}{exc.strerror or exc}".replace("\n", "\\n"),
+            file=sys.stderr,
+        )
+        return 2
+    except MemoryError:
+        print(
+            f"necrotherm {args.command}: error: not enough memory (a setting too large for "
+            "this machine: particles, hidden units, steps or runs)",
+            file=sys.stderr,
+        )
+        return 2
     except (KeyboardInterrupt, Terminated) as exc:
         # Files being written were discarded by the output-path policy's cleanup.
         print(f"necrotherm {args.command}: interrupted", file=sys.stderr)

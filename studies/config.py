@@ -69,6 +69,7 @@ from plant.error_models import (
     error_model,
 )
 from plant.errors import ConfigError
+from plant.geometry import Domain
 from plant.protocols import DEVICE_MAX_C, check_device_level
 from plant.protocols import parse as parse_protocol
 from plant.sensors import CemSensor
@@ -77,6 +78,7 @@ from plant.validation import (
     check_finite,
     check_nonnegative,
     check_positive,
+    check_positive_std,
     check_seed,
     check_std,
 )
@@ -169,6 +171,28 @@ def _error_specs(raw: Any, where: str) -> tuple[tuple[str, tuple[tuple[str, Any]
     return tuple(specs)
 
 
+#: The largest scale of the learned model's process noise: beyond it the filters' beliefs
+#: are wider than any temperature (and overflow in the particle filter's noise).
+MAX_Q_SCALE = 1e6
+
+#: The longest name that becomes a file or directory name (a study's directory, a
+#: condition's run directory): the file system's 255 bytes less the temporaries' suffixes.
+MAX_NAME_LENGTH = 200
+
+
+def _check_path_name(what: str, name: object) -> None:
+    """A name that becomes a path component: letters, digits and ``_.+-=``, not starting
+    with a dot (``..`` would leave the study's directory), at most MAX_NAME_LENGTH."""
+    if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9_+=-][A-Za-z0-9_.+=-]*", name):
+        raise ConfigError(
+            f"{what} {name!r} may use letters, digits and _.+-= only, not starting with '.'"
+        )
+    if len(name) > MAX_NAME_LENGTH:
+        raise ConfigError(
+            f"{what} {name[:20]}... is {len(name)} characters, more than {MAX_NAME_LENGTH}"
+        )
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Condition:
     """One combination of modelling and sensing errors (applied to the truth only).
@@ -239,10 +263,7 @@ class Condition:
             raise ConfigError(f"condition name must be a string, got {self.name!r}")
         if not self.name:
             object.__setattr__(self, "name", self.default_name())
-        if not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
-            raise ConfigError(
-                f"condition name {self.name!r} may use letters, digits and _.+-= only"
-            )
+        _check_path_name("condition name", self.name)
 
     @property
     def has_spreads(self) -> bool:
@@ -418,7 +439,11 @@ class StopRule:
         bad = [r for r in self.rules if r not in rules]
         if bad or not self.rules:
             raise ConfigError(f"stop rules must be from {', '.join(rules)}, got {bad}")
-        check_finite("[stop] T_limit_C", self.T_limit_C)
+        if not 30.0 <= check_finite("[stop] T_limit_C", self.T_limit_C) <= 100.0:
+            raise ConfigError(
+                f"[stop] T_limit_C must lie in [30, 100] C (a tissue temperature), "
+                f"got {self.T_limit_C:g}"
+            )
         for name in ("buffer_C", "margin_C", "z", "cem_target_min"):
             check_nonnegative(f"[stop] {name}", getattr(self, name))
         horizon = check_positive("[stop] horizon_s", self.horizon_s)
@@ -465,10 +490,7 @@ class ControllerSpec:
             raise ConfigError(f"controller label must be a string, got {self.label!r}")
         if not self.label:
             object.__setattr__(self, "label", self.name)
-        if not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.label):
-            raise ConfigError(
-                f"controller label {self.label!r} may use letters, digits and _.+-= only"
-            )
+        _check_path_name("controller label", self.label)
 
     def settings_with(self, stop: StopRule) -> dict[str, Any]:
         """Settings, with the ``[stop]`` table's values for the ones not given."""
@@ -547,8 +569,8 @@ class MeasurementModel:
             raise ConfigError(
                 f"[measurement] late must be one of {', '.join(LATE_MODES)}, got {self.late!r}"
             )
-        check_positive("[measurement] rel_std", self.rel_std)
-        check_positive("[measurement] floor_min", self.floor_min)
+        check_positive_std("[measurement] rel_std", self.rel_std)
+        check_positive_std("[measurement] floor_min", self.floor_min)
         if not isinstance(self.estimate_shift, bool):
             raise ConfigError(
                 f"[measurement] estimate_shift must be true or false, got {self.estimate_shift!r}"
@@ -633,6 +655,12 @@ class PlantSpec:
         check_count("[plant] dim", self.dim, minimum=1, maximum=2)
         check_count("[plant] cells_x", self.cells_x, minimum=2, maximum=_MAX_CELLS)
         check_positive("[plant] depth_m", self.depth_m)
+        domain_m = Domain().depth_m
+        if self.depth_m > domain_m:
+            raise ConfigError(
+                f"[plant] depth_m must lie inside the {domain_m:g} m deep tissue, "
+                f"got {self.depth_m:g}"
+            )
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -712,8 +740,7 @@ class StudyConfig:
             object.__setattr__(self, name, _spec_items(getattr(self, name), name, spec_type))
         if not isinstance(self.bayes, bool):
             raise ConfigError(f"bayes must be true or false, got {self.bayes!r}")
-        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z0-9_.+=-]+", self.name):
-            raise ConfigError(f"study name {self.name!r} may use letters, digits and _.+-= only")
+        _check_path_name("study name", self.name)
         if self.kind not in _RUN_KINDS:
             raise ConfigError(f"kind must be open_loop or closed_loop, got {self.kind!r}")
         if not isinstance(self.model, str) or not self.model:
@@ -722,7 +749,8 @@ class StudyConfig:
         check_seed("seed", self.seed)
         check_count("steps", self.steps, minimum=2, maximum=_MAX_STEPS)
         check_count("representative_runs", self.representative_runs, minimum=0)
-        check_positive("q_scale", self.q_scale)
+        if check_positive("q_scale", self.q_scale) > MAX_Q_SCALE:
+            raise ConfigError(f"q_scale must be <= {MAX_Q_SCALE:g}, got {self.q_scale:g}")
         check_std("latent_std", self.latent_std)
         check_latent_drive("latent_drive", self.latent_drive)
         check_nonnegative("eval_until_s", self.eval_until_s)

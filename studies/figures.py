@@ -23,7 +23,6 @@ which the rerun recording uses), the predictive stop rule is dashed.
 from __future__ import annotations
 
 import math
-import uuid
 import warnings
 import zlib
 from pathlib import Path
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from plant.output_paths import output_file
 from studies.runs import ORACLE, row_has_belief
 
 __all__ = [
@@ -144,12 +144,9 @@ def _new_figure(kind: str, rows: int = 1, cols: int = 1, **kw: Any) -> tuple[Any
 
 
 def _save(fig: Any, path: Path) -> Path:
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}.png")
-    try:
+    # The output-path policy: a link's target is written, a FIFO in place.
+    with output_file(path) as tmp:
         fig.savefig(tmp, format="png", dpi=DPI)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

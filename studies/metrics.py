@@ -187,10 +187,12 @@ def aggregate(values: Sequence[Mapping[str, float | str]]) -> dict[str, dict[str
     out: dict[str, dict[str, Any]] = {}
     if not values:
         return out
-    for key in values[0]:
-        column = [v[key] for v in values]
+    # Every key any run has (a run file of an earlier version may lack a newer metric:
+    # NaN there, as for a run the metric does not apply to).
+    for key in dict.fromkeys(k for v in values for k in v):
+        column = [v.get(key, math.nan) for v in values]
         if any(isinstance(x, str) for x in column):
-            names = sorted({str(x) for x in column})
+            names = sorted({str(x) for x in column if isinstance(x, str)})
             out[key] = {
                 "counts": {n: sum(1 for x in column if str(x) == n) for n in names},
                 "n": len(column),

@@ -36,7 +36,9 @@ from studies.runs import RunResult, check_estimators_on_model, execute_run, make
 from studies.storage import load_run, run_path, save_run
 
 __all__ = [
+    "STUDY_FILES",
     "StudyResults",
+    "check_study_tree",
     "load_results",
     "load_run",
     "run_path",
@@ -45,6 +47,36 @@ __all__ = [
     "summarise",
     "write_outputs",
 ]
+
+
+#: The files a study directory holds; each must be a file (or a link to one) if present.
+STUDY_FILES = ("study.json", "summary.json", "runs.csv", "report.md", "recording.rrd")
+
+
+def check_study_tree(out: Path, study: StudyConfig) -> None:
+    """Refuse, before any run, a study directory whose outputs could not be written.
+
+    A directory where a file goes (``recording.rrd``, ``runs.csv``, a run's ``.npz``)
+    or a file where a directory goes (``runs``, a condition's run directory,
+    ``figures``) would otherwise fail only once every run is computed.
+
+    Raises
+    ------
+    DataError
+        One line naming the path.
+    """
+    if out.exists() and not out.is_dir():
+        raise DataError(f"output directory {out} exists and is not a directory")
+    dirs = [out / "runs", out / "figures"]
+    dirs += [out / "runs" / c.name for c in study.conditions]
+    for d in dirs:
+        if (d.exists() or d.is_symlink()) and not d.is_dir():
+            raise DataError(f"{d} exists and is not a directory; move it away")
+    files = [out / name for name in STUDY_FILES]
+    files += [run_path(out, s.condition.name, s.run_index) for s in make_specs(study)]
+    for f in files:
+        if f.is_dir():
+            raise DataError(f"{f} is a directory where the study writes a file; move it away")
 
 
 def run_study(
@@ -73,12 +105,16 @@ def run_study(
     write
         Also write summary.json, runs.csv and report.md.
     """
+    if not str(out_dir):
+        raise DataError("the output directory is empty")
     out = Path(out_dir)
     check_estimators_on_model(study)
+    check_study_tree(out, study)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise DataError(f"cannot create {out}: {exc.strerror}") from None
+    new_study = not (out / "study.json").exists()
     write_study_json(out, study, resume)
     if resume:  # what a SIGKILL mid-write left behind
         remove_stale_temporaries(out)
@@ -88,13 +124,20 @@ def run_study(
     if on_run:
         on_run(done, len(specs))
     made: dict[tuple[str, int], RunResult] = {}  # the runs made now: not read again
-    for _, result in executor.map(execute_run, todo):
-        made[(result.condition, result.run)] = save_run(
-            run_path(out, result.condition, result.run), result
-        )
-        done += 1
-        if on_run:
-            on_run(done, len(specs))
+    try:
+        for _, result in executor.map(execute_run, todo):
+            made[(result.condition, result.run)] = save_run(
+                run_path(out, result.condition, result.run), result
+            )
+            done += 1
+            if on_run:
+                on_run(done, len(specs))
+    except BaseException:
+        if new_study and not made:
+            # The study failed before its first run (a value only a run can check): the
+            # study.json just written would make the corrected study "a different one".
+            (out / "study.json").unlink(missing_ok=True)
+        raise
     results = load_results(study, out, made)
     if write:
         write_outputs(results)

@@ -29,6 +29,7 @@ from studies.frames import run_rows
 from studies.runs import RunResult
 
 __all__ = [
+    "check_study_json",
     "csv_field",
     "finish_study",
     "json_safe",
@@ -38,14 +39,10 @@ __all__ = [
 ]
 
 
-def write_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
-    """Write ``study.json``; refuse a directory holding a study unless resuming the same one."""
+def check_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
+    """Refuse a directory holding a study unless resuming the same one, and run files
+    without the study that made them (the checks of :func:`write_study_json`)."""
     path = out_dir / "study.json"
-    record = {
-        "config": study.to_dict(),
-        "fingerprint": study.fingerprint(),
-        "package_version": package_version(),
-    }
     if path.exists():
         try:
             old = json.loads(path.read_text())
@@ -58,7 +55,23 @@ def write_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
             )
         if old.get("fingerprint") != study.fingerprint():
             raise ConfigError(f"cannot resume: {out_dir} holds a different study configuration")
-    write_output_text(path, json.dumps(record, indent=2, default=str))
+    elif any((out_dir / "runs").glob("*/*.npz")):
+        # Run files without the study that made them: reusing them would mix studies.
+        raise ConfigError(
+            f"{out_dir} holds run files (runs/) but no study.json: choose another --out or "
+            "remove them"
+        )
+
+
+def write_study_json(out_dir: Path, study: StudyConfig, resume: bool) -> None:
+    """Write ``study.json`` after :func:`check_study_json`."""
+    check_study_json(out_dir, study, resume)
+    record = {
+        "config": study.to_dict(),
+        "fingerprint": study.fingerprint(),
+        "package_version": package_version(),
+    }
+    write_output_text(out_dir / "study.json", json.dumps(record, indent=2, default=str))
 
 
 def runs_csv(runs: Sequence[RunResult]) -> str:

@@ -46,6 +46,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant.dose import ABLATION_THRESHOLD_MIN
+from plant.output_paths import check_output, output_file
 from plant.tissue import BRAIN
 from plant.version import package_version
 from studies.figures import Z95, pair_color, rgb255
@@ -658,11 +659,17 @@ def write_recording(results: Any, path: str | Path | None = None) -> Path:
         The file written. It is written beside the target and renamed into place,
         so an interrupted write never leaves a half-written recording.
     """
-    study = results.study
     target = Path(path) if path is not None else Path(results.out_dir) / RECORDING_NAME
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:8]}.tmp")
+    # The output-path policy: a link's target is written, a FIFO in place.
+    out = check_output(target, make_parents=True)
     profiles = _depth_profiles(results)
+    with output_file(out) as tmp:
+        _write_recording(results, tmp, profiles)
+    return target
+
+
+def _write_recording(results: Any, tmp: Path, profiles: dict[Any, Any]) -> None:
+    study = results.study
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
     try:
         rec.save(tmp, default_blueprint=default_blueprint(results))
@@ -689,6 +696,3 @@ def write_recording(results: Any, path: str | Path | None = None) -> Path:
         rec.flush()
     finally:
         rec.disconnect()
-    if tmp.exists():
-        tmp.replace(target)
-    return target

@@ -153,6 +153,7 @@ def _check_replaceable(out) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the demo, write its outputs, print the table and how to open them."""
+    import os
     import shutil
     import time
     import uuid
@@ -160,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
+    from plant.errors import DataError
     from plant.output_paths import check_output_directory
     from studies.commands.study import check_estimators
     from studies.executors import make_executor
@@ -177,11 +179,17 @@ def run(args: argparse.Namespace) -> int:
     else:
         study = demo_study(args.runs or 5, args.steps or 150, args.particles, wanted, args.model)
     check_estimators([study])
+    if args.out == "":
+        raise DataError("the output directory is empty")
     out = Path(args.out or (CONTROL_OUT if args.control else DEFAULT_OUT))
     _check_replaceable(out)
+    if out.is_symlink():  # the output-path policy: the link's target is replaced, the link kept
+        out = Path(os.path.realpath(out))
     check_output_directory(out.parent)
     tag = uuid.uuid4().hex[:8]
     tmp = out.parent / f".{out.name}.new-{tag}"
+    if len(os.fsencode(f"{out.name}.old-{tag}.")) > 255:  # what the replacement needs
+        raise DataError(f"cannot use {out}: its name is too long to be replaced safely")
     start = time.perf_counter()
     executor = make_executor(args.executor, args.workers, args.address)
     labels = ", ".join(e.label for e in study.estimators)

@@ -114,7 +114,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--estimate-noise",
         action="store_true",
         help="learn the level of the sensor's random error from the readings (a scale of "
-        "the variance --random-halfwidth implies; not for mm, see docs/design.md)",
+        "the variance --random-halfwidth implies; mm learns it by its members instead: "
+        "--config 'noise_scales=[0.25,0.5,1,2,4]', see docs/design.md)",
     )
     parser.add_argument(
         "--noise-prior-readings",
@@ -261,10 +262,11 @@ def _load_model(
     latent_drive: str = "constant",
 ):
     from plant.errors import ConfigError
+    from studies.config import MAX_Q_SCALE
     from studies.wiring import build_dynamics
 
-    if not q_scale > 0 or latent_std < 0:
-        raise ConfigError("--q-scale must be > 0 and --latent-std >= 0")
+    if not 0 < q_scale <= MAX_Q_SCALE or latent_std < 0:
+        raise ConfigError(f"--q-scale must lie in (0, {MAX_Q_SCALE:g}] and --latent-std >= 0")
     return build_dynamics(name, q_scale, latent_std, body_walk_std_C, latent_drive)
 
 
@@ -367,8 +369,8 @@ def run(args: argparse.Namespace) -> int:
         f"{args.estimator} over {len(t)} rows ({n_missing} missing y): final T "
         f"{traj.means[-1, i_T]:.3f} +- {stds[-1, i_T]:.3f} C, CEM {traj.means[-1, i_cem]:.4g} min"
         + (
-            f", sensor noise variance {est.noise_scale:.3g} x the assumed"
-            if isinstance(est, NoiseAdaptive)
+            f", sensor noise variance {learned:.3g} x the assumed"
+            if (learned := getattr(est, "noise_scale", None)) is not None
             else ""
         ),
         file=report,

@@ -49,9 +49,12 @@ def run(args: argparse.Namespace) -> int:
     """Run every study of the preset/file and print a summary per study."""
     import sys
 
+    from plant.errors import ConfigError
     from plant.output_paths import check_output_directory, write_output_text
     from studies.config import load_study
     from studies.interrupts import Terminated, exit_code
+    from studies.montecarlo import check_study_tree
+    from studies.outputs import check_study_json
 
     studies = load_study(args.study)
     if args.runs is not None:
@@ -59,7 +62,18 @@ def run(args: argparse.Namespace) -> int:
     if args.no_bayes:
         studies = [dataclasses.replace(s, bayes=False) for s in studies]
     check_estimators(studies)
+    names = [s.name for s in studies]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(
+            f"{args.study} holds two studies named {twice[0]}: each needs its own name "
+            "(its own directory under --out)"
+        )
     out = check_output_directory(args.out)
+    for study in studies:  # found before any progress bar or run, not after a study
+        target = out / study.name if len(studies) > 1 else out
+        check_study_tree(target, study)
+        check_study_json(target, study, args.resume)
     counts = _RunCounts(sum(s.total_runs for s in studies))
     try:
         index = _run_studies(args, studies, out, counts)
