@@ -16,12 +16,10 @@ from plant.dataset import PlantConfig
 from plant.error_models import ErrorModel
 from plant.errors import ConfigError
 from plant.registry import Registration
+from plant.tissue import MAX_PERFUSION_KG_PER_M3_S
 from plant.validation import check_nonnegative
 
 __all__ = ["MAX_PERFUSION_KG_PER_M3_S", "PERFUSION", "Perfusion"]
-
-#: Highest perfusion accepted (kg/m3/s): above renal cortex (about 70), far above brain.
-MAX_PERFUSION_KG_PER_M3_S = 100.0
 
 
 @dataclass(frozen=True, slots=True)

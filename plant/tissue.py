@@ -14,7 +14,15 @@ from dataclasses import dataclass
 from plant.errors import ConfigError
 from plant.validation import check_finite, check_relative_error
 
-__all__ = ["BRAIN", "TissueProperties"]
+__all__ = ["BRAIN", "CONDUCTIVITY_RANGE_W_PER_M_C", "MAX_PERFUSION_KG_PER_M3_S", "TissueProperties"]
+
+
+#: The largest blood perfusion a tissue takes (kg/m^3/s): above the renal cortex's (about
+#: 70), far above the brain's.
+MAX_PERFUSION_KG_PER_M3_S = 100.0
+
+#: Conductivities a tissue may have (W/m/C): far around the soft tissues' 0.2-0.6.
+CONDUCTIVITY_RANGE_W_PER_M_C = (1e-3, 100.0)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -54,9 +62,16 @@ class TissueProperties:
             value = check_finite(f"tissue {name}", getattr(self, name))
             if not value > 0:
                 raise ConfigError(f"tissue {name} must be positive, got {value}")
-        if self.perfusion_kg_per_m3_s < 0:
+        if not 0 <= self.perfusion_kg_per_m3_s <= MAX_PERFUSION_KG_PER_M3_S:
             raise ConfigError(
-                f"tissue perfusion_kg_per_m3_s must be >= 0, got {self.perfusion_kg_per_m3_s}"
+                f"tissue perfusion_kg_per_m3_s must lie in [0, {MAX_PERFUSION_KG_PER_M3_S:g}], "
+                f"got {self.perfusion_kg_per_m3_s:g}"
+            )
+        lo, hi = CONDUCTIVITY_RANGE_W_PER_M_C
+        if not lo <= self.k_W_per_m_C <= hi:
+            raise ConfigError(
+                f"tissue k_W_per_m_C must lie in [{lo:g}, {hi:g}] W/m/C (soft tissues: "
+                f"0.2-0.6), got {self.k_W_per_m_C:g}"
             )
 
     @property

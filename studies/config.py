@@ -1107,7 +1107,9 @@ def preset_path(name: str) -> Path:
 def load_study(name_or_path: str | Path) -> list[StudyConfig]:
     """Load a preset by name or a TOML file; a file may ``include`` other presets.
 
-    An include file's ``set`` table applies to every study it includes (``set =
+    A relative ``.toml`` path in ``include`` is read beside the including file (or,
+    when there is none there, from the working directory). An include file's ``set``
+    table applies to every study it includes (``set =
     { model = "parametric", measurement = { estimate_shift = true } }``): the
     sections ``stop``, ``measurement``, ``prior`` and ``plant`` are merged key by
     key, any other key replaces the study's.
@@ -1168,6 +1170,16 @@ def _with_settings(raw: Mapping[str, Any], settings: Mapping[str, Any]) -> dict[
     return out
 
 
+def _beside(including: Path, name: str) -> str | Path:
+    """An included ``.toml`` file's path: a relative one is read beside the file that
+    includes it (where it was written), or else from the working directory."""
+    given = Path(name)
+    if given.suffix != ".toml" or given.is_absolute():
+        return name
+    beside = including.parent / given
+    return beside if beside.exists() else name
+
+
 def _load_study(
     name_or_path: object, chain: tuple[Path, ...], settings: Mapping[str, Any]
 ) -> list[StudyConfig]:
@@ -1198,5 +1210,7 @@ def _load_study(
             raise ConfigError(f"set in {path} cannot set a study's name or include")
         # The outer file's settings win over an inner one's.
         merged = _with_settings(own, settings)
-        return [s for name in names for s in _load_study(name, (*chain, key), merged)]
+        return [
+            s for name in names for s in _load_study(_beside(path, name), (*chain, key), merged)
+        ]
     return [study_from_dict(_with_settings(raw, settings), default_name=path.stem)]

@@ -21,8 +21,10 @@ def short_dataset(tmp_path):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["simulate", *TINY, "--perfusion", "1e308"], "the FEM system has no solution"),
-        (["simulate", *TINY, "--conductivity", "1e308"], "the FEM system has no solution"),
+        (["simulate", *TINY, "--perfusion", "1e308"], "perfusion_kg_per_m3_s must lie in [0, 100]"),
+        (["simulate", *TINY, "--perfusion", "1e300"], "perfusion_kg_per_m3_s must lie in [0, 100]"),
+        (["simulate", *TINY, "--conductivity", "1e308"], "k_W_per_m_C must lie in [0.001, 100]"),
+        (["dataset", *TINY, "--conductivity", "1e-300"], "k_W_per_m_C must lie in [0.001, 100]"),
         (["dataset", *TINY, "--kind=--"], "--kind must be paper, extended, both, parametric"),
         (["dataset", *TINY, "--depth-mm", "nan"], "argument --depth-mm: value must be a finite"),
         (["dataset", *TINY, "--kind", "extended", "--seed", "-1"], "argument --seed"),

@@ -297,3 +297,13 @@ def test_a_checkpoint_through_a_link_keeps_its_metadata_beside_its_weights(tmp_p
     assert metadata_path(link) == metadata_path(target) == tmp_path / "tgt.json"
     assert not (tmp_path / "link.json").exists()
     assert load(link).arch == load(target).arch
+
+
+def test_an_included_file_is_read_beside_the_file_that_includes_it(tmp_path, monkeypatch) -> None:
+    from studies.config import load_study
+
+    (tmp_path / "sub").mkdir()
+    _study_file(tmp_path / "sub", name="base.toml")
+    (tmp_path / "sub" / "both.toml").write_text('include = ["base.toml"]\n')
+    monkeypatch.chdir(tmp_path)  # no base.toml here
+    assert [s.name for s in load_study("sub/both.toml")] == ["probe"]
