@@ -178,9 +178,20 @@ def check_output(
 _TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{12}\.(tmp|probe)$")
 
 
+#: The longest file name (bytes) most file systems take.
+_NAME_MAX = 255
+
+
 def _temporary_name(target: Path, kind: str) -> Path:
-    """``.NAME.<12 hex>.tmp`` beside ``target``: hidden, unique, recognisable."""
-    return target.parent / f".{target.name}.{secrets.token_hex(6)}.{kind}"
+    """``.NAME.<12 hex>.tmp`` beside ``target``: hidden, unique, recognisable.
+
+    ``NAME`` is cut short where the whole would pass the file system's 255 bytes, so
+    that any name the file system takes can be written atomically.
+    """
+    suffix = f".{secrets.token_hex(6)}.{kind}"
+    room = _NAME_MAX - 1 - len(suffix)
+    name = os.fsencode(target.name)[:room].decode(errors="ignore")
+    return target.parent / f".{name}{suffix}"
 
 
 def remove_stale_temporaries(directory: str | os.PathLike[str]) -> list[Path]:

@@ -307,3 +307,12 @@ def test_an_included_file_is_read_beside_the_file_that_includes_it(tmp_path, mon
     (tmp_path / "sub" / "both.toml").write_text('include = ["base.toml"]\n')
     monkeypatch.chdir(tmp_path)  # no base.toml here
     assert [s.name for s in load_study("sub/both.toml")] == ["probe"]
+
+
+def test_the_longest_name_the_file_system_takes_is_written_atomically(tmp_path) -> None:
+    out = tmp_path / ("a" * 251 + ".csv")  # 255 bytes
+    assert (
+        main(["simulate", "--dim", "1", "--cells-x", "20", "--steps", "3", "--out", str(out)]) == 0
+    )
+    assert out.read_text().startswith("t_s,")
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]
