@@ -64,14 +64,16 @@ Noise scales (``noise_scales``)
     The sensor's noise level as one more hypothesis of each member: the grid is
     repeated once per scale, each copy with the measurement's sensor noise times
     its scale, and the likelihood weights then learn the level as they learn the
-    parameters. Unlike a variational scale learned from the members' residuals
+    parameters (prior weights over the scales: ``noise_scale_weights``). Unlike a
+    variational scale learned from the members' residuals
     (:class:`~estimators.noise_adaptive.NoiseAdaptive`), which the weights bias
     towards the members that fit best, a member with too small a noise is
     penalised by its own likelihood. Measured on the ``joint`` preset (40 runs per
-    condition; shift grid, scales 0.25-4): under a sensor twice as noisy as
-    assumed the coverage of T 0.995 instead of 0.725, the error after the stop
-    0.23 C instead of 0.78; 0.01-0.06 C more after the stop where the sensor is
-    the assumed one.
+    condition; shift grid, scales 0.25-4 with a prior of 0.75 on 1): under a
+    sensor twice as noisy as assumed the coverage of T 0.99 instead of 0.725, the
+    error after the stop 0.25 C instead of 0.78, and where the sensor is the
+    assumed one errors within 0.01 C of the assumed noise alone's (with equal
+    prior weights over the scales 0.01-0.06 C larger).
 
 A model without parameter states and one noise scale gives a bank of one member:
 the EKF, to the last bit (same kernels, same order of operations).
@@ -147,10 +149,14 @@ class MMConfig:
         Hypotheses on the sensor's noise: each grid point once per scale, the
         member's measurement noise ``R(x) (1 + (scale - 1) w(x))`` (``w`` the
         measurement's ``sensor_share``, 1 without one, as in
-        :class:`~estimators.noise_adaptive.ScaledNoise`), equal prior weights
-        over the scales. Default ``(1.0,)``: the assumed noise only.
-        :attr:`MultipleModelEstimator.noise_scale` is then the weights' mean of
-        the scales (None with one scale).
+        :class:`~estimators.noise_adaptive.ScaledNoise`). Default ``(1.0,)``: the
+        assumed noise only. :attr:`MultipleModelEstimator.noise_scale` is then the
+        weights' mean of the scales (None with one scale).
+    noise_scale_weights : tuple of float, optional
+        Prior weights of the noise scales, one positive number per scale
+        (normalised); default equal. A larger weight on 1 says the sensor is
+        probably the one specified: its members then lose less weight to those of
+        another level while the readings cannot yet tell them apart.
 
     Notes
     -----
@@ -169,6 +175,7 @@ class MMConfig:
     initial_weights: Literal["prior", "uniform"] = "prior"
     lognormal_increments: tuple[str, ...] = ()
     noise_scales: tuple[float, ...] = (1.0,)
+    noise_scale_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         scales = self.noise_scales
@@ -188,6 +195,25 @@ class MMConfig:
         if len(set(scales)) != len(scales):
             raise EstimatorConfigError(f"noise_scales has a value twice: {self.noise_scales!r}")
         object.__setattr__(self, "noise_scales", tuple(float(v) for v in scales))
+        weights = self.noise_scale_weights
+        if weights is not None:
+            if isinstance(weights, str | bytes) or not hasattr(weights, "__iter__"):
+                raise EstimatorConfigError(
+                    f"noise_scale_weights must be a list of positive numbers, got {weights!r}"
+                )
+            weights = tuple(weights)
+            if len(weights) != len(scales) or not all(
+                isinstance(v, int | float)
+                and not isinstance(v, bool)
+                and math.isfinite(v)
+                and v > 0
+                for v in weights
+            ):
+                raise EstimatorConfigError(
+                    f"noise_scale_weights must be {len(scales)} positive numbers (one per "
+                    f"noise scale), got {self.noise_scale_weights!r}"
+                )
+            object.__setattr__(self, "noise_scale_weights", tuple(float(v) for v in weights))
         if self.grid_states is not None:
             names = self.grid_states
             if isinstance(names, str) or not all(isinstance(n, str) for n in names):
@@ -611,6 +637,9 @@ class MultipleModelEstimator(Estimator):
             logw = -0.5 * np.einsum("ij,jk,ik->i", d, P_pp_inv, d)
         else:
             logw = np.zeros(theta.shape[0])
+        if cfg.noise_scale_weights is not None:
+            prior_s = np.log(np.asarray(cfg.noise_scale_weights))
+            logw = logw + np.tile(prior_s, theta.shape[0] // S)
         self._theta = theta
         self._logw = logw - _logsumexp(logw)
         self._w = np.exp(self._logw)

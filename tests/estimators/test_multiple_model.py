@@ -245,17 +245,26 @@ def test_the_weights_are_the_members_gaussian_likelihoods() -> None:
 def test_noise_scales_are_hypotheses_weighed_like_the_grids_points() -> None:
     # Each grid point once per scale (the scale fastest): member (bias b, scale s) is the
     # KF that knows the bias and has the noise s R, weighted by its likelihood under the
-    # prior on b and equal prior weights on the scales (MMAE over both is exact here).
+    # prior on b and the scales' prior weights (MMAE over both is exact here).
     problem, dyn = _biased()
-    scales = (0.5, 1.0, 3.0)
-    cfg = {"points": 3, "weight_floor": 0.0, "noise_scales": scales}
+    scales, prior_s = (0.5, 1.0, 3.0), (2.0, 5.0, 3.0)
+    cfg = {
+        "points": 3,
+        "weight_floor": 0.0,
+        "noise_scales": scales,
+        "noise_scale_weights": prior_s,
+    }
     mm = create("mm", dyn, problem.measurement, cfg)
     mm.reset(problem.prior)
     assert mm.members == 9
     pairs = [(b, s) for b in (-BIAS, 0.0, BIAS) for s in scales]
     np.testing.assert_allclose(mm.grid[:, 0], [b for b, _ in pairs], rtol=1e-15)
     refs = [_kf_known_bias(problem, b, steps=5, noise_scale=s) for b, s in pairs]
-    logw = np.array([-0.5 * b**2 / SD_BIAS**2 for b, _ in pairs])
+    w_s = dict(zip(scales, prior_s, strict=True))
+    logw = np.array([-0.5 * b**2 / SD_BIAS**2 + np.log(w_s[s]) for b, s in pairs])
+    w0 = np.exp(logw - np.logaddexp.reduce(logw))
+    np.testing.assert_allclose(mm.weights, w0, rtol=1e-12)
+    np.testing.assert_allclose(w0.reshape(3, 3).sum(axis=0), np.array(prior_s) / 10, rtol=1e-12)
     for k in range(5):
         mm.step(problem.u[k], problem.y[k])
         if refs[0][2][k] is not None:
@@ -448,6 +457,9 @@ def test_a_partly_missing_measurement_uses_the_observed_components() -> None:
         ({"noise_scales": "1,4"}, "noise_scales"),
         ({"noise_scales": (1.0, True)}, "noise_scales"),
         ({"noise_scales": (1.0, 4.0, 1.0)}, "twice"),
+        ({"noise_scales": (1.0, 4.0), "noise_scale_weights": (1.0,)}, "one per noise scale"),
+        ({"noise_scales": (1.0, 4.0), "noise_scale_weights": (1.0, 0.0)}, "positive"),
+        ({"noise_scales": (1.0, 4.0), "noise_scale_weights": "1,1"}, "noise_scale_weights"),
     ],
 )
 def test_bad_configs_are_refused(config, match) -> None:
