@@ -117,6 +117,19 @@ MAX_MEMBERS = 1000
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
+def _positive_numbers(name: str, value: Any) -> tuple[float, ...]:
+    """``value`` as a non-empty tuple of finite positive floats (EstimatorConfigError)."""
+    items = tuple(value) if isinstance(value, list | tuple) else None
+    if not items or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+        for v in items
+    ):
+        raise EstimatorConfigError(
+            f"{name} must be a non-empty list of positive numbers, got {value!r}"
+        )
+    return tuple(float(v) for v in items)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class MMConfig:
     """Configuration of :class:`MultipleModelEstimator`.
@@ -178,42 +191,18 @@ class MMConfig:
     noise_scale_weights: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
-        scales = self.noise_scales
-        if isinstance(scales, str | bytes) or not hasattr(scales, "__iter__"):
-            raise EstimatorConfigError(
-                f"noise_scales must be a list of positive numbers, got {scales!r}"
-            )
-        scales = tuple(scales)
-        if not scales or not all(
-            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v > 0
-            for v in scales
-        ):
-            raise EstimatorConfigError(
-                "noise_scales must be a non-empty list of positive numbers, "
-                f"got {self.noise_scales!r}"
-            )
+        scales = _positive_numbers("noise_scales", self.noise_scales)
         if len(set(scales)) != len(scales):
             raise EstimatorConfigError(f"noise_scales has a value twice: {self.noise_scales!r}")
-        object.__setattr__(self, "noise_scales", tuple(float(v) for v in scales))
-        weights = self.noise_scale_weights
-        if weights is not None:
-            if isinstance(weights, str | bytes) or not hasattr(weights, "__iter__"):
+        object.__setattr__(self, "noise_scales", scales)
+        if self.noise_scale_weights is not None:
+            weights = _positive_numbers("noise_scale_weights", self.noise_scale_weights)
+            if len(weights) != len(scales):
                 raise EstimatorConfigError(
-                    f"noise_scale_weights must be a list of positive numbers, got {weights!r}"
+                    f"noise_scale_weights must be {len(scales)} numbers (one per noise "
+                    f"scale), got {self.noise_scale_weights!r}"
                 )
-            weights = tuple(weights)
-            if len(weights) != len(scales) or not all(
-                isinstance(v, int | float)
-                and not isinstance(v, bool)
-                and math.isfinite(v)
-                and v > 0
-                for v in weights
-            ):
-                raise EstimatorConfigError(
-                    f"noise_scale_weights must be {len(scales)} positive numbers (one per "
-                    f"noise scale), got {self.noise_scale_weights!r}"
-                )
-            object.__setattr__(self, "noise_scale_weights", tuple(float(v) for v in weights))
+            object.__setattr__(self, "noise_scale_weights", weights)
         if self.grid_states is not None:
             names = self.grid_states
             if isinstance(names, str) or not all(isinstance(n, str) for n in names):
@@ -484,6 +473,7 @@ class MultipleModelEstimator(Estimator):
         self._ps, self._rs = _as_slice(p_idx), _as_slice(r_idx)
         self._has_params = bool(p_idx.size)
         self._scales = np.array(cfg.noise_scales)
+        self._scaled = bool(np.any(self._scales != 1.0))
         members = cfg.points ** int(p_idx.size) * self._scales.size
         if members > MAX_MEMBERS:
             raise EstimatorConfigError(
@@ -500,7 +490,7 @@ class MultipleModelEstimator(Estimator):
         ekf_config = EKFConfig(lognormal_increments=cfg.lognormal_increments)
         self._ekf = (
             None
-            if self._has_params or self._scales.size > 1
+            if self._has_params or self._scaled
             else ExtendedKalmanFilter(dynamics, measurement, ekf_config)
         )
         # Each lognormal state's index among the members' own (non-parameter) states.
@@ -692,9 +682,9 @@ class MultipleModelEstimator(Estimator):
             return self._with_ess(self._ekf._update(y, measurement))
         X = self._X
         y_pred, H, R = linearize_measurement(measurement, X)
-        if self._scales.size > 1:  # each member's sensor noise at its own scale
-            share = sensor_share(measurement, X)
-            R = R * (1.0 + (self._member_scale - 1.0) * share)[:, None, None]
+        if self._scaled:  # each member's sensor noise at its own scale
+            factor = 1.0 + (self._member_scale - 1.0) * sensor_share(measurement, X)
+            R = R * (factor[:, None, None] if np.ndim(X) > 1 else float(factor[0]))
         try:
             res, repairs = update_repaired(
                 X[..., self._rs], self._P, y, y_pred, H[..., self._rs], R

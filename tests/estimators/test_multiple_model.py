@@ -277,6 +277,16 @@ def test_noise_scales_are_hypotheses_weighed_like_the_grids_points() -> None:
             np.testing.assert_allclose(mm.member_covs[i, :2, :2], r[1][k + 1], rtol=1e-10)
 
 
+def test_one_member_at_another_noise_scale_is_the_kalman_filter_told_it() -> None:
+    problem, dyn = _biased()
+    mm = create("mm", dyn, problem.measurement, {"points": 1, "noise_scales": (2.5,)})
+    mm.reset(problem.prior)
+    mm.run(problem.u, problem.y)
+    means, covs, _, _ = _kf_known_bias(problem, 0.0, noise_scale=2.5)
+    np.testing.assert_allclose(mm.member_means[0, :2], means[-1], rtol=1e-10)
+    np.testing.assert_allclose(mm.member_covs[0, :2, :2], covs[-1], rtol=1e-10)
+
+
 def test_a_bank_over_noise_scales_alone_learns_the_sensors_noise() -> None:
     # No parameter states: a bank of Kalman filters that differ only in R. Readings
     # whose noise has 4 times the assumed variance put the weight on the scale 4.
@@ -303,8 +313,14 @@ def test_a_bank_over_noise_scales_alone_learns_the_sensors_noise() -> None:
     means, covs, _, _ = kalman_reference(told)
     np.testing.assert_allclose(mm.estimate.mean, means[-1], rtol=0, atol=1e-9)
     np.testing.assert_allclose(mm.estimate.cov, covs[-1], rtol=0, atol=1e-9)
-    # one scale: no bank, no learning (the EKF itself)
+    # one scale: no bank, no learning (the EKF itself); a scale other than 1 is used
     assert create("mm", base.dynamics, base.measurement).noise_scale is None
+    four = create("mm", base.dynamics, base.measurement, {"noise_scales": (4.0,)})
+    four.reset(base.prior)
+    four.run(base.u, y)
+    assert four.members == 1 and four.noise_scale is None
+    np.testing.assert_allclose(four.estimate.mean, means[-1], rtol=1e-12)
+    np.testing.assert_allclose(four.estimate.cov, covs[-1], rtol=1e-12)
 
 
 def test_the_estimate_is_the_mixtures_moments() -> None:
