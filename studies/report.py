@@ -406,17 +406,30 @@ def _noise_scales(results: Any, label: str) -> list[float]:
 
 def _noise_learning_text(study: Any, scales: dict[str, list[float]]) -> str | None:
     """Which estimators learned the sensor's noise level (``scales``: per estimator
-    label, every run's ``noise_scale_end``; NaN where it did not learn), and the range
-    of the scales they ended with."""
+    label, every run's ``noise_scale_end``; NaN where it did not learn), how, and the
+    range of the scales they ended with."""
     learned = {label: [v for v in values if v == v] for label, values in scales.items()}
     ranges = [f"{label} {min(v):.2f}-{max(v):.2f}" for label, v in learned.items() if v]
     if not ranges:
         return None
-    names = ", ".join(label for label, v in learned.items() if v)
+    own = {e.label: e.estimate_noise for e in study.estimators}
+    wrapped = study.measurement.estimate_noise
+
+    def variational(label: str) -> bool:  # NoiseAdaptive's, not a bank's own weights
+        return own.get(label) if own.get(label) is not None else wrapped
+
+    by = [label for label, v in learned.items() if v and variational(label)]
+    banks = [label for label, v in learned.items() if v and not variational(label)]
+    how = []
+    if by:
+        how.append(
+            f"{', '.join(by)} (prior worth {study.measurement.noise_prior_readings:g} readings)"
+        )
+    if banks:
+        how.append(f"{', '.join(banks)} (its members' weights over their noise scales)")
     return (
-        f"Sensor noise level learned from the readings by {names} (prior worth "
-        f"{study.measurement.noise_prior_readings:g} readings); scale of the assumed noise "
-        f"variance at the end, over all runs: {', '.join(ranges)}."
+        f"Sensor noise level learned from the readings by {' and '.join(how)}; scale of the "
+        f"assumed noise variance at the end, over all runs: {', '.join(ranges)}."
     )
 
 

@@ -132,13 +132,21 @@ def test_the_report_names_the_learning_rows_and_their_scales() -> None:
         "scale of the assumed noise variance at the end, over all runs: ekf 2.00-3.50."
     )
     assert _noise_learning_text(study, {"ekf": [math.nan]}) is None
+    # a row that learns it by its own members (estimate_noise false, mm's noise_scales)
+    assert _noise_learning_text(study, {"ekf": [2.0], "ekf-assumed": [1.0, 4.0]}) == (
+        "Sensor noise level learned from the readings by ekf (prior worth 10 readings) and "
+        "ekf-assumed (its members' weights over their noise scales); scale of the assumed "
+        "noise variance at the end, over all runs: ekf 2.00-2.00, ekf-assumed 1.00-4.00."
+    )
 
 
-def test_the_joint_preset_learns_it_for_every_filter_but_mm() -> None:
+def test_the_joint_preset_learns_it_for_every_filter_mm_by_its_members() -> None:
     study = load_study("joint")[0]
     assert study.measurement.estimate_noise
     own = {e.label: e.estimate_noise for e in study.estimators}
     assert own == {"openloop": None, "ekf": None, "ukf": None, "pf": None, "fls": None, "mm": False}
+    mm = dict(next(e for e in study.estimators if e.label == "mm").settings)
+    assert mm["noise_scales"] == [0.25, 0.5, 1.0, 2.0, 4.0]
 
 
 def test_the_estimate_command_learns_it(tmp_path, capsys) -> None:
