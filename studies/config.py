@@ -816,6 +816,12 @@ class StudyConfig:
         """Monte Carlo runs over every condition."""
         return sum(self.runs_of(c) for c in self.conditions)
 
+    def learns_noise(self, spec: EstimatorSpec) -> bool:
+        """Whether the row ``spec`` learns the sensor's noise level by the variational
+        scale (its own ``estimate_noise``, else ``[measurement] estimate_noise``)."""
+        own = spec.estimate_noise
+        return self.measurement.estimate_noise if own is None else own
+
     def runs_text(self) -> str:
         """``20 runs per condition``, or the counts of conditions that differ."""
         counts = [self.runs_of(c) for c in self.conditions]

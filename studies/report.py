@@ -412,14 +412,10 @@ def _noise_learning_text(study: Any, scales: dict[str, list[float]]) -> str | No
     ranges = [f"{label} {min(v):.2f}-{max(v):.2f}" for label, v in learned.items() if v]
     if not ranges:
         return None
-    own = {e.label: e.estimate_noise for e in study.estimators}
-    wrapped = study.measurement.estimate_noise
-
-    def variational(label: str) -> bool:  # NoiseAdaptive's, not a bank's own weights
-        return own.get(label) if own.get(label) is not None else wrapped
-
-    by = [label for label, v in learned.items() if v and variational(label)]
-    banks = [label for label, v in learned.items() if v and not variational(label)]
+    # NoiseAdaptive's variational scale, or a bank's own weights over its noise scales
+    variational = {e.label: study.learns_noise(e) for e in study.estimators}
+    by = [label for label, v in learned.items() if v and variational.get(label)]
+    banks = [label for label, v in learned.items() if v and not variational.get(label)]
     how = []
     if by:
         how.append(

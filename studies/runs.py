@@ -468,8 +468,7 @@ def _run_row(
         rng = np.random.default_rng(spec.seed(1, zlib.crc32(row.label.encode())))
         e = row.estimator
         estimator = create(e.name, dynamics, _measurement(study, layout), e.settings_dict, rng)
-        learn = study.measurement.estimate_noise if e.estimate_noise is None else e.estimate_noise
-        if learn and estimator.uses_measurements:
+        if study.learns_noise(e) and estimator.uses_measurements:
             prior_readings = study.measurement.noise_prior_readings
             estimator = NoiseAdaptive(estimator, NoiseScaleConfig(prior_readings=prior_readings))
     # Drawn once per run from stream 0: every row sees the same sensor errors.
